@@ -68,7 +68,9 @@ def _as_single_band_float(image: np.ndarray, path: Path) -> np.ndarray:
     if image.ndim == 3 and image.shape[-1] in (3, 4):
         # colour files of a grey scene (e.g. exported previews): equal channels are fine
         rgb = image[..., :3]
-        if not (np.array_equal(rgb[..., 0], rgb[..., 1]) and np.array_equal(rgb[..., 0], rgb[..., 2])):
+        if not (
+            np.array_equal(rgb[..., 0], rgb[..., 1]) and np.array_equal(rgb[..., 0], rgb[..., 2])
+        ):
             raise BadInputError(f"expected a single-band image, got shape {image.shape}", path)
         image = rgb[..., 0]
     if image.ndim != 2:

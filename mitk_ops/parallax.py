@@ -1,0 +1,349 @@
+"""Parallax removal: dense subpixel correspondence after the homography.
+
+The paper's iterative window correlation: warp the image by the current correspondence
+estimate, compare it with the reference over windows at the 3x3 integer shifts around zero,
+fit a quadratic to the cost basin for the subpixel minimum, compose that correction into the
+estimate, and repeat until the corrections are negligible. Because every iteration measures a
+small residual shift of an already aligned image, the quadratic's bias towards integer shifts
+vanishes as the iteration converges. Coarse to fine on a pyramid, so parallax of several pixels
+is found with the same 3x3 search.
+
+Corrections are smoothed by normalised convolution with the fit's curvature as confidence:
+low-texture pixels take the estimate of their textured neighbourhood (or keep the coarser
+level's) instead of noise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mitk_ops.errors import BadInputError
+from mitk_ops.pyramid import gaussian_pyramid, homography_grid, homography_to_level, resize_map
+
+# Least-squares fit of c + b_x dx + b_y dy + a_xx dx^2 + a_yy dy^2 + a_xy dx dy to the 3x3
+# costs at dx, dy in {-1, 0, 1}; rows of the pseudo-inverse applied to the 9 costs.
+_SHIFTS = [(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
+_DESIGN = np.array([[1, dx, dy, dx * dx, dy * dy, dx * dy] for dx, dy in _SHIFTS], np.float64)
+_FIT = np.linalg.pinv(_DESIGN).astype(np.float32)  # (6, 9)
+
+
+@dataclass
+class ParallaxResult:
+    """Dense correspondence of one image to the reference.
+
+    Attributes
+    ----------
+    correspondence_map : (H, W, 2) float32
+        ``(x, y)`` in the image of every reference pixel; NaN where the image does not see it.
+    parallax : (H, W, 2) float32
+        Map minus the homography's prediction (px).
+    confidence : (H, W) float32
+        0..1: how well the local texture pins the correspondence (1 = as good as the median
+        textured pixel). Low-confidence pixels carry smoothed/filled values.
+    iterations : list of int
+        Correlation iterations per pyramid level (coarse to fine).
+    final_update_px : float
+        Median correction of the last iteration.
+    """
+
+    correspondence_map: np.ndarray
+    parallax: np.ndarray
+    confidence: np.ndarray
+    iterations: list[int]
+    final_update_px: float
+
+    @property
+    def magnitude(self) -> np.ndarray:
+        """Parallax magnitude (H, W) float32 in px."""
+        return np.hypot(self.parallax[..., 0], self.parallax[..., 1])
+
+
+def _shifted(image: np.ndarray, dx: int, dy: int) -> np.ndarray:
+    """``out[y, x] = image[y + dy, x + dx]`` with edge replication."""
+    if dx == 0 and dy == 0:
+        return image
+    padded = cv2.copyMakeBorder(image, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+    rows, cols = image.shape
+    return padded[1 + dy : 1 + dy + rows, 1 + dx : 1 + dx + cols]
+
+
+def correlate_3x3(
+    reference: np.ndarray,
+    warped: np.ndarray,
+    valid: np.ndarray,
+    window_px: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Subpixel shift d per pixel with ``reference(x) ~= warped(x + d)`` from windowed SSD.
+
+    Parameters
+    ----------
+    reference, warped : (H, W) float32
+        Photometrically matched images on the same grid.
+    valid : (H, W) bool
+        Pixels with data in `warped`.
+    window_px : int
+        Side of the square (box) correlation window, odd.
+
+    Returns
+    -------
+    shift : (H, W, 2) float32
+        Subpixel minimum of the fitted quadratic, clipped to +-1 px.
+    curvature : (H, W) float32
+        Smaller eigenvalue of the quadratic's Hessian (DN^2 per px^2): the confidence.
+    """
+    costs = np.empty((9,) + reference.shape, np.float32)
+    ksize = (window_px, window_px)
+    valid_f = valid.astype(np.float32)
+    for k, (dx, dy) in enumerate(_SHIFTS):
+        diff = reference - _shifted(warped, dx, dy)
+        mask = valid_f * _shifted(valid_f, dx, dy)
+        costs[k] = cv2.blur(diff * diff * mask, ksize)
+    coeffs = np.tensordot(_FIT, costs, axes=1)  # (6, H, W)
+    _, bx, by, axx, ayy, axy = coeffs
+    # minimum of the quadratic: [[2axx, axy], [axy, 2ayy]] d = -[bx, by]
+    hxx, hyy, hxy = 2 * axx, 2 * ayy, axy
+    det = hxx * hyy - hxy * hxy
+    positive = (det > 1e-6) & (hxx > 0)
+    safe_det = np.where(positive, det, 1.0)
+    dx = np.where(positive, (-hyy * bx + hxy * by) / safe_det, 0.0)
+    dy = np.where(positive, (hxy * bx - hxx * by) / safe_det, 0.0)
+    trace_half = 0.5 * (hxx + hyy)
+    curvature = trace_half - np.sqrt(np.maximum(trace_half**2 - det, 0.0))
+    curvature = np.where(positive, curvature, 0.0)
+    shift = np.stack([np.clip(dx, -1, 1), np.clip(dy, -1, 1)], axis=-1).astype(np.float32)
+    window_valid = cv2.blur(valid_f, ksize) > 0.999
+    curvature = np.where(window_valid, curvature, 0.0).astype(np.float32)
+    return shift, curvature
+
+
+def smooth_by_confidence(field: np.ndarray, confidence: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Normalised convolution: confidence-weighted Gaussian average of a (H, W, C) field.
+
+    Where no confident pixel lies within a few sigma the result is 0 (no correction).
+    """
+    weight = cv2.GaussianBlur(confidence, (0, 0), sigma_px)
+    out = np.empty_like(field)
+    for c in range(field.shape[-1]):
+        num = cv2.GaussianBlur(field[..., c] * confidence, (0, 0), sigma_px)
+        out[..., c] = np.where(weight > 1e-6, num / np.maximum(weight, 1e-12), 0.0)
+    return out
+
+
+def _compose(correspondence_map: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """New map M'(x) = M(x + d(x)): the image location whose warped value matched ref(x).
+
+    Evaluated to first order, M(x) + dM/dx d, with central differences of the (smooth) map:
+    exact for the homography part and, unlike `cv2.remap`, free of its 1/32-pixel quantisation
+    of sampling positions, which otherwise random-walks the map by ~0.02 px per iteration.
+    """
+    out = np.empty_like(correspondence_map)
+    for c in range(2):
+        d_dx = cv2.Sobel(
+            correspondence_map[..., c],
+            cv2.CV_32F,
+            1,
+            0,
+            ksize=1,
+            scale=0.5,
+            borderType=cv2.BORDER_REPLICATE,
+        )
+        d_dy = cv2.Sobel(
+            correspondence_map[..., c],
+            cv2.CV_32F,
+            0,
+            1,
+            ksize=1,
+            scale=0.5,
+            borderType=cv2.BORDER_REPLICATE,
+        )
+        out[..., c] = correspondence_map[..., c] + d_dx * shift[..., 0] + d_dy * shift[..., 1]
+    return out
+
+
+def estimate_parallax(
+    reference: np.ndarray,
+    image: np.ndarray,
+    homography_ref_to_img: np.ndarray,
+    gain: float = 1.0,
+    offset: float = 0.0,
+    *,
+    n_levels: int = 3,
+    window_px: int = 15,
+    smoothing_px: float = 6.0,
+    max_iterations: int = 6,
+    tolerance_px: float = 0.01,
+    weights_ref: np.ndarray | None = None,
+) -> ParallaxResult:
+    """Dense correspondence map of `image` to `reference`, starting from a homography.
+
+    Parameters
+    ----------
+    reference, image : (H, W) array
+        DN images of equal shape.
+    homography_ref_to_img : (3, 3) array
+        From registration (DESIGN.md direction).
+    gain, offset : float
+        Registration photometry, ``I_ref ~= gain * I_img + offset``.
+    n_levels : int
+        Pyramid levels for the coarse-to-fine search (3 handles ~8 px of parallax).
+    window_px : int
+        Correlation window side at full resolution (halved, kept odd, per coarser level).
+    smoothing_px : float
+        Gaussian sigma of the confidence-weighted smoothing of each correction.
+    max_iterations : int
+        Iterations per level at most.
+    tolerance_px : float
+        Stop a level when the median correction falls below this (level pixels).
+    weights_ref : (H, W) float array in 0..1, optional
+        Extra confidence per reference pixel (e.g. 0 across shadow boundaries).
+
+    Returns
+    -------
+    ParallaxResult
+    """
+    reference = np.asarray(reference, np.float32)
+    image = np.asarray(image, np.float32)
+    if reference.shape != image.shape:
+        raise BadInputError(
+            f"image shape {image.shape} differs from the reference {reference.shape}"
+        )
+    homography = np.asarray(homography_ref_to_img, np.float64)
+    ref_pyr = gaussian_pyramid(reference, n_levels)
+    img_pyr = gaussian_pyramid(image, n_levels)
+    w_pyr = (
+        None
+        if weights_ref is None
+        else gaussian_pyramid(np.asarray(weights_ref, np.float32), n_levels)
+    )
+    coarsest = n_levels - 1
+    correspondence = homography_grid(
+        homography_to_level(homography, coarsest), ref_pyr[coarsest].shape
+    )
+    iterations: list[int] = []
+    update = np.inf
+    confidence = np.zeros(reference.shape, np.float32)
+    for level in range(coarsest, -1, -1):
+        ref_l, img_l = ref_pyr[level], img_pyr[level]
+        if level < coarsest:
+            correspondence = resize_map(correspondence, ref_l.shape, 2.0)
+        window = max(5, (window_px >> level) | 1)
+        sigma = max(1.5, smoothing_px / 2**level)
+        rows, cols = img_l.shape
+        count = 0
+        for _ in range(max_iterations):
+            count += 1
+            warped = (
+                gain
+                * cv2.remap(
+                    img_l,
+                    correspondence[..., 0],
+                    correspondence[..., 1],
+                    cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE,
+                )
+                + offset
+            )
+            valid = (
+                (correspondence[..., 0] >= 0)
+                & (correspondence[..., 0] <= cols - 1)
+                & (correspondence[..., 1] >= 0)
+                & (correspondence[..., 1] <= rows - 1)
+            )
+            shift, curvature = correlate_3x3(ref_l, warped, valid, window)
+            confidence = _normalise_confidence(curvature)
+            if w_pyr is not None:
+                confidence *= w_pyr[level]
+            # Regularise the accumulated parallax, not only this iteration's correction: the
+            # window measurement cannot see map errors finer than the window, so unsmoothed
+            # jitter would add up over the iterations instead of being corrected.
+            prediction = homography_grid(homography_to_level(homography, level), ref_l.shape)
+            updated = _compose(correspondence, shift)
+            parallax = smooth_by_confidence(updated - prediction, confidence, sigma)
+            new_correspondence = prediction + parallax
+            step = new_correspondence - correspondence
+            correspondence = new_correspondence
+            magnitude = np.hypot(step[..., 0], step[..., 1])
+            update = float(np.median(magnitude[valid])) if valid.any() else 0.0
+            if update < tolerance_px and float(np.percentile(magnitude, 99)) < 10 * tolerance_px:
+                break
+        iterations.append(count)
+
+    rows, cols = reference.shape
+    prediction = homography_grid(homography, reference.shape)
+    outside = (
+        (correspondence[..., 0] < -0.5)
+        | (correspondence[..., 0] > cols - 0.5)
+        | (correspondence[..., 1] < -0.5)
+        | (correspondence[..., 1] > rows - 0.5)
+    )
+    correspondence = correspondence.astype(np.float32)
+    correspondence[outside] = np.nan
+    parallax = correspondence - prediction
+    return ParallaxResult(
+        correspondence_map=correspondence,
+        parallax=parallax,
+        confidence=np.where(outside, 0.0, confidence).astype(np.float32),
+        iterations=iterations,
+        final_update_px=update,
+    )
+
+
+def _normalise_confidence(curvature: np.ndarray) -> np.ndarray:
+    """Curvature scaled so the median textured pixel has confidence 1 (clipped to 0..1)."""
+    textured = curvature[curvature > 0]
+    if textured.size == 0:
+        return np.zeros_like(curvature)
+    reference_level = float(np.median(textured[:: max(1, textured.size // 100_000)]))
+    return np.clip(curvature / max(reference_level, 1e-12), 0.0, 1.0).astype(np.float32)
+
+
+def estimate_stack_parallax(
+    images: list[np.ndarray],
+    registrations: list,
+    reference_index: int = 0,
+    *,
+    weights_ref: np.ndarray | None = None,
+    progress: Callable[[int, int], None] | None = None,
+    **options,
+) -> list[ParallaxResult]:
+    """`estimate_parallax` for every image of a stack (the reference gets the identity map).
+
+    Parameters
+    ----------
+    images : list of (H, W) arrays
+    registrations : list of `mitk_ops.register.Registration`
+    reference_index : int
+    weights_ref : (H, W) array, optional
+    progress : callable(done, total), optional
+    **options
+        Passed to `estimate_parallax`.
+    """
+    reference = np.asarray(images[reference_index], np.float32)
+    results = []
+    for i, (image, reg) in enumerate(zip(images, registrations, strict=True)):
+        if i == reference_index:
+            identity = homography_grid(np.eye(3), reference.shape)
+            results.append(
+                ParallaxResult(
+                    identity, np.zeros_like(identity), np.ones(reference.shape, np.float32), [], 0.0
+                )
+            )
+        else:
+            results.append(
+                estimate_parallax(
+                    reference,
+                    image,
+                    reg.homography_ref_to_img,
+                    reg.gain,
+                    reg.offset,
+                    weights_ref=weights_ref,
+                    **options,
+                )
+            )
+        if progress is not None:
+            progress(i + 1, len(images))
+    return results

@@ -1,0 +1,78 @@
+"""Gaussian image pyramids and moving homographies and correspondence maps between levels.
+
+`cv2.pyrDown` centres output pixel i on input pixel 2i, so a point at x on level l is at
+x / 2 on level l + 1: the level change is the plain scaling ``diag(1/2, 1/2, 1)``.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def n_levels_for(shape: tuple[int, int], coarsest_min_side: int = 96) -> int:
+    """Number of pyramid levels whose coarsest has its shorter side >= `coarsest_min_side`."""
+    side = min(shape)
+    levels = 1
+    while side // 2 >= coarsest_min_side:
+        side //= 2
+        levels += 1
+    return levels
+
+
+def gaussian_pyramid(image: np.ndarray, n_levels: int) -> list[np.ndarray]:
+    """Levels 0 (the image itself, as float32) to ``n_levels - 1``, each half the previous size."""
+    levels = [np.ascontiguousarray(image, dtype=np.float32)]
+    for _ in range(n_levels - 1):
+        levels.append(cv2.pyrDown(levels[-1]))
+    return levels
+
+
+def level_scaling(levels_down: int) -> np.ndarray:
+    """3x3 matrix taking level-0 pixel coordinates to coordinates `levels_down` levels coarser."""
+    factor = 0.5**levels_down
+    return np.diag([factor, factor, 1.0])
+
+
+def homography_to_level(homography: np.ndarray, levels_down: int) -> np.ndarray:
+    """Express a level-0 homography (ref -> img) on a coarser level: ``S H S^-1``."""
+    scaling = level_scaling(levels_down)
+    h = scaling @ homography @ np.linalg.inv(scaling)
+    return h / h[2, 2]
+
+
+def homography_from_level(homography: np.ndarray, levels_down: int) -> np.ndarray:
+    """Inverse of `homography_to_level`."""
+    scaling = level_scaling(levels_down)
+    h = np.linalg.inv(scaling) @ homography @ scaling
+    return h / h[2, 2]
+
+
+def homography_grid(homography: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Where `homography` sends every pixel of a grid of `shape`.
+
+    Returns
+    -------
+    points : (rows, cols, 2) float32
+        ``(x, y)`` image coordinates of each reference pixel.
+    """
+    rows, cols = shape
+    xs = np.arange(cols, dtype=np.float64)
+    ys = np.arange(rows, dtype=np.float64)
+    h = homography
+    # separable evaluation: each numerator and the denominator are affine in x and y
+    num_x = h[0, 0] * xs[None, :] + (h[0, 1] * ys + h[0, 2])[:, None]
+    num_y = h[1, 0] * xs[None, :] + (h[1, 1] * ys + h[1, 2])[:, None]
+    den = h[2, 0] * xs[None, :] + (h[2, 1] * ys + h[2, 2])[:, None]
+    return np.stack([num_x / den, num_y / den], axis=-1).astype(np.float32)
+
+
+def resize_map(correspondence_map: np.ndarray, shape: tuple[int, int], factor: float) -> np.ndarray:
+    """Resample a correspondence map to a grid of `shape` whose coordinates are `factor` times
+    the map's (e.g. factor 2 from level l + 1 to level l), scaling the stored positions too."""
+    rows, cols = shape
+    # fine-level pixel x sits at x / factor on the coarse grid
+    xs = (np.arange(cols, dtype=np.float32) / factor)[None, :].repeat(rows, 0)
+    ys = (np.arange(rows, dtype=np.float32) / factor)[:, None].repeat(cols, 1)
+    out = cv2.remap(correspondence_map, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out * np.float32(factor)
