@@ -111,6 +111,15 @@ def _similarity_about_centre(scale: float, angle_rad: float, shape: tuple[int, i
     return np.array([[c, -s, cx - c * cx + s * cy], [s, c, cy - s * cx - c * cy], [0, 0, 1.0]])
 
 
+def local_contrast_normalise(image: np.ndarray, sigma_px: float = 4.0) -> np.ndarray:
+    """``(I - local mean) / local std`` with Gaussian windows: invariant to local gain/offset."""
+    image = np.asarray(image, np.float32)
+    mean = cv2.GaussianBlur(image, (0, 0), sigma_px)
+    centred = image - mean
+    std = np.sqrt(cv2.GaussianBlur(centred * centred, (0, 0), sigma_px))
+    return centred / (std + 1e-3 * float(std.mean()) + 1e-6)
+
+
 def global_search(
     reference: np.ndarray,
     image: np.ndarray,
@@ -136,6 +145,10 @@ def global_search(
         angles_deg = np.arange(-5.0, 5.01, 1.0)
     shape = reference.shape
     window = cv2.createHanningWindow((shape[1], shape[0]), cv2.CV_32F)
+    # Local contrast normalisation makes the search blind to exposure and to cast shadows
+    # (a local gain change), which would otherwise dominate the correlation with their edges.
+    reference = local_contrast_normalise(reference)
+    image = local_contrast_normalise(image)
     ref = (reference - reference.mean()).astype(np.float32)
     best = (-np.inf, np.eye(3))
     for scale in scales:
@@ -185,13 +198,18 @@ def _gradients(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return gx, gy
 
 
-def _robust_weights(residual: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, float]:
-    """Cauchy IRLS weights and the residual scale (1.4826 MAD over valid pixels)."""
+def _robust_weights(
+    residual: np.ndarray, valid: np.ndarray, scale_floor: float = 0.5
+) -> tuple[np.ndarray, float]:
+    """Cauchy IRLS weights and the residual scale (1.4826 MAD over valid pixels).
+
+    `scale_floor` keeps the scale above the data's quantisation (half a DN for DN images).
+    """
     sample = residual[valid][:: max(1, int(valid.sum() // 50_000))]
     if sample.size == 0:
         return np.zeros_like(residual), np.inf
     scale = 1.4826 * float(np.median(np.abs(sample - np.median(sample))))
-    scale = max(scale, 0.5)  # quantisation floor: never trust residuals below half a DN
+    scale = max(scale, scale_floor)
     weights = 1.0 / (1.0 + (residual / (CAUCHY_C * scale)) ** 2)
     return weights * valid, scale
 
@@ -243,6 +261,7 @@ def _level_lm(
     max_iterations: int,
     tolerance_px: float,
     stride: int = 1,
+    scale_floor: float = 0.5,
 ) -> tuple[np.ndarray, float, float, dict]:
     """LM iterations on one pyramid level. Returns the new H, gain, offset and diagnostics."""
     shape = reference.shape
@@ -276,7 +295,7 @@ def _level_lm(
     lam = 1e-3
     diag = {"model": model, "iterations": 0, "converged": False}
     uv, warped, valid, residual = evaluate(homography, gain, offset)
-    weights, scale = _robust_weights(residual, valid)
+    weights, scale = _robust_weights(residual, valid, scale_floor)
     cost = _cauchy_cost(residual, valid, scale)
     for iteration in range(max_iterations):
         diag["iterations"] = iteration + 1
@@ -324,7 +343,7 @@ def _level_lm(
                 moved = _corner_motion(homography, h_new, corners)
                 homography, gain, offset = h_new, float(g_new), float(o_new)
                 uv, warped, valid, residual = uv2, w2, v2, r2
-                weights, scale = _robust_weights(residual, valid)
+                weights, scale = _robust_weights(residual, valid, scale_floor)
                 cost = _cauchy_cost(residual, valid, scale)
                 lam = max(lam / 10, 1e-7)
                 improved = True
@@ -340,6 +359,7 @@ def _level_lm(
     diag["overlap"] = float(valid.mean())
     diag["inlier_fraction"] = float(inliers.sum() / max(int(valid.sum()), 1))
     diag["scale_dn"] = scale
+    diag["gain"], diag["offset"] = gain, offset
     return homography, gain, offset, diag
 
 
@@ -364,6 +384,46 @@ def _corner_motion(h_old: np.ndarray, h_new: np.ndarray, corners: np.ndarray) ->
     return float(np.max(np.hypot(*(a[:2] / a[2] - b[:2] / b[2]))))
 
 
+def robust_line_fit(
+    x: np.ndarray, y: np.ndarray, n_candidates: int = 200, seed: int = 0
+) -> tuple[float, float]:
+    """Least-median-of-squares fit ``y ~= gain * x + offset`` (breakdown 50 %).
+
+    The starting photometry of the LM: a least-squares (or Theil-Sen) start is dragged by a cast
+    shadow over a fifth of the frame and leaves the robust loss a scale too wide to reject it.
+    Candidate lines through random pixel pairs; the one with the least median squared residual
+    is refined by least squares on its inliers. Deterministic (fixed seed).
+    """
+    x_all = np.asarray(x, np.float64).ravel()
+    y_all = np.asarray(y, np.float64).ravel()
+    rng = np.random.default_rng(seed)
+    # candidates are scored on a 2000-point subsample (ample for a median), refined on all
+    x, y = x_all, y_all
+    if x.size > 2000:
+        pick = rng.choice(x.size, 2000, replace=False)
+        x, y = x[pick], y[pick]
+    i = rng.integers(0, x.size, n_candidates)
+    j = rng.integers(0, x.size, n_candidates)
+    dx = x[i] - x[j]
+    keep = np.abs(dx) > 0.05 * max(float(np.std(x)), 1e-12)  # well-conditioned pairs only
+    if keep.sum() < 10:
+        return 1.0, float(np.median(y) - np.median(x))
+    gains = (y[i] - y[j])[keep] / dx[keep]
+    gains = gains[(gains > 0.05) & (gains < 20)]  # exposures never invert or change 20-fold
+    if gains.size == 0:
+        return 1.0, float(np.median(y) - np.median(x))
+    offsets = np.median(y[None, :] - gains[:, None] * x[None, :], axis=1)
+    residual = y[None, :] - (gains[:, None] * x[None, :] + offsets[:, None])
+    median_sq = np.median(residual**2, axis=1)
+    best = int(np.argmin(median_sq))
+    gain, offset = float(gains[best]), float(offsets[best])
+    scale = 1.4826 * np.sqrt(median_sq[best])
+    inliers = np.abs(y_all - (gain * x_all + offset)) < 2.5 * max(scale, 1e-6)
+    if inliers.sum() >= 10:
+        gain, offset = (float(v) for v in np.polyfit(x_all[inliers], y_all[inliers], 1))
+    return gain, offset
+
+
 def photometric_fit(
     reference: np.ndarray,
     warped: np.ndarray,
@@ -382,8 +442,10 @@ def photometric_fit(
     img_lp = cv2.GaussianBlur(warped * valid, (0, 0), sigma_px)[ok] / weight[ok]
     step = max(1, ref_lp.size // 100_000)
     ref_lp, img_lp = ref_lp[::step].astype(np.float64), img_lp[::step].astype(np.float64)
-    w = np.ones_like(ref_lp)
-    gain, offset = 1.0, 0.0
+    gain, offset = robust_line_fit(img_lp, ref_lp)
+    r = ref_lp - (gain * img_lp + offset)
+    s = max(1.4826 * np.median(np.abs(r - np.median(r))), 0.25)
+    w = 1.0 / (1.0 + (r / (CAUCHY_C * s)) ** 2)
     for _ in range(10):
         design = np.stack([img_lp, np.ones_like(img_lp)], 1) * np.sqrt(w)[:, None]
         (gain, offset), *_ = np.linalg.lstsq(design, ref_lp * np.sqrt(w), rcond=None)
@@ -404,6 +466,7 @@ def register_image(
     homography_levels: int = 2,
     tolerance_px: float = 2e-3,
     min_overlap: float = 0.3,
+    presmooth_sigma_px: float = 1.0,
     name: str = "image",
 ) -> Registration:
     """Register `image` to `reference`: H, gain, offset with I_ref(x) ~= gain I_img(Hx) + offset.
@@ -426,6 +489,11 @@ def register_image(
         Convergence: the last update moves no corner more than this (level pixels).
     min_overlap : float
         Below this fraction of the reference covered by the image, registration fails.
+    presmooth_sigma_px : float
+        Both images are low-passed by this Gaussian before matching. Real MI frames are sharp
+        to the pixel (aliased): bilinear resampling of such data biases the SSD minimum by
+        ~0.1 px, a 1 px blur removes that bias (measured on the real MI frame: 0.125 -> 0.003
+        px) and costs nothing on band-limited data.
     name : str
         Used in error messages.
 
@@ -447,6 +515,9 @@ def register_image(
     check_registrable(reference, "reference")
     check_registrable(image, name)
     levels = n_levels or n_levels_for(reference.shape)
+    if presmooth_sigma_px > 0:
+        reference = cv2.GaussianBlur(reference, (0, 0), presmooth_sigma_px)
+        image = cv2.GaussianBlur(image, (0, 0), presmooth_sigma_px)
     ref_pyr = gaussian_pyramid(reference, levels)
     img_pyr = gaussian_pyramid(image, levels)
     w_pyr = (
@@ -467,27 +538,47 @@ def register_image(
         )
     else:
         h_level = homography_to_level(np.asarray(initial_homography, np.float64), coarsest)
-    gain = float(np.std(ref_pyr[coarsest]) / max(np.std(img_pyr[coarsest]), 1e-6))
-    offset = float(np.mean(ref_pyr[coarsest]) - gain * np.mean(img_pyr[coarsest]))
-
     diagnostics = []
     total_iterations = 0
     converged = False
+    gain, offset = 1.0, 0.0
+    previous_model = None
     for level in range(coarsest, -1, -1):
         model = "homography" if level < homography_levels else "similarity"
-        h_level, gain, offset, diag = _level_lm(
-            ref_pyr[level],
-            img_pyr[level],
+        if model == "similarity":
+            # Coarse levels match locally contrast-normalised images: geometry only, blind to
+            # exposure and to cast shadows, whose edges dominate a low-resolution image and
+            # would otherwise pull the similarity and the photometry off together.
+            ref_level = local_contrast_normalise(ref_pyr[level])
+            img_level = local_contrast_normalise(img_pyr[level])
+            level_gain, level_offset, level_saturation, floor = 1.0, 0.0, None, 1e-3
+        else:
+            ref_level, img_level = ref_pyr[level], img_pyr[level]
+            if model != previous_model:
+                # the paper's intensity model from here on, started by a high-breakdown fit
+                warped, grid = _warp(img_level, h_level, ref_level.shape)
+                inside = _inside(grid, img_level.shape)
+                if inside.sum() < 16:
+                    raise RegistrationError(f"{name} does not overlap the reference")
+                gain, offset = robust_line_fit(warped[inside], ref_level[inside])
+            level_gain, level_offset, level_saturation, floor = gain, offset, saturation_dn, 0.5
+        previous_model = model
+        h_level, level_gain, level_offset, diag = _level_lm(
+            ref_level,
+            img_level,
             h_level,
-            gain,
-            offset,
+            level_gain,
+            level_offset,
             model,
             None if w_pyr is None else w_pyr[level],
-            saturation_dn,
+            level_saturation,
             max_iterations=40 if level == coarsest else 20,
             tolerance_px=tolerance_px if level == 0 else 0.02,
             stride=max(1, min(ref_pyr[level].shape) // 512),
+            scale_floor=floor,
         )
+        if model == "homography":
+            gain, offset = level_gain, level_offset
         diag["level"] = level
         diagnostics.append(diag)
         total_iterations += diag["iterations"]

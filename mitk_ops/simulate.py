@@ -550,3 +550,40 @@ def homography_error_rms(
     b = homography_true @ pts
     d = a[:2] / a[2] - b[:2] / b[2]
     return float(np.sqrt(np.mean(np.sum(d**2, axis=0))))
+
+
+def oracle_merge(stack: SimulatedStack) -> tuple[np.ndarray, np.ndarray]:
+    """The best merge the stack allows: true maps, true photometry, truly least blurred image.
+
+    Returns
+    -------
+    merged : (H, W) float32
+        Reference photometry (DN).
+    index : (H, W) uint8
+        Least-blurred image per reference pixel.
+    """
+    from mitk_ops.merge import resample_to_reference  # the same resampler as the real merge
+
+    blur = np.stack(
+        [
+            np.where(np.isfinite(m[..., 0]), b, np.inf)
+            for m, b in zip(stack.correspondence_maps, stack.blur_sigma_ref, strict=True)
+        ]
+    )
+    index = np.argmin(blur, axis=0).astype(np.uint8)
+    merged = np.zeros(index.shape, np.float32)
+    for i, image in enumerate(stack.images):
+        values = resample_to_reference(
+            image, stack.correspondence_maps[i], stack.gains[i], stack.offsets[i]
+        )
+        merged = np.where(index == i, values, merged)
+    return merged, index
+
+
+def psnr(image: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """Peak signal-to-noise ratio (dB) against `truth` with the 12-bit peak (4095 DN)."""
+    diff = np.asarray(image, np.float64) - np.asarray(truth, np.float64)
+    if mask is not None:
+        diff = diff[mask]
+    mse = float(np.mean(diff**2))
+    return float(10 * np.log10(MI_MAX_DN**2 / max(mse, 1e-12)))

@@ -1,0 +1,249 @@
+"""Focal section merge: one all-in-focus image in the reference frame and photometry.
+
+For every reference pixel each image's sharpness (`mitk_ops.sharpness`, computed on the
+original image at the mapped location) is compared and the sharpest image wins. The winner map
+is then cleaned and the images are blended across winner boundaries with narrow smooth
+weights, which removes the seams of a hard per-pixel switch without giving up sharpness
+(the blend band is narrower than the blur it could bring in).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mitk_ops.errors import BadInputError
+from mitk_ops.sharpness import sharpness_in_reference
+
+
+@dataclass
+class MergeResult:
+    """Output of `focal_section_merge`.
+
+    Attributes
+    ----------
+    merged : (H, W) float32
+        All-in-focus image, reference frame and photometry (DN).
+    index : (H, W) uint8
+        Winning image per pixel (stack index).
+    depth_mm : (H, W) float32 or None
+        Depth from focus: distance from the reference camera along its axis (mm), when camera
+        distances and the focus distance are known.
+    sharpness_gain : float
+        Mean sharpness of the merge over the mean sharpness of the reference image alone.
+    """
+
+    merged: np.ndarray
+    index: np.ndarray
+    depth_mm: np.ndarray | None
+    sharpness_gain: float
+
+
+def resample_to_reference(
+    image: np.ndarray,
+    correspondence_map: np.ndarray,
+    gain: float = 1.0,
+    offset: float = 0.0,
+) -> np.ndarray:
+    """Image i resampled on the reference grid in the reference's photometry.
+
+    Parameters
+    ----------
+    image : (H, W) array
+        Original DN image.
+    correspondence_map : (H, W, 2) float32
+        Reference pixel -> (x, y) in `image`; NaN where unseen.
+    gain, offset : float
+        ``I_ref = gain * I_img + offset``.
+
+    Returns
+    -------
+    resampled : (H, W) float32
+        DN; NaN where the image does not see the reference pixel.
+    """
+    seen = np.isfinite(correspondence_map[..., 0])
+    map_x = np.where(seen, correspondence_map[..., 0], -1e4).astype(np.float32)
+    map_y = np.where(seen, correspondence_map[..., 1], -1e4).astype(np.float32)
+    # bicubic: keeps the fine detail that the merge is for (bilinear would low-pass it)
+    values = cv2.remap(
+        np.asarray(image, np.float32),
+        map_x,
+        map_y,
+        cv2.INTER_CUBIC,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    return np.where(seen, gain * values + offset, np.nan).astype(np.float32)
+
+
+def _check_inputs(images, maps, gains, offsets, reference_index) -> None:
+    n = len(images)
+    if n < 1:
+        raise BadInputError("nothing to merge: no images")
+    if not (len(maps) == len(gains) == len(offsets) == n):
+        raise BadInputError("images, maps, gains and offsets must have the same length")
+    if not 0 <= reference_index < n:
+        raise BadInputError(f"reference index {reference_index} out of range 0..{n - 1}")
+    shape = np.asarray(images[reference_index]).shape
+    for i, (image, cmap) in enumerate(zip(images, maps, strict=True)):
+        if np.asarray(image).shape != shape:
+            raise BadInputError(f"image {i} has shape {np.asarray(image).shape}, reference {shape}")
+        if cmap.shape != shape + (2,):
+            raise BadInputError(f"map {i} has shape {cmap.shape}, expected {shape + (2,)}")
+    if n > 255:
+        raise BadInputError(f"at most 255 images can be merged, got {n}")
+
+
+def focal_section_merge(
+    images: list[np.ndarray],
+    correspondence_maps: list[np.ndarray],
+    gains: list[float],
+    offsets: list[float],
+    reference_index: int = 0,
+    *,
+    sharpness_sigma_px: float = 1.5,
+    decision_sigma_px: float = 2.0,
+    blend_sigma_px: float = 1.0,
+    camera_distances_mm: list[float] | None = None,
+    focus_distance_mm: float | None = None,
+    weights_ref: list[np.ndarray | None] | None = None,
+) -> MergeResult:
+    """Merge a registered stack into one all-in-focus image.
+
+    Parameters
+    ----------
+    images : list of (H, W) arrays
+        Original DN images, stack order.
+    correspondence_maps : list of (H, W, 2) float32
+        Reference pixel -> location in image i (the reference's is the identity grid).
+    gains, offsets : list of float
+        Photometry of image i relative to the reference.
+    reference_index : int
+    sharpness_sigma_px : float
+        Gaussian weight of the local variation (equation 10).
+    decision_sigma_px : float
+        The log-sharpness maps are smoothed with this before the per-pixel contest, so that
+        one noisy pixel does not flip the winner.
+    blend_sigma_px : float
+        Width of the soft transition between winners.
+    camera_distances_mm : list of float, optional
+        Camera distance to the target for each image (same axis); with `focus_distance_mm`
+        gives the depth-from-focus map.
+    focus_distance_mm : float, optional
+        Object distance in best focus.
+    weights_ref : list of (H, W) arrays in 0..1 or None, optional
+        Per-image trust in the reference grid (e.g. 0 on that image's shadow boundary); a
+        pixel's sharpness is multiplied by it.
+
+    Returns
+    -------
+    MergeResult
+    """
+    _check_inputs(images, correspondence_maps, gains, offsets, reference_index)
+    n = len(images)
+    shape = np.asarray(images[reference_index]).shape
+    log_sharpness = np.full((n,) + shape, -np.inf, np.float32)
+    resampled = np.empty((n,) + shape, np.float32)
+    for i in range(n):
+        sharp = sharpness_in_reference(
+            images[i], correspondence_maps[i], gains[i], sharpness_sigma_px
+        )
+        if weights_ref is not None and weights_ref[i] is not None:
+            sharp = np.where(sharp >= 0, sharp * weights_ref[i], sharp)
+        seen = sharp >= 0
+        smoothed = cv2.GaussianBlur(np.log1p(np.maximum(sharp, 0)), (0, 0), decision_sigma_px)
+        log_sharpness[i] = np.where(seen, smoothed, -np.inf)
+        resampled[i] = resample_to_reference(
+            images[i], correspondence_maps[i], gains[i], offsets[i]
+        )
+    # pixels the reference alone sees keep the reference
+    index = np.argmax(log_sharpness, axis=0).astype(np.uint8)
+    index = cv2.medianBlur(index, 5)  # drops isolated winners (noise), keeps boundaries
+    merged = _blend(resampled, index, blend_sigma_px, reference_index)
+    depth = None
+    if camera_distances_mm is not None and focus_distance_mm is not None:
+        depth = depth_from_focus(
+            log_sharpness, camera_distances_mm, focus_distance_mm, reference_index
+        )
+    gain = float(
+        np.mean(cv2.GaussianBlur(_variation_of(merged), (0, 0), 1.0))
+        / max(float(np.mean(_variation_of(resampled[reference_index]))), 1e-12)
+    )
+    return MergeResult(merged=merged, index=index, depth_mm=depth, sharpness_gain=gain)
+
+
+def _variation_of(image: np.ndarray) -> np.ndarray:
+    from mitk_ops.sharpness import local_variation
+
+    return local_variation(np.nan_to_num(image), 1.5)
+
+
+def _blend(resampled: np.ndarray, index: np.ndarray, sigma_px: float, reference_index: int):
+    """Soft one-hot blend of the winners: weights are the winner masks smoothed by `sigma_px`.
+
+    Images that do not see a pixel get no weight there; the reference always sees its own grid.
+    """
+    n = resampled.shape[0]
+    total = np.zeros(index.shape, np.float32)
+    weight_sum = np.zeros(index.shape, np.float32)
+    for i in range(n):
+        mask = (index == i).astype(np.float32)
+        if not mask.any():
+            continue
+        weight = cv2.GaussianBlur(mask, (0, 0), sigma_px) if sigma_px > 0 else mask
+        seen = np.isfinite(resampled[i])
+        weight = np.where(seen, weight, 0.0)
+        total += weight * np.nan_to_num(resampled[i])
+        weight_sum += weight
+    fallback = np.nan_to_num(resampled[reference_index])
+    return np.where(weight_sum > 1e-6, total / np.maximum(weight_sum, 1e-6), fallback).astype(
+        np.float32
+    )
+
+
+def depth_from_focus(
+    log_sharpness: np.ndarray,
+    camera_distances_mm: list[float],
+    focus_distance_mm: float,
+    reference_index: int = 0,
+) -> np.ndarray:
+    """Depth (mm from the reference camera along its axis) of the sharpest focus per pixel.
+
+    The winner's neighbours in the stack refine it: a parabola through the log-sharpness of
+    images k-1, k, k+1 gives a fractional stack position, interpolated in camera distance. A
+    surface point in focus in image k lies `focus_distance_mm` from camera k, i.e. at
+    ``d_ref - d_k + focus_distance_mm`` from the reference camera.
+
+    Parameters
+    ----------
+    log_sharpness : (N, H, W) float32
+        Smoothed log sharpness per image (-inf where unseen).
+    camera_distances_mm : list of float, length N
+    focus_distance_mm : float
+    reference_index : int
+
+    Returns
+    -------
+    depth : (H, W) float32
+    """
+    n = log_sharpness.shape[0]
+    distances = np.asarray(camera_distances_mm, np.float64)
+    if distances.shape != (n,):
+        raise BadInputError(f"need {n} camera distances, got {distances.shape}")
+    k = np.argmax(log_sharpness, axis=0)
+    position = k.astype(np.float32)
+    if n >= 3:
+        kc = np.clip(k, 1, n - 2)
+        rows, cols = np.indices(k.shape)
+        left = log_sharpness[kc - 1, rows, cols]
+        mid = log_sharpness[kc, rows, cols]
+        right = log_sharpness[kc + 1, rows, cols]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            denom = left - 2 * mid + right
+            offset = np.where(np.isfinite(denom) & (denom < 0), 0.5 * (left - right) / denom, 0.0)
+        interior = (k >= 1) & (k <= n - 2)
+        position = np.where(interior, kc + np.clip(offset, -0.5, 0.5), k).astype(np.float32)
+    camera_distance = np.interp(position, np.arange(n), distances)
+    depth = distances[reference_index] - camera_distance + focus_distance_mm
+    return depth.astype(np.float32)

@@ -1,0 +1,63 @@
+"""Focus measure of the focal section merge (the paper's equation 10).
+
+Sharpness is the Gaussian-weighted local variation of intensity around a pixel,
+``S(x) = sum_w G_sigma(w) (I(x + w) - mean_G I(x))^2``, i.e. a local variance with Gaussian
+weights. For the merge it is evaluated on each *original* image (where the pixels are
+unresampled) and then looked up at the location the correspondence map gives for every
+reference pixel, because resampling low-passes an image by an amount that depends on the
+sub-pixel position and would bias the contest.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def local_variation(image: np.ndarray, sigma_px: float = 1.5) -> np.ndarray:
+    """Gaussian-weighted local variance of `image` (DN^2), same shape, float32.
+
+    Parameters
+    ----------
+    image : (H, W) array
+        DN image.
+    sigma_px : float
+        Standard deviation of the Gaussian weights (px).
+    """
+    image = np.asarray(image, np.float32)
+    mean = cv2.GaussianBlur(image, (0, 0), sigma_px)
+    mean_sq = cv2.GaussianBlur(image * image, (0, 0), sigma_px)
+    return np.maximum(mean_sq - mean * mean, 0.0)
+
+
+def sharpness_in_reference(
+    image: np.ndarray,
+    correspondence_map: np.ndarray,
+    gain: float = 1.0,
+    sigma_px: float = 1.5,
+) -> np.ndarray:
+    """Sharpness of `image` at every reference pixel, computed on the original image.
+
+    Parameters
+    ----------
+    image : (H, W) array
+        Original (unresampled) DN image of the stack.
+    correspondence_map : (H, W, 2) float32
+        Reference pixel -> (x, y) in `image` (NaN where unseen).
+    gain : float
+        Photometric gain to the reference; sharpness scales with gain^2 so that images of
+        different exposure compete in the reference's units.
+    sigma_px : float
+        Gaussian weight of the local variation.
+
+    Returns
+    -------
+    sharpness : (H, W) float32
+        DN^2 in reference units; -1 where the image does not see the reference pixel.
+    """
+    variation = local_variation(image, sigma_px) * np.float32(gain * gain)
+    seen = np.isfinite(correspondence_map[..., 0])
+    map_x = np.where(seen, correspondence_map[..., 0], -1e4).astype(np.float32)
+    map_y = np.where(seen, correspondence_map[..., 1], -1e4).astype(np.float32)
+    out = cv2.remap(variation, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return np.where(seen, out, -1.0).astype(np.float32)

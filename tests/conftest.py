@@ -1,0 +1,47 @@
+"""Shared fixtures: simulated MI stacks (built once per session) and paths to real MER data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mitk_ops.simulate import SimulatedStack, simulate_stack
+
+DATA = Path(__file__).parent / "data" / "mer"
+MI_FRAME = DATA / "1m581290805ilfd2fcp2907m2m1.img"
+
+
+@pytest.fixture(scope="session")
+def flat_stack() -> SimulatedStack:
+    """Full-size MI stack of a flat target: 5 images, exposure changing by +-15 % / +-60 DN."""
+    return simulate_stack(n_images=5, relief_mm=0.0, seed=11, gain_range=0.15, offset_range_dn=60)
+
+
+@pytest.fixture(scope="session")
+def shadow_stack() -> SimulatedStack:
+    """Flat target with a cast shadow over 20 % of the frame in images 1 and 3."""
+    return simulate_stack(
+        n_images=5, relief_mm=0.0, seed=12, shadow_images=(1, 3), shadow_coverage=0.2
+    )
+
+
+@pytest.fixture(scope="session")
+def rough_stack() -> SimulatedStack:
+    """Full-size MI stack of a rough rock: 12 mm relief, >= 5 px of parallax at the edges."""
+    return simulate_stack(n_images=5, relief_mm=12.0, seed=13)
+
+
+@pytest.fixture(scope="session")
+def small_rough_stack() -> SimulatedStack:
+    """Binned 2x2 (512x512) rough stack for fast checks."""
+    return simulate_stack(n_images=4, relief_mm=8.0, seed=14, binning=2)
+
+
+def seen_by_all(stack: SimulatedStack, border_px: int = 8) -> np.ndarray:
+    """Reference pixels whose surface point every image sees (away from the frame border)."""
+    mask = np.all([np.isfinite(m[..., 0]) for m in stack.correspondence_maps], axis=0)
+    edge = np.zeros_like(mask)
+    edge[border_px:-border_px, border_px:-border_px] = True
+    return mask & edge

@@ -1,0 +1,115 @@
+"""Registration recovers the true homography and photometry to hundredths of a pixel."""
+
+import cv2
+import numpy as np
+import pytest
+
+from mitk_ops.errors import BadInputError, RegistrationError
+from mitk_ops.imageio import read_image
+from mitk_ops.register import register_image, register_stack
+from mitk_ops.simulate import homography_error_rms, simulate_stack
+from tests.conftest import MI_FRAME
+
+
+@pytest.fixture(scope="module")
+def flat_registrations(flat_stack):
+    return register_stack(flat_stack.images)
+
+
+def test_flat_target_homographies_within_two_hundredths_of_a_pixel(flat_stack, flat_registrations):
+    shape = flat_stack.images[0].shape
+    errors = [
+        homography_error_rms(r.homography_ref_to_img, h, shape)
+        for r, h in zip(flat_registrations, flat_stack.homographies_ref_to_img, strict=True)
+    ]
+    assert errors[0] == 0.0
+    assert max(errors) <= 0.02, errors
+
+
+def test_flat_target_exposure_changes_are_recovered(flat_stack, flat_registrations):
+    # the simulated exposures really do change by up to +-15 % and +-60 DN
+    assert max(abs(g - 1) for g in flat_stack.gains) > 0.05
+    for reg, gain, offset in zip(
+        flat_registrations, flat_stack.gains, flat_stack.offsets, strict=True
+    ):
+        assert reg.gain == pytest.approx(gain, rel=0.01)
+        # compare the photometric mapping where the data are (500..3500 DN), not the intercept
+        for dn in (800.0, 2000.0, 3200.0):
+            assert reg.gain * dn + reg.offset == pytest.approx(gain * dn + offset, abs=8.0)
+        assert reg.converged
+        assert reg.overlap > 0.7
+
+
+def test_cast_shadow_over_a_fifth_of_the_frame_does_not_drag_the_homography(shadow_stack):
+    shadowed = [i for i, m in enumerate(shadow_stack.shadow_mattes) if m is not None]
+    assert shadowed == [1, 3]
+    for i in shadowed:
+        assert 0.15 < float(np.mean(shadow_stack.shadow_mattes[i] > 0.5)) < 0.3
+    registrations = register_stack(shadow_stack.images)
+    shape = shadow_stack.images[0].shape
+    for reg, truth in zip(registrations, shadow_stack.homographies_ref_to_img, strict=True):
+        assert homography_error_rms(reg.homography_ref_to_img, truth, shape) <= 0.05
+
+
+def test_real_mi_frame_warped_blurred_and_reexposed_is_recovered():
+    frame = read_image(MI_FRAME)
+    assert frame.shape == (1024, 1024)
+    rows, cols = frame.shape
+    angle, scale = np.deg2rad(1.5), 1.04
+    cx, cy = cols / 2, rows / 2
+    truth = np.array(
+        [
+            [scale * np.cos(angle), -scale * np.sin(angle), 0.0],
+            [scale * np.sin(angle), scale * np.cos(angle), 0.0],
+            [2e-6, -3e-6, 1.0],
+        ]
+    )
+    centre = np.array([[1, 0, -cx], [0, 1, -cy], [0, 0, 1.0]])
+    truth = (
+        np.linalg.inv(centre) @ truth @ centre @ np.array([[1, 0, 7.3], [0, 1, -4.6], [0, 0, 1]])
+    )
+    truth /= truth[2, 2]
+    # image(H x) = frame(x): the moved camera's view, then defocus and a new exposure
+    moved = cv2.warpPerspective(
+        frame, truth, (cols, rows), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT
+    )
+    moved = 0.87 * cv2.GaussianBlur(moved, (0, 0), 1.2) + 45.0
+    rng = np.random.default_rng(0)
+    moved = np.clip(np.rint(moved + rng.normal(0, 2.0, moved.shape)), 0, 4095).astype(np.uint16)
+    reg = register_image(frame, moved)
+    assert homography_error_rms(reg.homography_ref_to_img, truth, frame.shape) <= 0.02
+    assert reg.gain == pytest.approx(1 / 0.87, rel=0.01)
+
+
+def test_images_of_different_sizes_are_refused():
+    a = simulate_stack(n_images=2, binning=4, seed=2).images
+    with pytest.raises(BadInputError, match="one size"):
+        register_stack([a[0], a[1][:200, :200]], names=["a.png", "b.png"])
+
+
+def test_a_stack_of_one_is_refused():
+    a = simulate_stack(n_images=1, binning=4, seed=2).images
+    with pytest.raises(BadInputError, match="at least 2 images"):
+        register_stack(a)
+
+
+def test_flat_image_is_refused_naming_it():
+    a = simulate_stack(n_images=2, binning=4, seed=2).images
+    flat = np.full_like(a[1], 1000)
+    with pytest.raises(BadInputError, match="flat.png.*flat"):
+        register_stack([a[0], flat], names=["ref.png", "flat.png"])
+
+
+def test_nan_pixels_are_refused():
+    a = simulate_stack(n_images=2, binning=4, seed=2).images
+    bad = a[1].astype(np.float32)
+    bad[10:20, 10:20] = np.nan
+    with pytest.raises(BadInputError, match="NaN"):
+        register_image(a[0], bad)
+
+
+def test_non_overlapping_images_fail_clearly():
+    a = simulate_stack(n_images=1, binning=4, seed=2).images[0]
+    b = simulate_stack(n_images=1, binning=4, seed=99).images[0]  # another rock
+    with pytest.raises(RegistrationError, match="other.png"):
+        register_image(a, b, name="other.png")
