@@ -1,0 +1,449 @@
+"""Sorting a downlink into stacks: focus stacks, stereo pairs, mosaics and singles.
+
+Products are grouped by rover, sol, camera, sequence, filter and rover frame (site, drive of
+the camera model's reference frame). Inside a group the camera models place every image:
+where the centre of its field, at the camera's nominal working distance (70 mm for the MI),
+falls in another image's field, in fractions of the image width. Images whose fields share a
+centre (to 10 % of the field) are at one *station*: the camera moved along its axis, and two
+or more of them form a focus stack, ordered far to near (DESIGN.md: reference = farthest).
+Single images whose fields overlap or touch (closer than 1.5 fields) form a stereo pair (two,
+less than 0.6 field apart) or a mosaic; anything else is a single.
+
+Nothing is dropped silently: unreadable files, duplicates, name/label conflicts and images
+without a camera model are returned as `QuarantineEntry` objects with the reason.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import re
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mitk_ops import camera as cmod
+from mitk_ops.errors import BadInputError
+from mitk_ops.imageio import PDS_SUFFIXES, PLAIN_SUFFIXES
+from mitk_ops.pds import LABEL_SUFFIXES, data_file_for_label, read_product
+from schemas.products import ProductRecord, QuarantineEntry, StackRecord
+
+log = logging.getLogger("mitk.stacks")
+
+MANIFEST_NAME = "stacks.json"
+NOMINAL_RANGE_M = {"MI": 0.07}
+DEFAULT_RANGE_M = 2.0
+SAME_STATION_FIELDS = 0.1
+NEIGHBOUR_FIELDS = 1.5
+STEREO_MAX_FIELDS = 0.6
+
+_SIGNATURES = (b"\x89PNG\r\n\x1a\n", b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+", b"\xff\xd8")
+
+
+# --- geometry ---------------------------------------------------------------------------------
+def _field_offsets(records: Sequence[ProductRecord]) -> np.ndarray:
+    """``(n, n)`` symmetric matrix: how far apart the images' field centres are, in fields.
+
+    Entry ``(i, j)`` is the larger of: where image j's field centre (its axis at the nominal
+    range) lands in image i, measured from i's principal point in image widths, and the same
+    with i and j swapped. Infinite when a centre is behind the other camera.
+    """
+    models = [cmod.from_record(r) for r in records]
+    n = len(records)
+    centres = np.array(
+        [m.C + NOMINAL_RANGE_M.get(r.camera_family, DEFAULT_RANGE_M) * m.A
+         for r, m in zip(records, models, strict=True)]
+    )
+    out = np.zeros((n, n))
+    for i, (rec_i, model_i) in enumerate(zip(records, models, strict=True)):
+        offsets = model_i.project(centres) - np.array(model_i.principal_point)
+        out[i] = np.linalg.norm(offsets, axis=1) / float(rec_i.samples or 1024)
+    out = np.nan_to_num(out, nan=np.inf)
+    return np.maximum(out, out.T)
+
+
+def _clusters(linked: np.ndarray) -> list[list[int]]:
+    """Connected components of a boolean adjacency matrix, each sorted, in order of first."""
+    n = len(linked)
+    parent = list(range(n))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i, j in zip(*np.nonzero(np.triu(linked, 1)), strict=True):
+        parent[root(int(i))] = root(int(j))
+    groups: dict[int, list[int]] = defaultdict(list)
+    for i in range(n):
+        groups[root(i)].append(i)
+    return sorted(groups.values(), key=lambda g: g[0])
+
+
+def _stack_id(records: Sequence[ProductRecord]) -> str:
+    first = min(records, key=lambda r: r.sclk)
+    return (
+        f"{first.rover}-sol{first.sol:04d}-{first.camera.lower()}-"
+        f"{first.sequence_id or 'noseq'}-{int(first.sclk)}"
+    )
+
+
+def _make_stack(kind: str, members: list[ProductRecord], **extra: Any) -> StackRecord:
+    first = members[0]
+    return StackRecord(
+        stack_id=_stack_id(members),
+        rover=first.rover,
+        sol=first.sol,
+        kind=kind,
+        camera=first.camera,
+        sequence_id=first.sequence_id,
+        filter=first.filter,
+        members=[r.path for r in members],
+        records=list(members),
+        reference=0,
+        source="label",
+        **extra,
+    )
+
+
+def _focus_stack(members: list[ProductRecord]) -> StackRecord:
+    models = [cmod.from_record(r) for r in members]
+    mean_axis = np.mean([m.A for m in models], axis=0)
+    mean_axis /= np.linalg.norm(mean_axis)
+    # A points toward the target: the smallest position along it is the farthest camera.
+    along = [float(m.C @ mean_axis) for m in models]
+    order = sorted(range(len(members)), key=lambda k: (along[k], members[k].sclk))
+    ref = models[order[0]]
+    distances = [float((models[k].C - ref.C) @ ref.A) * 1000.0 for k in order]
+    return _make_stack("focus", [members[k] for k in order], axis_distance_mm=distances)
+
+
+def _lateral_stack(members: list[ProductRecord], fields_apart: float) -> StackRecord:
+    members = sorted(members, key=lambda r: r.sclk)
+    models = [cmod.from_record(r) for r in members]
+    axis = np.mean([m.A for m in models], axis=0)
+    axis /= np.linalg.norm(axis)
+    baseline = max(
+        float(np.linalg.norm((a.C - b.C) - ((a.C - b.C) @ axis) * axis))
+        for a in models
+        for b in models
+    )
+    kind = "stereo" if len(members) == 2 and fields_apart < STEREO_MAX_FIELDS else "mosaic"
+    return _make_stack(kind, members, baseline_mm=baseline * 1000.0)
+
+
+def _sort_group(records: list[ProductRecord]) -> list[StackRecord]:
+    records = sorted(records, key=lambda r: r.sclk)
+    if len(records) == 1:
+        return [_make_stack("single", records)]
+    apart = _field_offsets(records)
+    stations = _clusters(apart < SAME_STATION_FIELDS)
+    stacks = [_focus_stack([records[k] for k in s]) for s in stations if len(s) > 1]
+    lone = [s[0] for s in stations if len(s) == 1]
+    if lone:
+        sub = apart[np.ix_(lone, lone)]
+        for cluster in _clusters(sub < NEIGHBOUR_FIELDS):
+            members = [records[lone[k]] for k in cluster]
+            if len(members) == 1:
+                stacks.append(_make_stack("single", members))
+            else:
+                widest = float(sub[np.ix_(cluster, cluster)].max())
+                stacks.append(_lateral_stack(members, widest))
+    return stacks
+
+
+def _group_key(record: ProductRecord) -> tuple:
+    model = record.camera_model
+    frame: tuple = ()
+    if model is not None and model.reference_index:
+        # ROVER_FRAME moves with every drive (site, drive); SITE_FRAME only with the site
+        depth = 1 if (model.reference_frame or "").upper() == "SITE_FRAME" else 2
+        frame = ((model.reference_frame or "").upper(), tuple(model.reference_index[:depth]))
+    return (record.rover, record.sol, record.camera, record.sequence_id, record.filter, frame)
+
+
+def sort_downlink(
+    records: Iterable[ProductRecord],
+) -> tuple[list[StackRecord], list[QuarantineEntry]]:
+    """Sort product records into stacks.
+
+    Parameters
+    ----------
+    records : iterable of ProductRecord
+        Typically from ``read_product(path, labels_only=True)``.
+
+    Returns
+    -------
+    stacks : list of StackRecord
+        Ordered by rover, sol and clock; members of a focus stack run far to near.
+    quarantine : list of QuarantineEntry
+        Records left out and why: duplicates (same content or same PRODUCT_ID), file name
+        disagreeing with the label, unusable pixel data, no camera model.
+    """
+    quarantine: list[QuarantineEntry] = []
+    usable: list[ProductRecord] = []
+    by_hash: dict[str, ProductRecord] = {}
+    by_id: dict[str, ProductRecord] = {}
+    for record in sorted(records, key=lambda r: r.path):
+        reason = None
+        if record.sha256 in by_hash:
+            reason = f"duplicate of {by_hash[record.sha256].path} (same content)"
+        elif record.product_id and record.product_id.upper() in by_id:
+            other = by_id[record.product_id.upper()]
+            reason = (
+                f"duplicate PRODUCT_ID {record.product_id} of {other.path} with different "
+                "content"
+            )
+        elif record.data_problems:
+            reason = "; ".join(record.data_problems)
+        elif record.conflicts:
+            reason = "file name and label disagree: " + "; ".join(record.conflicts)
+        elif record.camera_model is None:
+            reason = "no camera model (GEOMETRIC_CAMERA_MODEL) in the label: cannot place it"
+        by_hash.setdefault(record.sha256, record)
+        if record.product_id:
+            by_id.setdefault(record.product_id.upper(), record)
+        if reason is None:
+            usable.append(record)
+        else:
+            log.info("%s: quarantined: %s", record.path, reason)
+            quarantine.append(QuarantineEntry(path=record.path, reason=reason))
+
+    groups: dict[tuple, list[ProductRecord]] = defaultdict(list)
+    for record in usable:
+        groups[_group_key(record)].append(record)
+    stacks = [stack for group in groups.values() for stack in _sort_group(group)]
+    stacks.sort(key=lambda s: (s.rover or "", s.sol or 0, min(r.sclk for r in s.records)))
+    return stacks, quarantine
+
+
+# --- plain images -----------------------------------------------------------------------------
+def _natural_key(name: str) -> list:
+    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", name)]
+
+
+def _sha256(path: Path) -> str:
+    with open(path, "rb") as fh:
+        return hashlib.file_digest(fh, "sha256").hexdigest()
+
+
+def _plain_stack_id(prefix: str, label: str, paths: Sequence[Path]) -> str:
+    digest = hashlib.sha256("".join(_sha256(p) for p in paths).encode()).hexdigest()[:10]
+    slug = re.sub(r"[^A-Za-z0-9]+", "-", label).strip("-").lower() or "root"
+    return f"{prefix}-{slug}-{digest}"
+
+
+def _plain_problem(path: Path) -> str | None:
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(8)
+    except OSError as exc:
+        return f"unreadable ({exc.strerror})"
+    if path.suffix.lower() == ".pgm":
+        return None if head.startswith((b"P2", b"P5")) else "not a PGM file (bad signature)"
+    if not head.startswith(_SIGNATURES):
+        return "not a PNG, TIFF or JPEG file (bad signature): corrupt or misnamed"
+    return None
+
+
+def _read_manifest(manifest: Path) -> list[dict[str, Any]]:
+    try:
+        data = json.loads(manifest.read_text())
+    except (OSError, ValueError) as exc:
+        raise BadInputError(f"cannot read the stacks manifest ({exc})", manifest) from None
+    entries = data.get("stacks") if isinstance(data, dict) else data
+    if not isinstance(entries, list):
+        raise BadInputError('manifest must be {"stacks": [...]} or a list of stacks', manifest)
+    out = []
+    for k, entry in enumerate(entries):
+        if isinstance(entry, list):
+            entry = {"members": entry}
+        if not isinstance(entry, dict) or not isinstance(entry.get("members"), list):
+            raise BadInputError(f"manifest stack {k} has no list of members", manifest)
+        if not entry["members"]:
+            raise BadInputError(f"manifest stack {k} has no members", manifest)
+        out.append(entry)
+    return out
+
+
+def group_plain_images(
+    paths: Iterable[str | Path],
+    root: str | Path | None = None,
+    manifest: str | Path | None = None,
+) -> tuple[list[StackRecord], list[QuarantineEntry]]:
+    """Group image files without metadata (PNG/TIFF/JPEG) into stacks.
+
+    Parameters
+    ----------
+    paths : iterable of str or Path
+        The image files.
+    root : str or Path, optional
+        Folder the stack ids are made relative to (default: no prefix folder).
+    manifest : str or Path, optional
+        JSON file ``{"stacks": [{"members": [...], "stack_id"?, "kind"?, "rover"?, "sol"?},
+        ...]}`` (or a bare list of member lists); member paths are relative to the manifest's
+        folder. Files it lists are taken in its order; the others go by folder.
+
+    Returns
+    -------
+    stacks : list of StackRecord
+        One per manifest entry, then one per folder (files in natural name order); the first
+        image is the reference. Two or more images make a focus stack, one a single.
+    quarantine : list of QuarantineEntry
+        Files that are not images, and manifest members that do not exist.
+    """
+    quarantine: list[QuarantineEntry] = []
+    remaining: dict[Path, Path] = {}
+    for p in paths:
+        p = Path(p)
+        problem = _plain_problem(p)
+        if problem:
+            quarantine.append(QuarantineEntry(path=str(p), reason=problem))
+        else:
+            remaining[p.resolve()] = p
+    stacks: list[StackRecord] = []
+    if manifest is not None:
+        manifest = Path(manifest)
+        for k, entry in enumerate(_read_manifest(manifest)):
+            members = []
+            for name in entry["members"]:
+                member = (manifest.parent / name)
+                if not member.is_file():
+                    quarantine.append(QuarantineEntry(
+                        path=str(member), reason=f"listed in {manifest} but not found"))
+                    continue
+                members.append(remaining.pop(member.resolve(), member))
+            if not members:
+                continue
+            kind = entry.get("kind") or ("focus" if len(members) > 1 else "single")
+            stacks.append(StackRecord(
+                stack_id=entry.get("stack_id") or _plain_stack_id("manifest", str(k), members),
+                rover=entry.get("rover"),
+                sol=entry.get("sol"),
+                kind=kind,
+                members=[str(m) for m in members],
+                reference=int(entry.get("reference", 0)),
+                source="manifest",
+            ))
+    by_folder: dict[Path, list[Path]] = defaultdict(list)
+    for p in remaining.values():
+        by_folder[p.parent].append(p)
+    for folder in sorted(by_folder, key=lambda f: str(f)):
+        members = sorted(by_folder[folder], key=lambda p: _natural_key(p.name))
+        label = os.path.relpath(folder, root) if root is not None else folder.name
+        stacks.append(StackRecord(
+            stack_id=_plain_stack_id("plain", label, members),
+            kind="focus" if len(members) > 1 else "single",
+            members=[str(m) for m in members],
+            reference=0,
+            source="folder",
+        ))
+    return stacks, quarantine
+
+
+# --- a downlink folder ------------------------------------------------------------------------
+def find_products(folder: str | Path) -> tuple[list[Path], list[Path], list[QuarantineEntry]]:
+    """List the files of a downlink folder (recursively; hidden files and folders skipped).
+
+    Returns
+    -------
+    products : list of Path
+        One path per PDS3 product: its data file, or its label when no data file of the same
+        name is beside it (reading it then reports what is missing).
+    plain : list of Path
+        PNG/TIFF/JPEG/PGM files.
+    rejected : list of QuarantineEntry
+        Files of any other type.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise BadInputError("not a folder", folder)
+    data: list[Path] = []
+    labels: list[Path] = []
+    plain: list[Path] = []
+    rejected: list[QuarantineEntry] = []
+    for dirpath, dirnames, filenames in os.walk(folder):
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+        for name in sorted(filenames):
+            path = Path(dirpath) / name
+            suffix = path.suffix.lower()
+            if name.startswith(".") or (Path(dirpath) == folder and name == MANIFEST_NAME):
+                continue
+            if suffix in LABEL_SUFFIXES:
+                labels.append(path)
+            elif suffix in PDS_SUFFIXES:
+                data.append(path)
+            elif suffix in PLAIN_SUFFIXES:
+                plain.append(path)
+            else:
+                rejected.append(QuarantineEntry(
+                    path=str(path),
+                    reason=f"not an image product (file type {suffix or 'none'!r}; "
+                    "expected .IMG/.LBL, PNG, TIFF or JPEG)",
+                ))
+    known = {p.resolve() for p in data}
+    products = list(data)
+    for label in labels:
+        companion = data_file_for_label(label)
+        if companion is None or companion.resolve() not in known:
+            products.append(label)
+    return sorted(products, key=str), plain, rejected
+
+
+def scan_downlink(
+    folder: str | Path,
+    manifest: str | Path | None = None,
+    check_pixels: bool = False,
+) -> tuple[list[StackRecord], list[QuarantineEntry]]:
+    """Read the labels of every file in a downlink folder and sort them into stacks.
+
+    Parameters
+    ----------
+    folder : str or Path
+        The inbox; searched recursively.
+    manifest : str or Path, optional
+        Stacks manifest for plain images (see `group_plain_images`); default
+        ``folder/stacks.json`` if it exists.
+    check_pixels : bool
+        Also read and check every product's pixels (slower; labels-only reading already
+        catches truncation and bad pointers).
+
+    Returns
+    -------
+    stacks : list of StackRecord
+        PDS3 stacks (by rover, sol, clock), then plain-image stacks.
+    quarantine : list of QuarantineEntry
+        Every file not in a stack, with the reason, sorted by path.
+    """
+    folder = Path(folder)
+    products, plain, quarantine = find_products(folder)
+    if manifest is None and (folder / MANIFEST_NAME).is_file():
+        manifest = folder / MANIFEST_NAME
+    records: list[ProductRecord] = []
+    failed: list[QuarantineEntry] = []
+    for path in products:
+        try:
+            _pixels, record = read_product(path, labels_only=not check_pixels)
+        except BadInputError as exc:
+            log.info("%s: quarantined: %s", path, exc.problem)
+            failed.append(QuarantineEntry(path=str(path), reason=exc.problem))
+            continue
+        records.append(record)
+    # a data file named differently from its label is reached through the label
+    read = {Path(r.path).resolve() for r in records}
+    quarantine += [q for q in failed if Path(q.path).resolve() not in read]
+    stacks, rejected = sort_downlink(records)
+    quarantine += rejected
+    try:
+        plain_stacks, plain_rejected = group_plain_images(plain, root=folder, manifest=manifest)
+    except BadInputError as exc:
+        quarantine.append(QuarantineEntry(path=str(manifest), reason=exc.problem))
+        plain_stacks, plain_rejected = group_plain_images(plain, root=folder)
+    quarantine += plain_rejected
+    return stacks + plain_stacks, sorted(quarantine, key=lambda q: q.path)
