@@ -20,6 +20,7 @@ COMMANDS = (
     "register",
     "merge",
     "browse",
+    "inspect",
 )
 
 

@@ -1,0 +1,99 @@
+"""``mitk inspect``: the records users check a downlink with, as text and JSON."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from flows import cli
+from mitk_ops.pds_write import write_synthetic_downlink
+
+DATA = Path(__file__).parent / "data" / "mer"
+MI = DATA / "1m581290805ilfd2fcp2907m2m1.img"
+NAVCAM = DATA / "1n579700548ffld2fcp1981l0m1.img"
+CROPPED = DATA / "1M189529263EFF64KCP2977M2F1_cropped.IMG"
+
+
+@pytest.fixture
+def mitk(monkeypatch, capsys):
+    """Run ``mitk ARGS`` through the real entry point; returns (status, stdout, stderr)."""
+    # only this command: the others' modules need not be importable for these tests
+    monkeypatch.setattr(cli, "COMMANDS", ("inspect",))
+
+    def run(*args: str):
+        status = cli.main([str(a) for a in args])
+        out = capsys.readouterr()
+        return status, out.out, out.err
+
+    return run
+
+
+def test_text_record_of_the_real_mi_frame(mitk):
+    status, out, err = mitk("inspect", MI)
+    assert status == 0 and err == ""
+    assert "opportunity sol 5104 (PLANET_DAY_NUMBER)  SCLK 581290805.246  MI" in out
+    assert "sequence p2907  filter MI_OPEN (dust cover open)  exposure 163.84 ms" in out
+    assert "camera model CAHVOR in ROVER_FRAME" in out and "f = 2368.5 px" in out
+
+
+def test_json_has_the_documented_keys(mitk):
+    status, out, _err = mitk("inspect", MI, NAVCAM, "--json")
+    assert status == 0
+    records = json.loads(out)
+    assert [r["camera"] for r in records] == ["MI", "NAVCAM_LEFT"]
+    mi = records[0]
+    assert list(mi)[:9] == ["path", "rover", "sol", "sclk", "camera", "product_type",
+                            "sequence_id", "filter", "camera_model"]
+    assert (mi["rover"], mi["sol"], mi["sequence_id"], mi["product_type"]) == (
+        "opportunity", 5104, "p2907", "ILF")
+    assert mi["camera_model"]["type"] == "CAHVOR"
+    assert mi["camera_model"]["C"] == [0.877059, -0.0972851, 0.222004]
+    assert set("CAHVOR") <= set(mi["camera_model"])
+    assert records[1]["camera_model"]["O"] is None  # CAHV
+
+
+def test_pixels_option_reports_the_dn_range(mitk):
+    status, out, _err = mitk("inspect", MI, "--json", "--pixels")
+    assert status == 0
+    record = json.loads(out)[0]
+    assert (record["dn_min"], record["dn_max"]) == (0.0, 4094.0)
+
+
+def test_bad_products_are_reported_and_the_rest_still_shown(mitk, tmp_path):
+    missing = tmp_path / "gone.IMG"
+    status, out, err = mitk("inspect", MI, missing, CROPPED, "--json")
+    assert status == 2
+    records = json.loads(out)
+    assert [Path(r["path"]).name for r in records] == [MI.name, CROPPED.name]
+    assert f"mitk inspect: error: {missing}: no such file" in err
+    assert f"{CROPPED}: image pointer (byte 18432) lies inside the label" in err
+
+
+def test_stacks_of_a_synthetic_downlink(mitk, tmp_path):
+    truth = write_synthetic_downlink(tmp_path / "inbox", seed=1, size=32)
+    status, out, err = mitk("inspect", truth.folder, "--stacks", "--json")
+    assert status == 2  # the downlink holds bad files on purpose
+    payload = json.loads(out)
+    assert len(payload["stacks"]) == len(truth.stacks)
+    kinds = sorted(s["kind"] for s in payload["stacks"])
+    assert kinds == sorted(kind for kind, _members in truth.stacks)
+    quarantined = {str(Path(q["path"]).relative_to(truth.folder)) for q in payload["quarantine"]}
+    # unreadable files are errors on stderr; readable-but-unusable ones are quarantined
+    assert "bad/README.txt" in err and "resent/" in " ".join(quarantined)
+    reported = quarantined | {p for p in truth.quarantined if str(truth.folder / p) in err}
+    assert reported == set(truth.quarantined)
+
+
+def test_text_stacks_mark_the_reference(mitk, tmp_path):
+    truth = write_synthetic_downlink(tmp_path / "inbox", seed=2, size=32)
+    _status, out, _err = mitk("inspect", truth.folder, "--stacks")
+    assert "9 stack(s)" in out
+    assert "+0.00 mm along the axis" in out and "+12.00 mm along the axis" in out
+    assert "quarantined " in out
+
+
+def test_nothing_to_inspect_is_bad_usage(mitk, tmp_path):
+    status, _out, err = mitk("inspect", tmp_path)
+    assert status == 2 and "no products found" in err
