@@ -19,6 +19,7 @@ import hashlib
 import math
 import os
 import re
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -372,6 +373,18 @@ def _as_str(value: Any) -> str | None:
     return text if text and text.upper() not in ("NULL", "N/A", "UNK") else None
 
 
+def _as_datetime(value: Any) -> datetime | None:
+    """A label time: pvl gives a datetime for unquoted times, ISIS labels quote them."""
+    if isinstance(value, datetime):
+        return value
+    if isinstance(value, str):
+        try:
+            return datetime.fromisoformat(value.strip())
+        except ValueError:
+            return None
+    return None
+
+
 def _ms(value: Any) -> float | None:
     number = _as_float(value)
     if number is None:
@@ -675,8 +688,7 @@ def _record_fields(label: Any, path: Path, data_name: str) -> dict[str, Any]:
     named_fields = id_fields or name_fields
     fields["product_type"] = named_fields.product_type if named_fields else None
     fields["data_set_id"] = _as_str(label.get("DATA_SET_ID"))
-    start = label.get("START_TIME")
-    fields["start_time"] = start if hasattr(start, "year") and hasattr(start, "hour") else None
+    fields["start_time"] = _as_datetime(label.get("START_TIME"))
     fields["local_true_solar_time"] = _as_str(label.get("LOCAL_TRUE_SOLAR_TIME"))
 
     if name_fields is not None:

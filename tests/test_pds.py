@@ -240,6 +240,20 @@ def test_integer_byte_orders(tmp_path, sample_type):
     assert np.array_equal(got, pixels)
 
 
+def test_line_prefix_bytes_are_skipped(tmp_path):
+    stored = np.random.default_rng(2).integers(0, 4096, (32, 34)).astype(np.uint16)
+    path = _write(tmp_path / "p.IMG", pixels=stored,
+                  image_extra={"LINE_SAMPLES": 32, "LINE_PREFIX_BYTES": 4})
+    got, record = read_product(path)
+    assert record.samples == 32 and np.array_equal(got, stored[:, 2:])
+
+
+def test_start_time_is_read_from_plain_and_quoted_labels(mi_frame):
+    assert mi_frame[1].start_time.isoformat().startswith("2018-06-03T09:42:50.162")
+    _none, isis = read_product(CROPPED_OPPORTUNITY, labels_only=True)
+    assert isis.start_time.isoformat().startswith("2006-01-03T02:59:18.555")
+
+
 def test_sol_comes_from_the_clock_when_the_label_has_none(tmp_path):
     _px, record = read_product(_write(tmp_path / "a.IMG", planet_day_number=False))
     assert (record.sol, record.sol_source) == (5104, "sclk")
