@@ -17,6 +17,10 @@ import numpy as np
 from mitk_ops.errors import BadInputError
 from mitk_ops.sharpness import sharpness_in_reference
 
+# Bump when the results change for the same inputs: the pipeline's caches and the
+# catalog's "stale" status key on it.
+ALGORITHM_VERSION = "merge-1.0"
+
 
 @dataclass
 class MergeResult:

@@ -26,6 +26,10 @@ from mitk_ops.pyramid import gaussian_pyramid, homography_grid, homography_to_le
 
 # Least-squares fit of c + b_x dx + b_y dy + a_xx dx^2 + a_yy dy^2 + a_xy dx dy to the 3x3
 # costs at dx, dy in {-1, 0, 1}; rows of the pseudo-inverse applied to the 9 costs.
+# Bump when the results change for the same inputs: the pipeline's caches and the
+# catalog's "stale" status key on it.
+ALGORITHM_VERSION = "parallax-1.0"
+
 _SHIFTS = [(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
 _DESIGN = np.array([[1, dx, dy, dx * dx, dy * dy, dx * dy] for dx, dy in _SHIFTS], np.float64)
 _FIT = np.linalg.pinv(_DESIGN).astype(np.float32)  # (6, 9)
@@ -120,17 +124,44 @@ def correlate_3x3(
     return shift, curvature
 
 
-def smooth_by_confidence(field: np.ndarray, confidence: np.ndarray, sigma_px: float) -> np.ndarray:
-    """Normalised convolution: confidence-weighted Gaussian average of a (H, W, C) field.
+def smooth_by_confidence(
+    field: np.ndarray, confidence: np.ndarray, sigma_px: float, min_weight: float = 0.2
+) -> np.ndarray:
+    """Confidence-weighted Gaussian average of a (H, W, C) field, with a push-pull fill.
 
-    Where no confident pixel lies within a few sigma the result is 0 (no correction).
+    Normalised convolution at `sigma_px`; where the confident pixels within reach carry less
+    than `min_weight` (low texture, e.g. a featureless grain), the value blends into the
+    normalised convolution of ever coarser pyramid levels, so holes of any size take their
+    surroundings' value instead of zero or noise.
     """
     weight = cv2.GaussianBlur(confidence, (0, 0), sigma_px)
-    out = np.empty_like(field)
-    for c in range(field.shape[-1]):
-        num = cv2.GaussianBlur(field[..., c] * confidence, (0, 0), sigma_px)
-        out[..., c] = np.where(weight > 1e-6, num / np.maximum(weight, 1e-12), 0.0)
-    return out
+    numerators = [
+        cv2.GaussianBlur(field[..., c] * confidence, (0, 0), sigma_px)
+        for c in range(field.shape[-1])
+    ]
+    local = np.stack([n / np.maximum(weight, 1e-12) for n in numerators], axis=-1)
+    if float(weight.min()) >= min_weight:
+        return local
+    fill = _push_pull(np.stack(numerators, axis=-1), weight)
+    alpha = np.clip(weight / min_weight, 0.0, 1.0)[..., None]
+    return (alpha * local + (1 - alpha) * fill).astype(np.float32)
+
+
+def _push_pull(numerator: np.ndarray, weight: np.ndarray, min_weight: float = 0.2) -> np.ndarray:
+    """Fill a weighted field everywhere from coarser levels (pull down, push up)."""
+    if min(weight.shape) <= 4 or float(weight.min()) >= min_weight:
+        return numerator / np.maximum(weight, 1e-12)[..., None]
+    coarse_num = cv2.pyrDown(numerator)
+    coarse_w = cv2.pyrDown(weight)
+    if coarse_num.ndim == 2:
+        coarse_num = coarse_num[..., None]
+    coarse = _push_pull(coarse_num, coarse_w, min_weight)
+    up = cv2.resize(coarse, (weight.shape[1], weight.shape[0]), interpolation=cv2.INTER_LINEAR)
+    if up.ndim == 2:
+        up = up[..., None]
+    here = numerator / np.maximum(weight, 1e-12)[..., None]
+    alpha = np.clip(weight / min_weight, 0.0, 1.0)[..., None]
+    return alpha * here + (1 - alpha) * up
 
 
 def _compose(correspondence_map: np.ndarray, shift: np.ndarray) -> np.ndarray:
@@ -172,8 +203,8 @@ def estimate_parallax(
     offset: float = 0.0,
     *,
     n_levels: int = 3,
-    window_px: int = 15,
-    smoothing_px: float = 6.0,
+    window_px: int = 11,
+    smoothing_px: float = 12.0,
     max_iterations: int = 6,
     tolerance_px: float = 0.01,
     weights_ref: np.ndarray | None = None,

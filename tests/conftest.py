@@ -45,3 +45,14 @@ def seen_by_all(stack: SimulatedStack, border_px: int = 8) -> np.ndarray:
     edge = np.zeros_like(mask)
     edge[border_px:-border_px, border_px:-border_px] = True
     return mask & edge
+
+
+@pytest.fixture(scope="session")
+def rough_processed(rough_stack):
+    """Registration and parallax maps of the rough stack (computed once)."""
+    from mitk_ops.parallax import estimate_stack_parallax
+    from mitk_ops.register import register_stack
+
+    registrations = register_stack(rough_stack.images)
+    parallax = estimate_stack_parallax(rough_stack.images, registrations)
+    return registrations, parallax
