@@ -135,3 +135,12 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
 def to_uint16_dn(image: np.ndarray, max_dn: int = 4095) -> np.ndarray:
     """Round a float DN image to uint16, clipped to ``0..max_dn`` (12-bit MI data by default)."""
     return np.clip(np.rint(image), 0, max_dn).astype(np.uint16)
+
+
+def write_npy(path: str | Path, array: np.ndarray) -> None:
+    """Write an array as ``.npy``, atomically (e.g. correspondence maps, NaN kept)."""
+    import io
+
+    buffer = io.BytesIO()
+    np.save(buffer, np.asarray(array))
+    atomic_write_bytes(path, buffer.getvalue())

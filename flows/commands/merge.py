@@ -1,0 +1,105 @@
+"""``mitk merge IMG... --out MERGED.tif``: the focal section merge of a stack."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from flows.commands._progress import StageProgress
+from mitk_ops.imageio import atomic_write_bytes, write_npy, write_tiff
+from mitk_ops.process import process_stack
+from mitk_ops.simulate import MICamera
+from mitk_ops.stackio import load_stack
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "merge",
+        help="merge a focus stack into one all-in-focus image",
+        description="Register the stack, remove parallax and merge it (focal section merge) "
+        "into one all-in-focus image in the reference's frame and photometry (uint16 DN).",
+    )
+    parser.add_argument("images", nargs="+", metavar="IMG", help="PDS3 .IMG, PNG or TIFF files")
+    parser.add_argument(
+        "--reference",
+        type=int,
+        default=None,
+        metavar="K",
+        help="index of the reference image (default: farthest camera, else 0)",
+    )
+    parser.add_argument(
+        "--no-parallax",
+        action="store_true",
+        help="align by the homography only (no dense correspondence)",
+    )
+    parser.add_argument(
+        "--no-shadow", action="store_true", help="do not detect and compensate cast shadows"
+    )
+    parser.add_argument("--out", required=True, type=Path, metavar="MERGED.tif")
+    parser.add_argument(
+        "--maps",
+        type=Path,
+        metavar="DIR",
+        help="also write DIR/map_<i>.npy correspondence maps and DIR/registration.json",
+    )
+    parser.add_argument(
+        "--depth-index",
+        type=Path,
+        metavar="PATH",
+        help="also write the uint8 index of the winning image per pixel",
+    )
+    parser.add_argument(
+        "--depth-mm",
+        type=Path,
+        metavar="PATH",
+        help="also write depth from focus (float32 mm from the reference camera); "
+        "needs PDS3 inputs with camera models",
+    )
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    progress = StageProgress("merge", enabled=not args.quiet)
+    stack = load_stack(args.images, args.reference)
+    progress("read", len(stack.images), len(stack.images))
+    result = process_stack(
+        stack.images,
+        stack.reference_index,
+        parallax=not args.no_parallax,
+        shadow=not args.no_shadow,
+        camera_distances_mm=stack.camera_distances_mm,
+        focus_distance_mm=MICamera().focus_distance_mm if stack.camera_distances_mm else None,
+        names=stack.names,
+        progress=progress,
+    )
+    if args.depth_mm is not None and result.merge.depth_mm is None:
+        from mitk_ops.errors import BadInputError
+
+        raise BadInputError("--depth-mm needs camera models (PDS3 products) to know distances")
+    # 12-bit data stay 12-bit; deeper inputs keep their range
+    top = max(4095.0, max(float(im.max()) for im in stack.images))
+    merged = np.clip(np.rint(result.merge.merged), 0, top).astype(np.uint16)
+    # nothing is written until everything is computed
+    write_tiff(args.out, merged)
+    if args.depth_index is not None:
+        write_tiff(args.depth_index, result.merge.index)
+    if args.depth_mm is not None:
+        write_tiff(args.depth_mm, result.merge.depth_mm)
+    if args.maps is not None:
+        args.maps.mkdir(parents=True, exist_ok=True)
+        for i, cmap in enumerate(result.correspondence_maps):
+            write_npy(args.maps / f"map_{i}.npy", cmap)
+        document = {
+            "reference": stack.reference_index,
+            "images": [
+                {"path": name, **reg.to_dict()}
+                for name, reg in zip(stack.names, result.registrations, strict=True)
+            ],
+        }
+        atomic_write_bytes(args.maps / "registration.json", json.dumps(document, indent=2).encode())
+    progress(f"wrote {args.out} (sharpness x{result.merge.sharpness_gain:.2f} over the reference)")
+    return 0

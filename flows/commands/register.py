@@ -1,0 +1,63 @@
+"""``mitk register IMG... [--reference K] --out DIR``: homography, gain and offset per image."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from flows.commands._progress import StageProgress
+from mitk_ops.imageio import atomic_write_bytes, write_tiff
+from mitk_ops.process import homography_maps, registered_images
+from mitk_ops.register import register_stack
+from mitk_ops.stackio import load_stack
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "register",
+        help="register a stack to its reference image (homography + gain/offset)",
+        description="Register every image of a focus stack to the reference by a homography "
+        "with gain and offset (I_ref(x) = gain * I_img(H x) + offset). Writes "
+        "DIR/registration.json and DIR/registered_<i>.tif (float32 DN, reference frame, NaN "
+        "where an image does not reach).",
+    )
+    parser.add_argument("images", nargs="+", metavar="IMG", help="PDS3 .IMG, PNG or TIFF files")
+    parser.add_argument(
+        "--reference",
+        type=int,
+        default=None,
+        metavar="K",
+        help="index of the reference image (default: farthest camera from the labels, else 0)",
+    )
+    parser.add_argument("--out", required=True, type=Path, metavar="DIR")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    progress = StageProgress("register", enabled=not args.quiet)
+    stack = load_stack(args.images, args.reference)
+    progress("read", len(stack.images), len(stack.images))
+    registrations = register_stack(
+        stack.images,
+        stack.reference_index,
+        names=stack.names,
+        progress=progress.stage("registered"),
+    )
+    # everything is computed before anything is written: a failure leaves no partial output
+    maps = homography_maps(registrations, stack.images[stack.reference_index].shape)
+    resampled = registered_images(stack.images, registrations, maps)
+    document = {
+        "reference": stack.reference_index,
+        "images": [
+            {"path": name, **reg.to_dict()}
+            for name, reg in zip(stack.names, registrations, strict=True)
+        ],
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    for i, image in enumerate(resampled):
+        write_tiff(args.out / f"registered_{i}.tif", image)
+    atomic_write_bytes(args.out / "registration.json", json.dumps(document, indent=2).encode())
+    progress(f"wrote {args.out}/registration.json and {len(resampled)} registered images")
+    return 0
