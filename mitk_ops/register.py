@@ -470,7 +470,7 @@ def register_image(
     homography_levels: int = 2,
     tolerance_px: float = 2e-3,
     min_overlap: float = 0.3,
-    presmooth_sigma_px: float = 1.0,
+    presmooth_sigma_px: float = 1.5,
     name: str = "image",
 ) -> Registration:
     """Register `image` to `reference`: H, gain, offset with I_ref(x) ~= gain I_img(Hx) + offset.
@@ -495,9 +495,9 @@ def register_image(
         Below this fraction of the reference covered by the image, registration fails.
     presmooth_sigma_px : float
         Both images are low-passed by this Gaussian before matching. Real MI frames are sharp
-        to the pixel (aliased): bilinear resampling of such data biases the SSD minimum by
-        ~0.1 px, a 1 px blur removes that bias (measured on the real MI frame: 0.125 -> 0.003
-        px) and costs nothing on band-limited data.
+        to the pixel (aliased): resampling such data biases the SSD minimum by up to ~0.1 px;
+        a 1.5 px blur removes that bias (real MI frame shifted by a known subpixel amount:
+        0.125 -> 0.003 px) and costs nothing on band-limited data.
     name : str
         Used in error messages.
 

@@ -1,0 +1,122 @@
+"""The focal section merge is nearly as good as an oracle and far better than plain stacking."""
+
+import cv2
+import numpy as np
+import pytest
+
+from bench.baselines import laplacian_energy_merge
+from mitk_ops.errors import BadInputError
+from mitk_ops.merge import focal_section_merge
+from mitk_ops.sharpness import local_variation, sharpness_in_reference
+from mitk_ops.simulate import oracle_merge, psnr
+from tests.conftest import seen_by_all
+
+
+@pytest.fixture(scope="module")
+def rough_merge(rough_stack, rough_processed):
+    registrations, parallax = rough_processed
+    return focal_section_merge(
+        rough_stack.images,
+        [p.correspondence_map for p in parallax],
+        [r.gain for r in registrations],
+        [r.offset for r in registrations],
+        camera_distances_mm=rough_stack.camera_distances_mm,
+        focus_distance_mm=rough_stack.focus_distance_mm,
+    )
+
+
+def test_merge_psnr_within_2_db_of_the_oracle(rough_stack, rough_merge):
+    mask = seen_by_all(rough_stack)
+    oracle, _ = oracle_merge(rough_stack)
+    ours = psnr(rough_merge.merged, rough_stack.sharp_reference, mask)
+    best = psnr(oracle, rough_stack.sharp_reference, mask)
+    assert ours >= best - 2.0, (ours, best)
+
+
+def test_merge_beats_the_reference_and_ecc_laplacian_stacking_by_6_db(rough_stack, rough_merge):
+    mask = seen_by_all(rough_stack)
+    truth = rough_stack.sharp_reference
+    ours = psnr(rough_merge.merged, truth, mask)
+    reference_alone = psnr(rough_stack.images[0], truth, mask)
+    baseline = laplacian_energy_merge(
+        rough_stack.images[0].astype(np.float32), list(rough_stack.images)
+    )
+    assert ours >= reference_alone + 6.0, (ours, reference_alone)
+    assert ours >= psnr(baseline, truth, mask) + 6.0, (ours, psnr(baseline, truth, mask))
+
+
+def test_merge_keeps_the_reference_photometry_in_12_bit_dn(rough_stack, rough_merge):
+    mask = seen_by_all(rough_stack)
+    merged = rough_merge.merged
+    assert merged.dtype == np.float32 and merged.shape == rough_stack.images[0].shape
+    # same brightness as the reference (not rescaled), to a few DN out of ~2000
+    bias = float(np.mean((merged - rough_stack.sharp_reference)[mask]))
+    assert abs(bias) < 5.0
+    assert 0 <= merged[mask].min() and merged[mask].max() <= 4095 * 1.05
+
+
+def test_no_seams_or_halos_at_winner_boundaries(rough_stack, rough_merge):
+    """Error in a 3 px band around winner boundaries is no worse than elsewhere (x1.5)."""
+    mask = seen_by_all(rough_stack)
+    index = rough_merge.index
+    boundary = cv2.dilate(
+        (cv2.morphologyEx(index, cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0).astype(
+            np.uint8
+        ),
+        np.ones((7, 7), np.uint8),
+    ).astype(bool)
+    error = np.abs(rough_merge.merged - rough_stack.sharp_reference)
+    near = error[boundary & mask]
+    far = error[~boundary & mask]
+    assert near.size > 10_000 and far.size > 10_000  # the stack really has several winners
+    assert np.sqrt(np.mean(near**2)) <= 1.5 * np.sqrt(np.mean(far**2))
+
+
+def test_winners_follow_the_true_focus_and_give_depth(rough_stack, rough_merge):
+    mask = seen_by_all(rough_stack)
+    _, oracle_index = oracle_merge(rough_stack)
+    index = rough_merge.index
+    assert index.dtype == np.uint8
+    # most pixels pick the least blurred image or its stack neighbour
+    near_oracle = np.abs(index.astype(int) - oracle_index.astype(int)) <= 1
+    assert np.mean(near_oracle[mask]) > 0.95
+    depth_error = np.abs(rough_merge.depth_mm - rough_stack.depth_mm)[mask]
+    step = abs(rough_stack.camera_distances_mm[1] - rough_stack.camera_distances_mm[0])
+    assert np.median(depth_error) < 0.4 * step  # mm; the stack samples depth every `step`
+    assert rough_merge.sharpness_gain > 1.0
+
+
+def test_sharpness_is_measured_on_the_original_image_not_the_resampled_one():
+    rng = np.random.default_rng(0)
+    image = cv2.GaussianBlur(rng.normal(2000, 300, (128, 128)).astype(np.float32), (0, 0), 0.7)
+    # a map that samples the image half-way between pixels everywhere
+    ys, xs = np.mgrid[0:128, 0:128].astype(np.float32)
+    half = np.stack([xs + 0.5, ys + 0.5], axis=-1)
+    on_original = sharpness_in_reference(image, half)
+    resampled = cv2.remap(image, half[..., 0], half[..., 1], cv2.INTER_LINEAR)
+    on_resampled = local_variation(resampled)
+    inner = np.s_[8:-8, 8:-8]
+    # resampling at half a pixel low-passes the image: its variation drops by a lot;
+    # looked up on the original, the sharpness is unchanged by where the map samples
+    assert np.median(on_resampled[inner]) < 0.8 * np.median(on_original[inner])
+    assert np.median(on_original[inner]) == pytest.approx(
+        np.median(local_variation(image)[inner]), rel=0.05
+    )
+
+
+def test_a_single_image_merges_to_itself():
+    image = np.random.default_rng(1).uniform(100, 4000, (64, 64)).astype(np.float32)
+    ys, xs = np.mgrid[0:64, 0:64].astype(np.float32)
+    identity = np.stack([xs, ys], axis=-1)
+    result = focal_section_merge([image], [identity], [1.0], [0.0])
+    np.testing.assert_allclose(result.merged, image, atol=0.5)
+    assert np.all(result.index == 0)
+
+
+def test_mismatched_inputs_are_refused():
+    image = np.zeros((32, 32), np.float32)
+    identity = np.zeros((32, 32, 2), np.float32)
+    with pytest.raises(BadInputError, match="shape"):
+        focal_section_merge([image, image[:16]], [identity, identity], [1, 1], [0, 0])
+    with pytest.raises(BadInputError, match="same length"):
+        focal_section_merge([image, image], [identity], [1, 1], [0, 0])
