@@ -19,6 +19,7 @@ COMMANDS = (
     "simulate",
     "register",
     "merge",
+    "shadow",
     "browse",
     "inspect",
 )

@@ -1,0 +1,106 @@
+"""``mitk shadow IMG --out DIR``: the products DESIGN.md promises, and exit 2 on bad input."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import tifffile
+
+from flows.cli import main
+from mitk_ops.imageio import write_tiff
+from mitk_ops.simulate import add_sensor_noise
+from mitk_ops.simulate_shadow import apply_shadow, cast_shadow_matte, textured_scene
+from tests.conftest import MI_FRAME
+
+SHAPE = (384, 384)
+
+
+@pytest.fixture(scope="module")
+def shadowed_tiff(tmp_path_factory):
+    """A 16-bit TIFF of a textured scene with a soft cast shadow, and its true matte."""
+    matte = cast_shadow_matte(SHAPE, coverage=0.3, penumbra_px=6.0, seed=2)
+    lit = textured_scene(SHAPE, 2000.0, 300.0, seed=3)
+    image = add_sensor_noise(apply_shadow(lit, matte, 0.35, 40.0), np.random.default_rng(2))
+    path = tmp_path_factory.mktemp("in") / "shadowed.tif"
+    write_tiff(path, image)
+    return path, matte
+
+
+def read_products(out):
+    mask = cv2.imread(str(out / "shadow_mask.png"), cv2.IMREAD_UNCHANGED)
+    matte = tifffile.imread(out / "shadow_matte.tif")
+    corrected = tifffile.imread(out / "corrected.tif")
+    document = json.loads((out / "shadow.json").read_text())
+    return mask, matte, corrected, document
+
+
+def test_shadow_writes_mask_matte_corrected_and_parameters(shadowed_tiff, tmp_path, capsys):
+    path, true_matte = shadowed_tiff
+    out = tmp_path / "out"
+    assert main(["shadow", str(path), "--out", str(out)]) == 0
+    assert "shadow over" in capsys.readouterr().out
+    mask, matte, corrected, document = read_products(out)
+    assert mask.dtype == np.uint8 and mask.shape == SHAPE
+    assert set(np.unique(mask)) == {0, 255}
+    truth = true_matte >= 0.5
+    shadow = mask == 255
+    assert (shadow & truth).sum() / (shadow | truth).sum() > 0.95
+    assert matte.dtype == np.float32 and 0 <= matte.min() and matte.max() <= 1
+    np.testing.assert_array_equal(matte >= 0.5, shadow)
+    assert corrected.dtype == np.float32 and corrected.shape == SHAPE
+    # DN units kept: the shadowed part is brought up to the lit level
+    assert corrected[truth].mean() == pytest.approx(corrected[~truth].mean(), rel=0.1)
+    assert document["has_shadow"] is True
+    assert document["input"]["path"] == str(path)
+    assert len(document["input"]["sha256"]) == 64
+    assert {"weights", "means_dn", "sigmas_dn", "is_bimodal"} <= set(document["mixture"])
+    assert {"gain", "offset_dn", "band_px", "matte"} <= set(document["correction"])
+    assert not list(out.glob("*.tmp"))  # atomic writes leave nothing behind
+
+
+def test_shadow_on_the_real_pds_frame(tmp_path):
+    out = tmp_path / "real"
+    assert main(["shadow", str(MI_FRAME), "--out", str(out)]) == 0
+    mask, matte, corrected, document = read_products(out)
+    assert mask.shape == (1024, 1024)
+    assert 0.73 < (mask == 255).mean() < 0.83  # all but the lit upper right
+    assert document["has_shadow"] and document["pixels"]["missing"] > 0
+
+
+def test_image_without_shadow_is_reported_not_invented(tmp_path, capsys):
+    lit = textured_scene(SHAPE, 2000.0, 300.0, seed=9)
+    path = tmp_path / "lit.tif"
+    write_tiff(path, lit)
+    out = tmp_path / "out"
+    assert main(["shadow", str(path), "--out", str(out)]) == 0
+    assert "no shadow" in capsys.readouterr().out
+    mask, matte, corrected, document = read_products(out)
+    assert not mask.any() and not matte.any()
+    np.testing.assert_array_equal(corrected, lit)
+    assert document["has_shadow"] is False and document["reason"].startswith("no shadow")
+
+
+def test_missing_file_exits_2_naming_it(tmp_path, capsys):
+    missing = tmp_path / "nope.tif"
+    assert main(["shadow", str(missing), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert str(missing) in err and "no such file" in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_corrupt_file_exits_2(tmp_path, capsys):
+    bad = tmp_path / "bad.tif"
+    bad.write_bytes(b"not a tiff at all")
+    assert main(["shadow", str(bad), "--out", str(tmp_path / "out")]) == 2
+    assert str(bad) in capsys.readouterr().err
+
+
+def test_out_that_is_a_file_exits_2(shadowed_tiff, tmp_path, capsys):
+    path, _ = shadowed_tiff
+    target = tmp_path / "taken"
+    target.write_text("x")
+    assert main(["shadow", str(path), "--out", str(target)]) == 2
+    assert "not a folder" in capsys.readouterr().err
