@@ -22,7 +22,8 @@ import cv2
 import numpy as np
 
 from mitk_ops.errors import BadInputError
-from mitk_ops.pyramid import gaussian_pyramid, homography_grid, homography_to_level, resize_map
+from mitk_ops.parallel import map_in_threads
+from mitk_ops.pyramid import gaussian_pyramid, homography_grid, homography_to_level
 
 # Least-squares fit of c + b_x dx + b_y dy + a_xx dx^2 + a_yy dy^2 + a_xy dx dy to the 3x3
 # costs at dx, dy in {-1, 0, 1}; rows of the pseudo-inverse applied to the 9 costs.
@@ -80,6 +81,7 @@ def correlate_3x3(
     warped: np.ndarray,
     valid: np.ndarray,
     window_px: int,
+    stride: int = 1,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Subpixel shift d per pixel with ``reference(x) ~= warped(x + d)`` from windowed SSD.
 
@@ -91,6 +93,8 @@ def correlate_3x3(
         Pixels with data in `warped`.
     window_px : int
         Side of the square (box) correlation window, odd.
+    stride : int
+        Return results every `stride` pixels (the windows still use every pixel).
 
     Returns
     -------
@@ -99,13 +103,14 @@ def correlate_3x3(
     curvature : (H, W) float32
         Smaller eigenvalue of the quadratic's Hessian (DN^2 per px^2): the confidence.
     """
-    costs = np.empty((9,) + reference.shape, np.float32)
+    out_shape = (-(-reference.shape[0] // stride), -(-reference.shape[1] // stride))
+    costs = np.empty((9,) + out_shape, np.float32)
     ksize = (window_px, window_px)
     valid_f = valid.astype(np.float32)
     for k, (dx, dy) in enumerate(_SHIFTS):
         diff = reference - _shifted(warped, dx, dy)
         mask = valid_f * _shifted(valid_f, dx, dy)
-        costs[k] = cv2.blur(diff * diff * mask, ksize)
+        costs[k] = cv2.blur(diff * diff * mask, ksize)[::stride, ::stride]
     coeffs = np.tensordot(_FIT, costs, axes=1)  # (6, H, W)
     _, bx, by, axx, ayy, axy = coeffs
     # minimum of the quadratic: [[2axx, axy], [axy, 2ayy]] d = -[bx, by]
@@ -119,7 +124,7 @@ def correlate_3x3(
     curvature = trace_half - np.sqrt(np.maximum(trace_half**2 - det, 0.0))
     curvature = np.where(positive, curvature, 0.0)
     shift = np.stack([np.clip(dx, -1, 1), np.clip(dy, -1, 1)], axis=-1).astype(np.float32)
-    window_valid = cv2.blur(valid_f, ksize) > 0.999
+    window_valid = cv2.blur(valid_f, ksize)[::stride, ::stride] > 0.999
     curvature = np.where(window_valid, curvature, 0.0).astype(np.float32)
     return shift, curvature
 
@@ -164,14 +169,18 @@ def _push_pull(numerator: np.ndarray, weight: np.ndarray, min_weight: float = 0.
     return alpha * here + (1 - alpha) * up
 
 
-def _compose(correspondence_map: np.ndarray, shift: np.ndarray) -> np.ndarray:
-    """New map M'(x) = M(x + d(x)): the image location whose warped value matched ref(x).
+def _map_jacobian_times(
+    correspondence_map: np.ndarray, shift: np.ndarray, spacing: int
+) -> np.ndarray:
+    """(dM/dx) d: how the map M moves when sampled at x + d instead of x (first order).
 
-    Evaluated to first order, M(x) + dM/dx d, with central differences of the (smooth) map:
-    exact for the homography part and, unlike `cv2.remap`, free of its 1/32-pixel quantisation
-    of sampling positions, which otherwise random-walks the map by ~0.02 px per iteration.
+    The new map is ``M'(x) = M(x + d(x))`` (the image location whose warped value matched
+    ref(x)). Central differences of the smooth map on a grid of `spacing` level pixels; unlike
+    resampling M with `cv2.remap`, free of its 1/32-pixel quantisation of positions, which
+    would random-walk the map by ~0.02 px per iteration.
     """
-    out = np.empty_like(correspondence_map)
+    out = np.empty_like(shift)
+    scale = 0.5 / spacing
     for c in range(2):
         d_dx = cv2.Sobel(
             correspondence_map[..., c],
@@ -179,7 +188,7 @@ def _compose(correspondence_map: np.ndarray, shift: np.ndarray) -> np.ndarray:
             1,
             0,
             ksize=1,
-            scale=0.5,
+            scale=scale,
             borderType=cv2.BORDER_REPLICATE,
         )
         d_dy = cv2.Sobel(
@@ -188,10 +197,10 @@ def _compose(correspondence_map: np.ndarray, shift: np.ndarray) -> np.ndarray:
             0,
             1,
             ksize=1,
-            scale=0.5,
+            scale=scale,
             borderType=cv2.BORDER_REPLICATE,
         )
-        out[..., c] = correspondence_map[..., c] + d_dx * shift[..., 0] + d_dy * shift[..., 1]
+        out[..., c] = d_dx * shift[..., 0] + d_dy * shift[..., 1]
     return out
 
 
@@ -207,6 +216,7 @@ def estimate_parallax(
     smoothing_px: float = 12.0,
     max_iterations: int = 6,
     tolerance_px: float = 0.01,
+    fine_stride: int = 2,
     weights_ref: np.ndarray | None = None,
 ) -> ParallaxResult:
     """Dense correspondence map of `image` to `reference`, starting from a homography.
@@ -229,6 +239,9 @@ def estimate_parallax(
         Iterations per level at most.
     tolerance_px : float
         Stop a level when the median correction falls below this (level pixels).
+    fine_stride : int
+        On the finest level the parallax field is solved every `fine_stride` pixels (the
+        window costs still use every pixel) and interpolated: it is smooth on that scale.
     weights_ref : (H, W) float array in 0..1, optional
         Extra confidence per reference pixel (e.g. 0 across shadow boundaries).
 
@@ -251,22 +264,32 @@ def estimate_parallax(
         else gaussian_pyramid(np.asarray(weights_ref, np.float32), n_levels)
     )
     coarsest = n_levels - 1
-    correspondence = homography_grid(
-        homography_to_level(homography, coarsest), ref_pyr[coarsest].shape
-    )
+    # The unknown is the parallax field p (map minus the homography), kept on a "field grid":
+    # every level pixel, except on the finest level where every `fine_stride`-th one suffices
+    # (p is smoothed over `smoothing_px` anyway) while the correlation still uses every pixel.
+    field = np.zeros((1, 1, 2), np.float32)
+    confidence_field = np.ones((1, 1), np.float32)
     iterations: list[int] = []
     update = np.inf
-    confidence = np.zeros(reference.shape, np.float32)
     for level in range(coarsest, -1, -1):
         ref_l, img_l = ref_pyr[level], img_pyr[level]
-        if level < coarsest:
-            correspondence = resize_map(correspondence, ref_l.shape, 2.0)
+        stride = fine_stride if level == 0 else 1
+        field_shape = (-(-ref_l.shape[0] // stride), -(-ref_l.shape[1] // stride))
+        if level == coarsest:
+            field = np.zeros(field_shape + (2,), np.float32)
+        else:
+            # the previous field is on the level-above grid, in that level's pixel units: its
+            # pixel j is this level's pixel 2j, i.e. field-grid pixel 2j / stride
+            field = _resample_field(field, field_shape, stride / 2.0) * np.float32(2.0)
+        prediction = homography_grid(homography_to_level(homography, level), ref_l.shape)
+        prediction_field = prediction[::stride, ::stride]
         window = max(5, (window_px >> level) | 1)
-        sigma = max(1.5, smoothing_px / 2**level)
+        sigma = max(1.5, smoothing_px / 2**level / stride)
         rows, cols = img_l.shape
         count = 0
         for _ in range(max_iterations):
             count += 1
+            correspondence = prediction + _resample_field(field, ref_l.shape, 1.0 / stride)
             warped = (
                 gain
                 * cv2.remap(
@@ -284,27 +307,28 @@ def estimate_parallax(
                 & (correspondence[..., 1] >= 0)
                 & (correspondence[..., 1] <= rows - 1)
             )
-            shift, curvature = correlate_3x3(ref_l, warped, valid, window)
-            confidence = _normalise_confidence(curvature)
+            shift, curvature = correlate_3x3(ref_l, warped, valid, window, stride=stride)
+            confidence_field = _normalise_confidence(curvature)
             if w_pyr is not None:
-                confidence *= w_pyr[level]
+                confidence_field *= w_pyr[level][::stride, ::stride]
             # Regularise the accumulated parallax, not only this iteration's correction: the
             # window measurement cannot see map errors finer than the window, so unsmoothed
             # jitter would add up over the iterations instead of being corrected.
-            prediction = homography_grid(homography_to_level(homography, level), ref_l.shape)
-            updated = _compose(correspondence, shift)
-            parallax = smooth_by_confidence(updated - prediction, confidence, sigma)
-            new_correspondence = prediction + parallax
-            step = new_correspondence - correspondence
-            correspondence = new_correspondence
+            updated = field + _map_jacobian_times(prediction_field + field, shift, stride)
+            new_field = smooth_by_confidence(updated, confidence_field, sigma)
+            step = new_field - field
+            field = new_field
             magnitude = np.hypot(step[..., 0], step[..., 1])
-            update = float(np.median(magnitude[valid])) if valid.any() else 0.0
+            valid_field = valid[::stride, ::stride]
+            update = float(np.median(magnitude[valid_field])) if valid_field.any() else 0.0
             if update < tolerance_px and float(np.percentile(magnitude, 99)) < 10 * tolerance_px:
                 break
         iterations.append(count)
 
     rows, cols = reference.shape
     prediction = homography_grid(homography, reference.shape)
+    correspondence = prediction + _resample_field(field, reference.shape, 1.0 / fine_stride)
+    confidence = _resample_field(confidence_field[..., None], reference.shape, 1.0 / fine_stride)
     outside = (
         (correspondence[..., 0] < -0.5)
         | (correspondence[..., 0] > cols - 0.5)
@@ -317,10 +341,29 @@ def estimate_parallax(
     return ParallaxResult(
         correspondence_map=correspondence,
         parallax=parallax,
-        confidence=np.where(outside, 0.0, confidence).astype(np.float32),
+        confidence=np.where(outside, 0.0, confidence[..., 0]).astype(np.float32),
         iterations=iterations,
         final_update_px=update,
     )
+
+
+def _resample_field(field: np.ndarray, shape: tuple[int, int], factor: float) -> np.ndarray:
+    """Sample a (h, w, C) field on a grid of `shape` whose pixel x sits at ``x * factor`` of the
+    field's grid (pyrDown convention: field pixel j at target pixel j / factor). Values are not
+    scaled. Identity when the shapes agree and factor is 1."""
+    if factor == 1.0 and field.shape[:2] == tuple(shape):
+        return field
+    rows, cols = shape
+    xs = np.broadcast_to((np.arange(cols, dtype=np.float32) * factor)[None, :], shape)
+    ys = np.broadcast_to((np.arange(rows, dtype=np.float32) * factor)[:, None], shape)
+    out = cv2.remap(
+        np.ascontiguousarray(field),
+        np.ascontiguousarray(xs),
+        np.ascontiguousarray(ys),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    return out.reshape(shape + (field.shape[-1],))
 
 
 def _normalise_confidence(curvature: np.ndarray) -> np.ndarray:
@@ -339,6 +382,7 @@ def estimate_stack_parallax(
     *,
     weights_ref: np.ndarray | None = None,
     progress: Callable[[int, int], None] | None = None,
+    workers: int | None = None,
     **options,
 ) -> list[ParallaxResult]:
     """`estimate_parallax` for every image of a stack (the reference gets the identity map).
@@ -350,31 +394,29 @@ def estimate_stack_parallax(
     reference_index : int
     weights_ref : (H, W) array, optional
     progress : callable(done, total), optional
+    workers : int, optional
+        Threads working on images at once (default: one per core).
     **options
         Passed to `estimate_parallax`.
     """
     reference = np.asarray(images[reference_index], np.float32)
-    results = []
-    for i, (image, reg) in enumerate(zip(images, registrations, strict=True)):
+
+    def one(i: int) -> ParallaxResult:
         if i == reference_index:
             identity = homography_grid(np.eye(3), reference.shape)
-            results.append(
-                ParallaxResult(
-                    identity, np.zeros_like(identity), np.ones(reference.shape, np.float32), [], 0.0
-                )
+            return ParallaxResult(
+                identity, np.zeros_like(identity), np.ones(reference.shape, np.float32), [], 0.0
             )
-        else:
-            results.append(
-                estimate_parallax(
-                    reference,
-                    image,
-                    reg.homography_ref_to_img,
-                    reg.gain,
-                    reg.offset,
-                    weights_ref=weights_ref,
-                    **options,
-                )
-            )
-        if progress is not None:
-            progress(i + 1, len(images))
-    return results
+        reg = registrations[i]
+        return estimate_parallax(
+            reference,
+            images[i],
+            reg.homography_ref_to_img,
+            reg.gain,
+            reg.offset,
+            weights_ref=weights_ref,
+            **options,
+        )
+
+    results = map_in_threads(one, list(range(len(images))), workers=workers, progress=progress)
+    return [results[i] for i in range(len(images))]

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from mitk_ops.errors import BadInputError, RegistrationError
+from mitk_ops.parallel import map_in_threads
 from mitk_ops.pyramid import (
     gaussian_pyramid,
     homography_from_level,
@@ -322,10 +323,11 @@ def _level_lm(
             proj = gxd * un + gyd * vn
             columns = [gxd * xn, gxd * yn, gxd, gyd * xn, gyd * yn, gyd, -proj * xn, -proj * yn]
         columns += [warped, np.ones_like(xn)]
-        jac = np.stack(columns, axis=1)  # d(model)/d(theta); residual = ref - model
-        jw = jac * w[:, None]
-        hessian = (jw.T @ jac).astype(np.float64)
-        gradient = (jw.T @ residual).astype(np.float64)
+        # parameters in rows: (P, N) rows are contiguous, so building and weighting are cheap
+        jac = np.stack(columns)  # d(model)/d(theta); residual = ref - model
+        jw = jac * w[None, :]
+        hessian = (jw @ jac.T).astype(np.float64)
+        gradient = (jw @ residual).astype(np.float64)
         improved = False
         for _ in range(8):
             damped = hessian + lam * np.diag(np.diag(hessian) + 1e-9)
@@ -576,9 +578,10 @@ def register_image(
             model,
             None if w_pyr is None else w_pyr[level],
             level_saturation,
-            max_iterations=40 if level == coarsest else 20,
+            max_iterations=40 if level == coarsest else 12,
             tolerance_px=tolerance_px if level == 0 else 0.02,
-            stride=max(1, min(ref_pyr[level].shape) // 512),
+            # ~100 000 sample pixels per level are plenty for 10 parameters
+            stride=max(1, int(round(np.sqrt(ref_pyr[level].size / 100_000)))),
             scale_floor=floor,
         )
         if model == "homography":
@@ -640,6 +643,7 @@ def register_stack(
     weights: list[np.ndarray | None] | None = None,
     names: list[str] | None = None,
     progress: Callable[[int, int], None] | None = None,
+    workers: int | None = None,
     **options,
 ) -> list[Registration]:
     """Register every image of a stack to the reference image.
@@ -657,6 +661,8 @@ def register_stack(
     names : list of str, optional
         For error messages (file names).
     progress : callable(done, total), optional
+    workers : int, optional
+        Threads registering images at once (default: one per core).
     **options
         Passed to `register_image`.
 
@@ -680,14 +686,17 @@ def register_stack(
     weights_ref = None if weights is None else weights[reference_index]
     results: list[Registration | None] = [None] * n
     results[reference_index] = Registration.identity()
-    done = 1
-    for i in range(n):
-        if i == reference_index:
-            continue
-        results[i] = register_image(
+    others = [i for i in range(n) if i != reference_index]
+    registered = map_in_threads(
+        lambda i: register_image(
             reference, images[i], weights_ref=weights_ref, name=names[i], **options
-        )
-        done += 1
-        if progress is not None:
-            progress(done, n)
+        ),
+        others,
+        workers=workers,
+        progress=progress,
+        total=n,
+        already_done=1,
+    )
+    for i, registration in registered.items():
+        results[i] = registration
     return results  # type: ignore[return-value]
