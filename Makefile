@@ -13,7 +13,10 @@ $(BIN)/mitk: pyproject.toml
 install: $(BIN)/mitk
 
 demo: install
-	$(BIN)/mitk demo
+	$(BIN)/mitk simulate --out mitk-demo/stack
+	$(BIN)/mitk merge mitk-demo/stack/image_*.tif --out mitk-demo/merged.tif \
+		--maps mitk-demo/maps --depth-index mitk-demo/depth_index.tif
+	@echo "products in mitk-demo/: merged.tif (uint16 DN), depth_index.tif, maps/, stack/truth/"
 
 test: install
 	$(BIN)/ruff check .
@@ -21,3 +24,6 @@ test: install
 
 bench: install
 	$(BIN)/python bench/bench_stack.py
+	$(BIN)/python bench/bench_pds.py
+	$(BIN)/python bench/bench_shadow.py
+	$(BIN)/python bench/bench_browser.py
