@@ -16,6 +16,65 @@ from mitk_ops.parallax import ParallaxResult, estimate_stack_parallax
 from mitk_ops.pyramid import homography_grid
 from mitk_ops.register import Registration, register_stack
 
+SHADOWED_PIXEL_DISCOUNT = 0.8
+
+
+@dataclass
+class ShadowCompensation:
+    """Cast shadows found in a stack and what the rest of the path uses instead.
+
+    Attributes
+    ----------
+    images : list of (H, W) float32
+        Shadow-corrected images (the originals where no shadow was found).
+    weights : list of (H, W) float32 or None
+        Per image, in its own grid: 0 on the shadow boundary band (so the boundary neither
+        drags the homography nor wins the sharpness contest), 0.2 in full shadow, 1 lit
+        (None: no shadow).
+    results : list of ShadowResult
+    """
+
+    images: list[np.ndarray]
+    weights: list[np.ndarray | None]
+    results: list
+
+    @property
+    def any(self) -> bool:
+        return any(r.has_shadow for r in self.results)
+
+
+def compensate_shadows(images: list[np.ndarray]) -> ShadowCompensation:
+    """Detect, label and correct cast shadows in every image (`mitk_ops.shadow`)."""
+    from mitk_ops.shadow import boundary_weights, remove_shadow
+
+    results = [remove_shadow(image) for image in images]
+    corrected = [
+        np.asarray(r.corrected if r.has_shadow else image, np.float32)
+        for r, image in zip(results, images, strict=True)
+    ]
+    # Corrected shadow pixels carry amplified noise (which looks like sharpness) and the
+    # correction's residual error: they compete with a fifth of their weight, so a lit image
+    # of the same point wins unless the shadowed one is much sharper.
+    weights = [
+        boundary_weights(r.matte) * (1.0 - SHADOWED_PIXEL_DISCOUNT * r.matte)
+        if r.has_shadow
+        else None
+        for r in results
+    ]
+    return ShadowCompensation(corrected, weights, results)
+
+
+def weights_in_reference(weights: np.ndarray | None, correspondence_map: np.ndarray):
+    """An image's own-grid weights looked up for every reference pixel (None stays None)."""
+    if weights is None:
+        return None
+    import cv2
+
+    seen = np.isfinite(correspondence_map[..., 0])
+    map_x = np.where(seen, correspondence_map[..., 0], -1e4).astype(np.float32)
+    map_y = np.where(seen, correspondence_map[..., 1], -1e4).astype(np.float32)
+    return cv2.remap(weights, map_x, map_y, cv2.INTER_LINEAR, borderValue=1.0)
+
 
 @dataclass
 class StackResult:
@@ -28,12 +87,15 @@ class StackResult:
         Homography + parallax maps (or homography only with ``parallax=False``).
     parallax : list of ParallaxResult or None
     merge : MergeResult
+    shadows : ShadowCompensation or None
+        When shadow handling ran: what was found (the merge is then shadow-corrected).
     """
 
     registrations: list[Registration]
     correspondence_maps: list[np.ndarray]
     parallax: list[ParallaxResult] | None
     merge: MergeResult
+    shadows: ShadowCompensation | None = None
 
 
 def homography_maps(registrations: list[Registration], shape: tuple[int, int]) -> list[np.ndarray]:
@@ -74,7 +136,8 @@ def process_stack(
     parallax : bool
         False stops at the homography (a flat target, or for comparison).
     shadow : bool
-        Detect cast shadows and keep their boundaries out of registration and merge.
+        Detect cast shadows; where found, the images are shadow-corrected and the shadow
+        boundaries get zero weight in registration, parallax and the sharpness contest.
     camera_distances_mm, focus_distance_mm : optional
         Enable the depth-from-focus map (see `focal_section_merge`).
     names : list of str, optional
@@ -89,14 +152,26 @@ def process_stack(
     def report(stage):
         return None if progress is None else (lambda d, t: progress(stage, d, t))
 
+    shadows = None
+    weights = None
+    if shadow:
+        shadows = compensate_shadows(images)
+        if progress is not None:
+            progress("shadows checked", len(images), len(images))
+        if shadows.any:
+            images, weights = shadows.images, shadows.weights
     registrations = register_stack(
-        images, reference_index, names=names, progress=report("registered")
+        images, reference_index, weights=weights, names=names, progress=report("registered")
     )
     shape = np.asarray(images[reference_index]).shape
     parallax_results = None
     if parallax:
         parallax_results = estimate_stack_parallax(
-            images, registrations, reference_index, progress=report("parallax removed")
+            images,
+            registrations,
+            reference_index,
+            weights_ref=None if weights is None else weights[reference_index],
+            progress=report("parallax removed"),
         )
         maps = [p.correspondence_map for p in parallax_results]
     else:
@@ -109,10 +184,13 @@ def process_stack(
         reference_index,
         camera_distances_mm=camera_distances_mm,
         focus_distance_mm=focus_distance_mm,
+        weights_ref=None
+        if weights is None
+        else [weights_in_reference(w, m) for w, m in zip(weights, maps, strict=True)],
     )
     if progress is not None:
         progress("merged", 1, 1)
-    return StackResult(registrations, maps, parallax_results, merge)
+    return StackResult(registrations, maps, parallax_results, merge, shadows)
 
 
 def registered_images(

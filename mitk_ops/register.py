@@ -267,6 +267,7 @@ def _level_lm(
     tolerance_px: float,
     stride: int = 1,
     scale_floor: float = 0.5,
+    weights_img: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float, float, dict]:
     """LM iterations on one pyramid level. Returns the new H, gain, offset and diagnostics."""
     shape = reference.shape
@@ -315,6 +316,8 @@ def _level_lm(
         w = weights.astype(np.float32)
         if user_weights is not None:
             w = w * user_weights
+        if weights_img is not None:  # the image's own trust, where each pixel lands now
+            w = w * _sample_at(weights_img, *uv)
         if model == "similarity":
             # H = [[a, -b, tx], [b, a, ty], [0, 0, 1]] in normalised coordinates
             columns = [gx * xn + gy * yn, -gx * yn + gy * xn, gx, gy]
@@ -467,6 +470,7 @@ def register_image(
     *,
     initial_homography: np.ndarray | None = None,
     weights_ref: np.ndarray | None = None,
+    weights_img: np.ndarray | None = None,
     saturation_dn: float | None = 4095.0,
     n_levels: int | None = None,
     homography_levels: int = 2,
@@ -485,6 +489,8 @@ def register_image(
         Starting point (ref -> img); by default a global search on the coarsest level.
     weights_ref : (H, W) float array in 0..1, optional
         Per reference pixel confidence (e.g. 0 across shadow boundaries).
+    weights_img : (H, W) float array in 0..1, optional
+        The same for the image's own pixels (looked up where each reference pixel lands).
     saturation_dn : float or None
         Pixels at or above this in either image are ignored.
     n_levels : int, optional
@@ -530,6 +536,11 @@ def register_image(
         None
         if weights_ref is None
         else gaussian_pyramid(np.asarray(weights_ref, np.float32), levels)
+    )
+    w_img_pyr = (
+        None
+        if weights_img is None
+        else gaussian_pyramid(np.asarray(weights_img, np.float32), levels)
     )
 
     coarsest = levels - 1
@@ -583,6 +594,7 @@ def register_image(
             # ~100 000 sample pixels per level are plenty for 10 parameters
             stride=max(1, int(round(np.sqrt(ref_pyr[level].size / 100_000)))),
             scale_floor=floor,
+            weights_img=None if w_img_pyr is None else w_img_pyr[level],
         )
         if model == "homography":
             gain, offset = level_gain, level_offset
@@ -656,8 +668,8 @@ def register_stack(
     images : list of (H, W) arrays
     reference_index : int
     weights : list of (H, W) arrays or None, optional
-        Per-image confidence in the *image's* grid is not used; pass reference-grid weights
-        through ``weights[reference_index]`` (e.g. from the reference's shadow boundary).
+        Per-image confidence in 0..1, each in its own image's grid (e.g. 0 on that image's
+        shadow boundary); None entries mean full trust.
     names : list of str, optional
         For error messages (file names).
     progress : callable(done, total), optional
@@ -683,13 +695,19 @@ def register_stack(
         )
         raise BadInputError(f"images of a stack must have one size ({detail})")
     reference = np.asarray(images[reference_index], np.float32)
-    weights_ref = None if weights is None else weights[reference_index]
+    weights = weights or [None] * n
+    weights_ref = weights[reference_index]
     results: list[Registration | None] = [None] * n
     results[reference_index] = Registration.identity()
     others = [i for i in range(n) if i != reference_index]
     registered = map_in_threads(
         lambda i: register_image(
-            reference, images[i], weights_ref=weights_ref, name=names[i], **options
+            reference,
+            images[i],
+            weights_ref=weights_ref,
+            weights_img=weights[i],
+            name=names[i],
+            **options,
         ),
         others,
         workers=workers,
