@@ -9,8 +9,9 @@ Three steps, each usable on its own, and `remove_shadow` running all of them:
    graph cut (PyMaxflow's grid API). `label_shadow_ml` is the pixel-wise labelling it improves
    on (`count_isolated` measures the difference).
 3. `correct_shadow`: a linear photometric transform of the shadowed pixels, fitted on the
-   image (not assumed), applied through a soft matte estimated across the penumbra, so pixels
-   near the edge get only the part of the correction their partial shadow needs.
+   image (texture contrast and mean matched on either side of the boundary, locally), applied
+   through a soft matte estimated across the penumbra (`estimate_matte`), so pixels near the
+   edge get only the part of the correction their partial shadow needs.
 
 The shadow model is the one `mitk_ops.simulate_shadow.apply_shadow` simulates: with the matte
 ``m`` (0 lit .. 1 full shadow), the transmission ``t`` (diffuse skylight left in the shadow)
@@ -27,7 +28,7 @@ the exact inverse of the model::
 How the matte is found (the part beyond the original toolkit, whose binary correction left
 bright and dark fringes along every shadow edge): the graph-cut boundary is only
 pixel-accurate and wanders with the texture, and a matte error of a few hundredths already
-shows as a seam. The penumbra's width and the boundary's sub-pixel position are therefore
+costs tens of DN. The penumbra's width and the boundary's sub-pixel position are therefore
 fitted to the image itself, by averaging intensity along long stretches of the edge, where
 texture cancels and the blurred step remains: the cut's contour is split into straight edges
 (cast shadows of the arm and the rover are bounded by straight-ish edges; curved boundaries
@@ -646,11 +647,18 @@ def _fit_step_grid(dc, vc, cnt, centres, sigmas):
         return None
     i, j = np.unravel_index(np.argmin(resid), resid.shape)
     a, g, b = coef[i, j]
-    return (float(centres[i]), float(sigmas[j]), float(a), float(g), float(b),
+    centre = float(centres[i])
+    if 0 < i < len(centres) - 1 and np.isfinite(resid[i - 1:i + 2, j]).all():
+        # parabola through the minimum and its neighbours: the centre between grid points
+        r0, r1, r2 = resid[i - 1:i + 2, j]
+        curvature = r0 - 2.0 * r1 + r2
+        if curvature > 0:
+            centre += 0.5 * (r0 - r2) / curvature * float(centres[i + 1] - centres[i])
+    return (centre, float(sigmas[j]), float(a), float(g), float(b),
             float(np.sqrt(resid[i, j])))
 
 
-def _fit_step(dc, vc, cnt, centre_range, sigmas, coarse_step=0.25, fine_step=0.02):
+def _fit_step(dc, vc, cnt, centre_range, sigmas, coarse_step=0.5, fine_step=0.05):
     """`_fit_step_grid` coarse-to-fine in the centre (sigma grid as given, then refined)."""
     best = _fit_step_grid(
         dc, vc, cnt, np.arange(centre_range[0], centre_range[1] + 1e-9, coarse_step), sigmas
@@ -769,7 +777,11 @@ class _EdgeContext:
 
 def _fit_line(ctx: _EdgeContext, p0, p1, normal):
     """Fit the edge between contour points p0, p1 as a line: per-window step positions, then
-    a weighted straight-line fit to them. Returns ``(_Line, residuals)`` or None."""
+    a weighted straight-line fit to them.
+
+    Returns ``(line, residuals of the window positions (px), (distances to the line, values)
+    of the strip's pixels)``, or None when the windows show no step or the line moves too far.
+    """
     length = float(np.hypot(*(p1 - p0)))
     direction = (p1 - p0) / length
     # the ends are corners: their profile is not a straight edge's
@@ -933,7 +945,6 @@ def _refine_contour(ctx: _EdgeContext, mask, contour, centre_px, eps_px, min_len
 
 def _render_coverage(polygons, shape) -> np.ndarray:
     """Shadow coverage (float32 0..1) of the polygons, anti-aliased along their edges."""
-    h, w = shape
     cover = np.zeros(shape, np.uint8)
     scale = 1 << 4
     # outer boundaries and holes, largest first, so that nested regions come out right
@@ -980,7 +991,7 @@ class MatteFit:
     band_px : float
         Half-width of the band where the matte is strictly between 0.01 and 0.99.
     profile : EdgeProfile
-        Intensity profile across the fitted edges (levels used by the correction).
+        Intensity profile across the fitted edges (position relative to them, width, levels).
     edges, fitted_edges : int
         Straight boundary pieces, and how many were fitted to the image (the rest follow the
         labelling, moved by the global profile's offset).
@@ -1026,6 +1037,18 @@ def _edge_pass(image, mask, valid, sigma, centre_px, window_px):
         is_hole = hierarchy[0][i][3] != -1
         polygons.append((vertices, lines, sign, is_hole, cv2.contourArea(contour)))
     return polygons, ctx.samples
+
+
+def _pooled_step(samples, half_width, sigmas):
+    """Step fit to the pooled (distance to its line, value) samples of the fitted edges."""
+    if not samples:
+        return None
+    distance = np.concatenate([d for d, _ in samples])
+    values = np.concatenate([v for _, v in samples])
+    dc, vc, cnt = _binned_profile(distance, values, half_width)
+    if (dc < -1).sum() < 3 or (dc > 1).sum() < 3:
+        return None
+    return _fit_step(dc, vc, cnt, (-1.0, 1.0), sigmas)
 
 
 def estimate_matte(
@@ -1082,27 +1105,19 @@ def estimate_matte(
     smooth = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), max(1.0, sigma)) >= 0.5
     if smooth.all() or not smooth.any():
         smooth = mask
-    profile = fit_edge_profile(image, signed_distance(smooth), valid) or first
+    profile = fit_edge_profile(image, signed_distance(smooth, precise=False), valid) or first
 
     polygons, samples = _edge_pass(image, smooth, valid, sigma, profile.centre_px, window_px)
-    if samples:
-        v = np.concatenate([s[0] for s in samples])
-        x = np.concatenate([s[1] for s in samples])
-        half = float(np.clip(3.5 * sigma + 3.0, 6.0, 30.0))
-        dc, vc, cnt = _binned_profile(v, x, half)
-        refit = _fit_step(dc, vc, cnt, (-1.0, 1.0), np.geomspace(0.3, 20.0, 64))
-        if refit is not None:
-            sigma = refit[1]
-            polygons, samples = _edge_pass(
-                image, smooth, valid, sigma, profile.centre_px, window_px
-            )
-            if samples:
-                v = np.concatenate([s[0] for s in samples])
-                x = np.concatenate([s[1] for s in samples])
-                dc, vc, cnt = _binned_profile(v, x, half)
-                final = _fit_step(dc, vc, cnt, (-1.0, 1.0), np.array([sigma]))
-                if final is not None:
-                    profile = EdgeProfile(*final)
+    # the width again, now on the fitted edges' own (sub-pixel) coordinates, then the edges
+    # again with it
+    half = float(np.clip(3.5 * sigma + 3.0, 6.0, 30.0))
+    refit = _pooled_step(samples, half, np.geomspace(0.3, 20.0, 64))
+    if refit is not None:
+        sigma = refit[1]
+        polygons, samples = _edge_pass(image, smooth, valid, sigma, profile.centre_px, window_px)
+        final = _pooled_step(samples, half, np.array([sigma]))
+        if final is not None:
+            profile = EdgeProfile(*final)
     if polygons:
         coverage = _render_coverage(polygons, mask.shape)
     else:
@@ -1204,7 +1219,7 @@ def apply_correction(
     return np.where(matte > 0, corrected, image)
 
 
-def _block_sums(values: np.ndarray, block: int) -> np.ndarray:
+def _tile_sums(values: np.ndarray, block: int) -> np.ndarray:
     """Sums over ``block x block`` tiles (the image padded with zeros to whole tiles)."""
     h, w = values.shape
     ny, nx = -(-h // block), -(-w // block)
@@ -1218,7 +1233,7 @@ def _ring_statistics(image, fine, ring, block, reach_blocks):
     """Per tile: pixel count, mean of `image` and variance of `fine` over the ring pixels
     within `reach_blocks` tiles (a square neighbourhood)."""
     ring_f = ring.astype(np.float32)
-    sums = [_block_sums(x, block) for x in (ring_f, image * ring_f, fine * ring_f,
+    sums = [_tile_sums(x, block) for x in (ring_f, image * ring_f, fine * ring_f,
                                             fine * fine * ring_f)]
     size = 2 * reach_blocks + 1
     sums = [cv2.boxFilter(x, -1, (size, size), normalize=False,
@@ -1534,6 +1549,7 @@ def remove_shadow(
     t0 = time.perf_counter()
     if label_binning is None:
         label_binning = 2 if min(image.shape) >= 768 else 1
+    params["parameters"]["label_binning"] = label_binning
     labels = label_shadow(
         image, fit, smoothness, valid=valid, saturated=saturated, binning=label_binning
     )
