@@ -14,7 +14,7 @@ import numpy as np
 from mitk_ops.merge import MergeResult, focal_section_merge, resample_to_reference
 from mitk_ops.parallax import ParallaxResult, estimate_stack_parallax
 from mitk_ops.pyramid import homography_grid
-from mitk_ops.register import Registration, register_stack
+from mitk_ops.register import Registration, check_registrable, register_stack
 
 SHADOWED_PIXEL_DISCOUNT = 0.8
 
@@ -152,6 +152,9 @@ def process_stack(
     def report(stage):
         return None if progress is None else (lambda d, t: progress(stage, d, t))
 
+    # refuse unusable images (flat, NaN, wrong sizes) by name before any work is done
+    for i, image in enumerate(images):
+        check_registrable(np.asarray(image, np.float32), names[i] if names else f"image {i}")
     shadows = None
     weights = None
     if shadow:

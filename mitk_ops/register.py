@@ -210,7 +210,7 @@ def _robust_weights(
 
     `scale_floor` keeps the scale above the data's quantisation (half a DN for DN images).
     """
-    sample = residual[valid][:: max(1, int(valid.sum() // 50_000))]
+    sample = residual[valid][:: max(1, int(valid.sum() // 20_000))]
     if sample.size == 0:
         return np.zeros_like(residual), np.inf
     scale = 1.4826 * float(np.median(np.abs(sample - np.median(sample))))
@@ -449,18 +449,19 @@ def photometric_fit(
     ok = weight > 0.99
     ref_lp = cv2.GaussianBlur(reference * valid, (0, 0), sigma_px)[ok] / weight[ok]
     img_lp = cv2.GaussianBlur(warped * valid, (0, 0), sigma_px)[ok] / weight[ok]
-    step = max(1, ref_lp.size // 100_000)
+    step = max(1, ref_lp.size // 30_000)
     ref_lp, img_lp = ref_lp[::step].astype(np.float64), img_lp[::step].astype(np.float64)
     gain, offset = robust_line_fit(img_lp, ref_lp)
-    r = ref_lp - (gain * img_lp + offset)
-    s = max(1.4826 * np.median(np.abs(r - np.median(r))), 0.25)
-    w = 1.0 / (1.0 + (r / (CAUCHY_C * s)) ** 2)
-    for _ in range(10):
-        design = np.stack([img_lp, np.ones_like(img_lp)], 1) * np.sqrt(w)[:, None]
-        (gain, offset), *_ = np.linalg.lstsq(design, ref_lp * np.sqrt(w), rcond=None)
+    for _ in range(6):  # Cauchy IRLS from the high-breakdown start (2x2 normal equations)
         r = ref_lp - (gain * img_lp + offset)
-        s = max(1.4826 * np.median(np.abs(r - np.median(r))), 0.25)
-        w = 1.0 / (1.0 + (r / (CAUCHY_C * s)) ** 2)
+        scale = max(1.4826 * np.median(np.abs(r - np.median(r))), 0.25)
+        w = 1.0 / (1.0 + (r / (CAUCHY_C * scale)) ** 2)
+        sw, sx, sy = w.sum(), (w * img_lp).sum(), (w * ref_lp).sum()
+        sxx, sxy = (w * img_lp * img_lp).sum(), (w * img_lp * ref_lp).sum()
+        det = sw * sxx - sx * sx
+        if det <= 0:
+            break
+        gain, offset = (sw * sxy - sx * sy) / det, (sxx * sy - sx * sxy) / det
     return float(gain), float(offset)
 
 
@@ -590,7 +591,8 @@ def register_image(
             None if w_pyr is None else w_pyr[level],
             level_saturation,
             max_iterations=40 if level == coarsest else 12,
-            tolerance_px=tolerance_px if level == 0 else 0.02,
+            # coarser levels only need to hand over a start well inside the capture range
+            tolerance_px=tolerance_px if level == 0 else 0.05,
             # ~100 000 sample pixels per level are plenty for 10 parameters
             stride=max(1, int(round(np.sqrt(ref_pyr[level].size / 100_000)))),
             scale_floor=floor,

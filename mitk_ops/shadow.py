@@ -1443,6 +1443,8 @@ def _saturation_level(image: np.ndarray, saturation_dn) -> float | None:
         return None
     if saturation_dn != "auto":
         return float(saturation_dn)
+    if image.size == 0:  # every pixel missing (e.g. an all-zero frame): nothing is clipped
+        return None
     top = float(image.max())
     # a clipped sensor leaves a plateau at its maximum; an unclipped image has a few pixels
     at_top = int((image >= top).sum())
