@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from mitk_ops.errors import BadInputError
+from mitk_ops.parallel import map_in_threads
 from mitk_ops.sharpness import sharpness_in_reference
 
 # Bump when the results change for the same inputs: the pipeline's caches and the
@@ -147,9 +148,10 @@ def focal_section_merge(
     _check_inputs(images, correspondence_maps, gains, offsets, reference_index)
     n = len(images)
     shape = np.asarray(images[reference_index]).shape
-    log_sharpness = np.full((n,) + shape, -np.inf, np.float32)
+    log_sharpness = np.empty((n,) + shape, np.float32)
     resampled = np.empty((n,) + shape, np.float32)
-    for i in range(n):
+
+    def contest_entry(i: int) -> None:
         sharp = sharpness_in_reference(
             images[i], correspondence_maps[i], gains[i], sharpness_sigma_px
         )
@@ -161,6 +163,8 @@ def focal_section_merge(
         resampled[i] = resample_to_reference(
             images[i], correspondence_maps[i], gains[i], offsets[i]
         )
+
+    map_in_threads(contest_entry, list(range(n)))
     # pixels the reference alone sees keep the reference
     index = np.argmax(log_sharpness, axis=0).astype(np.uint8)
     index = cv2.medianBlur(index, 5)  # drops isolated winners (noise), keeps boundaries
