@@ -1,0 +1,420 @@
+"""Records passed between the pipeline's tasks: paths, content hashes, key numbers, provenance.
+
+Every step of a stack (ingest -> shadow -> register -> parallax -> merge -> publish) returns one
+of these descriptors instead of arrays (Prefect persists them as task results, and the next
+step's cache key is built from their content hashes, see `tasks.cache`). Product paths are
+store-relative (`schemas.provenance.ProductRef`), so a descriptor stays valid when the store is
+moved or mounted elsewhere.
+
+`StepOutput.fingerprint` is what a downstream cache key sees of an upstream step: the sha256 of
+every product plus the metadata that changes results (reference index, gains...), never
+timestamps, hosts or absolute paths.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from schemas.products import QuarantineEntry
+from schemas.provenance import ProductRef, Provenance
+
+__all__ = [
+    "RunnerSpec",
+    "StoreSettings",
+    "PipelineParameters",
+    "SourceFile",
+    "StackJob",
+    "SkippedStack",
+    "Downlink",
+    "StepOutput",
+    "RawProduct",
+    "IngestedStack",
+    "ShadowImage",
+    "ShadowProducts",
+    "ImageRegistration",
+    "RegistrationProducts",
+    "ParallaxImage",
+    "ParallaxProducts",
+    "MergeProducts",
+    "PublishRecord",
+    "StackOutcome",
+    "RunReport",
+    "canonical_hash",
+]
+
+#: How a run executes its tasks: ``thread``, ``dask`` (a local cluster), ``dask://HOST:PORT``.
+RunnerSpec = str
+StepMode = Literal["computed", "cached", "skipped"]
+
+
+def canonical_hash(payload: Any) -> str:
+    """Hex sha256 of `payload` as canonical JSON (sorted keys, no whitespace)."""
+    text = json.dumps(payload, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _now() -> datetime:
+    return datetime.now(UTC)
+
+
+class _Record(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# --------------------------------------------------------------------------- settings
+class StoreSettings(_Record):
+    """Where a run writes: the product store, its catalog and Prefect's result storage.
+
+    Not part of any cache key: the same inputs give the same products wherever they are
+    written (the products' paths in descriptors are store-relative).
+
+    Parameters
+    ----------
+    root : str
+        The product store folder (absolute).
+    catalog_url : str, optional
+        SQLAlchemy URL of the catalog; default ``$MITK_CATALOG_URL`` or
+        ``sqlite:///<root>/catalog.sqlite`` (see `store.catalog.catalog_url`).
+    results_dir : str, optional
+        Prefect result storage for the tasks' descriptors; default ``<root>/.results``, so the
+        cache lives with the products and every worker that sees the store sees it.
+    retries : int
+        Retries of a step after a transient I/O error (never after bad data).
+    retry_delays_s : list of float
+        Back-off before each retry, s.
+    """
+
+    root: str
+    catalog_url: str | None = None
+    results_dir: str | None = None
+    retries: int = 2
+    retry_delays_s: list[float] = Field(default_factory=lambda: [2.0, 10.0])
+
+    @property
+    def root_path(self) -> Path:
+        return Path(self.root)
+
+    @property
+    def results_path(self) -> Path:
+        """Folder of Prefect's persisted task results."""
+        return Path(self.results_dir) if self.results_dir else Path(self.root) / ".results"
+
+
+class PipelineParameters(_Record):
+    """What a run computes with; every field enters the cache keys of the steps that use it.
+
+    Parameters
+    ----------
+    shadow : bool
+        Run the shadow step (detection on every image; correction and edge weights wherever
+        a cast shadow is found). False skips it: registration and merge use the raw images.
+    stretch_from : {'merged', 'reference', 'all'}
+        Which data set the one 8-bit stretch of a stack's frame previews comes from.
+    """
+
+    shadow: bool = True
+    stretch_from: Literal["merged", "reference", "all"] = "merged"
+
+
+# --------------------------------------------------------------------------- sorting a downlink
+class SourceFile(_Record):
+    """One input image of a stack, where it was found and what it holds."""
+
+    name: str = Field(description="file name, unique in the stack (the raw/ copy's name)")
+    path: str = Field(description="absolute path of the data file (.IMG, PNG, TIFF)")
+    sha256: str
+    label_path: str | None = Field(None, description="detached PDS3 label, if any")
+    label_sha256: str | None = None
+    product_id: str | None = None
+    sclk: float | None = None
+
+    def fingerprint(self) -> dict[str, Any]:
+        # What the file *is*, not where it was: a re-sent copy in another inbox folder, or
+        # the store's raw/ copy, gives the same key.
+        return {"name": self.name, "sha256": self.sha256, "label_sha256": self.label_sha256}
+
+
+class StackJob(_Record):
+    """A stack sorted out of a downlink (or rebuilt from the store), ready to process.
+
+    Members run in stack order: for focus stacks far to near, the reference (the farthest)
+    at `reference` (DESIGN.md).
+    """
+
+    stack_id: str
+    rover: str
+    sol: int
+    kind: str = "focus"
+    camera: str | None = None
+    sequence_id: str | None = None
+    reference: int = 0
+    members: list[SourceFile]
+    axis_distance_mm: list[float] | None = Field(
+        None,
+        description="camera displacement along the reference's axis toward the target, mm "
+        "(from the CAHVOR C vectors projected on A)",
+    )
+    source: str = Field(description="the inbox folder, or 'store' when rebuilt from raw/")
+
+    def fingerprint(self) -> dict[str, Any]:
+        return {
+            "stack_id": self.stack_id,
+            "rover": self.rover,
+            "sol": self.sol,
+            "kind": self.kind,
+            "reference": self.reference,
+            "members": [m.fingerprint() for m in self.members],
+            "axis_distance_mm": self.axis_distance_mm,
+        }
+
+
+class SkippedStack(_Record):
+    """A stack of the downlink the 2-D pipeline does not process, and why."""
+
+    stack_id: str
+    kind: str
+    rover: str | None = None
+    sol: int | None = None
+    members: list[str]
+    reason: str
+
+
+class Downlink(_Record):
+    """An inbox folder read and sorted: the stacks to process and everything set aside."""
+
+    inbox: str
+    scanned_at: datetime = Field(default_factory=_now)
+    jobs: list[StackJob] = Field(default_factory=list)
+    skipped: list[SkippedStack] = Field(default_factory=list)
+    quarantine: list[QuarantineEntry] = Field(default_factory=list)
+    sols: list[tuple[str, int]] = Field(
+        default_factory=list, description="every (rover, sol) the downlink touched"
+    )
+
+
+# --------------------------------------------------------------------------- step outputs
+class StepOutput(_Record):
+    """Common fields of every step's descriptor.
+
+    Attributes
+    ----------
+    stack_id, rover, sol : str, str, int
+        The stack.
+    step : str
+        The pipeline step that made it.
+    cache_key : str
+        The key it was made (and cached) under, see `tasks.cache.step_key`.
+    provenance : Provenance
+        Inputs (content hashes), parameters, versions.
+    elapsed_s : float
+        Wall time of the step's own work (load, compute, write), s.
+    """
+
+    #: Fields left out of `fingerprint`: how and when it was made, not what it holds.
+    _volatile: ClassVar[frozenset[str]] = frozenset({"provenance", "elapsed_s", "cache_key"})
+
+    stack_id: str
+    rover: str
+    sol: int
+    step: str
+    cache_key: str
+    provenance: Provenance
+    elapsed_s: float = 0.0
+
+    def products(self) -> list[ProductRef]:
+        """Every product file this step wrote."""
+        out: list[ProductRef] = []
+        for name in type(self).model_fields:
+            out += _refs_in(getattr(self, name))
+        return out
+
+    def fingerprint(self) -> str:
+        """Hash of what a downstream step depends on: product hashes and result metadata."""
+        data = self.model_dump(mode="json", exclude=set(self._volatile))
+        return canonical_hash(data)
+
+
+def _refs_in(value: Any) -> list[ProductRef]:
+    if isinstance(value, ProductRef):
+        return [value]
+    if isinstance(value, BaseModel) and not isinstance(value, Provenance):
+        return [r for name in type(value).model_fields for r in _refs_in(getattr(value, name))]
+    if isinstance(value, list | tuple):
+        return [r for item in value for r in _refs_in(item)]
+    return []
+
+
+class RawProduct(_Record):
+    """An input image copied into the stack's ``raw/`` folder."""
+
+    index: int
+    source: SourceFile
+    data: ProductRef
+    label: ProductRef | None = None
+
+
+class IngestedStack(StepOutput):
+    """The ingest step's output: the stack recorded in the catalog, its inputs under ``raw/``."""
+
+    kind: str
+    reference_index: int
+    raw: list[RawProduct]
+    stack_record: ProductRef = Field(description="stack.json: the job, for reprocessing")
+    axis_distance_mm: list[float] | None = None
+    camera_distances_mm: list[float] | None = Field(
+        None,
+        description="per image, relative camera distance to the target along the reference "
+        "axis, mm (minus the axis displacement: only differences enter depth from focus)",
+    )
+    focus_distance_mm: float | None = Field(None, description="MI object distance in focus")
+
+    @property
+    def n_images(self) -> int:
+        return len(self.raw)
+
+
+class ShadowImage(_Record):
+    """Shadow detection (and correction) of one image of the stack, in its own pixel grid."""
+
+    index: int
+    has_shadow: bool
+    reason: str | None = Field(None, description="why no shadow was found")
+    shadow_fraction: float = 0.0
+    mask: ProductRef | None = Field(None, description="shadow/shadow_mask_<i>.png, 255 = shadow")
+    matte: ProductRef | None = Field(None, description="shadow/shadow_matte_<i>.tif, 0..1")
+    corrected: ProductRef | None = Field(None, description="shadow/corrected_<i>.tif, DN")
+    params: ProductRef | None = Field(None, description="shadow/shadow_<i>.json")
+
+
+class ShadowProducts(StepOutput):
+    """The shadow step's output. With the step disabled `enabled` is False and nothing is set."""
+
+    enabled: bool
+    images: list[ShadowImage] = Field(default_factory=list)
+    summary: ProductRef | None = Field(None, description="shadow/shadow.json")
+
+    @property
+    def any_shadow(self) -> bool:
+        return any(im.has_shadow for im in self.images)
+
+    def image(self, index: int) -> ShadowImage | None:
+        """The record of image `index`, or None (step disabled)."""
+        return next((im for im in self.images if im.index == index), None)
+
+
+class ImageRegistration(_Record):
+    """Registration of one image to the reference (DESIGN.md: reference -> image)."""
+
+    index: int
+    homography_ref_to_img: list[list[float]]
+    gain: float
+    offset: float
+    rms_dn: float
+    overlap: float
+    converged: bool
+
+
+class RegistrationProducts(StepOutput):
+    """The register step's output: ``registered/registration.json`` and registered images."""
+
+    reference_index: int
+    record: ProductRef
+    registered: list[ProductRef]
+    images: list[ImageRegistration]
+
+
+class ParallaxImage(_Record):
+    """Parallax statistics of one image (px, over the reference pixels it sees)."""
+
+    index: int
+    max_px: float
+    p99_px: float
+    median_px: float
+    final_update_px: float
+
+
+class ParallaxProducts(StepOutput):
+    """The parallax step's output: correspondence maps, de-parallaxed images, magnitude."""
+
+    maps: list[ProductRef] = Field(description="parallax/map_<i>.npy, (H, W, 2) float32")
+    deparallaxed: list[ProductRef]
+    magnitude: ProductRef = Field(description="parallax/parallax_magnitude.tif, px")
+    images: list[ParallaxImage]
+    max_parallax_px: float = Field(
+        description="largest 99th-percentile parallax of the images, px (robust to outliers)"
+    )
+
+
+class MergeProducts(StepOutput):
+    """The merge step's output."""
+
+    merged: ProductRef = Field(description="merge/merged.tif, uint16 12-bit DN")
+    depth_index: ProductRef = Field(description="merge/depth_index.tif, uint8")
+    depth_mm: ProductRef | None = Field(None, description="merge/depth_mm.tif, float32 mm")
+    sharpness_gain: float
+    depth_range_mm: tuple[float, float] | None = None
+
+
+class PublishRecord(StepOutput):
+    """The publish step's output: the browser previews."""
+
+    previews: ProductRef = Field(description="previews/previews.json")
+    n_previews: int
+
+
+# --------------------------------------------------------------------------- run reports
+class StackOutcome(_Record):
+    """What became of one stack in a run."""
+
+    stack_id: str
+    rover: str
+    sol: int
+    status: Literal["done", "failed"]
+    failed_step: str | None = None
+    error: str | None = None
+    steps: dict[str, StepMode] = Field(
+        default_factory=dict, description="per step: computed, cached (skipped) or skipped"
+    )
+    n_images: int = 0
+    wall_s: float = 0.0
+    compute_s: float = Field(0.0, description="summed elapsed_s of the steps computed this run")
+    max_rms_dn: float | None = None
+    max_parallax_px: float | None = None
+    sharpness_gain: float | None = None
+    shadow_images: list[int] = Field(default_factory=list)
+
+
+class RunReport(_Record):
+    """The outcome of a downlink, backfill or reprocess run (also written to the store)."""
+
+    flow: str
+    started_at: datetime = Field(default_factory=_now)
+    wall_s: float = 0.0
+    inbox: str | None = None
+    store: str
+    stacks: list[StackOutcome] = Field(default_factory=list)
+    skipped: list[SkippedStack] = Field(default_factory=list)
+    quarantine: list[QuarantineEntry] = Field(default_factory=list)
+    sols: list[tuple[str, int]] = Field(default_factory=list)
+    notes: list[str] = Field(default_factory=list)
+
+    @property
+    def failed(self) -> list[StackOutcome]:
+        return [s for s in self.stacks if s.status == "failed"]
+
+    @property
+    def done(self) -> list[StackOutcome]:
+        return [s for s in self.stacks if s.status == "done"]
+
+    def summary_line(self) -> str:
+        """One line: counts of stacks done, failed, skipped and files quarantined."""
+        return (
+            f"{len(self.done)} stack(s) done, {len(self.failed)} failed, "
+            f"{len(self.skipped)} skipped, {len(self.quarantine)} file(s) quarantined"
+        )

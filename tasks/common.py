@@ -1,0 +1,215 @@
+"""What every step task shares: the catalog handle, step status bookkeeping, image loading,
+provenance records, and which errors are worth a retry.
+
+No algorithm here: tasks load inputs, call `mitk_ops`, write products through
+`store.manifest.write_product` and return `schemas.pipeline` descriptors.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import os
+import sqlite3
+import threading
+import time
+import traceback
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mitk_ops.errors import MitkError
+from schemas.pipeline import StoreSettings
+from schemas.provenance import InputRef, ProductRef, Provenance
+from store.catalog import Catalog
+from store.layout import StackPaths
+from tasks.cache import algorithm_version
+
+__all__ = [
+    "TASK_THREADS_ENV",
+    "open_catalog",
+    "stack_paths",
+    "step_status",
+    "short_error",
+    "is_transient",
+    "retry_if_transient",
+    "limit_threads",
+    "load_image",
+    "load_product",
+    "load_map",
+    "encode_npy",
+    "provenance_for",
+    "task_logger",
+]
+
+#: Threads one task may use for OpenCV (Dask workers run one task per core: set 1 there).
+TASK_THREADS_ENV = "MITK_TASK_THREADS"
+
+_catalogs: dict[tuple[int, str], Catalog] = {}
+_catalogs_lock = threading.Lock()
+
+
+def open_catalog(store: StoreSettings) -> Catalog:
+    """The store's catalog, one engine per process and URL (tasks run in threads and workers)."""
+    from store.catalog import catalog_url
+
+    url = catalog_url(store.catalog_url or store.root)
+    key = (os.getpid(), url)
+    with _catalogs_lock:
+        catalog = _catalogs.get(key)
+        if catalog is None:
+            catalog = _catalogs[key] = Catalog(url)
+        return catalog
+
+
+def stack_paths(store: StoreSettings, rover: str, sol: int, stack_id: str) -> StackPaths:
+    """`StackPaths` of a stack in `store`."""
+    return StackPaths(store.root_path, rover, sol, stack_id)
+
+
+def short_error(exc: BaseException, limit: int = 500) -> str:
+    """``Type: message`` of an exception, one line, at most `limit` characters."""
+    text = f"{type(exc).__name__}: {exc}".replace("\n", " ").strip()
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+@contextmanager
+def step_status(
+    catalog: Catalog, stack_id: str, step: str, digest: str
+) -> Iterator[None]:
+    """Mark `step` running, then done (with its version and digest) or failed (with the error).
+
+    The failed status keeps the error text the browser, ``mitk status`` and the run summary
+    show; the exception is re-raised so Prefect sees the task fail (and maybe retries it).
+    """
+    catalog.set_step(stack_id, step, "running")
+    try:
+        yield
+    except BaseException as exc:
+        catalog.set_step(stack_id, step, "failed", error=short_error(exc))
+        raise
+    catalog.set_step(
+        stack_id, step, "done", algorithm_version=algorithm_version(step), input_hash=digest
+    )
+
+
+def is_transient(exc: BaseException) -> bool:
+    """Whether `exc` is worth retrying: I/O trouble, not bad data or a bug.
+
+    Bad data (`BadInputError`, `RegistrationError`, every `MitkError`) fails the same way on
+    every attempt; a missing input file or a permission problem too (fix it, then Retry).
+    Busy databases, network file systems and full disks being cleaned up are the transient
+    kind.
+    """
+    not_transient = (
+        MitkError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError
+    )
+    if isinstance(exc, not_transient):
+        return False
+    if isinstance(exc, TimeoutError | ConnectionError | InterruptedError | BlockingIOError):
+        return True
+    if isinstance(exc, OSError):
+        return True
+    if isinstance(exc, sqlite3.OperationalError):
+        return True
+    try:
+        from sqlalchemy.exc import OperationalError
+
+        return isinstance(exc, OperationalError)
+    except ImportError:  # pragma: no cover - sqlalchemy is a dependency
+        return False
+
+
+def retry_if_transient(_task: Any, _task_run: Any, state: Any) -> bool:
+    """Prefect ``retry_condition_fn``: retry only after a transient error (see `is_transient`)."""
+    try:
+        exc = state.result(raise_on_failure=False)
+    except Exception as unreadable:  # the failure itself could not be loaded: be careful
+        exc = unreadable
+    return isinstance(exc, BaseException) and is_transient(exc)
+
+
+def limit_threads() -> None:
+    """Apply ``$MITK_TASK_THREADS`` to OpenCV (one worker process per core needs 1)."""
+    value = os.environ.get(TASK_THREADS_ENV)
+    if value:
+        import cv2
+
+        cv2.setNumThreads(int(value))
+
+
+def load_image(path: str | Path) -> np.ndarray:
+    """A stack member's pixels as float32 DN: PDS3 products or plain PNG/TIFF images."""
+    from mitk_ops.imageio import PLAIN_SUFFIXES, read_image
+
+    path = Path(path)
+    if path.suffix.lower() in PLAIN_SUFFIXES:
+        return np.asarray(read_image(path), np.float32)
+    from mitk_ops.pds import read_product
+
+    pixels, _record = read_product(path)
+    return np.asarray(pixels, np.float32)
+
+
+def load_product(store: StoreSettings, product: ProductRef) -> np.ndarray:
+    """Pixels of a TIFF/PNG product of the store, as stored (dtype kept)."""
+    import tifffile
+
+    path = store.root_path / product.path
+    if path.suffix.lower() in (".tif", ".tiff"):
+        return tifffile.imread(path)
+    import cv2
+
+    return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+
+
+def load_map(store: StoreSettings, product: ProductRef) -> np.ndarray:
+    """A correspondence map product ``(H, W, 2)`` float32 (``.npy``)."""
+    return np.load(store.root_path / product.path, allow_pickle=False)
+
+
+def encode_npy(array: np.ndarray) -> bytes:
+    """``.npy`` bytes of an array (deterministic: equal arrays give equal bytes)."""
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
+    return buf.getvalue()
+
+
+def provenance_for(
+    step: str, inputs: list[ProductRef | InputRef], parameters: dict[str, Any]
+) -> Provenance:
+    """Provenance of a step's products: its inputs by content, parameters, versions."""
+    refs = [InputRef(path=ref.path, sha256=ref.sha256) for ref in inputs]
+    return Provenance(
+        inputs=refs, parameters=parameters, algorithm_version=algorithm_version(step)
+    )
+
+
+def task_logger() -> logging.Logger | logging.LoggerAdapter:
+    """Prefect's run logger inside a run, a plain logger outside (``task.fn`` calls, tests)."""
+    try:
+        from prefect import get_run_logger
+
+        return get_run_logger()
+    except Exception:  # MissingContextError outside a run
+        return logging.getLogger("mitk.tasks")
+
+
+class Timer:
+    """Wall time of a block: ``with Timer() as t: ...; t.elapsed``."""
+
+    def __enter__(self) -> Timer:
+        self._start = time.perf_counter()
+        self.elapsed = 0.0
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.elapsed = time.perf_counter() - self._start
+
+
+def format_traceback(exc: BaseException) -> str:
+    """The last frames of `exc`'s traceback (for logs, not for the catalog)."""
+    return "".join(traceback.format_exception(exc, limit=-3))
