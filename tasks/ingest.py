@@ -1,0 +1,286 @@
+"""Ingest: read an inbox and sort it into stacks; copy a stack's inputs into the store.
+
+`scan_inbox` reads every label (and hashes every file) of a downlink folder with
+`mitk_ops.stacks.scan_downlink` and turns the focus stacks into `StackJob` records; everything
+else is reported: quarantined files with the reason, and stacks the 2-D pipeline does not
+process (singles, stereo pairs, mosaics, plain images without rover and sol).
+
+`ingest_stack` copies the members into ``raw/`` (so the store can reprocess a stack without
+the inbox), writes ``stack.json`` (the job) and records the stack in the catalog.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from prefect import task
+
+from mitk_ops.errors import BadInputError
+from schemas.pipeline import (
+    Downlink,
+    IngestedStack,
+    RawProduct,
+    SkippedStack,
+    SourceFile,
+    StackJob,
+    StoreSettings,
+)
+from schemas.products import StackRecord
+from schemas.provenance import InputRef, Provenance
+from store.atomic import encode_json, sha256_bytes, sha256_file
+from store.manifest import write_product
+from tasks.cache import cache_key_fn, step_digest
+from tasks.common import (
+    Timer,
+    open_catalog,
+    retry_if_transient,
+    stack_paths,
+    step_status,
+    task_logger,
+)
+
+__all__ = [
+    "INGEST_VERSION",
+    "STACK_RECORD",
+    "jobs_from_stacks",
+    "scan_inbox",
+    "ingest_stack",
+    "job_from_store",
+]
+
+#: Bump when what ingest writes changes for the same inputs.
+INGEST_VERSION = "ingest-1"
+#: The job as ingested, at the stack folder's top (read back by reprocess and backfill).
+STACK_RECORD = "stack.json"
+#: Steps after ingest, whose products depend on the raw inputs.
+_LATER_STEPS = ("shadow", "register", "parallax", "merge", "publish")
+
+
+def _member_names(paths: list[str]) -> list[str]:
+    names = [Path(p).name for p in paths]
+    if len(set(names)) == len(names):
+        return names
+    # Plain images of one stack may share a name across folders: keep them apart by index.
+    return [f"{k:02d}_{name}" for k, name in enumerate(names)]
+
+
+def _source_files(stack: StackRecord) -> list[SourceFile]:
+    names = _member_names(stack.members)
+    out = []
+    for k, (name, member) in enumerate(zip(names, stack.members, strict=True)):
+        record = stack.records[k] if k < len(stack.records) else None
+        if record is None:
+            out.append(SourceFile(name=name, path=str(Path(member).resolve()),
+                                  sha256=sha256_file(member)))
+            continue
+        detached = record.label_path != record.path
+        out.append(
+            SourceFile(
+                name=name,
+                path=str(Path(record.path).resolve()),
+                sha256=record.sha256,
+                label_path=str(Path(record.label_path).resolve()) if detached else None,
+                label_sha256=record.label_sha256 if detached else None,
+                product_id=record.product_id,
+                sclk=record.sclk,
+            )
+        )
+    return out
+
+
+def jobs_from_stacks(
+    stacks: list[StackRecord], source: str
+) -> tuple[list[StackJob], list[SkippedStack]]:
+    """Split sorted stacks into the focus stacks to process and the ones to report.
+
+    Parameters
+    ----------
+    stacks : list of StackRecord
+        From `mitk_ops.stacks.scan_downlink`.
+    source : str
+        Where they came from (the inbox folder), recorded in each job.
+
+    Returns
+    -------
+    jobs : list of StackJob
+        Focus stacks of two or more images with a rover and sol.
+    skipped : list of SkippedStack
+        The others, each with the reason.
+    """
+    jobs: list[StackJob] = []
+    skipped: list[SkippedStack] = []
+    for stack in stacks:
+        reason = None
+        if stack.kind != "focus":
+            reason = f"{stack.kind} stacks are not processed by the 2-D pipeline"
+        elif len(stack.members) < 2:
+            reason = "a focus stack needs at least 2 images"
+        elif stack.rover is None or stack.sol is None:
+            reason = (
+                "no rover and sol (plain images): list them in a stacks.json with rover and "
+                "sol, or use `mitk merge`"
+            )
+        if reason is not None:
+            skipped.append(SkippedStack(stack_id=stack.stack_id, kind=stack.kind,
+                                        rover=stack.rover, sol=stack.sol,
+                                        members=list(stack.members), reason=reason))
+            continue
+        jobs.append(
+            StackJob(
+                stack_id=stack.stack_id,
+                rover=stack.rover,
+                sol=stack.sol,
+                kind=stack.kind,
+                camera=stack.camera,
+                sequence_id=stack.sequence_id,
+                reference=stack.reference,
+                members=_source_files(stack),
+                axis_distance_mm=stack.axis_distance_mm,
+                source=source,
+            )
+        )
+    return jobs, skipped
+
+
+@task(name="scan-inbox", persist_result=False, retries=2, retry_delay_seconds=[2, 10],
+      retry_condition_fn=retry_if_transient)
+def scan_inbox(inbox: str) -> Downlink:
+    """Read and sort a downlink folder (labels and hashes of every file).
+
+    Not cached: it is what notices new or changed files.
+
+    Raises
+    ------
+    BadInputError
+        If `inbox` is not a folder.
+    """
+    from mitk_ops.stacks import scan_downlink
+
+    folder = Path(inbox).resolve()
+    stacks, quarantine = scan_downlink(folder)
+    jobs, skipped = jobs_from_stacks(stacks, str(folder))
+    sols = sorted({(s.rover, s.sol) for s in stacks if s.rover is not None and s.sol is not None})
+    logger = task_logger()
+    for entry in quarantine:
+        logger.warning("quarantined %s: %s", entry.path, entry.reason)
+    logger.info(
+        "%s: %d focus stack(s) to process, %d other stack(s), %d file(s) quarantined",
+        folder, len(jobs), len(skipped), len(quarantine),
+    )
+    return Downlink(inbox=str(folder), jobs=jobs, skipped=skipped, quarantine=quarantine,
+                    sols=sols)
+
+
+@task(name="ingest", cache_key_fn=cache_key_fn("ingest"), persist_result=True,
+      cache_result_in_memory=False, retries=2, retry_delay_seconds=[2, 10],
+      retry_condition_fn=retry_if_transient, task_run_name="ingest-{job.stack_id}")
+def ingest_stack(job: StackJob, store: StoreSettings) -> IngestedStack:
+    """Copy a stack's inputs into ``raw/``, write ``stack.json``, record it in the catalog.
+
+    Parameters
+    ----------
+    job : StackJob
+    store : StoreSettings
+
+    Returns
+    -------
+    IngestedStack
+
+    Raises
+    ------
+    BadInputError
+        If a member's content changed since the inbox was scanned.
+    """
+    from mitk_ops.simulate import MICamera
+
+    digest = step_digest("ingest", {"job": job})
+    catalog = open_catalog(store)
+    paths = stack_paths(store, job.rover, job.sol, job.stack_id)
+    catalog.upsert_stack(
+        job.stack_id, rover=job.rover, sol=job.sol, n_images=len(job.members),
+        members=[m.name for m in job.members], reference_index=job.reference, kind=job.kind,
+    )
+    raw: list[RawProduct] = []
+    changed = False
+    with step_status(catalog, job.stack_id, "ingest", digest), Timer() as timer:
+        for k, member in enumerate(job.members):
+            data = _read_checked(member.path, member.sha256)
+            provenance = Provenance(
+                inputs=[InputRef(path=member.path, sha256=member.sha256)],
+                parameters={"stack_id": job.stack_id, "member": k},
+                algorithm_version=INGEST_VERSION,
+            )
+            ref, result = write_product(paths, f"raw/{member.name}", data, kind="raw",
+                                        provenance=provenance, step="ingest", catalog=catalog)
+            changed |= result.status != "unchanged"
+            label_ref = None
+            if member.label_path is not None:
+                label_name = Path(member.label_path).name
+                label = _read_checked(member.label_path, member.label_sha256)
+                label_prov = provenance.model_copy(update={
+                    "inputs": [InputRef(path=member.label_path, sha256=sha256_bytes(label))]})
+                label_ref, result = write_product(
+                    paths, f"raw/{label_name}", label, kind="raw_label",
+                    provenance=label_prov, step="ingest", catalog=catalog)
+                changed |= result.status != "unchanged"
+            raw.append(RawProduct(index=k, source=member, data=ref, label=label_ref))
+        record_prov = Provenance(
+            inputs=[InputRef(path=r.data.path, sha256=r.data.sha256) for r in raw],
+            parameters={"stack_id": job.stack_id}, algorithm_version=INGEST_VERSION,
+        )
+        record_ref, _ = write_product(paths, STACK_RECORD, encode_json(job), kind="stack_record",
+                                      provenance=record_prov, step="ingest", catalog=catalog)
+    if changed:
+        # New inputs: whatever later steps made from the old ones is out of date until redone.
+        for step in _LATER_STEPS:
+            if step in (catalog.stack(job.stack_id).steps or {}):
+                catalog.set_step(job.stack_id, step, "pending")
+    axis = job.axis_distance_mm
+    return IngestedStack(
+        stack_id=job.stack_id, rover=job.rover, sol=job.sol, step="ingest",
+        cache_key=f"mitk-ingest-{digest}", provenance=record_prov, elapsed_s=timer.elapsed,
+        kind=job.kind, reference_index=job.reference, raw=raw, stack_record=record_ref,
+        axis_distance_mm=axis,
+        # Only differences of camera distance enter depth from focus (mitk_ops.merge):
+        # minus the displacement toward the target is the distance up to a constant.
+        camera_distances_mm=[-a for a in axis] if axis is not None else None,
+        focus_distance_mm=MICamera().focus_distance_mm if axis is not None else None,
+    )
+
+
+def _read_checked(path: str, sha256: str | None) -> bytes:
+    data = Path(path).read_bytes()
+    if sha256 is not None and sha256_bytes(data) != sha256:
+        raise BadInputError("changed since the downlink was scanned (sha256 differs)", path)
+    return data
+
+
+def job_from_store(store: StoreSettings, rover: str, sol: int, stack_id: str) -> StackJob:
+    """Rebuild a stack's job from the store: its ``stack.json`` and the ``raw/`` copies.
+
+    Member paths point at the raw copies and their hashes are recomputed, so the job
+    describes what the store holds now (a raw copy changed by hand is noticed).
+
+    Raises
+    ------
+    BadInputError
+        If the stack has no ``stack.json`` or a raw copy is missing.
+    """
+    paths = stack_paths(store, rover, sol, stack_id)
+    record = paths.dir / STACK_RECORD
+    if not record.is_file():
+        raise BadInputError("no stack.json: the stack was never ingested here", paths.dir)
+    job = StackJob.model_validate_json(record.read_bytes())
+    members = []
+    for member in job.members:
+        data = paths.raw / member.name
+        if not data.is_file():
+            raise BadInputError("raw copy missing: re-run the downlink from its inbox", data)
+        label = paths.raw / Path(member.label_path).name if member.label_path else None
+        members.append(member.model_copy(update={
+            "path": str(data),
+            "sha256": sha256_file(data),
+            "label_path": str(label) if label else None,
+            "label_sha256": sha256_file(label) if label else None,
+        }))
+    return job.model_copy(update={"members": members, "source": "store"})

@@ -1,0 +1,102 @@
+"""Merge step: the focal section merge of a stack (`mitk_ops.merge.focal_section_merge`).
+
+Writes ``merge/merged.tif`` (uint16, 12-bit DN, reference frame and photometry),
+``merge/depth_index.tif`` (uint8 index of the winning image) and, for focus stacks with camera
+distances from their CAHVOR models, ``merge/depth_mm.tif`` (float32 depth from focus, mm from
+the reference camera along its axis).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from prefect import task
+
+from schemas.pipeline import (
+    IngestedStack,
+    MergeProducts,
+    ParallaxProducts,
+    RegistrationProducts,
+    ShadowProducts,
+    StoreSettings,
+)
+from store.manifest import write_product
+from tasks.cache import cache_key_fn, step_digest
+from tasks.common import (
+    Timer,
+    limit_threads,
+    load_map,
+    open_catalog,
+    provenance_for,
+    retry_if_transient,
+    stack_paths,
+    step_status,
+)
+from tasks.shadow import edge_weights, stack_images
+
+__all__ = ["merge_stack"]
+
+
+@task(name="merge", cache_key_fn=cache_key_fn("merge"), persist_result=True,
+      cache_result_in_memory=False, retries=2, retry_delay_seconds=[2, 10],
+      retry_condition_fn=retry_if_transient, task_run_name="merge-{stack.stack_id}")
+def merge_stack(
+    stack: IngestedStack,
+    shadow: ShadowProducts,
+    registration: RegistrationProducts,
+    parallax: ParallaxProducts,
+    store: StoreSettings,
+) -> MergeProducts:
+    """Merge the stack into one all-in-focus image, with its winner and depth maps."""
+    from mitk_ops.imageio import to_uint16_dn
+    from mitk_ops.merge import focal_section_merge, resample_to_reference
+
+    limit_threads()
+    digest = step_digest("merge", {"stack": stack, "shadow": shadow,
+                                   "registration": registration, "parallax": parallax})
+    catalog = open_catalog(store)
+    paths = stack_paths(store, stack.rover, stack.sol, stack.stack_id)
+    ref = stack.reference_index
+    with step_status(catalog, stack.stack_id, "merge", digest), Timer() as timer:
+        images = stack_images(stack, shadow, store)
+        maps = [load_map(store, product) for product in parallax.maps]
+        # Shadow edges, found in each image's own grid, are carried to the reference grid by
+        # that image's map so that they do not win the sharpness contest there.
+        weights = [
+            None if w is None else np.nan_to_num(resample_to_reference(w, cmap), nan=1.0)
+            for w, cmap in zip(edge_weights(shadow, store, len(images)), maps, strict=True)
+        ]
+        result = focal_section_merge(
+            images, maps,
+            [im.gain for im in registration.images], [im.offset for im in registration.images],
+            ref,
+            camera_distances_mm=stack.camera_distances_mm,
+            focus_distance_mm=stack.focus_distance_mm,
+            weights_ref=weights if any(w is not None for w in weights) else None,
+        )
+        provenance = provenance_for(
+            "merge", [*(raw.data for raw in stack.raw), registration.record, *parallax.maps],
+            {"reference_index": ref, "camera_distances_mm": stack.camera_distances_mm,
+             "focus_distance_mm": stack.focus_distance_mm},
+        )
+
+        def put(relpath, array, kind, units):
+            ref_, _ = write_product(paths, relpath, array, kind=kind, provenance=provenance,
+                                    units=units, step="merge", catalog=catalog)
+            return ref_
+
+        merged = put("merge/merged.tif", to_uint16_dn(result.merged), "merged", "DN")
+        index = put("merge/depth_index.tif", result.index.astype(np.uint8), "depth_index",
+                    "index")
+        depth = depth_range = None
+        if result.depth_mm is not None:
+            depth = put("merge/depth_mm.tif", result.depth_mm.astype(np.float32), "depth_mm",
+                        "mm")
+            finite = result.depth_mm[np.isfinite(result.depth_mm)]
+            if finite.size:
+                depth_range = (float(finite.min()), float(finite.max()))
+    return MergeProducts(
+        stack_id=stack.stack_id, rover=stack.rover, sol=stack.sol, step="merge",
+        cache_key=f"mitk-merge-{digest}", provenance=provenance, elapsed_s=timer.elapsed,
+        merged=merged, depth_index=index, depth_mm=depth,
+        sharpness_gain=float(result.sharpness_gain), depth_range_mm=depth_range,
+    )

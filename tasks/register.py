@@ -1,0 +1,131 @@
+"""Register step: every image of a stack to its reference (`mitk_ops.register.register_stack`).
+
+Writes ``registered/registration.json`` (DESIGN.md's shape: ``{"reference", "images": [{"path",
+"homography_ref_to_img", "gain", "offset", "rms_dn", ...}]}``) and
+``registered/registered_<i>.tif``: image i resampled on the reference grid by its homography,
+in the reference's photometry (float32 DN, NaN where image i does not see the pixel).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from prefect import task
+
+from schemas.pipeline import (
+    ImageRegistration,
+    IngestedStack,
+    RegistrationProducts,
+    ShadowProducts,
+    StoreSettings,
+)
+from store.atomic import encode_json
+from store.manifest import write_product
+from tasks.cache import cache_key_fn, step_digest
+from tasks.common import (
+    Timer,
+    limit_threads,
+    open_catalog,
+    provenance_for,
+    retry_if_transient,
+    stack_paths,
+    step_status,
+)
+from tasks.shadow import edge_weights, stack_images
+
+__all__ = ["register_images", "registrations_of", "homography_map"]
+
+
+def homography_map(homography: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Correspondence map of a homography alone: NaN where it leaves the image (DESIGN.md)."""
+    from mitk_ops.pyramid import homography_grid
+
+    grid = homography_grid(homography, shape)
+    rows, cols = shape
+    x, y = grid[..., 0], grid[..., 1]
+    outside = (x < -0.5) | (x > cols - 0.5) | (y < -0.5) | (y > rows - 0.5) | ~np.isfinite(x)
+    grid[outside] = np.nan
+    return grid
+
+
+@task(name="register", cache_key_fn=cache_key_fn("register"), persist_result=True,
+      cache_result_in_memory=False, retries=2, retry_delay_seconds=[2, 10],
+      retry_condition_fn=retry_if_transient, task_run_name="register-{stack.stack_id}")
+def register_images(
+    stack: IngestedStack, shadow: ShadowProducts, store: StoreSettings
+) -> RegistrationProducts:
+    """Register the stack (shadow-corrected images, shadow edges weighted out).
+
+    Raises
+    ------
+    RegistrationError, BadInputError
+        From `mitk_ops.register` (no overlap, flat image, diverged...): bad data, no retry.
+    """
+    from mitk_ops.merge import resample_to_reference
+    from mitk_ops.register import register_stack
+
+    limit_threads()
+    digest = step_digest("register", {"stack": stack, "shadow": shadow})
+    catalog = open_catalog(store)
+    paths = stack_paths(store, stack.rover, stack.sol, stack.stack_id)
+    ref = stack.reference_index
+    with step_status(catalog, stack.stack_id, "register", digest), Timer() as timer:
+        images = stack_images(stack, shadow, store)
+        weights = edge_weights(shadow, store, len(images))
+        registrations = register_stack(
+            images, ref, weights=weights if any(w is not None for w in weights) else None,
+            names=[raw.source.name for raw in stack.raw],
+        )
+        inputs = [raw.data for raw in stack.raw] + [
+            r for im in shadow.images for r in (im.corrected, im.matte) if r is not None
+        ]
+        provenance = provenance_for("register", inputs, {"reference_index": ref})
+        shape = images[ref].shape
+        registered = []
+        for i, (image, reg) in enumerate(zip(images, registrations, strict=True)):
+            warped = resample_to_reference(
+                image, homography_map(reg.homography_ref_to_img, shape), reg.gain, reg.offset
+            )
+            product, _ = write_product(paths, f"registered/registered_{i}.tif", warped,
+                                       kind="registered", provenance=provenance, units="DN",
+                                       step="register", catalog=catalog)
+            registered.append(product)
+        records = [
+            ImageRegistration(
+                index=i,
+                homography_ref_to_img=np.asarray(reg.homography_ref_to_img, float).tolist(),
+                gain=float(reg.gain), offset=float(reg.offset), rms_dn=float(reg.rms_dn),
+                overlap=float(reg.overlap), converged=bool(reg.converged),
+            )
+            for i, reg in enumerate(registrations)
+        ]
+        document = {
+            "reference": ref,
+            "images": [
+                {"path": raw.data.path, **rec.model_dump(exclude={"index"}),
+                 "iterations": int(reg.iterations),
+                 "inlier_fraction": float(reg.inlier_fraction)}
+                for raw, rec, reg in zip(stack.raw, records, registrations, strict=True)
+            ],
+        }
+        record, _ = write_product(paths, "registered/registration.json", encode_json(document),
+                                  kind="registration", provenance=provenance,
+                                  step="register", catalog=catalog)
+    return RegistrationProducts(
+        stack_id=stack.stack_id, rover=stack.rover, sol=stack.sol, step="register",
+        cache_key=f"mitk-register-{digest}", provenance=provenance, elapsed_s=timer.elapsed,
+        reference_index=ref, record=record, registered=registered, images=records,
+    )
+
+
+def registrations_of(products: RegistrationProducts) -> list:
+    """`mitk_ops.register.Registration` objects back from a register descriptor."""
+    from mitk_ops.register import Registration
+
+    return [
+        Registration(
+            homography_ref_to_img=np.asarray(im.homography_ref_to_img, np.float64),
+            gain=im.gain, offset=im.offset, rms_dn=im.rms_dn, overlap=im.overlap,
+            converged=im.converged,
+        )
+        for im in products.images
+    ]

@@ -1,0 +1,133 @@
+"""Shadow step: detect and correct cast shadows in every image of a stack (`mitk_ops.shadow`).
+
+For each image with a shadow it writes ``shadow/shadow_mask_<i>.png`` (255 = shadow),
+``shadow/shadow_matte_<i>.tif`` (0 lit .. 1 full shadow), ``shadow/corrected_<i>.tif`` (DN)
+and ``shadow/shadow_<i>.json`` (fitted parameters); ``shadow/shadow.json`` summarises the
+stack. Later steps use the corrected images and keep the shadow edges out of registration
+and the sharpness contest (`shadow_inputs`, `edge_weights`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from prefect import task
+
+from schemas.pipeline import IngestedStack, ShadowImage, ShadowProducts, StoreSettings
+from store.atomic import encode_json, encode_png
+from store.manifest import write_product
+from tasks.cache import cache_key_fn, step_digest
+from tasks.common import (
+    Timer,
+    limit_threads,
+    load_image,
+    load_product,
+    open_catalog,
+    provenance_for,
+    retry_if_transient,
+    stack_paths,
+    step_status,
+)
+
+__all__ = ["detect_shadows", "disabled_shadow", "stack_images", "edge_weights"]
+
+
+@task(name="shadow", cache_key_fn=cache_key_fn("shadow"), persist_result=True,
+      cache_result_in_memory=False, retries=2, retry_delay_seconds=[2, 10],
+      retry_condition_fn=retry_if_transient, task_run_name="shadow-{stack.stack_id}")
+def detect_shadows(stack: IngestedStack, store: StoreSettings) -> ShadowProducts:
+    """Run `mitk_ops.shadow.remove_shadow` on every image; write products where a shadow is.
+
+    Returns
+    -------
+    ShadowProducts
+        ``images[i].has_shadow`` says which images were corrected; the others carry the
+        detector's reason for "no shadow".
+    """
+    from mitk_ops.shadow import remove_shadow
+
+    limit_threads()
+    digest = step_digest("shadow", {"stack": stack})
+    catalog = open_catalog(store)
+    paths = stack_paths(store, stack.rover, stack.sol, stack.stack_id)
+    images: list[ShadowImage] = []
+    with step_status(catalog, stack.stack_id, "shadow", digest), Timer() as timer:
+        for raw in stack.raw:
+            i = raw.index
+            result = remove_shadow(load_image(store.root_path / raw.data.path))
+            if not result.has_shadow:
+                images.append(ShadowImage(index=i, has_shadow=False,
+                                          reason=result.params.get("reason")))
+                continue
+            provenance = provenance_for("shadow", [raw.data], {"image": i})
+
+            def put(relpath, data, kind, units=None, provenance=provenance):
+                ref, _ = write_product(paths, relpath, data, kind=kind, provenance=provenance,
+                                       units=units, step="shadow", catalog=catalog)
+                return ref
+
+            mask8 = np.where(result.mask, 255, 0).astype(np.uint8)
+            images.append(ShadowImage(
+                index=i, has_shadow=True,
+                shadow_fraction=float(result.mask.mean()),
+                mask=put(f"shadow/shadow_mask_{i}.png", encode_png(mask8), "shadow_mask"),
+                matte=put(f"shadow/shadow_matte_{i}.tif",
+                          result.matte.astype(np.float32), "shadow_matte", "fraction"),
+                corrected=put(f"shadow/corrected_{i}.tif",
+                              result.corrected.astype(np.float32), "shadow_corrected", "DN"),
+                params=put(f"shadow/shadow_{i}.json", encode_json(result.params),
+                           "shadow_params"),
+            ))
+        provenance = provenance_for("shadow", [r.data for r in stack.raw], {})
+        summary = {
+            "images": [im.model_dump(mode="json", include={"index", "has_shadow", "reason",
+                                                           "shadow_fraction"})
+                       for im in images],
+        }
+        summary_ref, _ = write_product(paths, "shadow/shadow.json", encode_json(summary),
+                                       kind="shadow_summary", provenance=provenance,
+                                       step="shadow", catalog=catalog)
+    return ShadowProducts(
+        stack_id=stack.stack_id, rover=stack.rover, sol=stack.sol, step="shadow",
+        cache_key=f"mitk-shadow-{digest}", provenance=provenance, elapsed_s=timer.elapsed,
+        enabled=True, images=images, summary=summary_ref,
+    )
+
+
+def disabled_shadow(stack: IngestedStack) -> ShadowProducts:
+    """The shadow record of a run with the step switched off (nothing detected or written)."""
+    from schemas.provenance import Provenance
+
+    return ShadowProducts(
+        stack_id=stack.stack_id, rover=stack.rover, sol=stack.sol, step="shadow",
+        cache_key="mitk-shadow-disabled",
+        provenance=Provenance(algorithm_version="disabled", parameters={"shadow": False}),
+        enabled=False,
+    )
+
+
+def stack_images(
+    stack: IngestedStack, shadow: ShadowProducts, store: StoreSettings
+) -> list[np.ndarray]:
+    """The images later steps work on (float32 DN): shadow-corrected where a shadow was found."""
+    images = []
+    for raw in stack.raw:
+        record = shadow.image(raw.index)
+        if record is not None and record.has_shadow and record.corrected is not None:
+            images.append(np.asarray(load_product(store, record.corrected), np.float32))
+        else:
+            images.append(load_image(store.root_path / raw.data.path))
+    return images
+
+
+def edge_weights(
+    shadow: ShadowProducts, store: StoreSettings, n_images: int
+) -> list[np.ndarray | None]:
+    """Per image, `mitk_ops.shadow.boundary_weights` of its matte (its own grid), or None."""
+    from mitk_ops.shadow import boundary_weights
+
+    out: list[np.ndarray | None] = [None] * n_images
+    for record in shadow.images:
+        if record.has_shadow and record.matte is not None:
+            matte = np.asarray(load_product(store, record.matte), np.float32)
+            out[record.index] = boundary_weights(matte)
+    return out

@@ -1,0 +1,238 @@
+"""The per-stack driver: ingest -> shadow -> register -> parallax -> merge -> publish.
+
+`process_stack` is one Prefect task per stack that calls the step tasks in order. The task
+runner spreads stacks over threads or Dask workers, and each stack's steps then run where its
+data already is. For every step it
+
+1. computes the step's cache key from the upstream descriptors (`tasks.cache.step_key`);
+2. asks the catalog whether the step is done under that key with its products intact
+   (`tasks.cache.outputs_intact`); if not, the step runs with ``refresh_cache=True``, so a
+   cached result whose files went missing or changed is recomputed, not trusted;
+3. runs the step task in an *eager* transaction: Prefect would otherwise commit a nested
+   task's cache record only when the driver finishes, so a stack failing (or a process killed)
+   at its merge would lose its finished registration too, and a Retry would redo it.
+
+A failing step fails the driver with `StackFailedError` (the stack shows red in the Prefect UI,
+with the step and error); the other stacks are not affected. A table artifact per stack
+(``stack-<id>``) shows registration RMS, gain/offset, parallax and the merge's sharpness gain.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from pathlib import Path
+from typing import Any
+
+from prefect import task
+from prefect.transactions import CommitMode, transaction
+
+from mitk_ops.errors import MitkError
+from schemas.pipeline import (
+    IngestedStack,
+    MergeProducts,
+    ParallaxProducts,
+    PipelineParameters,
+    RegistrationProducts,
+    ShadowProducts,
+    StackJob,
+    StackOutcome,
+    StoreSettings,
+)
+from tasks.cache import outputs_intact, step_digest
+from tasks.common import open_catalog, short_error, task_logger
+from tasks.ingest import ingest_stack
+from tasks.merge import merge_stack
+from tasks.parallax import estimate_parallax
+from tasks.publish import publish_stack
+from tasks.register import register_images
+from tasks.shadow import detect_shadows, disabled_shadow
+
+__all__ = ["StackFailedError", "StepFailedError", "process_stack", "artifact_key", "stack_table"]
+
+
+class StepFailedError(MitkError):
+    """A step task of a stack ended Failed (after its retries)."""
+
+    def __init__(self, step: str, error: str):
+        super().__init__(step, error)
+        self.step, self.error = step, error
+
+    def __str__(self) -> str:
+        return f"{self.step} failed: {self.error}"
+
+
+class StackFailedError(MitkError):
+    """A stack could not be processed; carries the stack's `StackOutcome` as JSON.
+
+    Both values are in ``args`` so that the exception survives pickling (Dask workers).
+    """
+
+    def __init__(self, message: str, outcome_json: str):
+        super().__init__(message, outcome_json)
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+    @property
+    def outcome(self) -> StackOutcome:
+        return StackOutcome.model_validate_json(self.args[1])
+
+
+def artifact_key(prefix: str, name: str) -> str:
+    """A Prefect artifact key (lowercase letters, digits, dashes) for `name`."""
+    slug = re.sub(r"[^a-z0-9]+", "-", name.lower()).strip("-")
+    return f"{prefix}-{slug}"[:100].rstrip("-")
+
+
+class _Steps:
+    """Runs one stack's step tasks with the cache check, recording what each did."""
+
+    def __init__(self, job: StackJob, store: StoreSettings, force: bool):
+        self.job, self.store, self.force = job, store, force
+        self.catalog = open_catalog(store)
+        self.outcome = StackOutcome(stack_id=job.stack_id, rover=job.rover, sol=job.sol,
+                                    status="done", n_images=len(job.members))
+
+    def run(self, step: str, step_task: Any, **arguments: Any) -> Any:
+        digest = step_digest(step, arguments)
+        intact = not self.force and outputs_intact(
+            self.catalog, self.store, self.job.stack_id, step, digest
+        )
+        configured = step_task.with_options(
+            refresh_cache=not intact,
+            result_storage=Path(self.store.results_path),
+            retries=self.store.retries,
+            retry_delay_seconds=list(self.store.retry_delays_s) or 0,
+        )
+        with transaction(commit_mode=CommitMode.EAGER):
+            state = configured(**arguments, return_state=True)
+        if not state.is_completed():
+            try:
+                exc = state.result(raise_on_failure=False)
+            except Exception as unreadable:  # the failure could not be loaded back
+                exc = unreadable
+            error = short_error(exc) if isinstance(exc, BaseException) else str(state.message)
+            raise StepFailedError(step, error)
+        result = state.result()
+        cached = state.name == "Cached"
+        self.outcome.steps[step] = "cached" if cached else "computed"
+        if not cached:
+            self.outcome.compute_s += float(getattr(result, "elapsed_s", 0.0))
+        return result
+
+
+@task(name="process-stack", persist_result=False, retries=0,
+      task_run_name="stack-{job.stack_id}")
+def process_stack(
+    job: StackJob,
+    store: StoreSettings,
+    params: PipelineParameters,
+    force: bool = False,
+) -> StackOutcome:
+    """Run every step of one stack; fail with `StackFailedError` if a step fails.
+
+    Parameters
+    ----------
+    job : StackJob
+    store : StoreSettings
+    params : PipelineParameters
+    force : bool
+        Recompute every step even when its cached products are intact.
+
+    Returns
+    -------
+    StackOutcome
+    """
+    started = time.perf_counter()
+    steps = _Steps(job, store, force)
+    logger = task_logger()
+    try:
+        ingested: IngestedStack = steps.run("ingest", ingest_stack, job=job, store=store)
+        if params.shadow:
+            shadow: ShadowProducts = steps.run("shadow", detect_shadows, stack=ingested,
+                                               store=store)
+        else:
+            shadow = disabled_shadow(ingested)
+            steps.outcome.steps["shadow"] = "skipped"
+        registration: RegistrationProducts = steps.run(
+            "register", register_images, stack=ingested, shadow=shadow, store=store)
+        parallax: ParallaxProducts = steps.run(
+            "parallax", estimate_parallax, stack=ingested, shadow=shadow,
+            registration=registration, store=store)
+        merge: MergeProducts = steps.run(
+            "merge", merge_stack, stack=ingested, shadow=shadow, registration=registration,
+            parallax=parallax, store=store)
+        steps.run("publish", publish_stack, stack=ingested, shadow=shadow,
+                  registration=registration, parallax=parallax, merge=merge, store=store,
+                  stretch_from=params.stretch_from)
+    except Exception as exc:
+        outcome = steps.outcome
+        outcome.status = "failed"
+        outcome.failed_step = exc.step if isinstance(exc, StepFailedError) else None
+        outcome.error = exc.error if isinstance(exc, StepFailedError) else short_error(exc)
+        outcome.wall_s = time.perf_counter() - started
+        where = f" at {outcome.failed_step}" if outcome.failed_step else ""
+        message = f"stack {job.stack_id} failed{where}: {outcome.error}"
+        logger.error(message)
+        raise StackFailedError(message, outcome.model_dump_json()) from None
+
+    outcome = steps.outcome
+    outcome.wall_s = time.perf_counter() - started
+    outcome.max_rms_dn = max(im.rms_dn for im in registration.images)
+    outcome.max_parallax_px = parallax.max_parallax_px
+    outcome.sharpness_gain = merge.sharpness_gain
+    outcome.shadow_images = [im.index for im in shadow.images if im.has_shadow]
+    _table_artifact(job, ingested, shadow, registration, parallax, merge, outcome)
+    computed = [s for s, mode in outcome.steps.items() if mode == "computed"]
+    logger.info("stack %s done (%s)", job.stack_id,
+                "computed: " + ", ".join(computed) if computed else "all cached")
+    return outcome
+
+
+def stack_table(
+    ingested: IngestedStack,
+    shadow: ShadowProducts,
+    registration: RegistrationProducts,
+    parallax: ParallaxProducts,
+) -> list[dict[str, Any]]:
+    """One row per image: registration, parallax and shadow figures (for the UI's table)."""
+    rows = []
+    for raw, reg, par in zip(ingested.raw, registration.images, parallax.images, strict=True):
+        record = shadow.image(raw.index)
+        rows.append({
+            "image": raw.index,
+            "file": raw.source.name,
+            "reference": raw.index == ingested.reference_index,
+            "axis_mm": (round(ingested.axis_distance_mm[raw.index], 3)
+                        if ingested.axis_distance_mm else None),
+            "rms_dn": round(reg.rms_dn, 3),
+            "gain": round(reg.gain, 4),
+            "offset_dn": round(reg.offset, 2),
+            "overlap": round(reg.overlap, 3),
+            "converged": reg.converged,
+            "parallax_p99_px": round(par.p99_px, 3),
+            "parallax_max_px": round(par.max_px, 3),
+            "shadow": bool(record and record.has_shadow),
+        })
+    return rows
+
+
+def _table_artifact(job, ingested, shadow, registration, parallax, merge, outcome) -> None:
+    from prefect.artifacts import create_table_artifact
+
+    description = (
+        f"**{job.stack_id}** ({job.rover} sol {job.sol}, {len(job.members)} images): merge "
+        f"sharpness gain {merge.sharpness_gain:.3f}, max parallax (p99) "
+        f"{parallax.max_parallax_px:.2f} px, worst registration RMS "
+        f"{outcome.max_rms_dn:.2f} DN; steps "
+        + ", ".join(f"{s} {m}" for s, m in outcome.steps.items())
+    )
+    try:
+        create_table_artifact(
+            stack_table(ingested, shadow, registration, parallax),
+            key=artifact_key("stack", job.stack_id),
+            description=description,
+        )
+    except Exception as exc:  # the UI table is a convenience; never fail a stack for it
+        task_logger().warning("could not create the table artifact: %s", short_error(exc))
