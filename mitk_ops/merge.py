@@ -16,6 +16,7 @@ import numpy as np
 
 from mitk_ops.errors import BadInputError
 from mitk_ops.parallel import map_in_threads
+from mitk_ops.pyramid import sample_through_map
 from mitk_ops.sharpness import sharpness_in_reference
 
 # Bump when the results change for the same inputs: the pipeline's caches and the
@@ -68,18 +69,9 @@ def resample_to_reference(
     resampled : (H, W) float32
         DN; NaN where the image does not see the reference pixel.
     """
-    seen = np.isfinite(correspondence_map[..., 0])
-    map_x = np.where(seen, correspondence_map[..., 0], -1e4).astype(np.float32)
-    map_y = np.where(seen, correspondence_map[..., 1], -1e4).astype(np.float32)
     # bicubic: keeps the fine detail that the merge is for (bilinear would low-pass it)
-    values = cv2.remap(
-        np.asarray(image, np.float32),
-        map_x,
-        map_y,
-        cv2.INTER_CUBIC,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
-    return np.where(seen, gain * values + offset, np.nan).astype(np.float32)
+    values = sample_through_map(image, correspondence_map, cv2.INTER_CUBIC)
+    return (gain * values + offset).astype(np.float32)
 
 
 def _check_inputs(images, maps, gains, offsets, reference_index) -> None:

@@ -13,7 +13,7 @@ import numpy as np
 
 from mitk_ops.merge import MergeResult, focal_section_merge, resample_to_reference
 from mitk_ops.parallax import ParallaxResult, estimate_stack_parallax
-from mitk_ops.pyramid import homography_grid
+from mitk_ops.pyramid import homography_grid, sample_through_map
 from mitk_ops.register import Registration, check_registrable, register_stack
 
 SHADOWED_PIXEL_DISCOUNT = 0.8
@@ -68,12 +68,8 @@ def weights_in_reference(weights: np.ndarray | None, correspondence_map: np.ndar
     """An image's own-grid weights looked up for every reference pixel (None stays None)."""
     if weights is None:
         return None
-    import cv2
-
-    seen = np.isfinite(correspondence_map[..., 0])
-    map_x = np.where(seen, correspondence_map[..., 0], -1e4).astype(np.float32)
-    map_y = np.where(seen, correspondence_map[..., 1], -1e4).astype(np.float32)
-    return cv2.remap(weights, map_x, map_y, cv2.INTER_LINEAR, borderValue=1.0)
+    # where the image does not see the pixel it has no say anyway: full trust keeps it neutral
+    return sample_through_map(weights, correspondence_map, unseen=1.0)
 
 
 @dataclass

@@ -76,3 +76,39 @@ def resize_map(correspondence_map: np.ndarray, shape: tuple[int, int], factor: f
     ys = (np.arange(rows, dtype=np.float32) / factor)[:, None].repeat(cols, 1)
     out = cv2.remap(correspondence_map, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     return out * np.float32(factor)
+
+
+def sample_through_map(
+    image: np.ndarray,
+    correspondence_map: np.ndarray,
+    interpolation: int = cv2.INTER_LINEAR,
+    unseen: float = np.nan,
+) -> np.ndarray:
+    """``image(M(x))`` for every reference pixel x of a correspondence map.
+
+    Parameters
+    ----------
+    image : (h, w) array
+        Any per-pixel quantity in the image's own grid (DN, sharpness, weights).
+    correspondence_map : (H, W, 2) float32
+        Reference pixel -> (x, y) in `image`; NaN where the image does not see it.
+    interpolation : int
+        OpenCV flag (bilinear by default).
+    unseen : float
+        Value where the map is NaN.
+
+    Returns
+    -------
+    sampled : (H, W) float32
+    """
+    seen = np.isfinite(correspondence_map[..., 0])
+    map_x = np.where(seen, correspondence_map[..., 0], -1e4).astype(np.float32)
+    map_y = np.where(seen, correspondence_map[..., 1], -1e4).astype(np.float32)
+    values = cv2.remap(
+        np.asarray(image, np.float32),
+        map_x,
+        map_y,
+        interpolation,
+        borderMode=cv2.BORDER_REPLICATE,
+    )
+    return np.where(seen, values, np.float32(unseen)).astype(np.float32)

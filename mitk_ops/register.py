@@ -78,6 +78,7 @@ class Registration:
         return cls(np.eye(3), 1.0, 0.0, 0.0, 1.0, True)
 
     def to_dict(self) -> dict:
+        """JSON-ready summary (DESIGN.md's registration.json entry, without the path)."""
         return {
             "homography_ref_to_img": self.homography_ref_to_img.tolist(),
             "gain": self.gain,
@@ -88,6 +89,18 @@ class Registration:
             "iterations": self.iterations,
             "inlier_fraction": self.inlier_fraction,
         }
+
+
+def registration_document(
+    paths: list[str], registrations: list[Registration], reference_index: int
+) -> dict:
+    """The ``registration.json`` of DESIGN.md: reference index and one entry per input."""
+    return {
+        "reference": reference_index,
+        "images": [
+            {"path": path, **reg.to_dict()} for path, reg in zip(paths, registrations, strict=True)
+        ],
+    }
 
 
 def check_registrable(image: np.ndarray, name: str = "image") -> None:

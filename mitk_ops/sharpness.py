@@ -13,6 +13,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from mitk_ops.pyramid import sample_through_map
+
 
 def local_variation(image: np.ndarray, sigma_px: float = 1.5) -> np.ndarray:
     """Gaussian-weighted local variance of `image` (DN^2), same shape, float32.
@@ -56,8 +58,4 @@ def sharpness_in_reference(
         DN^2 in reference units; -1 where the image does not see the reference pixel.
     """
     variation = local_variation(image, sigma_px) * np.float32(gain * gain)
-    seen = np.isfinite(correspondence_map[..., 0])
-    map_x = np.where(seen, correspondence_map[..., 0], -1e4).astype(np.float32)
-    map_y = np.where(seen, correspondence_map[..., 1], -1e4).astype(np.float32)
-    out = cv2.remap(variation, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return np.where(seen, out, -1.0).astype(np.float32)
+    return sample_through_map(variation, correspondence_map, unseen=-1.0)

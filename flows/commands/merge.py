@@ -11,6 +11,7 @@ import numpy as np
 from flows.commands._progress import StageProgress
 from mitk_ops.imageio import atomic_write_bytes, write_npy, write_tiff
 from mitk_ops.process import process_stack
+from mitk_ops.register import registration_document
 from mitk_ops.simulate import MICamera
 from mitk_ops.stackio import load_stack
 
@@ -93,13 +94,7 @@ def run(args: argparse.Namespace) -> int:
         args.maps.mkdir(parents=True, exist_ok=True)
         for i, cmap in enumerate(result.correspondence_maps):
             write_npy(args.maps / f"map_{i}.npy", cmap)
-        document = {
-            "reference": stack.reference_index,
-            "images": [
-                {"path": name, **reg.to_dict()}
-                for name, reg in zip(stack.names, result.registrations, strict=True)
-            ],
-        }
+        document = registration_document(stack.names, result.registrations, stack.reference_index)
         atomic_write_bytes(args.maps / "registration.json", json.dumps(document, indent=2).encode())
     progress(f"wrote {args.out} (sharpness x{result.merge.sharpness_gain:.2f} over the reference)")
     return 0

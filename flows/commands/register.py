@@ -9,7 +9,7 @@ from pathlib import Path
 from flows.commands._progress import StageProgress
 from mitk_ops.imageio import atomic_write_bytes, write_tiff
 from mitk_ops.process import homography_maps, registered_images
-from mitk_ops.register import register_stack
+from mitk_ops.register import register_stack, registration_document
 from mitk_ops.stackio import load_stack
 
 
@@ -48,13 +48,7 @@ def run(args: argparse.Namespace) -> int:
     # everything is computed before anything is written: a failure leaves no partial output
     maps = homography_maps(registrations, stack.images[stack.reference_index].shape)
     resampled = registered_images(stack.images, registrations, maps)
-    document = {
-        "reference": stack.reference_index,
-        "images": [
-            {"path": name, **reg.to_dict()}
-            for name, reg in zip(stack.names, registrations, strict=True)
-        ],
-    }
+    document = registration_document(stack.names, registrations, stack.reference_index)
     args.out.mkdir(parents=True, exist_ok=True)
     for i, image in enumerate(resampled):
         write_tiff(args.out / f"registered_{i}.tif", image)
