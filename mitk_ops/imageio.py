@@ -16,7 +16,7 @@ import tifffile
 
 from mitk_ops.errors import BadInputError
 
-PDS_SUFFIXES = (".img",)
+PDS_SUFFIXES = (".img", ".lbl")  # a detached label stands for its product
 TIFF_SUFFIXES = (".tif", ".tiff")
 PLAIN_SUFFIXES = (".png", ".pgm", ".jpg", ".jpeg") + TIFF_SUFFIXES
 
