@@ -1,0 +1,61 @@
+"""``mitk backfill --store STORE --rover R --sols A-B``: reprocess old sols.
+
+By default only the sols of the range that are missing, failed or stale (an algorithm
+version was bumped) are processed; ``--force`` redoes them all. Exit status as ``mitk
+downlink``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from flows.commands.downlink import (
+    _store_parameters,
+    add_runner_arguments,
+    add_store_arguments,
+    print_report,
+    run_flow,
+)
+from mitk_ops.errors import BadInputError
+
+__all__ = ["register", "run"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the ``backfill`` sub-command."""
+    parser = subparsers.add_parser(
+        "backfill",
+        help="reprocess a rover's old sols (missing, failed or stale ones)",
+        description="Run the backfill flow over a sol range: sols already done are skipped, "
+        "failed and stale ones (older algorithm versions) redone from the store's raw copies "
+        "or from --archive; --force redoes every sol.",
+    )
+    add_store_arguments(parser)
+    parser.add_argument("--rover", required=True, choices=("spirit", "opportunity", "sim"))
+    parser.add_argument("--sols", required=True, metavar="A-B",
+                        help="sol range: A-B, A, or a comma-separated list of those")
+    parser.add_argument("--archive", type=Path, metavar="DIR",
+                        help="folder of old downlinks (needed for sols the store lacks)")
+    parser.add_argument("--concurrency", type=int, default=2, metavar="N",
+                        help="stacks in flight at once (default 2)")
+    add_runner_arguments(parser)
+    parser.add_argument("--json", action="store_true", help="print the run report as JSON")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the backfill flow; returns the exit status."""
+    from flows.backfill import backfill_flow, parse_sols
+
+    parse_sols(args.sols)  # bad ranges are usage errors, before anything starts
+    if args.archive is not None and not args.archive.is_dir():
+        raise BadInputError("archive folder not found", args.archive)
+    if args.concurrency < 1:
+        raise BadInputError(f"--concurrency must be >= 1, got {args.concurrency}")
+    state, report = run_flow(
+        backfill_flow, args, rover=args.rover, sols=args.sols,
+        archive=str(args.archive.resolve()) if args.archive else None,
+        concurrency=args.concurrency, **_store_parameters(args),
+    )
+    return print_report(report, state, as_json=args.json)
