@@ -22,6 +22,12 @@ COMMANDS = (
     "shadow",
     "browse",
     "inspect",
+    "demo",
+    "downlink",
+    "backfill",
+    "reprocess",
+    "status",
+    "serve",
 )
 
 
