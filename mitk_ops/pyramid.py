@@ -67,17 +67,6 @@ def homography_grid(homography: np.ndarray, shape: tuple[int, int]) -> np.ndarra
     return np.stack([num_x / den, num_y / den], axis=-1).astype(np.float32)
 
 
-def resize_map(correspondence_map: np.ndarray, shape: tuple[int, int], factor: float) -> np.ndarray:
-    """Resample a correspondence map to a grid of `shape` whose coordinates are `factor` times
-    the map's (e.g. factor 2 from level l + 1 to level l), scaling the stored positions too."""
-    rows, cols = shape
-    # fine-level pixel x sits at x / factor on the coarse grid
-    xs = (np.arange(cols, dtype=np.float32) / factor)[None, :].repeat(rows, 0)
-    ys = (np.arange(rows, dtype=np.float32) / factor)[:, None].repeat(cols, 1)
-    out = cv2.remap(correspondence_map, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    return out * np.float32(factor)
-
-
 def sample_through_map(
     image: np.ndarray,
     correspondence_map: np.ndarray,
