@@ -6,7 +6,8 @@ Simulates a rough-rock stack (written to a temporary folder), then runs register
 merge in a fresh process so that its peak RSS is the processing's own, and prints wall time
 per stage (median of the repeats), peak RSS, accuracy against the ground truth and the
 comparison with the reference image alone and the ECC + Laplacian-energy baseline.
-Targets (issue 2, this 2-core machine): total <= 2 s, peak RSS <= 1 GB.
+Targets (issue 2, this 2-core machine): total <= 2 s, peak RSS <= 1 GB. `process_stack` runs
+the same three steps with each image's registration and parallax back to back on one thread.
 """
 
 from __future__ import annotations
@@ -54,6 +55,17 @@ def run_once(folder: Path) -> dict:
     )
     times["merge"] = time.perf_counter() - start
     times["total"] = sum(times.values())
+    from mitk_ops.process import process_stack
+
+    start = time.perf_counter()
+    process_stack(
+        images,
+        0,
+        shadow=False,
+        camera_distances_mm=truth["camera_distances_mm"],
+        focus_distance_mm=truth["focus_distance_mm"],
+    )
+    times["process_stack"] = time.perf_counter() - start
     np.save(folder / "merged.npy", merge.merged)
     for i, p in enumerate(parallax):
         np.save(folder / f"est_map_{i}.npy", p.correspondence_map)
@@ -99,7 +111,9 @@ def main() -> None:
         )
         out = subprocess.run(
             [sys.executable, __file__, "--child", str(folder), "--repeats", str(args.repeats)],
-            capture_output=True, text=True, check=True,
+            capture_output=True,
+            text=True,
+            check=True,
         )
         report = json.loads(out.stdout.strip().splitlines()[-1])
         merged = np.load(folder / "merged.npy")
@@ -118,24 +132,38 @@ def main() -> None:
     baseline_s = time.perf_counter() - baseline_start
     truth = stack.sharp_reference
     stages = report["stages"]
-    print(f"stack: 5 x {stack.images[0].shape[1]}x{stack.images[0].shape[0]}, relief 12 mm, "
-          f"median of {args.repeats} runs in a fresh process")
+    print(
+        f"stack: 5 x {stack.images[0].shape[1]}x{stack.images[0].shape[0]}, relief 12 mm, "
+        f"median of {args.repeats} runs in a fresh process"
+    )
     for name in ("register", "parallax", "merge", "total"):
         print(f"  {name:9s} {stages[name]:6.2f} s")
+    print(
+        f"  process_stack (the same, register+parallax pipelined per image): "
+        f"{stages['process_stack']:.2f} s"
+    )
     print(f"  peak RSS  {report['peak_rss_mb']:6.0f} MB (processing process, incl. Python+libs)")
     print("accuracy:")
     plane_errors = [
         homography_error_rms(h, t, truth.shape)
         for h, t in zip(homographies, stack.homographies_ref_to_img, strict=True)
     ]
-    print(f"  homography vs mean-plane truth (rough rock, informative): "
-          f"{max(plane_errors):.3f} px max")
-    print(f"  correspondence EPE: median {np.nanmedian(epe_all):.3f} px, "
-          f"RMS {np.sqrt(np.nanmean(epe_all**2)):.3f} px, "
-          f"worst image median {max(np.nanmedian(e) for e in epe[1:]):.3f} px")
+    print(
+        f"  homography vs mean-plane truth (rough rock, informative): "
+        f"{max(plane_errors):.3f} px max"
+    )
+    print(
+        f"  correspondence EPE: median {np.nanmedian(epe_all):.3f} px, "
+        f"RMS {np.sqrt(np.nanmean(epe_all**2)):.3f} px, "
+        f"worst image median {max(np.nanmedian(e) for e in epe[1:]):.3f} px"
+    )
     print("merge PSNR vs true sharp image (dB):")
-    for label, image in (("mitk", merged), ("oracle", oracle), ("reference alone", stack.images[0]),
-                         ("ECC + max Laplacian", baseline)):
+    for label, image in (
+        ("mitk", merged),
+        ("oracle", oracle),
+        ("reference alone", stack.images[0]),
+        ("ECC + max Laplacian", baseline),
+    ):
         print(f"  {label:20s} {psnr(image, truth, seen):6.2f}")
     print(f"  (baseline took {baseline_s:.2f} s)")
 

@@ -61,6 +61,12 @@ class ParallaxResult:
     iterations: list[int]
     final_update_px: float
 
+    @classmethod
+    def identity(cls, shape: tuple[int, int]) -> ParallaxResult:
+        """The reference's own result: the identity map, no parallax, full confidence."""
+        grid = homography_grid(np.eye(3), shape)
+        return cls(grid, np.zeros_like(grid), np.ones(shape, np.float32), [], 0.0)
+
     @property
     def magnitude(self) -> np.ndarray:
         """Parallax magnitude (H, W) float32 in px."""
@@ -403,10 +409,7 @@ def estimate_stack_parallax(
 
     def one(i: int) -> ParallaxResult:
         if i == reference_index:
-            identity = homography_grid(np.eye(3), reference.shape)
-            return ParallaxResult(
-                identity, np.zeros_like(identity), np.ones(reference.shape, np.float32), [], 0.0
-            )
+            return ParallaxResult.identity(reference.shape)
         reg = registrations[i]
         return estimate_parallax(
             reference,

@@ -12,9 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from mitk_ops.merge import MergeResult, focal_section_merge, resample_to_reference
-from mitk_ops.parallax import ParallaxResult, estimate_stack_parallax
+from mitk_ops.parallax import ParallaxResult, estimate_parallax
+from mitk_ops.parallel import map_in_threads
 from mitk_ops.pyramid import homography_grid, sample_through_map
-from mitk_ops.register import Registration, check_registrable, register_stack
+from mitk_ops.register import Registration, check_registrable, check_stack, register_image
 
 SHADOWED_PIXEL_DISCOUNT = 0.8
 
@@ -148,30 +149,54 @@ def process_stack(
     def report(stage):
         return None if progress is None else (lambda d, t: progress(stage, d, t))
 
-    # refuse unusable images (flat, NaN, wrong sizes) by name before any work is done
-    for i, image in enumerate(images):
-        check_registrable(np.asarray(image, np.float32), names[i] if names else f"image {i}")
+    # refuse unusable images (one image, wrong sizes, flat, NaN) by name before any work
+    names = check_stack(images, reference_index, names)
+    for image, name in zip(images, names, strict=True):
+        check_registrable(np.asarray(image, np.float32), name)
     shadows = None
-    weights = None
+    weights: list[np.ndarray | None] = [None] * len(images)
     if shadow:
         shadows = compensate_shadows(images)
         if progress is not None:
             progress("shadows checked", len(images), len(images))
         if shadows.any:
             images, weights = shadows.images, shadows.weights
-    registrations = register_stack(
-        images, reference_index, weights=weights, names=names, progress=report("registered")
-    )
-    shape = np.asarray(images[reference_index]).shape
+    reference = np.asarray(images[reference_index], np.float32)
+    shape = reference.shape
+
+    def align(i: int) -> tuple[Registration, ParallaxResult | None]:
+        # one image's registration and parallax back to back on one thread: the cores stay
+        # busy without a barrier between the two steps
+        registration = register_image(
+            reference,
+            images[i],
+            weights_ref=weights[reference_index],
+            weights_img=weights[i],
+            name=names[i],
+        )
+        if not parallax:
+            return registration, None
+        return registration, estimate_parallax(
+            reference,
+            images[i],
+            registration.homography_ref_to_img,
+            registration.gain,
+            registration.offset,
+            weights_ref=weights[reference_index],
+        )
+
+    others = [i for i in range(len(images)) if i != reference_index]
+    aligned = map_in_threads(align, others, progress=report("aligned"))
+    registrations = [
+        Registration.identity() if i == reference_index else aligned[i][0]
+        for i in range(len(images))
+    ]
     parallax_results = None
     if parallax:
-        parallax_results = estimate_stack_parallax(
-            images,
-            registrations,
-            reference_index,
-            weights_ref=None if weights is None else weights[reference_index],
-            progress=report("parallax removed"),
-        )
+        parallax_results = [
+            ParallaxResult.identity(shape) if i == reference_index else aligned[i][1]
+            for i in range(len(images))
+        ]
         maps = [p.correspondence_map for p in parallax_results]
     else:
         maps = homography_maps(registrations, shape)
@@ -183,9 +208,7 @@ def process_stack(
         reference_index,
         camera_distances_mm=camera_distances_mm,
         focus_distance_mm=focus_distance_mm,
-        weights_ref=None
-        if weights is None
-        else [weights_in_reference(w, m) for w, m in zip(weights, maps, strict=True)],
+        weights_ref=[weights_in_reference(w, m) for w, m in zip(weights, maps, strict=True)],
     )
     if progress is not None:
         progress("merged", 1, 1)

@@ -663,6 +663,26 @@ def _check_plausible(homography, gain, final, shape, name) -> None:
         )
 
 
+def check_stack(
+    images: list[np.ndarray], reference_index: int, names: list[str] | None = None
+) -> list[str]:
+    """Refuse stacks that cannot be registered (fewer than 2 images, sizes that differ, a bad
+    reference index); returns the names to use in messages."""
+    n = len(images)
+    if n < 2:
+        raise BadInputError(f"a stack needs at least 2 images to register, got {n}")
+    if not 0 <= reference_index < n:
+        raise BadInputError(f"reference index {reference_index} out of range 0..{n - 1}")
+    names = names or [f"image {i}" for i in range(n)]
+    shapes = {np.asarray(im).shape for im in images}
+    if len(shapes) != 1:
+        detail = ", ".join(
+            f"{nm}: {np.asarray(im).shape}" for nm, im in zip(names, images, strict=True)
+        )
+        raise BadInputError(f"images of a stack must have one size ({detail})")
+    return names
+
+
 def register_stack(
     images: list[np.ndarray],
     reference_index: int = 0,
@@ -698,17 +718,7 @@ def register_stack(
     list of Registration, in input order (the reference's is the identity).
     """
     n = len(images)
-    if n < 2:
-        raise BadInputError(f"a stack needs at least 2 images to register, got {n}")
-    if not 0 <= reference_index < n:
-        raise BadInputError(f"reference index {reference_index} out of range 0..{n - 1}")
-    names = names or [f"image {i}" for i in range(n)]
-    shapes = {np.asarray(im).shape for im in images}
-    if len(shapes) != 1:
-        detail = ", ".join(
-            f"{nm}: {np.asarray(im).shape}" for nm, im in zip(names, images, strict=True)
-        )
-        raise BadInputError(f"images of a stack must have one size ({detail})")
+    names = check_stack(images, reference_index, names)
     reference = np.asarray(images[reference_index], np.float32)
     weights = weights or [None] * n
     weights_ref = weights[reference_index]
