@@ -14,6 +14,7 @@ failed. `run_stacks` and `finish_run` are shared with the backfill and reprocess
 
 from __future__ import annotations
 
+import os
 import time
 from collections import deque
 from datetime import UTC, datetime
@@ -42,6 +43,7 @@ from tasks.stack import StackFailedError, process_stack
 
 __all__ = [
     "QUARANTINE_DIR",
+    "RETRY_DELAYS_ENV",
     "REPORTS_DIR",
     "store_settings",
     "quarantine_files",
@@ -52,6 +54,9 @@ __all__ = [
 ]
 
 QUARANTINE_DIR = "quarantine"
+#: Back-off before each retry of a step after a transient error, s (comma-separated):
+#: the number of values is the number of retries. Default "2,10".
+RETRY_DELAYS_ENV = "MITK_RETRY_DELAYS"
 REPORTS_DIR = "reports"
 _MESSAGE_LIMIT = 2000
 
@@ -63,10 +68,22 @@ def store_settings(
     retries: int | None = None,
     retry_delays_s: list[float] | None = None,
 ) -> StoreSettings:
-    """`StoreSettings` for a store folder (created if needed), paths made absolute."""
+    """`StoreSettings` for a store folder (created if needed), paths made absolute.
+
+    Retries default to ``$MITK_RETRY_DELAYS`` (e.g. ``2,10``: two retries, after 2 s and
+    10 s; ``0`` for one immediate retry; empty for none).
+    """
     root = Path(store).expanduser().resolve()
     root.mkdir(parents=True, exist_ok=True)
     extra: dict[str, Any] = {}
+    if retry_delays_s is None and RETRY_DELAYS_ENV in os.environ:
+        text = os.environ[RETRY_DELAYS_ENV].strip()
+        try:
+            retry_delays_s = [float(v) for v in text.split(",")] if text else []
+        except ValueError:
+            raise BadInputError(f"${RETRY_DELAYS_ENV} must be seconds separated by commas, "
+                                f"got {text!r}") from None
+        retries = len(retry_delays_s) if retries is None else retries
     if retries is not None:
         extra["retries"] = retries
     if retry_delays_s is not None:
