@@ -289,6 +289,11 @@ class ShadowImage(_Record):
     mask: ProductRef | None = Field(None, description="shadow/shadow_mask_<i>.png, 255 = shadow")
     matte: ProductRef | None = Field(None, description="shadow/shadow_matte_<i>.tif, 0..1")
     corrected: ProductRef | None = Field(None, description="shadow/corrected_<i>.tif, DN")
+    weights: ProductRef | None = Field(
+        None,
+        description="shadow/shadow_weights_<i>.tif, 0..1 in the image's grid: 0 on the shadow "
+        "edge, low in corrected shadow (registration and merge trust)",
+    )
     params: ProductRef | None = Field(None, description="shadow/shadow_<i>.json")
 
 

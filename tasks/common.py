@@ -36,6 +36,7 @@ __all__ = [
     "short_error",
     "is_transient",
     "retry_if_transient",
+    "task_threads",
     "limit_threads",
     "load_image",
     "load_product",
@@ -132,13 +133,23 @@ def retry_if_transient(_task: Any, _task_run: Any, state: Any) -> bool:
     return isinstance(exc, BaseException) and is_transient(exc)
 
 
-def limit_threads() -> None:
-    """Apply ``$MITK_TASK_THREADS`` to OpenCV (one worker process per core needs 1)."""
+def task_threads() -> int | None:
+    """``$MITK_TASK_THREADS`` as an int: threads one step may use (None: one per core)."""
     value = os.environ.get(TASK_THREADS_ENV)
-    if value:
+    return max(1, int(value)) if value else None
+
+
+def limit_threads() -> int | None:
+    """Apply ``$MITK_TASK_THREADS`` to OpenCV (one worker process per core needs 1).
+
+    Returns the limit, to pass on as the ``workers`` of `mitk_ops`' per-image threads.
+    """
+    threads = task_threads()
+    if threads is not None:
         import cv2
 
-        cv2.setNumThreads(int(value))
+        cv2.setNumThreads(threads)
+    return threads
 
 
 def load_image(path: str | Path) -> np.ndarray:

@@ -31,7 +31,7 @@ from tasks.common import (
     stack_paths,
     step_status,
 )
-from tasks.shadow import edge_weights, stack_images
+from tasks.shadow import shadow_weights, stack_images
 
 __all__ = ["merge_stack"]
 
@@ -48,7 +48,8 @@ def merge_stack(
 ) -> MergeProducts:
     """Merge the stack into one all-in-focus image, with its winner and depth maps."""
     from mitk_ops.imageio import to_uint16_dn
-    from mitk_ops.merge import focal_section_merge, resample_to_reference
+    from mitk_ops.merge import focal_section_merge
+    from mitk_ops.process import weights_in_reference
 
     limit_threads()
     digest = step_digest("merge", {"stack": stack, "shadow": shadow,
@@ -59,11 +60,11 @@ def merge_stack(
     with step_status(catalog, stack.stack_id, "merge", digest), Timer() as timer:
         images = stack_images(stack, shadow, store)
         maps = [load_map(store, product) for product in parallax.maps]
-        # Shadow edges, found in each image's own grid, are carried to the reference grid by
-        # that image's map so that they do not win the sharpness contest there.
+        # Shadow weights, in each image's own grid, are carried to the reference grid by
+        # that image's map so that shadow edges do not win the sharpness contest there.
         weights = [
-            None if w is None else np.nan_to_num(resample_to_reference(w, cmap), nan=1.0)
-            for w, cmap in zip(edge_weights(shadow, store, len(images)), maps, strict=True)
+            weights_in_reference(w, cmap)
+            for w, cmap in zip(shadow_weights(shadow, store, len(images)), maps, strict=True)
         ]
         result = focal_section_merge(
             images, maps,

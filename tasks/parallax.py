@@ -32,7 +32,7 @@ from tasks.common import (
     step_status,
 )
 from tasks.register import registrations_of
-from tasks.shadow import edge_weights, stack_images
+from tasks.shadow import shadow_weights, stack_images
 
 __all__ = ["estimate_parallax"]
 
@@ -64,7 +64,7 @@ def estimate_parallax(
     from mitk_ops.merge import resample_to_reference
     from mitk_ops.parallax import estimate_stack_parallax
 
-    limit_threads()
+    threads = limit_threads()
     digest = step_digest("parallax",
                          {"stack": stack, "shadow": shadow, "registration": registration})
     catalog = open_catalog(store)
@@ -72,9 +72,10 @@ def estimate_parallax(
     ref = stack.reference_index
     with step_status(catalog, stack.stack_id, "parallax", digest), Timer() as timer:
         images = stack_images(stack, shadow, store)
-        weights = edge_weights(shadow, store, len(images))
+        weights = shadow_weights(shadow, store, len(images))
         registrations = registrations_of(registration)
-        results = estimate_stack_parallax(images, registrations, ref, weights_ref=weights[ref])
+        results = estimate_stack_parallax(images, registrations, ref, weights_ref=weights[ref],
+                                          workers=threads)
         provenance = provenance_for(
             "parallax", [registration.record, *registration.registered], {"reference_index": ref}
         )

@@ -30,21 +30,9 @@ from tasks.common import (
     stack_paths,
     step_status,
 )
-from tasks.shadow import edge_weights, stack_images
+from tasks.shadow import shadow_weights, stack_images
 
-__all__ = ["register_images", "registrations_of", "homography_map"]
-
-
-def homography_map(homography: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Correspondence map of a homography alone: NaN where it leaves the image (DESIGN.md)."""
-    from mitk_ops.pyramid import homography_grid
-
-    grid = homography_grid(homography, shape)
-    rows, cols = shape
-    x, y = grid[..., 0], grid[..., 1]
-    outside = (x < -0.5) | (x > cols - 0.5) | (y < -0.5) | (y > rows - 0.5) | ~np.isfinite(x)
-    grid[outside] = np.nan
-    return grid
+__all__ = ["register_images", "registrations_of"]
 
 
 @task(name="register", cache_key_fn=cache_key_fn("register"), persist_result=True,
@@ -60,31 +48,27 @@ def register_images(
     RegistrationError, BadInputError
         From `mitk_ops.register` (no overlap, flat image, diverged...): bad data, no retry.
     """
-    from mitk_ops.merge import resample_to_reference
-    from mitk_ops.register import register_stack
+    from mitk_ops.process import homography_maps, registered_images
+    from mitk_ops.register import register_stack, registration_document
 
-    limit_threads()
+    threads = limit_threads()
     digest = step_digest("register", {"stack": stack, "shadow": shadow})
     catalog = open_catalog(store)
     paths = stack_paths(store, stack.rover, stack.sol, stack.stack_id)
     ref = stack.reference_index
     with step_status(catalog, stack.stack_id, "register", digest), Timer() as timer:
         images = stack_images(stack, shadow, store)
-        weights = edge_weights(shadow, store, len(images))
         registrations = register_stack(
-            images, ref, weights=weights if any(w is not None for w in weights) else None,
-            names=[raw.source.name for raw in stack.raw],
+            images, ref, weights=shadow_weights(shadow, store, len(images)),
+            names=[raw.source.name for raw in stack.raw], workers=threads,
         )
         inputs = [raw.data for raw in stack.raw] + [
-            r for im in shadow.images for r in (im.corrected, im.matte) if r is not None
+            r for im in shadow.images for r in (im.corrected, im.weights) if r is not None
         ]
         provenance = provenance_for("register", inputs, {"reference_index": ref})
-        shape = images[ref].shape
+        maps = homography_maps(registrations, images[ref].shape)
         registered = []
-        for i, (image, reg) in enumerate(zip(images, registrations, strict=True)):
-            warped = resample_to_reference(
-                image, homography_map(reg.homography_ref_to_img, shape), reg.gain, reg.offset
-            )
+        for i, warped in enumerate(registered_images(images, registrations, maps)):
             product, _ = write_product(paths, f"registered/registered_{i}.tif", warped,
                                        kind="registered", provenance=provenance, units="DN",
                                        step="register", catalog=catalog)
@@ -98,15 +82,8 @@ def register_images(
             )
             for i, reg in enumerate(registrations)
         ]
-        document = {
-            "reference": ref,
-            "images": [
-                {"path": raw.data.path, **rec.model_dump(exclude={"index"}),
-                 "iterations": int(reg.iterations),
-                 "inlier_fraction": float(reg.inlier_fraction)}
-                for raw, rec, reg in zip(stack.raw, records, registrations, strict=True)
-            ],
-        }
+        document = registration_document([raw.data.path for raw in stack.raw], registrations,
+                                         ref)
         record, _ = write_product(paths, "registered/registration.json", encode_json(document),
                                   kind="registration", provenance=provenance,
                                   step="register", catalog=catalog)

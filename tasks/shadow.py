@@ -1,10 +1,11 @@
 """Shadow step: detect and correct cast shadows in every image of a stack (`mitk_ops.shadow`).
 
 For each image with a shadow it writes ``shadow/shadow_mask_<i>.png`` (255 = shadow),
-``shadow/shadow_matte_<i>.tif`` (0 lit .. 1 full shadow), ``shadow/corrected_<i>.tif`` (DN)
-and ``shadow/shadow_<i>.json`` (fitted parameters); ``shadow/shadow.json`` summarises the
-stack. Later steps use the corrected images and keep the shadow edges out of registration
-and the sharpness contest (`shadow_inputs`, `edge_weights`).
+``shadow/shadow_matte_<i>.tif`` (0 lit .. 1 full shadow), ``shadow/corrected_<i>.tif`` (DN),
+``shadow/shadow_weights_<i>.tif`` (the trust registration and merge give each pixel: 0 on the
+shadow edge) and ``shadow/shadow_<i>.json`` (fitted parameters); ``shadow/shadow.json``
+summarises the stack. Later steps use the corrected images and the weights (`stack_images`,
+`shadow_weights`), as `mitk_ops.process.process_stack` does.
 """
 
 from __future__ import annotations
@@ -28,14 +29,14 @@ from tasks.common import (
     step_status,
 )
 
-__all__ = ["detect_shadows", "disabled_shadow", "stack_images", "edge_weights"]
+__all__ = ["detect_shadows", "disabled_shadow", "stack_images", "shadow_weights"]
 
 
 @task(name="shadow", cache_key_fn=cache_key_fn("shadow"), persist_result=True,
       cache_result_in_memory=False, retries=2, retry_delay_seconds=[2, 10],
       retry_condition_fn=retry_if_transient, task_run_name="shadow-{stack.stack_id}")
 def detect_shadows(stack: IngestedStack, store: StoreSettings) -> ShadowProducts:
-    """Run `mitk_ops.shadow.remove_shadow` on every image; write products where a shadow is.
+    """Detect and correct cast shadows in every image (`mitk_ops.process.compensate_shadows`).
 
     Returns
     -------
@@ -43,7 +44,7 @@ def detect_shadows(stack: IngestedStack, store: StoreSettings) -> ShadowProducts
         ``images[i].has_shadow`` says which images were corrected; the others carry the
         detector's reason for "no shadow".
     """
-    from mitk_ops.shadow import remove_shadow
+    from mitk_ops.process import compensate_shadows
 
     limit_threads()
     digest = step_digest("shadow", {"stack": stack})
@@ -51,9 +52,13 @@ def detect_shadows(stack: IngestedStack, store: StoreSettings) -> ShadowProducts
     paths = stack_paths(store, stack.rover, stack.sol, stack.stack_id)
     images: list[ShadowImage] = []
     with step_status(catalog, stack.stack_id, "shadow", digest), Timer() as timer:
-        for raw in stack.raw:
+        found = compensate_shadows(
+            [load_image(store.root_path / raw.data.path) for raw in stack.raw]
+        )
+        for raw, result, corrected, weights in zip(
+            stack.raw, found.results, found.images, found.weights, strict=True
+        ):
             i = raw.index
-            result = remove_shadow(load_image(store.root_path / raw.data.path))
             if not result.has_shadow:
                 images.append(ShadowImage(index=i, has_shadow=False,
                                           reason=result.params.get("reason")))
@@ -73,7 +78,9 @@ def detect_shadows(stack: IngestedStack, store: StoreSettings) -> ShadowProducts
                 matte=put(f"shadow/shadow_matte_{i}.tif",
                           result.matte.astype(np.float32), "shadow_matte", "fraction"),
                 corrected=put(f"shadow/corrected_{i}.tif",
-                              result.corrected.astype(np.float32), "shadow_corrected", "DN"),
+                              np.asarray(corrected, np.float32), "shadow_corrected", "DN"),
+                weights=put(f"shadow/shadow_weights_{i}.tif",
+                            np.asarray(weights, np.float32), "shadow_weights", "fraction"),
                 params=put(f"shadow/shadow_{i}.json", encode_json(result.params),
                            "shadow_params"),
             ))
@@ -119,15 +126,12 @@ def stack_images(
     return images
 
 
-def edge_weights(
+def shadow_weights(
     shadow: ShadowProducts, store: StoreSettings, n_images: int
 ) -> list[np.ndarray | None]:
-    """Per image, `mitk_ops.shadow.boundary_weights` of its matte (its own grid), or None."""
-    from mitk_ops.shadow import boundary_weights
-
+    """Per image, its shadow weights in its own grid (None: no shadow, full trust)."""
     out: list[np.ndarray | None] = [None] * n_images
     for record in shadow.images:
-        if record.has_shadow and record.matte is not None:
-            matte = np.asarray(load_product(store, record.matte), np.float32)
-            out[record.index] = boundary_weights(matte)
+        if record.has_shadow and record.weights is not None:
+            out[record.index] = np.asarray(load_product(store, record.weights), np.float32)
     return out

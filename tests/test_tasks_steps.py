@@ -155,8 +155,10 @@ def test_shadow_step_corrects_only_the_shadowed_image(processed):
     iou = (mask & truth).sum() / (mask | truth).sum()
     assert iou > 0.9
     paths = StackPaths(store.root_path, "opportunity", 5104, stack["job"].stack_id)
-    assert {"corrected_1.tif", "shadow_matte_1.tif", "shadow_mask_1.png", "shadow_1.json",
-            "shadow.json"} == {p.name for p in paths.shadow.iterdir()}
+    assert {"corrected_1.tif", "shadow_matte_1.tif", "shadow_mask_1.png", "shadow_weights_1.tif",
+            "shadow_1.json", "shadow.json"} == {p.name for p in paths.shadow.iterdir()}
+    weights = tifffile.imread(paths.shadow / "shadow_weights_1.tif")
+    assert weights.min() == 0.0 and weights.max() == 1.0  # zero on the edge, full trust lit
     assert "shadow_mask" in json.loads((paths.previews / "previews.json").read_text())["files"]
 
 
