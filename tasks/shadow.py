@@ -81,7 +81,7 @@ def detect_shadows(stack: IngestedStack, store: StoreSettings) -> ShadowProducts
                               np.asarray(corrected, np.float32), "shadow_corrected", "DN"),
                 weights=put(f"shadow/shadow_weights_{i}.tif",
                             np.asarray(weights, np.float32), "shadow_weights", "fraction"),
-                params=put(f"shadow/shadow_{i}.json", encode_json(result.params),
+                params=put(f"shadow/shadow_{i}.json", encode_json(_fitted(result.params)),
                            "shadow_params"),
             ))
         provenance = provenance_for("shadow", [r.data for r in stack.raw], {})
@@ -98,6 +98,12 @@ def detect_shadows(stack: IngestedStack, store: StoreSettings) -> ShadowProducts
         cache_key=f"mitk-shadow-{digest}", provenance=provenance, elapsed_s=timer.elapsed,
         enabled=True, images=images, summary=summary_ref,
     )
+
+
+def _fitted(params: dict) -> dict:
+    # The detector's timings change from run to run: a product holds only what was fitted,
+    # so the same image always gives the same bytes.
+    return {key: value for key, value in params.items() if key != "timings_s"}
 
 
 def disabled_shadow(stack: IngestedStack) -> ShadowProducts:

@@ -39,6 +39,7 @@ from schemas.pipeline import (
     StackOutcome,
     StoreSettings,
 )
+from store.layout import StackPaths
 from tasks.cache import outputs_intact, step_digest
 from tasks.common import open_catalog, short_error, task_logger
 from tasks.ingest import ingest_stack
@@ -48,7 +49,15 @@ from tasks.publish import publish_stack
 from tasks.register import register_images
 from tasks.shadow import detect_shadows, disabled_shadow
 
-__all__ = ["StackFailedError", "StepFailedError", "process_stack", "artifact_key", "stack_table"]
+__all__ = [
+    "STALE_TEMP_S",
+    "StackFailedError",
+    "StepFailedError",
+    "process_stack",
+    "remove_stale_temp_files",
+    "artifact_key",
+    "stack_table",
+]
 
 
 class StepFailedError(MitkError):
@@ -77,6 +86,31 @@ class StackFailedError(MitkError):
     @property
     def outcome(self) -> StackOutcome:
         return StackOutcome.model_validate_json(self.args[1])
+
+
+#: A hidden temporary file older than this is left by a killed writer (live ones are young).
+STALE_TEMP_S = 600.0
+
+
+def remove_stale_temp_files(stack_dir: Path, older_than_s: float = STALE_TEMP_S) -> list[Path]:
+    """Delete the hidden ``.<name>.*.tmp`` files a killed process left in a stack folder.
+
+    Atomic writes (`mitk_ops.imageio.atomic_write_bytes`) write to such a file and rename it:
+    a process killed in between leaves it behind, never a partial product. Only files not
+    modified for `older_than_s` are removed, so a concurrent run's writes are left alone.
+    """
+    if not stack_dir.is_dir():
+        return []
+    cutoff = time.time() - older_than_s
+    removed = []
+    for path in stack_dir.rglob(".*.tmp"):
+        try:
+            if path.is_file() and path.stat().st_mtime < cutoff:
+                path.unlink()
+                removed.append(path)
+        except OSError:  # gone already (another run cleaned it)
+            continue
+    return removed
 
 
 def artifact_key(prefix: str, name: str) -> str:
@@ -147,6 +181,9 @@ def process_stack(
     started = time.perf_counter()
     steps = _Steps(job, store, force)
     logger = task_logger()
+    stack_dir = StackPaths(store.root_path, job.rover, job.sol, job.stack_id).dir
+    for path in remove_stale_temp_files(stack_dir):
+        logger.warning("removed %s, left by an interrupted write", path)
     try:
         ingested: IngestedStack = steps.run("ingest", ingest_stack, job=job, store=store)
         if params.shadow:
