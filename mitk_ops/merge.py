@@ -159,7 +159,17 @@ def focal_section_merge(
     map_in_threads(contest_entry, list(range(n)))
     # pixels the reference alone sees keep the reference
     index = np.argmax(log_sharpness, axis=0).astype(np.uint8)
-    index = cv2.medianBlur(index, 5)  # drops isolated winners (noise), keeps boundaries
+    # A median over focus *ranks* drops isolated winners (noise) and keeps boundaries; ranks,
+    # not input positions, so that an unsorted stack is cleaned the same way. A winner that
+    # does not see the pixel is not accepted from the median.
+    order = (
+        np.argsort(camera_distances_mm)[::-1] if camera_distances_mm is not None else np.arange(n)
+    )
+    rank_of = np.empty(n, np.uint8)
+    rank_of[order] = np.arange(n, dtype=np.uint8)
+    cleaned = order[cv2.medianBlur(rank_of[index], 5)].astype(np.uint8)
+    cleaned_seen = np.take_along_axis(log_sharpness, cleaned[None].astype(np.intp), 0)[0]
+    index = np.where(np.isfinite(cleaned_seen), cleaned, index).astype(np.uint8)
     merged = _blend(resampled, index, blend_sigma_px, reference_index)
     depth = None
     if camera_distances_mm is not None and focus_distance_mm is not None:
@@ -231,6 +241,11 @@ def depth_from_focus(
     distances = np.asarray(camera_distances_mm, np.float64)
     if distances.shape != (n,):
         raise BadInputError(f"need {n} camera distances, got {distances.shape}")
+    reference_distance = distances[reference_index]
+    # neighbours in focus are neighbours in distance: work far to near whatever the input order
+    order = np.argsort(distances)[::-1]
+    log_sharpness = log_sharpness[order]
+    distances = distances[order]
     k = np.argmax(log_sharpness, axis=0)
     position = k.astype(np.float32)
     if n >= 3:
@@ -245,5 +260,5 @@ def depth_from_focus(
         interior = (k >= 1) & (k <= n - 2)
         position = np.where(interior, kc + np.clip(offset, -0.5, 0.5), k).astype(np.float32)
     camera_distance = np.interp(position, np.arange(n), distances)
-    depth = distances[reference_index] - camera_distance + focus_distance_mm
+    depth = reference_distance - camera_distance + focus_distance_mm
     return depth.astype(np.float32)

@@ -27,9 +27,26 @@ def local_variation(image: np.ndarray, sigma_px: float = 1.5) -> np.ndarray:
         Standard deviation of the Gaussian weights (px).
     """
     image = np.asarray(image, np.float32)
+    # centre first: E[I^2] - E[I]^2 in float32 cancels catastrophically on a bright base
+    image = image - np.float32(np.mean(image))
     mean = cv2.GaussianBlur(image, (0, 0), sigma_px)
     mean_sq = cv2.GaussianBlur(image * image, (0, 0), sigma_px)
     return np.maximum(mean_sq - mean * mean, 0.0)
+
+
+def map_scale(correspondence_map: np.ndarray) -> float:
+    """Median linear magnification of a map: image pixels per reference pixel.
+
+    ``sqrt(|det dM/dx|)`` on a coarse grid of seen pixels; 1 for the identity.
+    """
+    sub = correspondence_map[::8, ::8]
+    dmx_dx = np.gradient(sub[..., 0], axis=1) / 8
+    dmx_dy = np.gradient(sub[..., 0], axis=0) / 8
+    dmy_dx = np.gradient(sub[..., 1], axis=1) / 8
+    dmy_dy = np.gradient(sub[..., 1], axis=0) / 8
+    det = np.abs(dmx_dx * dmy_dy - dmx_dy * dmy_dx)
+    det = det[np.isfinite(det)]
+    return float(np.sqrt(np.median(det))) if det.size else 1.0
 
 
 def sharpness_in_reference(
@@ -39,6 +56,11 @@ def sharpness_in_reference(
     sigma_px: float = 1.5,
 ) -> np.ndarray:
     """Sharpness of `image` at every reference pixel, computed on the original image.
+
+    The window is `sigma_px` *reference* pixels: in an image magnified by s (a nearer camera)
+    it spans s * sigma_px of its own pixels, so that every image measures detail over the same
+    patch of rock. A fixed window in each image's own pixels would favour the farther, less
+    magnified images.
 
     Parameters
     ----------
@@ -50,12 +72,13 @@ def sharpness_in_reference(
         Photometric gain to the reference; sharpness scales with gain^2 so that images of
         different exposure compete in the reference's units.
     sigma_px : float
-        Gaussian weight of the local variation.
+        Gaussian weight of the local variation, in reference pixels.
 
     Returns
     -------
     sharpness : (H, W) float32
         DN^2 in reference units; -1 where the image does not see the reference pixel.
     """
-    variation = local_variation(image, sigma_px) * np.float32(gain * gain)
+    own_sigma = sigma_px * map_scale(correspondence_map)
+    variation = local_variation(image, own_sigma) * np.float32(gain * gain)
     return sample_through_map(variation, correspondence_map, unseen=-1.0)

@@ -98,7 +98,7 @@ class MICamera:
 
         Thin lens: a point at depth z focuses at v' = f z / (z - f); on the sensor at v its
         blur circle has diameter ``D |v - v'| / v'`` with aperture ``D = f / N``. A uniform disk
-        of radius R has standard deviation R / sqrt(2).
+        of radius R has a standard deviation of R / 2 along each axis.
         """
         f = self.lens_focal_mm
         v = self.image_distance_mm
@@ -106,7 +106,7 @@ class MICamera:
         v_point = f * z / (z - f)
         diameter_mm = (f / self.f_number) * np.abs(v - v_point) / v_point
         diameter_px = diameter_mm / self.pixel_pitch_mm
-        return (diameter_px / (2.0 * np.sqrt(2.0))).astype(np.float32)
+        return (diameter_px / 4.0).astype(np.float32)
 
 
 @dataclass
@@ -127,7 +127,8 @@ class SimulatedStack:
     depth_mm : (H, W) float32
         Reference-camera axis depth of the surface point seen by each reference pixel.
     blur_sigma_ref : list of (H, W) float32
-        Defocus blur (px) that image i has at the point seen by each reference pixel.
+        Blur (Gaussian sigma, in reference pixels) that image i has at the point seen by each
+        reference pixel: defocus plus the in-focus PSF.
     gains, offsets : list of float
         True photometry relating image i to the reference: ``I_ref = gain * I_i + offset``.
     camera_distances_mm : list of float
@@ -498,7 +499,11 @@ def simulate_stack(
         corr = np.stack([map_x, map_y], axis=-1).astype(np.float32)
         corr[outside] = np.nan
         maps.append(corr)
-        blur_ref.append(np.hypot(camera.blur_sigma_px(depth_k), psf_sigma_px).astype(np.float32))
+        # in reference pixels: image k's own-pixel defocus shrinks by its magnification
+        # (ref_depth / depth_k); the in-focus PSF lives on the rock (0.6 px at the base plane)
+        defocus_ref_px = camera.blur_sigma_px(depth_k) * depth_k / ref_depth
+        psf_ref_px = psf_sigma_px * base_distance_mm / ref_depth
+        blur_ref.append(np.hypot(defocus_ref_px, psf_ref_px).astype(np.float32))
         homographies.append(plane_homography(camera, rotations[k], centres[k], mean_plane_mm))
 
     u, v = _texel_coords(scene, ref_x_mm, ref_y_mm)

@@ -27,11 +27,11 @@ def test_thin_lens_gives_the_mi_focus_distance_and_depth_of_field():
     # 20.2 mm lens imaging on a 28.4 mm image distance: best focus ~70 mm, ~30 um/px there
     assert 68.0 < camera.focus_distance_mm < 72.0
     assert camera.focus_distance_mm / camera.fx * 1000 == pytest.approx(29.5, abs=1.0)
-    # +-3 mm depth of field: blur diameter ~2-3 px (sigma ~1 px) at the edge of it
+    # +-3 mm depth of field: a blur disk ~2 px across (sigma ~0.5 px) at the edge of it
     z = camera.focus_distance_mm
     assert camera.blur_sigma_px(np.array(z)) < 1e-6
-    assert 0.6 < float(camera.blur_sigma_px(np.array(z + 3.0))) < 1.2
-    assert float(camera.blur_sigma_px(np.array(z + 9.0))) > 1.5
+    assert 0.35 < float(camera.blur_sigma_px(np.array(z + 3.0))) < 0.8
+    assert float(camera.blur_sigma_px(np.array(z + 9.0))) > 1.0
 
 
 def test_same_seed_same_stack_and_different_seed_different_stack():
