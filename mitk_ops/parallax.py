@@ -181,31 +181,14 @@ def _map_jacobian_times(
     """(dM/dx) d: how the map M moves when sampled at x + d instead of x (first order).
 
     The new map is ``M'(x) = M(x + d(x))`` (the image location whose warped value matched
-    ref(x)). Central differences of the smooth map on a grid of `spacing` level pixels; unlike
+    ref(x)). Finite differences of the smooth map on a grid of `spacing` level pixels; unlike
     resampling M with `cv2.remap`, free of its 1/32-pixel quantisation of positions, which
     would random-walk the map by ~0.02 px per iteration.
     """
     out = np.empty_like(shift)
-    scale = 0.5 / spacing
     for c in range(2):
-        d_dx = cv2.Sobel(
-            correspondence_map[..., c],
-            cv2.CV_32F,
-            1,
-            0,
-            ksize=1,
-            scale=scale,
-            borderType=cv2.BORDER_REPLICATE,
-        )
-        d_dy = cv2.Sobel(
-            correspondence_map[..., c],
-            cv2.CV_32F,
-            0,
-            1,
-            ksize=1,
-            scale=scale,
-            borderType=cv2.BORDER_REPLICATE,
-        )
+        # np.gradient: central differences inside, one-sided on the field's border
+        d_dy, d_dx = np.gradient(correspondence_map[..., c], spacing)
         out[..., c] = d_dx * shift[..., 0] + d_dy * shift[..., 1]
     return out
 

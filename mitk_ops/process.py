@@ -15,7 +15,7 @@ from mitk_ops.merge import MergeResult, focal_section_merge, resample_to_referen
 from mitk_ops.parallax import ParallaxResult, estimate_parallax
 from mitk_ops.parallel import map_in_threads
 from mitk_ops.pyramid import homography_grid, sample_through_map
-from mitk_ops.register import Registration, check_registrable, check_stack, register_image
+from mitk_ops.register import Registration, check_stack, register_image
 
 SHADOWED_PIXEL_DISCOUNT = 0.8
 
@@ -134,7 +134,8 @@ def process_stack(
         False stops at the homography (a flat target, or for comparison).
     shadow : bool
         Detect cast shadows; where found, the images are shadow-corrected and the shadow
-        boundaries get zero weight in registration, parallax and the sharpness contest.
+        boundaries get zero weight in registration, in the parallax correlation (the
+        reference's boundary) and in the sharpness contest.
     camera_distances_mm, focus_distance_mm : optional
         Enable the depth-from-focus map (see `focal_section_merge`).
     names : list of str, optional
@@ -151,8 +152,6 @@ def process_stack(
 
     # refuse unusable images (one image, wrong sizes, flat, NaN) by name before any work
     names = check_stack(images, reference_index, names)
-    for image, name in zip(images, names, strict=True):
-        check_registrable(np.asarray(image, np.float32), name)
     shadows = None
     weights: list[np.ndarray | None] = [None] * len(images)
     if shadow:

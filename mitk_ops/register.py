@@ -49,11 +49,13 @@ class Registration:
     gain, offset : float
         Photometry: ``I_ref(x) ~= gain * I_img(H x) + offset`` (DN).
     rms_dn : float
-        Robust RMS of the final residuals over inlier pixels (DN).
+        RMS of the final residuals on the raw images over trusted inlier pixels (DN): noise,
+        defocus difference and parallax (see `residual_rms`).
     overlap : float
         Fraction of reference pixels that fall inside the image.
     converged : bool
-        The last update moved no image corner by more than `tolerance_px`.
+        On the finest level, the last update moved no image corner by more than
+        `tolerance_px`, or no step lowered the cost any further.
     iterations : int
         LM iterations over all levels.
     inlier_fraction : float
@@ -240,8 +242,9 @@ def _cauchy_cost(residual: np.ndarray, valid: np.ndarray, scale: float) -> float
 class _SamplePoints:
     """The reference pixels one LM level works on: a regular subgrid with stride `stride`.
 
-    Full resolution carries far more pixels than 10 parameters need; a stride of 2 keeps a
-    quarter of them (still ~260 000 on an MI frame) and every fractional warp position.
+    Full resolution carries far more pixels than 10 parameters need; the stride is chosen for
+    ~100 000 samples per level (3 on a full MI frame), which still cover every fractional
+    warp position.
     """
 
     def __init__(self, shape: tuple[int, int], stride: int):
@@ -275,7 +278,6 @@ def _level_lm(
     offset: float,
     model: str,
     weights_ref: np.ndarray | None,
-    saturation_dn: float | None,
     max_iterations: int,
     tolerance_px: float,
     stride: int = 1,
@@ -294,8 +296,6 @@ def _level_lm(
     yn = (norm[1, 1] * points.y + norm[1, 2]).astype(np.float32)
     pixel_scale = np.float32(1.0 / norm[0, 0])  # d(pixel)/d(normalised)
     base_valid = np.ones(ref_values.shape, bool)
-    if saturation_dn is not None:
-        base_valid &= ref_values < saturation_dn
     user_weights = None if weights_ref is None else weights_ref[points.index].astype(np.float32)
     corners = np.array([[0, cols - 1, cols - 1, 0], [0, 0, rows - 1, rows - 1], [1, 1, 1, 1.0]])
     margin = 1.0
@@ -306,8 +306,6 @@ def _level_lm(
         uf, vf = u.ravel(), v.ravel()
         valid = base_valid & (uf >= margin) & (uf <= cols - 1 - margin)
         valid &= (vf >= margin) & (vf <= rows - 1 - margin)
-        if saturation_dn is not None:
-            valid &= warped < saturation_dn
         residual = ref_values - (g * warped + o)
         return (u, v), warped, valid, residual
 
@@ -485,7 +483,7 @@ def register_image(
     initial_homography: np.ndarray | None = None,
     weights_ref: np.ndarray | None = None,
     weights_img: np.ndarray | None = None,
-    saturation_dn: float | None = 4095.0,
+    saturation_dn: float | str | None = "auto",
     n_levels: int | None = None,
     homography_levels: int = 2,
     tolerance_px: float = 2e-3,
@@ -505,8 +503,10 @@ def register_image(
         Per reference pixel confidence (e.g. 0 across shadow boundaries).
     weights_img : (H, W) float array in 0..1, optional
         The same for the image's own pixels (looked up where each reference pixel lands).
-    saturation_dn : float or None
-        Pixels at or above this in either image are ignored.
+    saturation_dn : float, "auto" or None
+        Pixels at or above this level in either raw image (and 3 px around them, where the
+        presmoothing spreads the clipping) get zero weight. "auto": 4095 for 12-bit data,
+        65535 for 16-bit data, none for float data beyond that.
     n_levels : int, optional
         Pyramid levels; by default down to a ~100 px coarsest level.
     homography_levels : int
@@ -540,6 +540,12 @@ def register_image(
         raise BadInputError(f"{name} has shape {image.shape}, the reference {reference.shape}")
     check_registrable(reference, "reference")
     check_registrable(image, name)
+    raw_reference, raw_image = reference, image
+    level = saturation_level(saturation_dn, reference, image)
+    if level is not None:
+        # clipped plateaus carry no photometry: out, with a margin for the presmoothing
+        weights_ref = _unsaturated(reference, level, weights_ref)
+        weights_img = _unsaturated(image, level, weights_img)
     levels = n_levels or n_levels_for(reference.shape)
     if presmooth_sigma_px > 0:
         reference = cv2.GaussianBlur(reference, (0, 0), presmooth_sigma_px)
@@ -582,7 +588,7 @@ def register_image(
             # would otherwise pull the similarity and the photometry off together.
             ref_level = local_contrast_normalise(ref_pyr[level])
             img_level = local_contrast_normalise(img_pyr[level])
-            level_gain, level_offset, level_saturation, floor = 1.0, 0.0, None, 1e-3
+            level_gain, level_offset, floor = 1.0, 0.0, 1e-3
         else:
             ref_level, img_level = ref_pyr[level], img_pyr[level]
             if model != previous_model:
@@ -592,7 +598,7 @@ def register_image(
                 if inside.sum() < 16:
                     raise RegistrationError(f"{name} does not overlap the reference")
                 gain, offset = robust_line_fit(warped[inside], ref_level[inside])
-            level_gain, level_offset, level_saturation, floor = gain, offset, saturation_dn, 0.5
+            level_gain, level_offset, floor = gain, offset, 0.5
         previous_model = model
         h_level, level_gain, level_offset, diag = _level_lm(
             ref_level,
@@ -602,7 +608,6 @@ def register_image(
             level_offset,
             model,
             None if w_pyr is None else w_pyr[level],
-            level_saturation,
             max_iterations=40 if level == coarsest else 12,
             # coarser levels only need to hand over a start well inside the capture range
             tolerance_px=tolerance_px if level == 0 else 0.05,
@@ -631,22 +636,79 @@ def register_image(
     # photometry on a half-resolution level: the low-pass fit needs no more, at a quarter the cost
     photo_level = min(1, levels - 1)
     ref_photo, img_photo = ref_pyr[photo_level], img_pyr[photo_level]
-    warped, grid = _warp(img_photo, homography_to_level(homography, photo_level), ref_photo.shape)
+    homography_photo = homography_to_level(homography, photo_level)
+    warped, grid = _warp(img_photo, homography_photo, ref_photo.shape)
     valid = _inside(grid, img_photo.shape)
-    if saturation_dn is not None:
-        valid &= (warped < saturation_dn) & (ref_photo < saturation_dn)
+    # only fully trusted pixels: shadow edges and clipped plateaus would bias the exposure
+    if w_pyr is not None:
+        valid &= w_pyr[photo_level] > 0.9
+    if w_img_pyr is not None:
+        valid &= _warp(w_img_pyr[photo_level], homography_photo, ref_photo.shape)[0] > 0.9
+    if valid.sum() < 64:
+        raise RegistrationError(f"{name}: too few usable pixels to fit the exposure")
     gain_lp, offset_lp = photometric_fit(ref_photo, warped, valid, sigma_px=4.0 / 2**photo_level)
     return Registration(
         homography_ref_to_img=homography,
         gain=gain_lp,
         offset=offset_lp,
-        rms_dn=final["rms_dn"],
+        rms_dn=residual_rms(
+            raw_reference, raw_image, homography, gain_lp, offset_lp, weights_ref, weights_img
+        ),
         overlap=final["overlap"],
         converged=converged,
         iterations=total_iterations,
         inlier_fraction=final["inlier_fraction"],
         levels=diagnostics,
     )
+
+
+def residual_rms(
+    reference: np.ndarray,
+    image: np.ndarray,
+    homography: np.ndarray,
+    gain: float,
+    offset: float,
+    weights_ref: np.ndarray | None = None,
+    weights_img: np.ndarray | None = None,
+) -> float:
+    """RMS (DN) of ``I_ref - (gain I_img(H x) + offset)`` on the raw images.
+
+    Over trusted overlapping pixels that are inliers of the robust loss (Cauchy weight > 0.5):
+    what remains is noise, defocus difference and parallax, not shadows or dust.
+    """
+    warped, grid = _warp(image, homography, reference.shape)
+    valid = _inside(grid, image.shape)
+    if weights_ref is not None:
+        valid &= weights_ref > 0.9
+    if weights_img is not None:
+        valid &= _warp(np.asarray(weights_img, np.float32), homography, reference.shape)[0] > 0.9
+    residual = reference - (gain * warped + offset)
+    weights, _ = _robust_weights(residual, valid)
+    inliers = weights > 0.5
+    return float(np.sqrt(np.mean(residual[inliers] ** 2))) if inliers.any() else float("inf")
+
+
+def saturation_level(saturation_dn: float | str | None, *images: np.ndarray) -> float | None:
+    """The clipping level to mask: explicit, or "auto" from the data's range."""
+    if saturation_dn is None or saturation_dn != "auto":
+        return None if saturation_dn is None else float(saturation_dn)
+    top = max(float(np.max(im)) for im in images)
+    if top <= 4095:
+        return 4095.0  # MI data: 12 bits
+    if top <= 65535:
+        return 65535.0
+    return None
+
+
+def _unsaturated(
+    image: np.ndarray, level: float, weights: np.ndarray | None, margin_px: int = 3
+) -> np.ndarray | None:
+    clipped = image >= level
+    if not clipped.any():
+        return weights
+    kernel = np.ones((2 * margin_px + 1, 2 * margin_px + 1), np.uint8)
+    keep = 1.0 - cv2.dilate(clipped.astype(np.uint8), kernel).astype(np.float32)
+    return keep if weights is None else keep * np.asarray(weights, np.float32)
 
 
 def _check_plausible(homography, gain, final, shape, name) -> None:
@@ -667,7 +729,8 @@ def check_stack(
     images: list[np.ndarray], reference_index: int, names: list[str] | None = None
 ) -> list[str]:
     """Refuse stacks that cannot be registered (fewer than 2 images, sizes that differ, a bad
-    reference index); returns the names to use in messages."""
+    reference index, tiny, flat or non-finite images), naming the file; returns the names to
+    use in messages."""
     n = len(images)
     if n < 2:
         raise BadInputError(f"a stack needs at least 2 images to register, got {n}")
@@ -680,6 +743,10 @@ def check_stack(
             f"{nm}: {np.asarray(im).shape}" for nm, im in zip(names, images, strict=True)
         )
         raise BadInputError(f"images of a stack must have one size ({detail})")
+    if min(shapes.pop()) < 32:
+        raise BadInputError(f"images are too small to register (need >= 32 px, {names[0]})")
+    for image, name in zip(images, names, strict=True):
+        check_registrable(np.asarray(image, np.float32), name)
     return names
 
 

@@ -197,3 +197,18 @@ def test_help_lists_the_commands():
     assert result.returncode == 0
     for command in ("simulate", "register", "merge", "inspect", "browse"):
         assert command in result.stdout
+
+
+def test_simulate_refuses_a_shadow_on_an_image_that_does_not_exist(tmp_path):
+    out = tmp_path / "sim"
+    result = run_cli("simulate", "--out", str(out), "--n-images", "2", "--shadow", "7")
+    assert result.returncode == 2 and "--shadow" in result.stderr
+    assert not out.exists()
+
+
+def test_depth_mm_without_camera_models_exits_2_before_any_work(small_images, tmp_path):
+    a = write(tmp_path / "a.tif", small_images[0])
+    b = write(tmp_path / "b.tif", small_images[1])
+    out = tmp_path / "out"
+    result = run_cli("merge", a, b, "--out", str(out / "m.tif"), "--depth-mm", str(out / "d.tif"))
+    assert_bad_input(result, "a.tif", out)

@@ -120,3 +120,33 @@ def test_mismatched_inputs_are_refused():
         focal_section_merge([image, image[:16]], [identity, identity], [1, 1], [0, 0])
     with pytest.raises(BadInputError, match="same length"):
         focal_section_merge([image, image], [identity], [1, 1], [0, 0])
+
+
+def test_an_unsorted_stack_gives_the_same_depth(small_rough_stack):
+    stack = small_rough_stack
+    order = [2, 0, 3, 1]
+    maps = [stack.correspondence_maps[i] for i in order]
+    kwargs = dict(focus_distance_mm=stack.focus_distance_mm)
+    sorted_merge = focal_section_merge(
+        stack.images,
+        stack.correspondence_maps,
+        stack.gains,
+        stack.offsets,
+        0,
+        camera_distances_mm=stack.camera_distances_mm,
+        **kwargs,
+    )
+    shuffled = focal_section_merge(
+        [stack.images[i] for i in order],
+        maps,
+        [stack.gains[i] for i in order],
+        [stack.offsets[i] for i in order],
+        order.index(0),
+        camera_distances_mm=[stack.camera_distances_mm[i] for i in order],
+        **kwargs,
+    )
+    mask = seen_by_all(stack)
+    np.testing.assert_allclose(shuffled.depth_mm[mask], sorted_merge.depth_mm[mask], atol=1e-4)
+    # identical but for ties in the contest, broken by position (a few pixels in 10^4)
+    assert np.mean(np.abs(shuffled.merged - sorted_merge.merged)[mask] > 0.1) < 1e-3
+    assert np.mean(np.array(order)[shuffled.index][mask] == sorted_merge.index[mask]) > 0.999

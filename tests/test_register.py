@@ -113,3 +113,46 @@ def test_non_overlapping_images_fail_clearly():
     b = simulate_stack(n_images=1, binning=4, seed=99).images[0]  # another rock
     with pytest.raises(RegistrationError, match="other.png"):
         register_image(a, b, name="other.png")
+
+
+def test_16_bit_data_register_like_12_bit_data():
+    stack = simulate_stack(n_images=2, relief_mm=0.0, binning=4, seed=31)
+    deep = [im.astype(np.uint32) * 16 for im in stack.images]  # 16-bit range, nothing clipped
+    reg = register_stack(deep)[1]
+    shape = stack.images[0].shape
+    assert (
+        homography_error_rms(reg.homography_ref_to_img, stack.homographies_ref_to_img[1], shape)
+        <= 0.02
+    )
+    assert reg.overlap > 0.7
+
+
+def test_clipped_highlights_do_not_bias_the_exposure():
+    stack = simulate_stack(
+        n_images=2,
+        relief_mm=0.0,
+        binning=2,
+        seed=32,
+        gain_range=0.0,
+        offset_range_dn=0.0,
+        noise=False,
+    )
+    reference = stack.images[0].astype(np.float32)
+    brighter = np.minimum(stack.images[1].astype(np.float32) * 1.9, 4095.0)  # clips >10 %
+    assert np.mean(brighter >= 4095) > 0.1
+    reg = register_image(reference, brighter)
+    # I_ref = gain * I_img + offset with I_img = 1.9 * I_true (where not clipped)
+    assert reg.gain == pytest.approx(stack.gains[1] / 1.9, rel=0.01)
+    # a tenth of the texture is gone under the clipping: a little less precise, still far
+    # below the 0.1 px that would show in a merge
+    error = homography_error_rms(
+        reg.homography_ref_to_img, stack.homographies_ref_to_img[1], reference.shape
+    )
+    assert error <= 0.05
+
+
+def test_tiny_images_are_refused():
+    rng = np.random.default_rng(0)
+    tiny = [rng.uniform(0, 4000, (20, 20)) for _ in range(2)]
+    with pytest.raises(BadInputError, match="too small"):
+        register_stack(tiny, names=["a.tif", "b.tif"])

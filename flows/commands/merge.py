@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from flows.commands._progress import StageProgress
+from mitk_ops.errors import BadInputError
 from mitk_ops.imageio import atomic_write_bytes, write_npy, write_tiff
 from mitk_ops.process import process_stack
 from mitk_ops.register import registration_document
@@ -66,6 +67,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     progress = StageProgress("merge", enabled=not args.quiet)
     stack = load_stack(args.images, args.reference)
+    if args.depth_mm is not None and stack.camera_distances_mm is None:
+        raise BadInputError(
+            "--depth-mm needs camera models to know the distances: give PDS3 products",
+            stack.paths[0],
+        )
     progress("read", len(stack.images), len(stack.images))
     result = process_stack(
         stack.images,
@@ -77,10 +83,6 @@ def run(args: argparse.Namespace) -> int:
         names=stack.names,
         progress=progress,
     )
-    if args.depth_mm is not None and result.merge.depth_mm is None:
-        from mitk_ops.errors import BadInputError
-
-        raise BadInputError("--depth-mm needs camera models (PDS3 products) to know distances")
     # 12-bit data stay 12-bit; deeper inputs keep their range
     top = max(4095.0, max(float(im.max()) for im in stack.images))
     merged = np.clip(np.rint(result.merge.merged), 0, top).astype(np.uint16)

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from flows.commands._progress import StageProgress
+from mitk_ops.errors import BadInputError
 from mitk_ops.imageio import atomic_write_bytes, write_npy, write_tiff
 from mitk_ops.simulate import simulate_stack
 
@@ -51,9 +52,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     progress = StageProgress("simulate", enabled=not args.quiet)
     if args.n_images < 1:
-        from mitk_ops.errors import BadInputError
-
         raise BadInputError(f"--n-images must be >= 1, got {args.n_images}")
+    outside = [i for i in args.shadow if not 0 <= i < args.n_images]
+    if outside:
+        raise BadInputError(f"--shadow {outside}: the stack has images 0..{args.n_images - 1}")
     stack = simulate_stack(
         n_images=args.n_images,
         relief_mm=args.relief_mm,
