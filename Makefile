@@ -13,10 +13,7 @@ $(BIN)/mitk: pyproject.toml
 install: $(BIN)/mitk
 
 demo: install
-	$(BIN)/mitk simulate --out mitk-demo/stack
-	$(BIN)/mitk merge mitk-demo/stack/image_*.tif --out mitk-demo/merged.tif \
-		--maps mitk-demo/maps --depth-index mitk-demo/depth_index.tif
-	@echo "products in mitk-demo/: merged.tif (uint16 DN), depth_index.tif, maps/, stack/truth/"
+	$(BIN)/mitk demo --store mitk-demo-store
 
 test: install
 	$(BIN)/ruff check .
