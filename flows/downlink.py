@@ -195,6 +195,8 @@ def run_stacks(
         )
     except Exception as exc:  # progress display only
         logger.warning("no progress artifact: %s", short_error(exc))
+    if total == 0 and progress_id is not None:
+        update_progress_artifact(progress_id, 100.0, description="no stacks to process")
     pending = deque(enumerate(jobs))
     running: dict[int, tuple[int, StackJob, Any]] = {}
     outcomes: dict[int, StackOutcome] = {}

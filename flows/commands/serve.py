@@ -1,4 +1,7 @@
-"""``mitk serve --store STORE --inbox INBOX``: serve the scheduled deployments (flow.serve).
+"""``mitk serve [--store STORE] [--inbox INBOX]``: serve the scheduled deployments (flow.serve).
+
+The store and inbox default to ``$MITK_STORE`` and ``$MITK_INBOX`` (as in
+``deployments/prefect.yaml``), so a service runs plain ``mitk serve``.
 
 Registers ``downlink/daily-downlink`` (cron, default every day at 06:00 UTC),
 ``backfill/backfill`` and ``reprocess-stack/reprocess-stack`` with the Prefect API and runs
@@ -10,6 +13,7 @@ start``, ``PREFECT_API_URL``) they show in the dashboard, where Run and Retry wo
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -28,9 +32,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Serve the pipeline's deployments (prefect flow.serve): the daily "
         "downlink of INBOX on a cron schedule, and on-demand backfill and reprocess runs.",
     )
-    parser.add_argument("--store", required=True, type=Path, help="the product store folder")
-    parser.add_argument("--inbox", required=True, type=Path,
-                        help="folder the daily downlink run processes")
+    parser.add_argument("--store", type=Path, default=_env_path("MITK_STORE"),
+                        help="the product store folder (default $MITK_STORE)")
+    parser.add_argument("--inbox", type=Path, default=_env_path("MITK_INBOX"),
+                        help="folder the daily downlink run processes (default $MITK_INBOX)")
     parser.add_argument("--archive", type=Path, help="default archive for backfill runs")
     parser.add_argument("--cron", default=DAILY_CRON,
                         help=f"downlink schedule (default {DAILY_CRON!r})")
@@ -45,8 +50,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
+def _env_path(name: str) -> Path | None:
+    value = os.environ.get(name)
+    return Path(value) if value else None
+
+
 def run(args: argparse.Namespace) -> int:
     """Serve until interrupted (or print the deployments with ``--dry-run``)."""
+    if args.store is None or args.inbox is None:
+        raise BadInputError("give --store and --inbox (or set MITK_STORE and MITK_INBOX)")
     from prefect.schedules import Cron
 
     from deployments.serve import build_deployments, serve_deployments

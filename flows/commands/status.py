@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 from mitk_ops.errors import BadInputError
@@ -28,7 +29,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(done / failed / stale / pending / running) and stack counts; with --sol the "
         "stacks, each step's status and the errors.",
     )
-    parser.add_argument("--store", required=True, type=Path, help="the product store folder")
+    parser.add_argument("--store", type=Path, default=_env_path("MITK_STORE"),
+                        help="the product store folder (default $MITK_STORE)")
     parser.add_argument("--catalog", metavar="URL", help="SQLAlchemy URL of the catalog")
     parser.add_argument("--rover", choices=("spirit", "opportunity", "sim"))
     parser.add_argument("--sol", type=int, metavar="N", help="show this sol's stacks")
@@ -36,10 +38,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
+def _env_path(name: str) -> Path | None:
+    value = os.environ.get(name)
+    return Path(value) if value else None
+
+
 def run(args: argparse.Namespace) -> int:
     """Print the catalog's view; returns the exit status."""
     from store.catalog import Catalog
 
+    if args.store is None and args.catalog is None:
+        raise BadInputError("give --store STORE (or set MITK_STORE)")
     if args.catalog is None and not args.store.is_dir():
         raise BadInputError("store folder not found", args.store)
     with Catalog(args.catalog or args.store, create=False) as catalog:
