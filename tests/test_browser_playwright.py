@@ -87,11 +87,50 @@ VIEW_GEOMETRY_JS = """() => Array.from(document.querySelectorAll(".viewport")).m
 })"""
 
 
-@pytest.fixture(scope="module")
-def store_root(tmp_path_factory) -> Path:
+def _demo_flow_store(folder: Path) -> Path:
+    """A store made by `mitk demo`: the real downlink flow on a simulated downlink."""
+    import subprocess
+    import sys
+
+    store = folder / "store"
+    env = dict(
+        os.environ, PREFECT_HOME=str(folder / "prefect"), PREFECT_SERVER_ANALYTICS_ENABLED="false"
+    )
+    argv = [
+        sys.executable,
+        "-m",
+        "flows.cli",
+        "demo",
+        "--store",
+        str(store),
+        "--rovers",
+        "1",
+        "--sols",
+        "1",
+        "--stacks",
+        "2",
+        "--images",
+        "4",
+        "--binning",
+        "4",
+    ]
+    result = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    return store
+
+
+@pytest.fixture(scope="module", params=["fixture-store", "demo-flow-store"])
+def store_root(request, tmp_path_factory) -> Path:
+    """The fixture store (every state: done, failed, processing) and a store made by the demo
+    flow (real products); or the store named by MITK_BROWSER_TEST_STORE."""
     if os.environ.get(STORE_ENV):
+        if request.param != "fixture-store":
+            pytest.skip(f"{STORE_ENV} given: one store only")
         return Path(os.environ[STORE_ENV])
-    return build_fixture_store(tmp_path_factory.mktemp("store")).root
+    folder = tmp_path_factory.mktemp(request.param)
+    if request.param == "demo-flow-store":
+        return _demo_flow_store(folder)
+    return build_fixture_store(folder).root
 
 
 @pytest.fixture(scope="module")
