@@ -193,8 +193,11 @@ def test_killed_in_the_middle_of_a_merge_then_rerun(prefect_server, demo_inbox, 
     assert_consistent(store)
 
     # The rerun: a fresh run (the killed one stays Running in Prefect until cancelled).
+    # Time passes: the temporary files the kill left (this one, and any other stack's write
+    # caught half-way) are now clearly dead.
     old = time.time() - 3600
-    os.utime(partial, (old, old))  # time passes: the temp file is now clearly dead
+    for leftover in store.rglob(".*.tmp"):
+        os.utime(leftover, (old, old))
     rerun = mitk("downlink", str(demo_inbox.folder), "--store", str(store), env=env)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     assert "4 stack(s) done, 0 failed" in rerun.stdout
