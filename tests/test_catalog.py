@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import multiprocessing
 import sqlite3
+from pathlib import Path
 
 import pytest
 
@@ -216,6 +217,17 @@ def test_products_are_recorded_by_path_with_provenance(catalog):
 
 def _hammer(store: str, worker: int, n: int) -> None:
     # Runs in a separate process: its own engine, writing at the same time as the other.
+    # A failure is written next to the store, so that the test can say what it was.
+    try:
+        _hammer_writes(store, worker, n)
+    except BaseException:
+        import traceback
+
+        Path(store, f"worker{worker}.error").write_text(traceback.format_exc())
+        raise
+
+
+def _hammer_writes(store: str, worker: int, n: int) -> None:
     cat = Catalog(store)
     for i in range(n):
         stack_id = f"w{worker}-{i}"
@@ -237,7 +249,8 @@ def test_two_processes_can_write_at_once(tmp_path):
         p.start()
     for p in workers:
         p.join(timeout=120)
-    assert [p.exitcode for p in workers] == [0, 0]
+    errors = {p.name: p.read_text() for p in tmp_path.glob("worker*.error")}
+    assert [p.exitcode for p in workers] == [0, 0], errors
 
     cat = Catalog(tmp_path)
     assert sum(s.n_stacks for s in cat.sols("sim")) == 2 * n
