@@ -1,7 +1,10 @@
 """Running independent per-image work on a few threads.
 
 OpenCV and NumPy release the GIL in the heavy calls, so images of one stack registered or
-de-parallaxed on separate threads use the machine's cores without copying any array.
+de-parallaxed on separate threads use the machine's cores without copying any array. While
+they run, the BLAS library is held to one thread: its own worker threads spin-wait between
+the small matrix products of the LM and would otherwise occupy the cores our threads need
+(measured on 2 cores: 2.9 s -> 1.9 s for register + parallax + merge of an MI stack).
 """
 
 from __future__ import annotations
@@ -10,6 +13,8 @@ import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
+
+from threadpoolctl import threadpool_limits
 
 T = TypeVar("T")
 
@@ -40,7 +45,10 @@ def map_in_threads(
             if progress is not None:
                 progress(already_done + count, total)
         return results
-    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="mitk") as pool:
+    with (
+        threadpool_limits(limits=1, user_api="blas"),
+        ThreadPoolExecutor(max_workers=workers, thread_name_prefix="mitk") as pool,
+    ):
         futures = {pool.submit(function, i): i for i in indices}
         pending = list(futures)
         count = 0
