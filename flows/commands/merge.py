@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flows.commands._progress import StageProgress
+from flows.commands._common import StageProgress, add_stack_inputs
 from mitk_ops.errors import BadInputError
 from mitk_ops.imageio import atomic_write_bytes, write_npy, write_tiff
 from mitk_ops.process import process_stack
@@ -24,14 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Register the stack, remove parallax and merge it (focal section merge) "
         "into one all-in-focus image in the reference's frame and photometry (uint16 DN).",
     )
-    parser.add_argument("images", nargs="+", metavar="IMG", help="PDS3 .IMG, PNG or TIFF files")
-    parser.add_argument(
-        "--reference",
-        type=int,
-        default=None,
-        metavar="K",
-        help="index of the reference image (default: farthest camera, else 0)",
-    )
+    add_stack_inputs(parser)
     parser.add_argument(
         "--no-parallax",
         action="store_true",

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from flows.commands._progress import StageProgress
+from flows.commands._common import StageProgress, add_stack_inputs
 from mitk_ops.imageio import atomic_write_bytes, write_tiff
 from mitk_ops.process import homography_maps, registered_images
 from mitk_ops.register import register_stack, registration_document
@@ -22,14 +22,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "DIR/registration.json and DIR/registered_<i>.tif (float32 DN, reference frame, NaN "
         "where an image does not reach).",
     )
-    parser.add_argument("images", nargs="+", metavar="IMG", help="PDS3 .IMG, PNG or TIFF files")
-    parser.add_argument(
-        "--reference",
-        type=int,
-        default=None,
-        metavar="K",
-        help="index of the reference image (default: farthest camera from the labels, else 0)",
-    )
+    add_stack_inputs(parser)
     parser.add_argument("--out", required=True, type=Path, metavar="DIR")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     parser.set_defaults(func=run)

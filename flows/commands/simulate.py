@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from flows.commands._progress import StageProgress
+from flows.commands._common import StageProgress
 from mitk_ops.errors import BadInputError
 from mitk_ops.imageio import atomic_write_bytes, write_npy, write_tiff
 from mitk_ops.simulate import simulate_stack

@@ -1,9 +1,23 @@
-"""Progress lines on stderr for long CLI commands (kept off stdout, which scripts parse)."""
+"""Pieces shared by the 2-D commands: their stack inputs and progress lines on stderr (kept off
+stdout, which scripts parse)."""
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
+
+
+def add_stack_inputs(parser: argparse.ArgumentParser) -> None:
+    """The ``IMG... [--reference K]`` arguments of ``mitk register`` and ``mitk merge``."""
+    parser.add_argument("images", nargs="+", metavar="IMG", help="PDS3 .IMG, PNG or TIFF files")
+    parser.add_argument(
+        "--reference",
+        type=int,
+        default=None,
+        metavar="K",
+        help="index of the reference image (default: farthest camera from the labels, else 0)",
+    )
 
 
 class StageProgress:
