@@ -234,9 +234,16 @@ def _robust_weights(
     return weights * valid, scale
 
 
-def _cauchy_cost(residual: np.ndarray, valid: np.ndarray, scale: float) -> float:
-    z = (residual[valid] / (CAUCHY_C * scale)) ** 2
-    return float(np.log1p(z).sum()) / max(int(valid.sum()), 1)
+def _cauchy_cost(
+    residual: np.ndarray, valid: np.ndarray, scale: float, trust: np.ndarray | None = None
+) -> float:
+    """Mean Cauchy loss over valid pixels, weighted by the caller's per-pixel trust: the same
+    objective whose weighted Gauss-Newton step the LM takes."""
+    z = np.log1p((residual[valid] / (CAUCHY_C * scale)) ** 2)
+    if trust is None:
+        return float(z.sum()) / max(int(valid.sum()), 1)
+    t = trust[valid]
+    return float((z * t).sum()) / max(float(t.sum()), 1e-12)
 
 
 class _SamplePoints:
@@ -307,13 +314,17 @@ def _level_lm(
         valid = base_valid & (uf >= margin) & (uf <= cols - 1 - margin)
         valid &= (vf >= margin) & (vf <= rows - 1 - margin)
         residual = ref_values - (g * warped + o)
-        return (u, v), warped, valid, residual
+        trust = user_weights
+        if weights_img is not None:  # the image's own trust, where each pixel lands now
+            sampled = _sample_at(weights_img, u, v)
+            trust = sampled if trust is None else trust * sampled
+        return (u, v), warped, valid, residual, trust
 
     lam = 1e-3
     diag = {"model": model, "iterations": 0, "converged": False}
-    uv, warped, valid, residual = evaluate(homography, gain, offset)
+    uv, warped, valid, residual, trust = evaluate(homography, gain, offset)
     weights, scale = _robust_weights(residual, valid, scale_floor)
-    cost = _cauchy_cost(residual, valid, scale)
+    cost = _cauchy_cost(residual, valid, scale, trust)
     for iteration in range(max_iterations):
         diag["iterations"] = iteration + 1
         # Jacobian of the warp in normalised coordinates: w_n = Hn x_n
@@ -325,10 +336,8 @@ def _level_lm(
         gx = _sample_at(gx_img, *uv) * np.float32(gain * pixel_scale)
         gy = _sample_at(gy_img, *uv) * np.float32(gain * pixel_scale)
         w = weights.astype(np.float32)
-        if user_weights is not None:
-            w = w * user_weights
-        if weights_img is not None:  # the image's own trust, where each pixel lands now
-            w = w * _sample_at(weights_img, *uv)
+        if trust is not None:
+            w = w * trust
         if model == "similarity":
             # H = [[a, -b, tx], [b, a, ty], [0, 0, 1]] in normalised coordinates
             columns = [gx * xn + gy * yn, -gx * yn + gy * xn, gx, gy]
@@ -354,17 +363,17 @@ def _level_lm(
             h_new = norm_inv @ h_new_n @ norm
             h_new /= h_new[2, 2]
             g_new, o_new = gain + step[-2], offset + step[-1]
-            uv2, w2, v2, r2 = evaluate(h_new, g_new, o_new)
+            uv2, w2, v2, r2, t2 = evaluate(h_new, g_new, o_new)
             if v2.sum() < 0.05 * v2.size:
                 lam *= 10
                 continue
-            new_cost = _cauchy_cost(r2, v2, scale)
+            new_cost = _cauchy_cost(r2, v2, scale, t2)
             if new_cost <= cost:
                 moved = _corner_motion(homography, h_new, corners)
                 homography, gain, offset = h_new, float(g_new), float(o_new)
-                uv, warped, valid, residual = uv2, w2, v2, r2
+                uv, warped, valid, residual, trust = uv2, w2, v2, r2, t2
                 weights, scale = _robust_weights(residual, valid, scale_floor)
-                cost = _cauchy_cost(residual, valid, scale)
+                cost = _cauchy_cost(residual, valid, scale, trust)
                 lam = max(lam / 10, 1e-7)
                 improved = True
                 break
