@@ -154,15 +154,9 @@ def limit_threads() -> int | None:
 
 def load_image(path: str | Path) -> np.ndarray:
     """A stack member's pixels as float32 DN: PDS3 products or plain PNG/TIFF images."""
-    from mitk_ops.imageio import PLAIN_SUFFIXES, read_image
+    from mitk_ops.imageio import read_image
 
-    path = Path(path)
-    if path.suffix.lower() in PLAIN_SUFFIXES:
-        return np.asarray(read_image(path), np.float32)
-    from mitk_ops.pds import read_product
-
-    pixels, _record = read_product(path)
-    return np.asarray(pixels, np.float32)
+    return read_image(path)
 
 
 def load_product(store: StoreSettings, product: ProductRef) -> np.ndarray:
