@@ -206,6 +206,7 @@ def estimate_parallax(
     max_iterations: int = 6,
     tolerance_px: float = 0.01,
     fine_stride: int = 2,
+    coarse_iterations: int = 1,
     weights_ref: np.ndarray | None = None,
 ) -> ParallaxResult:
     """Dense correspondence map of `image` to `reference`, starting from a homography.
@@ -225,7 +226,10 @@ def estimate_parallax(
     smoothing_px : float
         Gaussian sigma of the confidence-weighted smoothing of each correction.
     max_iterations : int
-        Iterations per level at most.
+        Iterations on the finest level at most (it stops earlier once the update is
+        negligible).
+    coarse_iterations : int
+        Iterations on each coarser level.
     tolerance_px : float
         Stop a level when the median correction falls below this (level pixels).
     fine_stride : int
@@ -276,7 +280,9 @@ def estimate_parallax(
         sigma = max(1.5, smoothing_px / 2**level / stride)
         rows, cols = img_l.shape
         count = 0
-        for _ in range(max_iterations):
+        # coarser levels hand their estimate down after one pass: the finer level corrects
+        # whatever remains, and only the finest level iterates until the update is negligible
+        for _ in range(max_iterations if level == 0 else coarse_iterations):
             count += 1
             correspondence = prediction + _resample_field(field, ref_l.shape, 1.0 / stride)
             warped = (
