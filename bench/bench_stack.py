@@ -6,8 +6,8 @@ Simulates a rough-rock stack (written to a temporary folder), then runs register
 merge in a fresh process so that its peak RSS is the processing's own, and prints wall time
 per stage (median of the repeats), peak RSS, accuracy against the ground truth and the
 comparison with the reference image alone and the ECC + Laplacian-energy baseline.
-Targets (issue 2, this 2-core machine): total <= 2 s, peak RSS <= 1 GB. `process_stack` runs
-the same three steps with each image's registration and parallax back to back on one thread.
+Targets (issue 2, this 2-core machine): total <= 2 s, peak RSS <= 1 GB. `process_stack` is the
+library call that runs the same three steps (shadow handling off, as above).
 """
 
 from __future__ import annotations
@@ -138,10 +138,7 @@ def main() -> None:
     )
     for name in ("register", "parallax", "merge", "total"):
         print(f"  {name:9s} {stages[name]:6.2f} s")
-    print(
-        f"  process_stack (the same, register+parallax pipelined per image): "
-        f"{stages['process_stack']:.2f} s"
-    )
+    print(f"  process_stack (the library call doing the same): {stages['process_stack']:.2f} s")
     print(f"  peak RSS  {report['peak_rss_mb']:6.0f} MB (processing process, incl. Python+libs)")
     print("accuracy:")
     plane_errors = [

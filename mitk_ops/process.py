@@ -12,10 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from mitk_ops.merge import MergeResult, focal_section_merge, resample_to_reference
-from mitk_ops.parallax import ParallaxResult, estimate_parallax
-from mitk_ops.parallel import map_in_threads
+from mitk_ops.parallax import ParallaxResult, estimate_stack_parallax
 from mitk_ops.pyramid import homography_grid, sample_through_map
-from mitk_ops.register import Registration, check_stack, register_image
+from mitk_ops.register import Registration, check_stack, register_stack
 
 SHADOWED_PIXEL_DISCOUNT = 0.8
 
@@ -160,42 +159,19 @@ def process_stack(
             progress("shadows checked", len(images), len(images))
         if shadows.any:
             images, weights = shadows.images, shadows.weights
-    reference = np.asarray(images[reference_index], np.float32)
-    shape = reference.shape
-
-    def align(i: int) -> tuple[Registration, ParallaxResult | None]:
-        # one image's registration and parallax back to back on one thread: the cores stay
-        # busy without a barrier between the two steps
-        registration = register_image(
-            reference,
-            images[i],
-            weights_ref=weights[reference_index],
-            weights_img=weights[i],
-            name=names[i],
-        )
-        if not parallax:
-            return registration, None
-        return registration, estimate_parallax(
-            reference,
-            images[i],
-            registration.homography_ref_to_img,
-            registration.gain,
-            registration.offset,
-            weights_ref=weights[reference_index],
-        )
-
-    others = [i for i in range(len(images)) if i != reference_index]
-    aligned = map_in_threads(align, others, progress=report("aligned"))
-    registrations = [
-        Registration.identity() if i == reference_index else aligned[i][0]
-        for i in range(len(images))
-    ]
+    shape = np.asarray(images[reference_index]).shape
+    registrations = register_stack(
+        images, reference_index, weights=weights, names=names, progress=report("registered")
+    )
     parallax_results = None
     if parallax:
-        parallax_results = [
-            ParallaxResult.identity(shape) if i == reference_index else aligned[i][1]
-            for i in range(len(images))
-        ]
+        parallax_results = estimate_stack_parallax(
+            images,
+            registrations,
+            reference_index,
+            weights_ref=weights[reference_index],
+            progress=report("parallax removed"),
+        )
         maps = [p.correspondence_map for p in parallax_results]
     else:
         maps = homography_maps(registrations, shape)
