@@ -6,6 +6,7 @@ Every reader returns a 2-D float32 array in DN (no rescaling) and raises
 
 from __future__ import annotations
 
+import hashlib
 import os
 import tempfile
 from pathlib import Path
@@ -84,6 +85,12 @@ def _as_single_band_float(image: np.ndarray, path: Path) -> np.ndarray:
     if min(out.shape) < 16:
         raise BadInputError(f"image too small ({out.shape[1]}x{out.shape[0]} px)", path)
     return out
+
+
+def sha256_file(path: str | Path) -> str:
+    """Hex SHA-256 of a file's content (read in chunks: products can be large)."""
+    with open(path, "rb") as fh:
+        return hashlib.file_digest(fh, "sha256").hexdigest()
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> None:

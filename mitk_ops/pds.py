@@ -31,6 +31,7 @@ from pvl.grammar import OmniGrammar
 from mitk_ops import names
 from mitk_ops.camera import camera_model_from_label
 from mitk_ops.errors import BadInputError
+from mitk_ops.imageio import sha256_file
 from schemas.products import MerFilename, ProductRecord
 
 __all__ = [
@@ -424,11 +425,6 @@ def _pointer(value: Any, record_bytes: int | None) -> tuple[str | None, int]:
     return filename, (number - 1) * record_bytes
 
 
-def _file_sha256(path: Path) -> str:
-    with open(path, "rb") as fh:
-        return hashlib.file_digest(fh, "sha256").hexdigest()
-
-
 class _Layout:
     """Where and how the pixels are stored (from the IMAGE object and ^IMAGE)."""
 
@@ -757,7 +753,7 @@ def read_product(
     data_bytes = None
     if labels_only:
         file_size = data_path.stat().st_size
-        sha256 = _file_sha256(data_path)
+        sha256 = sha256_file(data_path)
     else:
         same_file = whole_label_file is not None and data_path == label_path
         data_bytes = whole_label_file if same_file else data_path.read_bytes()

@@ -29,7 +29,7 @@ import numpy as np
 
 from mitk_ops import camera as cmod
 from mitk_ops.errors import BadInputError
-from mitk_ops.imageio import PDS_SUFFIXES, PLAIN_SUFFIXES
+from mitk_ops.imageio import PDS_SUFFIXES, PLAIN_SUFFIXES, sha256_file
 from mitk_ops.pds import LABEL_SUFFIXES, data_file_for_label, read_product
 from schemas.products import ProductRecord, QuarantineEntry, StackRecord
 
@@ -228,13 +228,8 @@ def _natural_key(name: str) -> list:
     return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", name)]
 
 
-def _sha256(path: Path) -> str:
-    with open(path, "rb") as fh:
-        return hashlib.file_digest(fh, "sha256").hexdigest()
-
-
 def _plain_stack_id(prefix: str, label: str, paths: Sequence[Path]) -> str:
-    digest = hashlib.sha256("".join(_sha256(p) for p in paths).encode()).hexdigest()[:10]
+    digest = hashlib.sha256("".join(sha256_file(p) for p in paths).encode()).hexdigest()[:10]
     slug = re.sub(r"[^A-Za-z0-9]+", "-", label).strip("-").lower() or "root"
     return f"{prefix}-{slug}-{digest}"
 

@@ -21,7 +21,7 @@ import tifffile
 from pydantic import BaseModel
 
 from mitk_ops.errors import MitkError
-from mitk_ops.imageio import atomic_write_bytes
+from mitk_ops.imageio import atomic_write_bytes, sha256_file
 from schemas.provenance import Provenance
 
 __all__ = [
@@ -68,15 +68,6 @@ class WriteResult:
 def sha256_bytes(data: bytes) -> str:
     """Hex SHA-256 of `data`."""
     return hashlib.sha256(data).hexdigest()
-
-
-def sha256_file(path: str | Path, chunk_size: int = 1 << 20) -> str:
-    """Hex SHA-256 of a file's content, read in chunks (products can be large)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk_size):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def write_bytes_atomic(

@@ -14,7 +14,6 @@ An image without a detectable shadow is not an error: the mask is all 0, the mat
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 from pathlib import Path
 
@@ -22,7 +21,7 @@ import numpy as np
 
 from mitk_ops import __version__
 from mitk_ops.errors import BadInputError
-from mitk_ops.imageio import atomic_write_bytes, read_image, write_png, write_tiff
+from mitk_ops.imageio import atomic_write_bytes, read_image, sha256_file, write_png, write_tiff
 from mitk_ops.shadow import remove_shadow
 
 OUTPUTS = ("shadow_mask.png", "shadow_matte.tif", "corrected.tif", "shadow.json")
@@ -62,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     image = read_image(args.image)
     result = remove_shadow(image, smoothness=args.smoothness, border_px=args.border_px)
     document = {
-        "input": {"path": str(args.image), "sha256": _sha256(args.image)},
+        "input": {"path": str(args.image), "sha256": sha256_file(args.image)},
         "mitk_version": __version__,
         "outputs": list(OUTPUTS),
         **result.params,
@@ -84,10 +83,3 @@ def run(args: argparse.Namespace) -> int:
         print(f"{args.image}: {result.params['reason']} -> {out}")
     return 0
 
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
