@@ -23,7 +23,7 @@ import numpy as np
 
 from mitk_ops.errors import BadInputError
 from mitk_ops.parallel import map_in_threads
-from mitk_ops.pyramid import gaussian_pyramid, homography_grid, homography_to_level
+from mitk_ops.pyramid import gaussian_pyramid, homography_grid, homography_to_level, outside_image
 
 # Least-squares fit of c + b_x dx + b_y dy + a_xx dx^2 + a_yy dy^2 + a_xy dx dy to the 3x3
 # costs at dx, dy in {-1, 0, 1}; rows of the pseudo-inverse applied to the 9 costs.
@@ -320,16 +320,10 @@ def estimate_parallax(
                 break
         iterations.append(count)
 
-    rows, cols = reference.shape
     prediction = homography_grid(homography, reference.shape)
     correspondence = prediction + _resample_field(field, reference.shape, 1.0 / fine_stride)
     confidence = _resample_field(confidence_field[..., None], reference.shape, 1.0 / fine_stride)
-    outside = (
-        (correspondence[..., 0] < -0.5)
-        | (correspondence[..., 0] > cols - 0.5)
-        | (correspondence[..., 1] < -0.5)
-        | (correspondence[..., 1] > rows - 0.5)
-    )
+    outside = outside_image(correspondence, image.shape)
     correspondence = correspondence.astype(np.float32)
     correspondence[outside] = np.nan
     parallax = correspondence - prediction

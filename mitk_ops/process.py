@@ -13,7 +13,7 @@ import numpy as np
 
 from mitk_ops.merge import MergeResult, focal_section_merge, resample_to_reference
 from mitk_ops.parallax import ParallaxResult, estimate_stack_parallax
-from mitk_ops.pyramid import homography_grid, sample_through_map
+from mitk_ops.pyramid import homography_grid, outside_image, sample_through_map
 from mitk_ops.register import Registration, check_stack, register_stack
 
 SHADOWED_PIXEL_DISCOUNT = 0.8
@@ -96,17 +96,10 @@ class StackResult:
 
 def homography_maps(registrations: list[Registration], shape: tuple[int, int]) -> list[np.ndarray]:
     """Correspondence maps of the homographies alone (NaN where an image does not reach)."""
-    rows, cols = shape
     maps = []
     for reg in registrations:
         grid = homography_grid(reg.homography_ref_to_img, shape)
-        outside = (
-            (grid[..., 0] < -0.5)
-            | (grid[..., 0] > cols - 0.5)
-            | (grid[..., 1] < -0.5)
-            | (grid[..., 1] > rows - 0.5)
-        )
-        grid[outside] = np.nan
+        grid[outside_image(grid, shape)] = np.nan
         maps.append(grid)
     return maps
 

@@ -67,6 +67,14 @@ def homography_grid(homography: np.ndarray, shape: tuple[int, int]) -> np.ndarra
     return np.stack([num_x / den, num_y / den], axis=-1).astype(np.float32)
 
 
+def outside_image(correspondence_map: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool: where a map points outside an image of `shape` (beyond its pixel edges,
+    i.e. half a pixel past the outer pixel centres)."""
+    rows, cols = shape
+    x, y = correspondence_map[..., 0], correspondence_map[..., 1]
+    return (x < -0.5) | (x > cols - 0.5) | (y < -0.5) | (y > rows - 0.5)
+
+
 def sample_through_map(
     image: np.ndarray,
     correspondence_map: np.ndarray,

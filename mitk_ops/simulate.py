@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from mitk_ops.pyramid import outside_image
+
 # Linear part of the real MI CAHVOR model (tests/data/mer/1m581290805ilfd2fcp2907m2m1.img.lbl):
 # hs = |A x H|, vs = |A x V|, hc = A.H, vc = A.V. Checked against the label in the tests.
 MI_FOCAL_X_PX = 2369.77
@@ -469,7 +471,6 @@ def simulate_stack(
     ref_points = np.stack([ref_x_mm, ref_y_mm, ref_depth])  # reference camera = world frame
 
     images, maps, blur_ref, mattes, homographies = [], [], [], [], []
-    rows, cols = camera.shape
     for k in range(n_images):
         x_mm, y_mm, depth = _cast_rays(scene, camera, rotations[k], centres[k])
         u, v = _texel_coords(scene, x_mm, y_mm)
@@ -495,9 +496,8 @@ def simulate_stack(
         mattes.append(matte)
 
         map_x, map_y, depth_k = _project(camera, rotations[k], centres[k], ref_points)
-        outside = (map_x < -0.5) | (map_x > cols - 0.5) | (map_y < -0.5) | (map_y > rows - 0.5)
         corr = np.stack([map_x, map_y], axis=-1).astype(np.float32)
-        corr[outside] = np.nan
+        corr[outside_image(corr, camera.shape)] = np.nan
         maps.append(corr)
         # in reference pixels: image k's own-pixel defocus shrinks by its magnification
         # (ref_depth / depth_k); the in-focus PSF lives on the rock (0.6 px at the base plane)
