@@ -43,7 +43,7 @@ shadow edge, so the edge neither drags the homography nor wins the sharpness con
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import maxflow
@@ -51,6 +51,12 @@ import numpy as np
 from scipy.special import ndtr
 
 from mitk_ops.errors import BadInputError
+from mitk_ops.shadow_outline import (
+    _Line,
+    _strip_pixels,
+    refine_outline,
+    render_matte,
+)
 
 __all__ = [
     "EdgeProfile",
@@ -82,6 +88,10 @@ _MAX_DATA_COST = 8.0
 _PENUMBRA_PER_SIGMA = 2.0 * 1.2815516
 # the matte is within 1 % of 0 or 1 beyond this many sigmas from the edge
 _BAND_SIGMAS = 2.33
+# penumbrae at least this wide (Gaussian sigma) are fitted on binned pixels
+_BINNED_OUTLINE_SIGMA_PX = 2.0
+# outlines of more lines than this are curved: not refined as a whole
+_MAX_OUTLINE_LINES = 48
 
 
 # --------------------------------------------------------------------------- mixture (EM)
@@ -726,41 +736,12 @@ def fit_edge_profile(
 # --------------------------------------------------------------------------- sub-pixel edges
 
 
-@dataclass(frozen=True)
-class _Line:
-    """A straight piece of the shadow boundary (the matte's 0.5 level)."""
-
-    point: np.ndarray  # (x, y) on the line
-    direction: np.ndarray  # unit vector along it
-    normal: np.ndarray  # unit vector towards the light
-    kind: str  # "fitted" (to the image), "cut" (labelling + global offset), "border"
-
-
 def _on_image_border(p0, p1, shape) -> bool:
     h, w = shape
     return bool(
         (abs(p0[0] - p1[0]) < 1e-6 and (p0[0] <= 0 or p0[0] >= w - 1))
         or (abs(p0[1] - p1[1]) < 1e-6 and (p0[1] <= 0 or p0[1] >= h - 1))
     )
-
-
-def _strip_pixels(p0, direction, normal, u_range, half_width, shape):
-    """Pixels of the rectangle ``u in u_range, |v| <= half_width`` in the frame of a line
-    through `p0`: ``(ys, xs, u, v)`` or None."""
-    h, w = shape
-    corners = np.array([p0 + u * direction + s * half_width * normal
-                        for u in u_range for s in (-1.0, 1.0)])
-    x0, y0 = np.maximum(np.floor(corners.min(axis=0)).astype(int), 0)
-    x1, y1 = np.ceil(corners.max(axis=0)).astype(int)
-    x1, y1 = min(x1, w - 1), min(y1, h - 1)
-    if x1 < x0 or y1 < y0:
-        return None
-    ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
-    rx, ry = xs - p0[0], ys - p0[1]
-    u = rx * direction[0] + ry * direction[1]
-    v = rx * normal[0] + ry * normal[1]
-    keep = (u >= u_range[0]) & (u <= u_range[1]) & (np.abs(v) <= half_width)
-    return ys[keep], xs[keep], u[keep], v[keep]
 
 
 @dataclass
@@ -943,41 +924,6 @@ def _refine_contour(ctx: _EdgeContext, mask, contour, centre_px, eps_px, min_len
     return vertices, lines, sign
 
 
-def _render_coverage(polygons, shape) -> np.ndarray:
-    """Shadow coverage (float32 0..1) of the polygons, anti-aliased along their edges."""
-    cover = np.zeros(shape, np.uint8)
-    scale = 1 << 4
-    # outer boundaries and holes, largest first, so that nested regions come out right
-    for vertices, _lines, _sign, is_hole, _area in sorted(polygons, key=lambda p: -p[4]):
-        cv2.fillPoly(cover, [np.round(vertices * scale).astype(np.int32)], 0 if is_hole else 1,
-                     cv2.LINE_8, 4)
-    coverage = cover.astype(np.float32)
-    # within a pixel of an edge, the covered fraction of the pixel is ~ 0.5 - v (v: signed
-    # distance towards the light); cv2.fillPoly alone would round it to 0 or 1
-    nearest = np.full(shape, np.inf, np.float32)
-    fraction = np.zeros(shape, np.float32)
-    for vertices, lines, sign, _is_hole, _area in polygons:
-        k = len(vertices)
-        for i in range(k):
-            p0, p1 = vertices[i], vertices[(i + 1) % k]
-            length = float(np.hypot(*(p1 - p0)))
-            if length < 1e-6 or lines[i].kind == "border":
-                continue
-            direction = (p1 - p0) / length
-            normal = sign * np.array([-direction[1], direction[0]])
-            strip = _strip_pixels(p0, direction, normal, (-0.5, length + 0.5), 1.0, shape)
-            if strip is None:
-                continue
-            ys, xs, _u, v = strip
-            closer = np.abs(v) < nearest[ys, xs]
-            ys, xs, v = ys[closer], xs[closer], v[closer]
-            nearest[ys, xs] = np.abs(v)
-            fraction[ys, xs] = np.clip(0.5 - v, 0.0, 1.0)
-    edge = np.isfinite(nearest)
-    coverage[edge] = fraction[edge]
-    return coverage
-
-
 @dataclass(frozen=True)
 class MatteFit:
     """How the soft matte was estimated.
@@ -995,6 +941,9 @@ class MatteFit:
     edges, fitted_edges : int
         Straight boundary pieces, and how many were fitted to the image (the rest follow the
         labelling, moved by the global profile's offset).
+    outline_iterations : int
+        Steps of the joint fit of the whole outline (`refine_outline`), 0 if not run or
+        not kept.
     """
 
     sigma_px: float
@@ -1003,6 +952,7 @@ class MatteFit:
     profile: EdgeProfile
     edges: int
     fitted_edges: int
+    outline_iterations: int = 0
 
     def to_dict(self) -> dict:
         return {
@@ -1012,6 +962,7 @@ class MatteFit:
             "edge_profile": {k: float(v) for k, v in self.profile.__dict__.items()},
             "edges": self.edges,
             "fitted_edges": self.fitted_edges,
+            "outline_iterations": self.outline_iterations,
         }
 
 
@@ -1092,6 +1043,20 @@ def estimate_matte(
     BadInputError
         The boundary shows no intensity step (nothing to fit).
     """
+    matte, fit, _polygons = _estimate_outline(image, mask, valid, window_px)
+    return matte, fit
+
+
+def _free_lines(polygons) -> int:
+    return sum(line.kind != "border" for p in polygons for line in p[1])
+
+
+def _estimate_outline(image, mask, valid, window_px, refined_next: bool = False):
+    """`estimate_matte`, and the outline's polygons it rendered (empty if none).
+
+    With `refined_next` the edges are not fitted a second time with the re-fitted width when
+    the outline will be fitted as a whole next (`_refine_matte`), which fits both again.
+    """
     image = np.asarray(image, np.float32)
     mask = np.asarray(mask, bool)
     if mask.all() or not mask.any():
@@ -1112,28 +1077,66 @@ def estimate_matte(
     # again with it
     half = float(np.clip(3.5 * sigma + 3.0, 6.0, 30.0))
     refit = _pooled_step(samples, half, np.geomspace(0.3, 20.0, 64))
-    if refit is not None:
+    if refit is not None and refined_next and 0 < _free_lines(polygons) <= _MAX_OUTLINE_LINES:
+        sigma = refit[1]
+    elif refit is not None:
         sigma = refit[1]
         polygons, samples = _edge_pass(image, smooth, valid, sigma, profile.centre_px, window_px)
         final = _pooled_step(samples, half, np.array([sigma]))
         if final is not None:
             profile = EdgeProfile(*final)
     if polygons:
-        coverage = _render_coverage(polygons, mask.shape)
+        matte = render_matte(polygons, mask.shape, sigma)
     else:
         coverage = np.clip(profile.centre_px - signed_distance(smooth) + 0.5, 0, 1)
-        coverage = coverage.astype(np.float32)
-    # the profile's width includes the pixels' own footprint (a 1 px box, variance 1/12),
-    # which the coverage already has
-    render_sigma = float(np.sqrt(max(sigma**2 - 1.0 / 12.0, 0.09)))
-    matte = cv2.GaussianBlur(coverage, (0, 0), render_sigma, borderType=cv2.BORDER_REFLECT)
-    np.clip(matte, 0.0, 1.0, out=matte)
+        # the profile's width includes the pixels' own footprint (a 1 px box, variance
+        # 1/12), which the coverage already has
+        render_sigma = float(np.sqrt(max(sigma**2 - 1.0 / 12.0, 0.09)))
+        matte = cv2.GaussianBlur(coverage.astype(np.float32), (0, 0), render_sigma,
+                                 borderType=cv2.BORDER_REFLECT)
+        np.clip(matte, 0.0, 1.0, out=matte)
     n_edges = sum(len(p[1]) for p in polygons)
     n_fitted = sum(line.kind == "fitted" for p in polygons for line in p[1])
     return matte, MatteFit(
         sigma_px=float(sigma), penumbra_px=float(sigma * _PENUMBRA_PER_SIGMA),
         band_px=float(_BAND_SIGMAS * sigma + 1.0), profile=profile, edges=int(n_edges),
         fitted_edges=int(n_fitted),
+    ), polygons
+
+
+def _refine_matte(image, matte, matte_fit, polygons, gain_map, offset_map, usable):
+    """The outline fitted as a whole (`refine_outline`) against the corrected scene.
+
+    The scene without the shadow is known outside the penumbra band (the correction) and
+    interpolated across it (normalised Gaussian convolution at the band's scale); the fit
+    is kept when the image prefers it.
+    """
+    corrected = apply_correction(image, matte, gain_map, offset_map)
+    reach = matte_fit.band_px + 2.0
+    known = (np.abs(signed_distance(matte >= 0.5, precise=False)) > reach) & usable
+    scale = max(reach, 3.0)
+    num = cv2.GaussianBlur(np.where(known, corrected, 0).astype(np.float32), (0, 0), scale)
+    den = cv2.GaussianBlur(known.astype(np.float32), (0, 0), scale)
+    lit = np.where(known, corrected, num / np.maximum(den, 1e-6))
+    # full shadow: observed = (lit - offset) / gain, i.e. it takes lit - that away
+    depth = lit * (1.0 - 1.0 / gain_map) + offset_map / gain_map
+    # a penumbra of several pixels is fitted on 2 x 2 binned pixels: as accurate, 4x faster
+    binning = 2 if matte_fit.sigma_px >= _BINNED_OUTLINE_SIGMA_PX else 1
+    if _free_lines(polygons) > _MAX_OUTLINE_LINES:
+        # a curved outline (many short pieces, most not fitted as lines): the joint fit of
+        # straight lines has nothing to add and would cost seconds
+        return matte, matte_fit
+    fit = refine_outline(image, polygons, matte_fit.sigma_px, lit, depth, usable,
+                         binning=binning)
+    if fit.iterations == 0 or not fit.misfit_ratio < 1.0:
+        return matte, matte_fit
+    sigma = fit.sigma_px
+    return fit.matte, replace(
+        matte_fit, sigma_px=float(sigma), penumbra_px=float(sigma * _PENUMBRA_PER_SIGMA),
+        band_px=float(_BAND_SIGMAS * sigma + 1.0),
+        edges=int(sum(len(p[1]) for p in fit.polygons)),
+        fitted_edges=int(sum(line.kind == "fitted" for p in fit.polygons for line in p[1])),
+        outline_iterations=fit.iterations,
     )
 
 
@@ -1268,6 +1271,7 @@ def correct_shadow(
     contrast_scale_px: float = 4.0,
     local_px: float | None = 128.0,
     window_px: float = 32.0,
+    refine_outline_fit: bool = True,
 ) -> ShadowCorrection:
     """Fit and apply the shadow correction, soft across the penumbra.
 
@@ -1295,6 +1299,9 @@ def correct_shadow(
         Size of the local fitting windows (px); None: one correction for the frame.
     window_px : float
         See `estimate_matte`.
+    refine_outline_fit : bool
+        Fit the whole outline jointly once the correction is known
+        (`mitk_ops.shadow_outline.refine_outline`), starting from `estimate_matte`'s.
 
     Returns
     -------
@@ -1306,7 +1313,8 @@ def correct_shadow(
         No step at the boundary, too few pixels beside it, or no darker texture inside.
     """
     image = np.asarray(image, np.float32)
-    matte, matte_fit = estimate_matte(image, mask, valid, window_px=window_px)
+    matte, matte_fit, polygons = _estimate_outline(image, mask, valid, window_px,
+                                                   refined_next=refine_outline_fit)
     distance = signed_distance(matte >= 0.5, precise=False)
     band = matte_fit.band_px
     usable = np.ones(image.shape, bool) if valid is None else np.asarray(valid, bool)
@@ -1357,6 +1365,10 @@ def correct_shadow(
             o_s = (cv2.GaussianBlur(weight * o_local, (0, 0), sigma_blocks) + prior * offset) / w_s
             gain_map = _upsample(g_s, block, image.shape)
             offset_map = _upsample(o_s, block, image.shape)
+    if polygons and refine_outline_fit:
+        matte, matte_fit = _refine_matte(image, matte, matte_fit, polygons, gain_map,
+                                         offset_map, usable)
+        band = matte_fit.band_px
     corrected = apply_correction(image, matte, gain_map, offset_map)
     return ShadowCorrection(
         corrected=corrected, matte=matte, gain=float(gain), offset=float(offset),

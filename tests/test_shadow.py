@@ -17,8 +17,11 @@ import pytest
 from mitk_ops.errors import BadInputError
 from mitk_ops.imageio import read_image
 from mitk_ops.shadow import (
+    _estimate_outline,
+    absorb_small_regions,
     apply_correction,
     boundary_weights,
+    correct_shadow,
     count_isolated,
     fit_histogram_mixture,
     label_shadow,
@@ -26,6 +29,7 @@ from mitk_ops.shadow import (
     remove_shadow,
     signed_distance,
 )
+from mitk_ops.shadow_outline import refine_outline
 from mitk_ops.simulate import add_sensor_noise
 from mitk_ops.simulate_shadow import (
     apply_shadow,
@@ -259,16 +263,72 @@ def test_the_true_matte_would_leave_no_boundary_artifact(penumbra_px):
     assert ratio < 2.0
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 6 asks for band error <= 1.5x far error; with MI-like texture the fitted matte is "
-    "texture-limited (~0.03-0.09 RMS): 1.8-11.5x over 9 scenes (1.8-4.4x here), the true "
-    "matte 0.9-2.4x, the binary mask 43-54x; see docs/shadow.md"))
-@pytest.mark.parametrize("penumbra_px", [3.0, 8.0, 15.0])
+_BAND_NOT_YET = pytest.mark.xfail(strict=True, reason=(
+    "issue 6 asks for band error <= 1.5x far error; the outline fitted as a whole "
+    "(shadow_outline.refine_outline) reaches it for a 3 px penumbra but not yet for wider "
+    "ones, where the texture, not the geometry, limits the edge position: 1.76 (8 px) and "
+    "2.01 (15 px) here, the true matte 1.12 and 1.25 with the same correction maps; "
+    "see docs/shadow.md"))
+
+
+@pytest.mark.parametrize("penumbra_px", [
+    3.0, pytest.param(8.0, marks=_BAND_NOT_YET), pytest.param(15.0, marks=_BAND_NOT_YET)])
 def test_band_error_within_one_and_a_half_far_error(penumbra_px):
     matte_true, lit, _ = scene(penumbra_px)
     ratio = boundary_error_ratio(matte_true, lit, result(penumbra_px).corrected, penumbra_px)
     print(f"penumbra {penumbra_px} px: band/far error {ratio:.2f}")
     assert ratio <= 1.5
+
+
+@pytest.mark.parametrize("penumbra_px", [8.0, 15.0])
+def test_the_whole_outline_fit_recovers_the_geometry_without_texture(penumbra_px):
+    """Without texture (the scene known) the joint fit finds the occluder's outline: the
+    edge-by-edge outline is off at the junctions and corners (matte RMS ~0.06 in the band),
+    the refined one within 0.005."""
+    matte_true, _lit, observed = scene(penumbra_px)
+    labels = label_shadow(observed, fit_histogram_mixture(observed), 16.0)
+    lit = np.full(SHAPE, 1000.0, np.float32)
+    depth = np.full(SHAPE, 650.0, np.float32)
+    image = lit - depth * matte_true
+    band, _ = _band_far(penumbra_px, matte_true)
+    start, fit, polygons = _estimate_outline(image, labels, None, 32.0)
+    refined = refine_outline(image, polygons, fit.sigma_px, lit, depth)
+    rms_start = float(np.sqrt(np.mean((start - matte_true)[band] ** 2)))
+    rms = float(np.sqrt(np.mean((refined.matte - matte_true)[band] ** 2)))
+    print(f"penumbra {penumbra_px} px: matte RMS {rms_start:.4f} -> {rms:.4f}")
+    assert rms_start > 0.03
+    assert rms < 0.005
+    assert refined.sigma_px == pytest.approx(np.hypot(penumbra_sigma(penumbra_px),
+                                                      np.sqrt(1 / 12)), rel=0.02)
+
+
+@pytest.mark.parametrize("penumbra_px", [3.0, 8.0, 15.0])
+def test_the_whole_outline_fit_improves_on_the_edge_by_edge_one(penumbra_px):
+    """The joint fit of all lines (`refine_outline`) against the edge-by-edge outline it
+    starts from: the matte's error in the band at least a third lower, and the boundary
+    ratio down with it."""
+    matte_true, lit, image = scene(penumbra_px)
+    band, _ = _band_far(penumbra_px, matte_true)
+    valid = np.zeros(image.shape, bool)
+    valid[4:-4, 4:-4] = True
+    # the graph cut's labelling, as `remove_shadow` starts from it
+    mask = absorb_small_regions(
+        label_shadow(image, fit_histogram_mixture(image, valid), 16.0, valid=valid),
+        int(0.01 * image.size))
+    before = correct_shadow(image, mask, valid=valid, refine_outline_fit=False)
+    after = correct_shadow(image, mask, valid=valid)
+    assert after.matte_fit.outline_iterations > 0
+
+    def matte_rms(c):
+        return float(np.sqrt(np.mean((c.matte - matte_true)[band] ** 2)))
+
+    def ratio(c):
+        return boundary_error_ratio(matte_true, lit, c.corrected, penumbra_px)
+
+    print(f"penumbra {penumbra_px} px: matte RMS {matte_rms(before):.4f} -> "
+          f"{matte_rms(after):.4f}, band/far {ratio(before):.2f} -> {ratio(after):.2f}")
+    assert matte_rms(after) < 0.67 * matte_rms(before)
+    assert ratio(after) < ratio(before)
 
 
 def test_correction_far_from_the_edge_recovers_the_lit_scene():

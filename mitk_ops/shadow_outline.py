@@ -1,0 +1,591 @@
+"""The shadow's outline as straight lines, rendered as a soft matte and fitted jointly.
+
+`mitk_ops.shadow.estimate_matte` finds the outline edge by edge: each straight piece of the
+labelled boundary is fitted on its own, in windows along it. That leaves the outline's
+geometry short of what the image says in three places: short pieces (concave junctions, the
+rounded corners of the labelling) are not fitted at all, a straight edge that the labelling
+bent is fitted as two lines, each from half the pixels, and corners are wherever the two
+neighbours happen to meet. `refine_outline` fits all lines of the outline at once, each
+from all of its pixels, with corners where the lines meet, against a model of the image:
+
+    observed = lit - depth * matte(lines, sigma)
+
+``lit`` is the scene without the shadow (outside the band known from the correction, inside
+it interpolated), ``depth`` the light the full shadow takes away there. Because the rock's
+texture has a power spectrum falling about as 1/f**2 (what it leaves of ``lit`` unexplained
+is mostly coarse), the misfit is taken on neighbour differences, where that texture is about
+white: the least-squares fit is then close to the best linear one. The matte is the outline's
+sub-pixel coverage blurred by the penumbra; its derivative along a line's normal is, to first
+order, the Gaussian integrated along the segment (closed form), so each Gauss-Newton step
+needs one render.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import scipy.sparse as sp
+from scipy.special import ndtr
+
+_INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
+# consecutive lines closer than this to parallel do not define a corner
+_MIN_CORNER_SIN = np.sin(np.radians(3.0))
+
+
+@dataclass(frozen=True)
+class _Line:
+    """A straight piece of the shadow boundary (the matte's 0.5 level)."""
+
+    point: np.ndarray  # (x, y) on the line
+    direction: np.ndarray  # unit vector along it
+    normal: np.ndarray  # unit vector towards the light
+    kind: str  # "fitted" (to the image), "cut" (labelling + global offset), "border"
+
+
+def _strip_pixels(p0, direction, normal, u_range, half_width, shape):
+    """Pixels of the rectangle ``u in u_range, |v| <= half_width`` in the frame of a line
+    through `p0`: ``(ys, xs, u, v)`` or None."""
+    h, w = shape
+    corners = np.array([p0 + u * direction + s * half_width * normal
+                        for u in u_range for s in (-1.0, 1.0)])
+    x0, y0 = np.maximum(np.floor(corners.min(axis=0)).astype(int), 0)
+    x1, y1 = np.ceil(corners.max(axis=0)).astype(int)
+    x1, y1 = min(x1, w - 1), min(y1, h - 1)
+    if x1 < x0 or y1 < y0:
+        return None
+    ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+    rx, ry = xs - p0[0], ys - p0[1]
+    u = rx * direction[0] + ry * direction[1]
+    v = rx * normal[0] + ry * normal[1]
+    keep = (u >= u_range[0]) & (u <= u_range[1]) & (np.abs(v) <= half_width)
+    return ys[keep], xs[keep], u[keep], v[keep]
+
+
+def _render_coverage(polygons, shape) -> np.ndarray:
+    """Shadow coverage (float32 0..1) of the polygons, anti-aliased along their edges.
+
+    `polygons` are ``(vertices, lines, sign, is_hole, area)``; line ``i`` runs from vertex
+    ``i`` to vertex ``i + 1``.
+    """
+    cover = np.zeros(shape, np.uint8)
+    scale = 1 << 4
+    # outer boundaries and holes, largest first, so that nested regions come out right
+    for vertices, _lines, _sign, is_hole, _area in sorted(polygons, key=lambda p: -p[4]):
+        cv2.fillPoly(cover, [np.round(vertices * scale).astype(np.int32)], 0 if is_hole else 1,
+                     cv2.LINE_8, 4)
+    coverage = cover.astype(np.float32)
+    # within a pixel of an edge, the covered fraction of the pixel is ~ 0.5 - v (v: signed
+    # distance towards the light); cv2.fillPoly alone would round it to 0 or 1
+    nearest = np.full(shape, np.inf, np.float32)
+    fraction = np.zeros(shape, np.float32)
+    for vertices, lines, sign, _is_hole, _area in polygons:
+        k = len(vertices)
+        for i in range(k):
+            p0, p1 = vertices[i], vertices[(i + 1) % k]
+            length = float(np.hypot(*(p1 - p0)))
+            if length < 1e-6 or lines[i].kind == "border":
+                continue
+            direction = (p1 - p0) / length
+            normal = sign * np.array([-direction[1], direction[0]])
+            strip = _strip_pixels(p0, direction, normal, (-0.5, length + 0.5), 1.0, shape)
+            if strip is None:
+                continue
+            ys, xs, _u, v = strip
+            closer = np.abs(v) < nearest[ys, xs]
+            ys, xs, v = ys[closer], xs[closer], v[closer]
+            nearest[ys, xs] = np.abs(v)
+            fraction[ys, xs] = np.clip(0.5 - v, 0.0, 1.0)
+    edge = np.isfinite(nearest)
+    coverage[edge] = fraction[edge]
+    return coverage
+
+
+def render_matte(polygons, shape, sigma_px: float) -> np.ndarray:
+    """The matte of an outline: its coverage blurred by a penumbra of Gaussian `sigma_px`.
+
+    `sigma_px` is the width of the observed edge profile, which includes each pixel's own
+    1 px footprint (variance 1/12) that the coverage already has.
+
+    Returns
+    -------
+    matte : (H, W) float32 ndarray
+        0 lit .. 1 full shadow.
+    """
+    coverage = _render_coverage(polygons, shape)
+    render_sigma = float(np.sqrt(max(sigma_px**2 - 1.0 / 12.0, 0.09)))
+    matte = cv2.GaussianBlur(coverage, (0, 0), render_sigma, borderType=cv2.BORDER_REFLECT)
+    return np.clip(matte, 0.0, 1.0, out=matte)
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def _intersection(a: _Line, b: _Line):
+    cross = a.direction[0] * b.direction[1] - a.direction[1] * b.direction[0]
+    if abs(cross) < _MIN_CORNER_SIN:
+        return None
+    diff = b.point - a.point
+    s = (diff[0] * b.direction[1] - diff[1] * b.direction[0]) / cross
+    return a.point + s * a.direction
+
+
+def _corner(a: _Line, b: _Line, previous, max_move_px: float):
+    """Where lines `a` and `b` meet, near their `previous` corner."""
+    if a.kind == "border" and b.kind == "border":
+        return previous
+    x = _intersection(a, b)
+    if x is None or np.hypot(*(x - previous)) > max_move_px:
+        # (nearly) parallel neighbours: join them where they pass the old corner
+        pa = a.point + np.dot(previous - a.point, a.direction) * a.direction
+        pb = b.point + np.dot(previous - b.point, b.direction) * b.direction
+        x = 0.5 * (pa + pb)
+    return x
+
+
+def _corners(lines, previous, max_move_px: float):
+    """Vertex ``i`` where lines ``i - 1`` and ``i`` meet (near `previous` vertex ``i``)."""
+    return np.array([_corner(lines[i - 1], lines[i], previous[i], max_move_px)
+                     for i in range(len(lines))])
+
+
+def _without_line(vertices, lines, i: int, max_move_px: float):
+    """The outline without line `i`: its neighbours meet where its two corners were."""
+    lines = lines[:i] + lines[i + 1:]
+    k = len(lines)
+    joint = 0.5 * (vertices[i] + vertices[(i + 1) % len(vertices)])
+    vertices = np.delete(vertices, i, axis=0)
+    i %= k
+    vertices[i] = _corner(lines[i - 1], lines[i], joint, max_move_px)
+    return vertices, lines
+
+
+def _drop_collapsed(vertices, lines, max_move_px: float):
+    """Remove free lines whose segment has shrunk below half a pixel or turned around: a
+    corner cut by the labelling that the fit has pushed out to the real corner."""
+    changed = True
+    while changed and len(lines) > 3:
+        changed = False
+        k = len(lines)
+        for i in range(k):
+            if lines[i].kind == "border":
+                continue
+            if (vertices[(i + 1) % k] - vertices[i]) @ lines[i].direction < 0.5:
+                vertices, lines = _without_line(vertices, lines, i, max_move_px)
+                changed = True
+                break
+    return vertices, lines
+
+
+def _merge_collinear(vertices, lines, max_move_px: float, max_angle_deg: float = 5.0,
+                     max_gap_px: float = 1.5):
+    """Join consecutive free lines that are one straight edge (the labelling bent it)."""
+    max_cross = np.sin(np.radians(max_angle_deg))
+    changed = True
+    while changed and len(lines) > 3:
+        changed = False
+        k = len(lines)
+        for i in range(k):
+            j = (i + 1) % k
+            a, b = lines[i], lines[j]
+            if "border" in (a.kind, b.kind):
+                continue
+            if abs(a.direction[0] * b.direction[1] - a.direction[1] * b.direction[0]) > max_cross:
+                continue
+            len_a = float(np.hypot(*(vertices[j] - vertices[i])))
+            len_b = float(np.hypot(*(vertices[(j + 1) % k] - vertices[j])))
+            mid_a = 0.5 * (vertices[i] + vertices[j])
+            mid_b = 0.5 * (vertices[j] + vertices[(j + 1) % k])
+            if (abs((mid_b - a.point) @ a.normal) > max_gap_px + 0.02 * len_b
+                    or abs((mid_a - b.point) @ b.normal) > max_gap_px + 0.02 * len_a):
+                continue
+            direction = len_a * a.direction + len_b * b.direction
+            direction /= np.hypot(*direction)
+            normal = np.array([-direction[1], direction[0]])
+            normal *= np.sign(normal @ a.normal)
+            point = (len_a * mid_a + len_b * mid_b) / max(len_a + len_b, 1e-9)
+            lines = lines[:i] + [_Line(point, direction, normal, "fitted")] + lines[i + 1:]
+            vertices, lines = _without_line(vertices, lines, j, max_move_px)
+            vertices = _corners(lines, vertices, max_move_px)
+            changed = True
+            break
+    return vertices, lines
+
+
+def _tidy(polygons, max_move_px: float, merge: bool = True):
+    """Corners re-intersected, collapsed lines dropped and (with `merge`) collinear
+    neighbours joined."""
+    out = []
+    for vertices, lines, sign, is_hole, area in polygons:
+        lines = list(lines)
+        vertices = _corners(lines, np.asarray(vertices, np.float64), max_move_px)
+        vertices, lines = _drop_collapsed(vertices, lines, max_move_px)
+        if merge:
+            vertices, lines = _merge_collinear(vertices, lines, max_move_px)
+        out.append((vertices, lines, sign, is_hole, area))
+    return out
+
+
+def _free_segments(polygons):
+    """``(polygon, line index, line, u0, u1)`` of every line not on the frame border, with
+    its segment's extent along the line."""
+    out = []
+    for p, (vertices, lines, _sign, _hole, _area) in enumerate(polygons):
+        k = len(lines)
+        for i, line in enumerate(lines):
+            if line.kind == "border":
+                continue
+            u0 = float((vertices[i] - line.point) @ line.direction)
+            u1 = float((vertices[(i + 1) % k] - line.point) @ line.direction)
+            out.append((p, i, line, min(u0, u1), max(u0, u1)))
+    return out
+
+
+def _moved(polygons, segments, step, max_move_px: float):
+    """The outline after a step of (shift, rotation) per free line."""
+    lines = [list(p[1]) for p in polygons]
+    for j, (p, i, line, u0, u1) in enumerate(segments):
+        shift, rotation = step[2 * j], step[2 * j + 1] / max(0.5 * (u1 - u0), 1.0)
+        d, n = line.direction, line.normal
+        middle = line.point + 0.5 * (u0 + u1) * d
+        lines[p][i] = _Line(
+            middle + shift * n,
+            d * np.cos(rotation) + n * np.sin(rotation),
+            n * np.cos(rotation) - d * np.sin(rotation),
+            "fitted",
+        )
+    return _tidy(
+        [(p[0], new, p[2], p[3], p[4]) for p, new in zip(polygons, lines, strict=True)],
+        max_move_px, merge=False,
+    )
+
+
+# --------------------------------------------------------------------------- the fit
+
+
+@dataclass(frozen=True)
+class OutlineFit:
+    """Result of `refine_outline`.
+
+    Attributes
+    ----------
+    polygons : list
+        The outline, ``(vertices (K, 2) float (x, y), lines, sign, is_hole, area)`` each.
+    sigma_px : float
+        Fitted width of the edge profile (Gaussian sigma, incl. the pixel footprint).
+    matte : (H, W) float32 ndarray
+    iterations : int
+        Gauss-Newton steps taken.
+    misfit_ratio : float
+        Final over initial robust misfit (< 1: the image prefers the refined outline).
+    removed_lines : int
+        Lines pruned as not needed by the image.
+    """
+
+    polygons: list
+    sigma_px: float
+    matte: np.ndarray
+    iterations: int
+    misfit_ratio: float
+    removed_lines: int = 0
+
+
+@dataclass
+class _State:
+    polygons: list
+    sigma: float
+    matte: np.ndarray
+    residual: np.ndarray
+    cost: float = np.inf
+
+
+@dataclass
+class _Problem:
+    """The evidence of a `refine_outline` fit and its misfit."""
+
+    shape: tuple
+    ys: np.ndarray
+    xs: np.ndarray
+    observed: np.ndarray
+    lit: np.ndarray
+    depth: np.ndarray
+    diff: sp.csr_matrix
+    scale: float
+    fit_sigma: bool
+    max_move: float
+    # the loss a line must save to be kept: the texture's misfit over this many px of edge
+    # (a whitened residual costs ~0.2 on average)
+    keep_px: float = 5.0
+
+    @classmethod
+    def build(cls, image, matte, sigma, lit_dn, depth_dn, valid, lag_px, fit_sigma, max_move):
+        # the evidence: pixels within reach of the penumbra (the lines may move a few px)
+        reach = 3.0 * sigma + 4.0
+        band = ((matte > 1e-3) & (matte < 1 - 1e-3)).astype(np.uint8)
+        size = 2 * int(np.ceil(reach)) + 1
+        band = cv2.dilate(band, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))) > 0
+        if valid is not None:
+            band &= np.asarray(valid, bool)
+        ys, xs = np.nonzero(band)
+        if len(ys) < 100:
+            return None
+        shape = image.shape
+        diff = _difference_operator(ys, xs, shape, max(int(lag_px), 1))
+        problem = cls(shape, ys, xs, image[ys, xs].astype(np.float64),
+                      np.asarray(lit_dn, np.float64)[ys, xs],
+                      np.asarray(depth_dn, np.float64)[ys, xs], diff, 1.0, fit_sigma, max_move)
+        residual = problem.residual(matte)
+        # Cauchy loss at twice the robust spread of the first misfit inside the penumbra
+        # (beyond it the correction explains the image exactly): the texture is the noise
+        # there, a boulder or a saturated patch an outlier
+        m = matte[ys, xs]
+        inside = abs(diff) @ ((m > 0.02) & (m < 0.98)).astype(np.float64)
+        spread = np.abs(residual[inside > 0]) if (inside > 0).any() else np.abs(residual)
+        problem.scale = 2.0 * 1.4826 * float(np.median(spread)) + 1e-6
+        return problem
+
+    def residual(self, matte):
+        return self.diff @ (self.observed - self.lit + self.depth * matte[self.ys, self.xs])
+
+    def loss(self, residual) -> float:
+        return float(np.sum(np.log1p((residual / self.scale) ** 2)))
+
+    def state(self, polygons, sigma) -> _State:
+        matte = render_matte(polygons, self.shape, sigma)
+        residual = self.residual(matte)
+        return _State(polygons, sigma, matte, residual, self.loss(residual))
+
+    def jacobian(self, state: _State, segments) -> sp.csc_matrix:
+        fx, fy = self.xs.astype(np.float64), self.ys.astype(np.float64)
+        rows, cols, vals = [], [], []
+        for j, (_p, _i, line, u0, u1) in enumerate(segments):
+            idx, d_shift, d_rotation = _line_jacobian(line, u0, u1, fx, fy, state.sigma)
+            rows += [idx, idx]
+            cols += [np.full(len(idx), 2 * j), np.full(len(idx), 2 * j + 1)]
+            vals += [d_shift * self.depth[idx], d_rotation * self.depth[idx]]
+        n_params = 2 * len(segments)
+        jac = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                            shape=(len(self.ys), n_params))
+        if self.fit_sigma:
+            h = 0.02 * state.sigma
+            moved = render_matte(state.polygons, self.shape, state.sigma + h)
+            d_sigma = (moved - state.matte)[self.ys, self.xs] / h
+            jac = sp.hstack([jac, sp.csc_matrix((self.depth * d_sigma)[:, None])]).tocsc()
+        return (self.diff @ jac).tocsc()
+
+    def gauss_newton(self, state: _State, max_iterations: int):
+        """Levenberg-Marquardt steps (IRLS weights of the Cauchy loss) from `state`."""
+        damping = 1e-3
+        iterations = 0
+        for _ in range(max_iterations):
+            segments = _free_segments(state.polygons)
+            if not segments:
+                break
+            a = self.jacobian(state, segments)
+            weight = 1.0 / (1.0 + (state.residual / self.scale) ** 2)
+            weighted = (sp.diags(weight) @ a).T.tocsr()
+            hessian = (weighted @ a).toarray()
+            gradient = weighted @ state.residual
+            step = np.zeros(a.shape[1])
+            accepted = False
+            for _attempt in range(6):
+                step = np.linalg.solve(hessian + damping * np.diag(np.diag(hessian) + 1e-12),
+                                       -gradient)
+                sigma = state.sigma + (step[-1] if self.fit_sigma else 0.0)
+                trial = self.state(_moved(state.polygons, segments, step, self.max_move),
+                                   float(np.clip(sigma, 0.3, 30.0)))
+                if trial.cost < state.cost:
+                    # lines the step has made one are joined (whatever it costs: one line
+                    # from all the pixels beats two from half each)
+                    merged = _tidy(trial.polygons, self.max_move)
+                    if _count_lines(merged) < _count_lines(trial.polygons):
+                        trial = self.state(merged, trial.sigma)
+                    state = trial
+                    damping = max(damping / 3.0, 1e-6)
+                    accepted = True
+                    break
+                damping *= 4.0
+            iterations += int(accepted)
+            if not accepted or np.abs(step).max() < 0.01:
+                break
+        return state, iterations
+
+    def without_weakest_line(self, state: _State, max_prune_px: float):
+        """The outline without the short line whose removal costs least, if that is less
+        than the texture's misfit along the line's own length would be: a piece the image
+        does not need (a wiggle or a chamfer of the labelling). None if every line is
+        needed."""
+        best = None
+        for p, (vertices, lines, sign, is_hole, area) in enumerate(state.polygons):
+            if len(lines) <= 3:
+                continue
+            k = len(lines)
+            for i, line in enumerate(lines):
+                if line.kind == "border":
+                    continue
+                length = float(np.hypot(*(vertices[(i + 1) % k] - vertices[i])))
+                if length > max_prune_px:
+                    continue
+                new_vertices, new_lines = _without_line(vertices, lines, i, self.max_move)
+                polygons = list(state.polygons)
+                polygons[p] = (new_vertices, new_lines, sign, is_hole, area)
+                trial = self.state(polygons, state.sigma)
+                increase = trial.cost - state.cost
+                if increase < self.keep_px * max(length, 1.0) and (
+                        best is None or increase < best[0]):
+                    best = (increase, trial)
+        return None if best is None else best[1]
+
+
+def _count_lines(polygons) -> int:
+    return sum(len(p[1]) for p in polygons)
+
+
+def _difference_operator(ys, xs, shape, lag: int) -> sp.csr_matrix:
+    """Sparse (pairs x pixels) matrix of right and down neighbour differences inside the
+    pixel set ``(ys, xs)``."""
+    lookup = np.full(shape, -1, np.int64)
+    lookup[ys, xs] = np.arange(len(ys))
+    first, second = [], []
+    for dy, dx in ((0, lag), (lag, 0)):
+        ok = np.nonzero((ys + dy < shape[0]) & (xs + dx < shape[1]))[0]
+        other = lookup[ys[ok] + dy, xs[ok] + dx]
+        keep = other >= 0
+        first.append(ok[keep])
+        second.append(other[keep])
+    i, j = np.concatenate(first), np.concatenate(second)
+    rows = np.arange(len(i))
+    data = np.concatenate([-np.ones(len(i)), np.ones(len(i))])
+    return sp.csr_matrix((data, (np.concatenate([rows, rows]), np.concatenate([i, j]))),
+                         shape=(len(i), len(ys)))
+
+
+def _line_jacobian(line, u0, u1, xs, ys, sigma):
+    """d matte / d (shift, rotation) of one line at the pixels near it: the penumbra's
+    Gaussian integrated along the segment (and weighted by the distance from its middle)."""
+    rx, ry = xs - line.point[0], ys - line.point[1]
+    v = rx * line.normal[0] + ry * line.normal[1]
+    u = rx * line.direction[0] + ry * line.direction[1]
+    reach = 4.0 * sigma + 1.0
+    idx = np.nonzero((np.abs(v) < reach) & (u > u0 - reach) & (u < u1 + reach))[0]
+    v, u = v[idx], u[idx]
+    across = np.exp(-0.5 * (v / sigma) ** 2) * (_INV_SQRT_2PI / sigma)
+    t0, t1 = (u0 - u) / sigma, (u1 - u) / sigma
+    along = ndtr(t1) - ndtr(t0)
+    middle, half = 0.5 * (u0 + u1), max(0.5 * (u1 - u0), 1.0)
+    moment = (u - middle) * along + sigma * _INV_SQRT_2PI * (
+        np.exp(-0.5 * t0**2) - np.exp(-0.5 * t1**2))
+    return idx, across * along, across * moment / half
+
+
+def refine_outline(
+    image: np.ndarray,
+    polygons: list,
+    sigma_px: float,
+    lit_dn: np.ndarray,
+    depth_dn: np.ndarray,
+    valid: np.ndarray | None = None,
+    *,
+    max_iterations: int = 10,
+    lag_px: int = 1,
+    fit_sigma: bool = True,
+    binning: int = 1,
+    prune: bool = True,
+) -> OutlineFit:
+    """Fit every line of the outline (and the penumbra width) to the image at once.
+
+    Parameters
+    ----------
+    image : (H, W) array
+        Observed DN.
+    polygons : list
+        Starting outline (see `OutlineFit.polygons`), e.g. from the edge-by-edge fit.
+    sigma_px : float
+        Starting penumbra width.
+    lit_dn, depth_dn : (H, W) arrays
+        The scene without the shadow and the light a full shadow takes away (DN), so that
+        ``image ~ lit_dn - depth_dn * matte``.
+    valid : (H, W) bool array, optional
+        Pixels usable as evidence.
+    max_iterations : int
+        Gauss-Newton (Levenberg-Marquardt damped) steps at most.
+    lag_px : int
+        Neighbour distance of the differences the misfit is taken on.
+    fit_sigma : bool
+        Also fit the penumbra width.
+    prune : bool
+        After the fit, remove lines the image does not need (`_Problem.without_weakest_line`:
+        short pieces of the labelling's outline that only fit texture) and fit again.
+    binning : int
+        Fit on ``binning x binning`` binned pixels (a wide penumbra has its information at
+        coarse scales; the fit is that much faster); the matte is rendered at full
+        resolution.
+
+    Returns
+    -------
+    OutlineFit
+    """
+    if binning > 1:
+        return _refine_binned(image, polygons, sigma_px, lit_dn, depth_dn, valid,
+                              max_iterations, lag_px, fit_sigma, int(binning), prune)
+    image = np.asarray(image, np.float32)
+    shape = image.shape
+    max_move = 6.0 * sigma_px + 20.0
+    polygons = _tidy(polygons, max_move)
+    sigma = float(sigma_px)
+    matte = render_matte(polygons, shape, sigma)
+    problem = _Problem.build(image, matte, sigma, lit_dn, depth_dn, valid, lag_px, fit_sigma,
+                             max_move)
+    if problem is None:
+        return OutlineFit(polygons, sigma, matte, 0, 1.0)
+    state = _State(polygons, sigma, matte, problem.residual(matte))
+    first = state.cost = problem.loss(state.residual)
+    state, iterations = problem.gauss_newton(state, max_iterations)
+    removed = 0
+    while prune:
+        pruned = problem.without_weakest_line(state, max_prune_px=max(40.0, 8.0 * sigma))
+        if pruned is None:
+            break
+        state, more = problem.gauss_newton(pruned, max_iterations)
+        iterations += more
+        removed += 1
+    ratio = state.cost / first if first > 0 else 1.0
+    return OutlineFit(state.polygons, state.sigma, state.matte, iterations, ratio, removed)
+
+
+def _scaled_polygons(polygons, factor: float, shift: float):
+    """The outline in pixel coordinates ``x' = factor * x + shift``."""
+    out = []
+    for vertices, lines, sign, is_hole, area in polygons:
+        scaled = [_Line(line.point * factor + shift, line.direction, line.normal, line.kind)
+                  for line in lines]
+        out.append((np.asarray(vertices) * factor + shift, scaled, sign, is_hole,
+                    area * factor * factor))
+    return out
+
+
+def _bin(values: np.ndarray, b: int) -> np.ndarray:
+    h, w = values.shape
+    cropped = np.asarray(values, np.float32)[: h - h % b, : w - w % b]
+    return cropped.reshape(h // b, b, w // b, b).mean(axis=(1, 3))
+
+
+def _refine_binned(image, polygons, sigma_px, lit_dn, depth_dn, valid, max_iterations,
+                   lag_px, fit_sigma, b, prune):
+    """`refine_outline` on binned pixels. A binned pixel's centre is at ``b x + (b - 1) / 2``
+    full-resolution pixels; its footprint (variance b**2 / 12) replaces the pixel's own."""
+    shape = np.asarray(image).shape
+    shift = (b - 1) / 2.0
+    small_valid = None if valid is None else _bin(np.asarray(valid, np.float32), b) > 0.999
+    penumbra_var = max(sigma_px**2 - 1.0 / 12.0, 0.01)
+    small_sigma = float(np.sqrt((penumbra_var + b * b / 12.0) / (b * b)))
+    fit = refine_outline(
+        _bin(image, b), _scaled_polygons(polygons, 1.0 / b, -shift / b), small_sigma,
+        _bin(lit_dn, b), _bin(depth_dn, b), small_valid, max_iterations=max_iterations,
+        lag_px=lag_px, fit_sigma=fit_sigma, prune=prune,
+    )
+    full = _scaled_polygons(fit.polygons, float(b), shift)
+    sigma = float(np.sqrt(max(fit.sigma_px**2 * b * b - b * b / 12.0, 0.01) + 1.0 / 12.0))
+    return OutlineFit(full, sigma, render_matte(full, shape, sigma), fit.iterations,
+                      fit.misfit_ratio, fit.removed_lines)
