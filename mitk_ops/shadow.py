@@ -1104,16 +1104,16 @@ def _estimate_outline(image, mask, valid, window_px, refined_next: bool = False)
     ), polygons
 
 
-def _refine_matte(image, matte, matte_fit, polygons, gain_map, offset_map, usable):
+def _refine_matte(image, matte, matte_fit, polygons, gain_map, offset_map, usable, distance):
     """The outline fitted as a whole (`refine_outline`) against the corrected scene.
 
-    The scene without the shadow is known outside the penumbra band (the correction) and
-    interpolated across it (normalised Gaussian convolution at the band's scale); the fit
-    is kept when the image prefers it.
+    `distance` is the signed distance to ``matte >= 0.5``. The scene without the shadow is
+    known outside the penumbra band (the correction) and interpolated across it (normalised
+    Gaussian convolution at the band's scale); the fit is kept when the image prefers it.
     """
     corrected = apply_correction(image, matte, gain_map, offset_map)
     reach = matte_fit.band_px + 2.0
-    known = (np.abs(signed_distance(matte >= 0.5, precise=False)) > reach) & usable
+    known = (np.abs(distance) > reach) & usable
     scale = max(reach, 3.0)
     num = cv2.GaussianBlur(np.where(known, corrected, 0).astype(np.float32), (0, 0), scale)
     den = cv2.GaussianBlur(known.astype(np.float32), (0, 0), scale)
@@ -1367,7 +1367,7 @@ def correct_shadow(
             offset_map = _upsample(o_s, block, image.shape)
     if polygons and refine_outline_fit:
         matte, matte_fit = _refine_matte(image, matte, matte_fit, polygons, gain_map,
-                                         offset_map, usable)
+                                         offset_map, usable, distance)
         band = matte_fit.band_px
     corrected = apply_correction(image, matte, gain_map, offset_map)
     return ShadowCorrection(

@@ -29,6 +29,11 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.special import ndtr
 
+# Cauchy loss scale, in standard deviations of the misfit
+_CAUCHY_C = 2.0
+# E[x rho'(x)] of that loss for standard normal x: the weight of the variance's log that
+# keeps the fit unbiased where the misfit's spread depends on the matte (composite likelihood)
+_KAPPA = 0.31423
 _INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
 # consecutive lines closer than this to parallel do not define a corner
 _MIN_CORNER_SIN = np.sin(np.radians(3.0))
@@ -278,7 +283,8 @@ class OutlineFit:
     iterations : int
         Gauss-Newton steps taken.
     misfit_ratio : float
-        Final over initial robust misfit (< 1: the image prefers the refined outline).
+        ``1 - (initial - final) / |initial|`` of the loss: below 1 when the image prefers
+        the refined outline.
     removed_lines : int
         Lines pruned as not needed by the image.
     """
@@ -311,9 +317,13 @@ class _Problem:
     lit: np.ndarray
     depth: np.ndarray
     diff: sp.csr_matrix
-    scale: float
     fit_sigma: bool
     max_move: float
+    half_pairs: sp.csr_matrix | None = None  # (pairs x pixels): a pair's mean
+    attenuation: np.ndarray | None = None  # the shadow's dimming 1 - 1/gain, per pixel
+    d_light: sp.csr_matrix | None = None  # d (pair's light) / d (pixel's matte)
+    texture_var: float = 0.0
+    sensor_var: float = 0.0
     # the loss a line must save to be kept: the texture's misfit over this many px of edge
     # (a whitened residual costs ~0.2 on average)
     keep_px: float = 5.0
@@ -334,45 +344,73 @@ class _Problem:
         diff = _difference_operator(ys, xs, shape, max(int(lag_px), 1))
         problem = cls(shape, ys, xs, image[ys, xs].astype(np.float64),
                       np.asarray(lit_dn, np.float64)[ys, xs],
-                      np.asarray(depth_dn, np.float64)[ys, xs], diff, 1.0, fit_sigma, max_move)
+                      np.asarray(depth_dn, np.float64)[ys, xs], diff, fit_sigma, max_move)
         residual = problem.residual(matte)
-        # Cauchy loss at twice the robust spread of the first misfit inside the penumbra
-        # (beyond it the correction explains the image exactly): the texture is the noise
-        # there, a boulder or a saturated patch an outlier
-        m = matte[ys, xs]
-        inside = abs(diff) @ ((m > 0.02) & (m < 0.98)).astype(np.float64)
-        spread = np.abs(residual[inside > 0]) if (inside > 0).any() else np.abs(residual)
-        problem.scale = 2.0 * 1.4826 * float(np.median(spread)) + 1e-6
+        problem.half_pairs = (abs(diff) * 0.5).tocsr()
+        problem.attenuation = np.clip(problem.depth / np.maximum(problem.lit, 1.0), 0.0, 0.95)
+        problem.d_light = -(problem.half_pairs.multiply(problem.attenuation[None, :])).tocsr()
+        # The misfit is the texture the interpolation cannot know, dimmed by the shadow, plus
+        # the sensor's noise: its variance per pair is texture_var * light**2 + sensor_var,
+        # both measured on the two sides of the penumbra. Modelled, because a fit with one
+        # spread for all prefers the bigger shadow that dims the misfit.
+        pair_m = problem.half_pairs @ matte[ys, xs]
+        lit_side = (pair_m > 0.003) & (pair_m < 0.1)
+        shadow_side = (pair_m > 0.9) & (pair_m < 0.997)
+        if lit_side.sum() < 50 or shadow_side.sum() < 50:
+            return None
+        shadow_light = 1.0 - float(np.median(
+            (problem.half_pairs @ problem.attenuation)[shadow_side]))
+        v_lit = (1.4826 * float(np.median(np.abs(residual[lit_side])))) ** 2
+        v_shadow = (1.4826 * float(np.median(np.abs(residual[shadow_side])))) ** 2
+        problem.texture_var = max((v_lit - v_shadow) / max(1.0 - shadow_light**2, 1e-3), 0.0)
+        problem.sensor_var = max(v_lit - problem.texture_var, 0.01 * v_lit, 1e-6)
         return problem
+
+    def variance(self, matte):
+        """Per pair: the misfit's variance where the light is what `matte` leaves."""
+        m = matte[self.ys, self.xs]
+        light = self.half_pairs @ (1.0 - self.attenuation * m)
+        return self.texture_var * light**2 + self.sensor_var, light
 
     def residual(self, matte):
         return self.diff @ (self.observed - self.lit + self.depth * matte[self.ys, self.xs])
 
-    def loss(self, residual) -> float:
-        return float(np.sum(np.log1p((residual / self.scale) ** 2)))
+    def loss(self, residual, matte) -> float:
+        """Cauchy loss of the misfit in units of its modelled spread, plus the spread's log
+        (a scale family's negative log density, weighted so that the estimating equation
+        is unbiased for Gaussian misfits): a boulder or a saturated patch is an outlier."""
+        v, _ = self.variance(matte)
+        return float(np.sum(np.log1p(residual**2 / (_CAUCHY_C**2 * v))
+                            + 0.5 * _KAPPA * np.log(v)))
 
     def state(self, polygons, sigma) -> _State:
         matte = render_matte(polygons, self.shape, sigma)
         residual = self.residual(matte)
-        return _State(polygons, sigma, matte, residual, self.loss(residual))
+        return _State(polygons, sigma, matte, residual, self.loss(residual, matte))
 
-    def jacobian(self, state: _State, segments) -> sp.csc_matrix:
+    def jacobian(self, state: _State, segments):
+        """``(d matte / d params at the band's pixels, d residual / d params)``."""
         fx, fy = self.xs.astype(np.float64), self.ys.astype(np.float64)
-        rows, cols, vals = [], [], []
+        rows, cols, vals, vals_m = [], [], [], []
         for j, (_p, _i, line, u0, u1) in enumerate(segments):
             idx, d_shift, d_rotation = _line_jacobian(line, u0, u1, fx, fy, state.sigma)
             rows += [idx, idx]
             cols += [np.full(len(idx), 2 * j), np.full(len(idx), 2 * j + 1)]
             vals += [d_shift * self.depth[idx], d_rotation * self.depth[idx]]
+            vals_m += [d_shift, d_rotation]
         n_params = 2 * len(segments)
         jac = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                             shape=(len(self.ys), n_params))
+        jac_m = sp.csc_matrix((np.concatenate(vals_m), (np.concatenate(rows),
+                                                         np.concatenate(cols))),
+                              shape=(len(self.ys), n_params))
         if self.fit_sigma:
             h = 0.02 * state.sigma
             moved = render_matte(state.polygons, self.shape, state.sigma + h)
             d_sigma = (moved - state.matte)[self.ys, self.xs] / h
             jac = sp.hstack([jac, sp.csc_matrix((self.depth * d_sigma)[:, None])]).tocsc()
-        return (self.diff @ jac).tocsc()
+            jac_m = sp.hstack([jac_m, sp.csc_matrix(d_sigma[:, None])]).tocsc()
+        return jac_m, (self.diff @ jac).tocsc()
 
     def gauss_newton(self, state: _State, max_iterations: int):
         """Levenberg-Marquardt steps (IRLS weights of the Cauchy loss) from `state`."""
@@ -382,20 +420,31 @@ class _Problem:
             segments = _free_segments(state.polygons)
             if not segments:
                 break
-            a = self.jacobian(state, segments)
-            weight = 1.0 / (1.0 + (state.residual / self.scale) ** 2)
+            jac_m, a = self.jacobian(state, segments)
+            r = state.residual
+            previous, gain = state.cost, 0.0
+            v, light = self.variance(state.matte)
+            c2v = _CAUCHY_C**2 * v
+            # Gauss-Newton on the loss (its IRLS weights), the gradient also through the
+            # spread: d loss / d v per pair, d v / d params through the pair's light
+            weight = 2.0 / (c2v + r**2)
             weighted = (sp.diags(weight) @ a).T.tocsr()
             hessian = (weighted @ a).toarray()
-            gradient = weighted @ state.residual
+            d_v = -r**2 / (v * (c2v + r**2)) + 0.5 * _KAPPA / v
+            dv_dparams = sp.diags(2.0 * self.texture_var * light) @ (self.d_light @ jac_m)
+            gradient = weighted @ r + dv_dparams.T @ d_v
             step = np.zeros(a.shape[1])
             accepted = False
             for _attempt in range(6):
-                step = np.linalg.solve(hessian + damping * np.diag(np.diag(hessian) + 1e-12),
-                                       -gradient)
+                # Marquardt's scaling, with a floor for parameters the pixels barely see
+                # (a line of a few pixels)
+                diagonal = np.maximum(np.diag(hessian), 1e-6 * np.diag(hessian).max() + 1e-12)
+                step = np.linalg.solve(hessian + damping * np.diag(diagonal), -gradient)
                 sigma = state.sigma + (step[-1] if self.fit_sigma else 0.0)
                 trial = self.state(_moved(state.polygons, segments, step, self.max_move),
                                    float(np.clip(sigma, 0.3, 30.0)))
                 if trial.cost < state.cost:
+                    gain = state.cost - trial.cost
                     # lines the step has made one are joined (whatever it costs: one line
                     # from all the pixels beats two from half each)
                     merged = _tidy(trial.polygons, self.max_move)
@@ -407,7 +456,7 @@ class _Problem:
                     break
                 damping *= 4.0
             iterations += int(accepted)
-            if not accepted or np.abs(step).max() < 0.01:
+            if not accepted or np.abs(step).max() < 0.01 or gain < 1e-6 * abs(previous):
                 break
         return state, iterations
 
@@ -487,7 +536,7 @@ def refine_outline(
     depth_dn: np.ndarray,
     valid: np.ndarray | None = None,
     *,
-    max_iterations: int = 10,
+    max_iterations: int = 20,
     lag_px: int = 1,
     fit_sigma: bool = True,
     binning: int = 1,
@@ -540,7 +589,7 @@ def refine_outline(
     if problem is None:
         return OutlineFit(polygons, sigma, matte, 0, 1.0)
     state = _State(polygons, sigma, matte, problem.residual(matte))
-    first = state.cost = problem.loss(state.residual)
+    first = state.cost = problem.loss(state.residual, matte)
     state, iterations = problem.gauss_newton(state, max_iterations)
     removed = 0
     while prune:
@@ -550,7 +599,7 @@ def refine_outline(
         state, more = problem.gauss_newton(pruned, max_iterations)
         iterations += more
         removed += 1
-    ratio = state.cost / first if first > 0 else 1.0
+    ratio = 1.0 - (first - state.cost) / max(abs(first), 1e-12)
     return OutlineFit(state.polygons, state.sigma, state.matte, iterations, ratio, removed)
 
 
@@ -566,9 +615,10 @@ def _scaled_polygons(polygons, factor: float, shift: float):
 
 
 def _bin(values: np.ndarray, b: int) -> np.ndarray:
+    """Means over ``b x b`` blocks (a partial last row or column of blocks dropped)."""
     h, w = values.shape
-    cropped = np.asarray(values, np.float32)[: h - h % b, : w - w % b]
-    return cropped.reshape(h // b, b, w // b, b).mean(axis=(1, 3))
+    cropped = np.ascontiguousarray(np.asarray(values, np.float32)[: h - h % b, : w - w % b])
+    return cv2.resize(cropped, (w // b, h // b), interpolation=cv2.INTER_AREA)
 
 
 def _refine_binned(image, polygons, sigma_px, lit_dn, depth_dn, valid, max_iterations,
