@@ -405,9 +405,9 @@ class _Problem:
                                                          np.concatenate(cols))),
                               shape=(len(self.ys), n_params))
         if self.fit_sigma:
-            h = 0.02 * state.sigma
-            moved = render_matte(state.polygons, self.shape, state.sigma + h)
-            d_sigma = (moved - state.matte)[self.ys, self.xs] / h
+            # a Gaussian blur solves the heat equation: d matte / d sigma = sigma * laplacian
+            laplacian = cv2.Laplacian(state.matte, cv2.CV_32F, borderType=cv2.BORDER_REFLECT)
+            d_sigma = state.sigma * laplacian[self.ys, self.xs].astype(np.float64)
             jac = sp.hstack([jac, sp.csc_matrix((self.depth * d_sigma)[:, None])]).tocsc()
             jac_m = sp.hstack([jac_m, sp.csc_matrix(d_sigma[:, None])]).tocsc()
         return jac_m, (self.diff @ jac).tocsc()

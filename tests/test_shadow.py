@@ -265,10 +265,10 @@ def test_the_true_matte_would_leave_no_boundary_artifact(penumbra_px):
 
 _BAND_NOT_YET = pytest.mark.xfail(strict=True, reason=(
     "issue 6 asks for band error <= 1.5x far error; the outline fitted as a whole "
-    "(shadow_outline.refine_outline) reaches it for a 3 px penumbra but not yet for wider "
-    "ones, where the texture, not the geometry, limits the edge position: 1.70 (8 px) and "
-    "2.00 (15 px) here (medians over 8 seeds 2.13 and 2.54), the true matte 1.12 and 1.25 "
-    "with the same correction maps; see docs/shadow.md"))
+    "(shadow_outline.refine_outline) reaches it here for a 3 px penumbra (in 8 of 16 seeds) "
+    "but not for wider ones, where the texture, not the geometry, limits the edge position: "
+    "1.71 (8 px) and 2.00 (15 px) here, medians over 16 seeds 2.23 and 2.82; the true matte "
+    "1.12 and 1.25 with the same correction maps; see docs/shadow.md"))
 
 
 @pytest.mark.parametrize("penumbra_px", [
