@@ -129,8 +129,9 @@ def serve_deployments(
     """
     from prefect import serve
 
-    from flows.runners import RUNNER_ENV, WORKERS_ENV
+    from flows.runners import RUNNER_ENV, WORKERS_ENV, install_zombie_automation
 
+    install_zombie_automation()
     if runner:
         os.environ[RUNNER_ENV] = runner
     if workers:

@@ -52,6 +52,15 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``mitk`` console script; returns the exit status."""
     # Offline machines: Prefect's analytics heartbeat only produces lock errors there.
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    from flows.automations import configure_heartbeat
+
+    try:
+        # before Prefect reads its settings: flow runs' heartbeats are how a killed run is
+        # told from a running one (flows.automations)
+        configure_heartbeat()
+    except BadInputError as exc:
+        print(f"mitk: error: {exc}", file=sys.stderr)
+        return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

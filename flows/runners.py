@@ -94,6 +94,27 @@ def embedded_server_mode() -> bool:
     return not get_current_settings().api.url
 
 
+def install_zombie_automation() -> bool:
+    """With a real Prefect server, make sure it marks killed mitk runs *Crashed*
+    (`flows.automations.ensure_zombie_automation`); a warning on stderr, not a failure,
+    when the server refuses. Returns whether the automation is in place."""
+    if embedded_server_mode():
+        return False  # the embedded server ends with this process
+    from prefect.settings import get_current_settings
+
+    from flows.automations import ensure_zombie_automation, heartbeat_seconds
+
+    try:
+        ensure_zombie_automation(get_current_settings().flows.heartbeat_frequency
+                                 or heartbeat_seconds())
+    except Exception as exc:  # noqa: BLE001 - a missing safety net must not stop the run
+        print(f"mitk: warning: could not install the automation that marks killed runs "
+              f"Crashed ({type(exc).__name__}: {exc}); such runs stay Running until "
+              "cancelled", file=sys.stderr)
+        return False
+    return True
+
+
 def check_runner(spec: str | None) -> tuple[str, str | None]:
     """`parse_runner`, refusing worker processes without a real Prefect server.
 

@@ -2,7 +2,8 @@
 
 A Dask LocalCluster of two worker processes makes the same products as threads; a process
 killed (SIGKILL) in the middle of writing a merge leaves no partial product and a consistent
-catalog, and the rerun completes; two runs of one downlink at once corrupt nothing.
+catalog, the rerun completes, and the server marks the killed run Crashed once its
+heartbeats stop; two runs of one downlink at once corrupt nothing.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import sys
 import time
 from pathlib import Path
 
+import httpx
 import pytest
 import tifffile
 
@@ -77,7 +79,17 @@ def client_env(server, home: Path) -> dict[str, str]:
     env.update(server.client_env() if server else {})
     env["PREFECT_HOME"] = str(home)
     env["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
+    # the shortest heartbeat Prefect allows: a killed run is marked Crashed 90 s after its
+    # last heartbeat (flows.automations)
+    env["MITK_HEARTBEAT_S"] = "30"
     return env
+
+
+def flow_runs(server, **filters) -> list[dict]:
+    """The server's flow runs (REST API ``/flow_runs/filter``)."""
+    response = httpx.post(f"{server.api_url}/flow_runs/filter", json=filters, timeout=30)
+    response.raise_for_status()
+    return response.json()
 
 
 def mitk(*args: str, env: dict[str, str], script: Path | None = None,
@@ -192,9 +204,12 @@ def test_killed_in_the_middle_of_a_merge_then_rerun(prefect_server, demo_inbox, 
         assert killed.status == "running"
     assert_consistent(store)
 
-    # The rerun: a fresh run (the killed one stays Running in Prefect until cancelled).
-    # Time passes: the temporary files the kill left (this one, and any other stack's write
-    # caught half-way) are now clearly dead.
+    killed_at = time.monotonic()
+    running = flow_runs(prefect_server, flow_runs={"state": {"type": {"any_": ["RUNNING"]}}})
+    assert len(running) == 1  # the killed run: nothing told the server it ended
+
+    # The rerun: a fresh run. Time passes: the temporary files the kill left (this one, and
+    # any other stack's write caught half-way) are now clearly dead.
     old = time.time() - 3600
     for leftover in store.rglob(".*.tmp"):
         os.utime(leftover, (old, old))
@@ -208,6 +223,19 @@ def test_killed_in_the_middle_of_a_merge_then_rerun(prefect_server, demo_inbox, 
         assert {s.status for r in catalog.rovers() for s in catalog.sols(r)} == {"done"}
     assert_consistent(store)
     assert not [p for p in store.rglob(".*.tmp")]
+
+    # Meanwhile the server noticed that the killed run's heartbeats stopped: it is Crashed,
+    # with the reason, and nothing else is (the rerun Completed).
+    deadline = killed_at + 240
+    while time.monotonic() < deadline:
+        killed_run = flow_runs(prefect_server, flow_runs={"id": {"any_": [running[0]["id"]]}})[0]
+        if killed_run["state"]["type"] != "RUNNING":
+            break
+        time.sleep(5)
+    assert killed_run["state"]["type"] == "CRASHED", killed_run["state"]
+    assert "No heartbeat" in killed_run["state"]["message"]
+    states = [r["state"]["type"] for r in flow_runs(prefect_server)]
+    assert states.count("CRASHED") == 1 and "RUNNING" not in states
 
 
 def test_two_runs_of_one_downlink_at_once_corrupt_nothing(prefect_server, demo_inbox,

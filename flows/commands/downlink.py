@@ -76,11 +76,16 @@ def run_flow(flow: Any, args: argparse.Namespace, **parameters: Any) -> tuple[An
         For a runner that needs a real Prefect server in embedded mode, or when the flow
         failed on bad input (e.g. an unknown stack).
     """
-    from flows.runners import check_runner, make_task_runner
+    from prefect import tags
+
+    from flows.automations import RUN_TAG
+    from flows.runners import check_runner, install_zombie_automation, make_task_runner
 
     check_runner(args.runner)
     runner = make_task_runner(args.runner, args.workers)
-    state = flow.with_options(task_runner=runner)(**parameters, return_state=True)
+    install_zombie_automation()
+    with tags(RUN_TAG):
+        state = flow.with_options(task_runner=runner)(**parameters, return_state=True)
     result = state.result(raise_on_failure=False)
     if isinstance(result, BadInputError):
         raise result
