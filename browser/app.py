@@ -15,6 +15,7 @@ from __future__ import annotations
 import mimetypes
 import threading
 from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
@@ -153,8 +154,19 @@ def _parse_sol(text: str) -> int:
     return int(text)
 
 
-def _status_note(stack: StackSummary) -> str | None:
+#: A step running longer than this has lost its run (no step of one stack takes minutes).
+STALLED_AFTER = timedelta(minutes=30)
+
+
+def _status_note(stack: StackSummary, now: datetime | None = None) -> str | None:
     if stack.status == "running":
+        record = stack.steps.get(stack.running_step or "")
+        now = now or datetime.now(UTC)
+        if record is not None and now - record.updated_at > STALLED_AFTER:
+            started = record.updated_at.astimezone(UTC).strftime("%Y-%m-%d %H:%M UTC")
+            return (f"stalled: step {stack.running_step} started {started} and never "
+                    "finished; its run was probably killed. Rerun it (mitk reprocess "
+                    f"{stack.stack_id}, or Retry in the Prefect dashboard)")
         return f"processing: step {stack.running_step} is running"
     if stack.status == "pending":
         done = [s for s, rec in stack.steps.items() if rec.status == "done"]

@@ -14,7 +14,7 @@ from browser_fixtures import FAILED_ERROR, build_fixture_store
 
 from browser.app import create_app, resolve_store_file
 from mitk_ops.errors import BadInputError
-from store.catalog import CATALOG_URL_ENV
+from store.catalog import CATALOG_URL_ENV, Catalog
 from store.layout import StackPaths
 from store.manifest import read_manifest
 from store.previews import read_previews
@@ -163,6 +163,21 @@ def test_processing_and_stale_stacks_say_so(client):
     assert "still being processed" in running
     stale = client.get("/rovers/opportunity/sols/1234/stacks/opp-1234-b").text
     assert re.search(r'id="status-note">stale: merge made by an older algorithm version', stale)
+
+
+def test_a_step_running_for_hours_is_shown_stalled_with_what_to_do(store):
+    """A run killed mid-step leaves the step `running` in the catalog: after half an hour
+    the page stops saying "processing" and says how to finish the stack."""
+    from browser.app import STALLED_AFTER, _status_note
+
+    with Catalog(store.root) as catalog:
+        stack = catalog.stack("sim-0002-a")
+    started = stack.steps["register"].updated_at
+    assert _status_note(stack, now=started + STALLED_AFTER / 2) == (
+        "processing: step register is running")
+    note = _status_note(stack, now=started + 4 * STALLED_AFTER)
+    assert note.startswith(f"stalled: step register started {started:%Y-%m-%d %H:%M} UTC")
+    assert "mitk reprocess sim-0002-a" in note
 
 
 @pytest.mark.parametrize(
