@@ -14,7 +14,11 @@ from all of its pixels, with corners where the lines meet, against a model of th
 it interpolated), ``depth`` the light the full shadow takes away there. Because the rock's
 texture has a power spectrum falling about as 1/f**2 (what it leaves of ``lit`` unexplained
 is mostly coarse), the misfit is taken on neighbour differences, where that texture is about
-white: the least-squares fit is then close to the best linear one. The matte is the outline's
+white. Its spread is modelled per pair: the unexplained texture is dimmed with the light
+the matte leaves, the sensor's noise is not; the loss is a Cauchy density's negative log in
+those units (a composite likelihood), because a fit with one spread everywhere prefers the
+bigger shadow that dims the misfit. Short lines the image does not need (the labelling's
+wiggles and chamfers) are pruned after the fit. The matte is the outline's
 sub-pixel coverage blurred by the penumbra; its derivative along a line's normal is, to first
 order, the Gaussian integrated along the segment (closed form), so each Gauss-Newton step
 needs one render.
@@ -324,8 +328,9 @@ class _Problem:
     d_light: sp.csr_matrix | None = None  # d (pair's light) / d (pixel's matte)
     texture_var: float = 0.0
     sensor_var: float = 0.0
-    # the loss a line must save to be kept: the texture's misfit over this many px of edge
-    # (a whitened residual costs ~0.2 on average)
+    # a short line is kept when removing it costs more loss than this per px of its length
+    # (chosen on 8 simulated scenes x 3 penumbrae: 0 keeps texture-fitted wiggles, 10 drops
+    # real short edges)
     keep_px: float = 5.0
 
     @classmethod
