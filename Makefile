@@ -23,4 +23,5 @@ bench: install
 	$(BIN)/python bench/bench_stack.py
 	$(BIN)/python bench/bench_pds.py
 	$(BIN)/python bench/bench_shadow.py
+	$(BIN)/python bench/bench_shadow_accuracy.py
 	$(BIN)/python bench/bench_browser.py

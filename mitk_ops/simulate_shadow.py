@@ -21,6 +21,8 @@ in a wider box (the instrument turret).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
@@ -231,3 +233,86 @@ def textured_scene(
         acc += octave / (octave.std() + 1e-12)
     acc = (acc - acc.mean()) / (acc.std() + 1e-12)
     return np.maximum(mean_dn + std_dn * acc, 1.0).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class ShadowScene:
+    """A simulated cast shadow with its ground truth.
+
+    Attributes
+    ----------
+    matte : (H, W) float32 ndarray
+        True matte, 0 lit .. 1 full shadow.
+    lit : (H, W) float32 ndarray
+        The scene without the shadow, DN (noise-free).
+    observed : (H, W) float32 ndarray
+        What the MI records: shadowed, with shot, read and quantisation noise, DN.
+    """
+
+    matte: np.ndarray
+    lit: np.ndarray
+    observed: np.ndarray
+
+
+def shadowed_scene(
+    shape: tuple[int, int] = (512, 512),
+    penumbra_px: float = 8.0,
+    seed: int = 0,
+    *,
+    coverage: float = 0.25,
+    transmission: float = 0.35,
+    offset_dn: float = 40.0,
+    texture_dn: float = 300.0,
+) -> ShadowScene:
+    """An arm's cast shadow on an MI-like textured scene, with the MI's noise.
+
+    The scene of the shadow tests and benchmarks: `cast_shadow_matte` (seed `seed`) over
+    `textured_scene` (2000 DN, seed ``seed + 10``), `apply_shadow`, then
+    `mitk_ops.simulate.add_sensor_noise` (seed `seed`).
+    """
+    from mitk_ops.simulate import add_sensor_noise
+
+    matte = cast_shadow_matte(shape, coverage=coverage, penumbra_px=penumbra_px, seed=seed)
+    lit = textured_scene(shape, 2000.0, texture_dn, seed=seed + 10)
+    shadowed = apply_shadow(lit, matte, transmission, offset_dn)
+    observed = add_sensor_noise(shadowed, np.random.default_rng(seed)).astype(np.float32)
+    return ShadowScene(matte, lit, observed)
+
+
+def boundary_bands(matte_true: np.ndarray, penumbra_px: float):
+    """``(band, far)`` masks: within `penumbra_px` of the true shadow's edge, and beyond
+    ``2 penumbra_px + 8`` px of it."""
+    from mitk_ops.shadow import signed_distance
+
+    distance = signed_distance(np.asarray(matte_true) >= 0.5)
+    return np.abs(distance) <= penumbra_px, np.abs(distance) > 2 * penumbra_px + 8
+
+
+def boundary_error_ratio(
+    matte_true: np.ndarray, lit: np.ndarray, corrected: np.ndarray, penumbra_px: float
+) -> float:
+    """RMS error of a shadow correction in the penumbra band over the RMS error far from the
+    edge, side by side: 1 means no boundary artifact at all.
+
+    Each side's constant misfit far from the edge (a gain/offset error, not a boundary
+    artifact, and shared by the band) is removed first, and the far error is taken with the
+    band's own mix of shadowed and lit pixels.
+
+    Parameters
+    ----------
+    matte_true, lit : (H, W) arrays
+        Ground truth (`ShadowScene`).
+    corrected : (H, W) array
+        The corrected image, DN.
+    penumbra_px : float
+        The band's half-width (`boundary_bands`).
+    """
+    band, far = boundary_bands(matte_true, penumbra_px)
+    err = np.asarray(corrected, np.float64) - lit
+    shadowed = np.asarray(matte_true) >= 0.5
+    for side in (shadowed, ~shadowed):
+        err[side] -= err[far & side].mean()
+    share = (band & shadowed).sum() / band.sum()
+    far_ms = (share * np.mean(err[far & shadowed] ** 2)
+              + (1 - share) * np.mean(err[far & ~shadowed] ** 2))
+    return float(np.sqrt(np.mean(err[band] ** 2) / far_ms))

@@ -33,8 +33,11 @@ from mitk_ops.shadow_outline import refine_outline
 from mitk_ops.simulate import add_sensor_noise
 from mitk_ops.simulate_shadow import (
     apply_shadow,
+    boundary_bands,
+    boundary_error_ratio,
     cast_shadow_matte,
     penumbra_sigma,
+    shadowed_scene,
     textured_scene,
 )
 from tests.conftest import MI_FRAME
@@ -50,11 +53,9 @@ TRUE_OFFSET = -SHADOW_OFFSET_DN / TRANSMISSION
 def scene(penumbra_px: float, seed: int = 0, transmission: float = TRANSMISSION,
           texture_dn: float = 300.0):
     """(true matte, lit radiance, observed image) of a simulated cast shadow."""
-    matte = cast_shadow_matte(SHAPE, coverage=0.25, penumbra_px=penumbra_px, seed=seed)
-    lit = textured_scene(SHAPE, 2000.0, texture_dn, seed=seed + 10)
-    shadowed = apply_shadow(lit, matte, transmission, SHADOW_OFFSET_DN)
-    observed = add_sensor_noise(shadowed, np.random.default_rng(seed)).astype(np.float32)
-    return matte, lit, observed
+    simulated = shadowed_scene(SHAPE, penumbra_px, seed, transmission=transmission,
+                               offset_dn=SHADOW_OFFSET_DN, texture_dn=texture_dn)
+    return simulated.matte, simulated.lit, simulated.observed
 
 
 @cache
@@ -201,8 +202,7 @@ def test_penumbra_and_linear_correction_are_fitted(penumbra_px):
 
 
 def _band_far(penumbra_px, matte_true):
-    distance = signed_distance(matte_true >= 0.5)
-    return np.abs(distance) <= penumbra_px, np.abs(distance) > 2 * penumbra_px + 8
+    return boundary_bands(matte_true, penumbra_px)
 
 
 @pytest.mark.parametrize("penumbra_px", [3.0, 8.0, 15.0])
@@ -229,24 +229,6 @@ def test_soft_matte_beats_the_binary_correction_at_the_boundary(penumbra_px):
           f"fringe {fringe_soft:.0f} vs {fringe_binary:.0f} DN")
     assert rms_soft < rms_binary / 2.0
     assert fringe_soft < fringe_binary / 3.0
-
-
-def boundary_error_ratio(matte_true, lit, corrected, penumbra_px):
-    """RMS error in the penumbra band over RMS error far from the edge, side by side.
-
-    Each side's constant misfit far from the edge (a gain/offset error, not a boundary
-    artifact, and shared by the band) is removed first, and the far error is taken with the
-    band's own mix of shadowed and lit pixels: 1 means no boundary artifact at all.
-    """
-    band, far = _band_far(penumbra_px, matte_true)
-    err = corrected - lit
-    shadowed = matte_true >= 0.5
-    for side in (shadowed, ~shadowed):
-        err[side] -= err[far & side].mean()
-    share = (band & shadowed).sum() / band.sum()
-    far_ms = (share * np.mean(err[far & shadowed] ** 2)
-              + (1 - share) * np.mean(err[far & ~shadowed] ** 2))
-    return float(np.sqrt(np.mean(err[band] ** 2) / far_ms))
 
 
 @pytest.mark.parametrize("penumbra_px", [3.0, 8.0, 15.0])
