@@ -35,6 +35,9 @@ texture cancels and the blurred step remains: the cut's contour is split into st
 become many short ones), each long edge is re-fitted as a line in 32 px windows, corners are
 re-intersected, and the silhouette is rendered with sub-pixel coverage and blurred by the
 fitted penumbra (a shadow edge is the occluder's silhouette blurred by the sun's disc).
+Once the correction is fitted, the whole outline is fitted again at once, every line from
+all of its pixels against the corrected scene (`mitk_ops.shadow_outline.refine_outline`),
+which more than halves the matte's error in the penumbra.
 
 `boundary_weights` gives registration and merging per-pixel weights that are zero on the
 shadow edge, so the edge neither drags the homography nor wins the sharpness contest.
@@ -58,7 +61,12 @@ from mitk_ops.shadow_outline import (
     render_matte,
 )
 
+#: Products of another version are stale (backfill redoes them). 1.1: the whole outline
+#: fitted at once (`mitk_ops.shadow_outline`).
+ALGORITHM_VERSION = "shadow-1.1"
+
 __all__ = [
+    "ALGORITHM_VERSION",
     "EdgeProfile",
     "MatteFit",
     "MixtureFit",
