@@ -485,3 +485,35 @@ def test_apply_correction_inverts_apply_shadow():
     np.testing.assert_allclose(apply_correction(shadowed, matte, 1 / 0.4, -25.0 / 0.4), lit,
                                rtol=1e-5)
     np.testing.assert_allclose(shadowed[matte == 1], 0.4 * lit[matte == 1] + 25.0, rtol=1e-5)
+
+
+@pytest.mark.parametrize("shape, coverage, penumbra_px, transmission, seed", [
+    ((256, 640), 0.33, 8.0, 0.29, 1),
+    ((512, 256), 0.23, 8.0, 0.42, 2),
+    ((384, 256), 0.45, 1.0, 0.59, 3),
+    ((256, 256), 0.58, 0.0, 0.47, 4),
+    ((512, 256), 0.12, 15.0, 0.32, 5),
+    ((384, 512), 0.06, 1.0, 0.46, 6),
+])
+def test_the_whole_outline_fit_never_makes_the_matte_worse(shape, coverage, penumbra_px,
+                                                           transmission, seed):
+    """Odd frames, small and large shadows, hard and wide edges: the joint fit keeps or
+    improves the edge-by-edge matte (it is kept only when the image prefers it)."""
+    simulated = shadowed_scene(shape, penumbra_px, seed, coverage=coverage,
+                               transmission=transmission)
+    image = simulated.observed
+    valid = np.zeros(image.shape, bool)
+    valid[4:-4, 4:-4] = True
+    mask = absorb_small_regions(
+        label_shadow(image, fit_histogram_mixture(image, valid), 16.0, valid=valid),
+        int(0.01 * image.size))
+    band, _ = boundary_bands(simulated.matte, max(penumbra_px, 1.0))
+
+    def matte_rms(refine):
+        matte = correct_shadow(image, mask, valid=valid, refine_outline_fit=refine).matte
+        return float(np.sqrt(np.mean((matte - simulated.matte)[band] ** 2)))
+
+    edge_by_edge, whole = matte_rms(False), matte_rms(True)
+    print(f"{shape} coverage {coverage} penumbra {penumbra_px}: matte RMS {edge_by_edge:.3f} "
+          f"-> {whole:.3f}")
+    assert whole <= 1.02 * edge_by_edge
