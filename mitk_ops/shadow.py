@@ -46,7 +46,7 @@ shadow edge, so the edge neither drags the homography nor wins the sharpness con
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import cv2
 import maxflow
@@ -55,8 +55,11 @@ from scipy.special import ndtr
 
 from mitk_ops.errors import BadInputError
 from mitk_ops.shadow_outline import (
+    _intersect,
     _Line,
+    _project,
     _strip_pixels,
+    blur_coverage,
     refine_outline,
     render_matte,
 )
@@ -855,19 +858,6 @@ def _lit_side(mask, vertices) -> float:
     return 1.0 if votes >= 0 else -1.0
 
 
-def _intersect(a: _Line, b: _Line):
-    cross = a.direction[0] * b.direction[1] - a.direction[1] * b.direction[0]
-    if abs(cross) < 1e-9:
-        return None, 0.0
-    diff = b.point - a.point
-    s = (diff[0] * b.direction[1] - diff[1] * b.direction[0]) / cross
-    return a.point + s * a.direction, abs(cross)
-
-
-def _project(line: _Line, p):
-    return line.point + np.dot(p - line.point, line.direction) * line.direction
-
-
 def _vertex(a: _Line, b: _Line, corner, reach: float):
     """Where consecutive boundary lines meet, near the contour's corner point."""
     if a.kind == "border" and b.kind == "border":
@@ -1055,8 +1045,24 @@ def estimate_matte(
     return matte, fit
 
 
-def _free_lines(polygons) -> int:
-    return sum(line.kind != "border" for p in polygons for line in p[1])
+def _refinable(polygons) -> bool:
+    """Whether `_refine_matte` fits this outline as a whole: a curved one (many short
+    pieces, most not fitted as lines) has nothing to gain from a joint fit of straight
+    lines, which would cost seconds."""
+    free_lines = sum(line.kind != "border" for p in polygons for line in p[1])
+    return 0 < free_lines <= _MAX_OUTLINE_LINES
+
+
+def _matte_fit(sigma: float, profile: EdgeProfile, polygons, outline_iterations: int = 0
+               ) -> MatteFit:
+    """The `MatteFit` of an outline rendered with penumbra `sigma`."""
+    return MatteFit(
+        sigma_px=float(sigma), penumbra_px=float(sigma * _PENUMBRA_PER_SIGMA),
+        band_px=float(_BAND_SIGMAS * sigma + 1.0), profile=profile,
+        edges=int(sum(len(p[1]) for p in polygons)),
+        fitted_edges=int(sum(line.kind == "fitted" for p in polygons for line in p[1])),
+        outline_iterations=int(outline_iterations),
+    )
 
 
 def _estimate_outline(image, mask, valid, window_px, refined_next: bool = False):
@@ -1085,7 +1091,7 @@ def _estimate_outline(image, mask, valid, window_px, refined_next: bool = False)
     # again with it
     half = float(np.clip(3.5 * sigma + 3.0, 6.0, 30.0))
     refit = _pooled_step(samples, half, np.geomspace(0.3, 20.0, 64))
-    if refit is not None and refined_next and 0 < _free_lines(polygons) <= _MAX_OUTLINE_LINES:
+    if refit is not None and refined_next and _refinable(polygons):
         sigma = refit[1]
     elif refit is not None:
         sigma = refit[1]
@@ -1096,20 +1102,9 @@ def _estimate_outline(image, mask, valid, window_px, refined_next: bool = False)
     if polygons:
         matte = render_matte(polygons, mask.shape, sigma)
     else:
-        coverage = np.clip(profile.centre_px - signed_distance(smooth) + 0.5, 0, 1)
-        # the profile's width includes the pixels' own footprint (a 1 px box, variance
-        # 1/12), which the coverage already has
-        render_sigma = float(np.sqrt(max(sigma**2 - 1.0 / 12.0, 0.09)))
-        matte = cv2.GaussianBlur(coverage.astype(np.float32), (0, 0), render_sigma,
-                                 borderType=cv2.BORDER_REFLECT)
-        np.clip(matte, 0.0, 1.0, out=matte)
-    n_edges = sum(len(p[1]) for p in polygons)
-    n_fitted = sum(line.kind == "fitted" for p in polygons for line in p[1])
-    return matte, MatteFit(
-        sigma_px=float(sigma), penumbra_px=float(sigma * _PENUMBRA_PER_SIGMA),
-        band_px=float(_BAND_SIGMAS * sigma + 1.0), profile=profile, edges=int(n_edges),
-        fitted_edges=int(n_fitted),
-    ), polygons
+        matte = blur_coverage(np.clip(profile.centre_px - signed_distance(smooth) + 0.5, 0, 1),
+                              sigma)
+    return matte, _matte_fit(sigma, profile, polygons), polygons
 
 
 def _refine_matte(image, matte, matte_fit, polygons, gain_map, offset_map, usable, distance):
@@ -1119,6 +1114,8 @@ def _refine_matte(image, matte, matte_fit, polygons, gain_map, offset_map, usabl
     known outside the penumbra band (the correction) and interpolated across it (normalised
     Gaussian convolution at the band's scale); the fit is kept when the image prefers it.
     """
+    if not _refinable(polygons):
+        return matte, matte_fit
     corrected = apply_correction(image, matte, gain_map, offset_map)
     reach = matte_fit.band_px + 2.0
     known = (np.abs(distance) > reach) & usable
@@ -1130,22 +1127,11 @@ def _refine_matte(image, matte, matte_fit, polygons, gain_map, offset_map, usabl
     depth = lit * (1.0 - 1.0 / gain_map) + offset_map / gain_map
     # a penumbra of several pixels is fitted on 2 x 2 binned pixels: as accurate, 4x faster
     binning = 2 if matte_fit.sigma_px >= _BINNED_OUTLINE_SIGMA_PX else 1
-    if _free_lines(polygons) > _MAX_OUTLINE_LINES:
-        # a curved outline (many short pieces, most not fitted as lines): the joint fit of
-        # straight lines has nothing to add and would cost seconds
-        return matte, matte_fit
     fit = refine_outline(image, polygons, matte_fit.sigma_px, lit, depth, usable,
                          binning=binning)
     if fit.iterations == 0 or not fit.misfit_ratio < 1.0:
         return matte, matte_fit
-    sigma = fit.sigma_px
-    return fit.matte, replace(
-        matte_fit, sigma_px=float(sigma), penumbra_px=float(sigma * _PENUMBRA_PER_SIGMA),
-        band_px=float(_BAND_SIGMAS * sigma + 1.0),
-        edges=int(sum(len(p[1]) for p in fit.polygons)),
-        fitted_edges=int(sum(line.kind == "fitted" for p in fit.polygons for line in p[1])),
-        outline_iterations=fit.iterations,
-    )
+    return fit.matte, _matte_fit(fit.sigma_px, matte_fit.profile, fit.polygons, fit.iterations)
 
 
 # --------------------------------------------------------------------------- correction
@@ -1373,7 +1359,7 @@ def correct_shadow(
             o_s = (cv2.GaussianBlur(weight * o_local, (0, 0), sigma_blocks) + prior * offset) / w_s
             gain_map = _upsample(g_s, block, image.shape)
             offset_map = _upsample(o_s, block, image.shape)
-    if polygons and refine_outline_fit:
+    if refine_outline_fit:
         matte, matte_fit = _refine_matte(image, matte, matte_fit, polygons, gain_map,
                                          offset_map, usable, distance)
         band = matte_fit.band_px

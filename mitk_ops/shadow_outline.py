@@ -122,34 +122,46 @@ def render_matte(polygons, shape, sigma_px: float) -> np.ndarray:
     matte : (H, W) float32 ndarray
         0 lit .. 1 full shadow.
     """
-    coverage = _render_coverage(polygons, shape)
+    return blur_coverage(_render_coverage(polygons, shape), sigma_px)
+
+
+def blur_coverage(coverage: np.ndarray, sigma_px: float) -> np.ndarray:
+    """A shadow's sub-pixel coverage (float 0..1) blurred into a matte by a penumbra whose
+    observed edge profile has Gaussian width `sigma_px` (see `render_matte`)."""
+    # the profile's width includes the pixels' own footprint (a 1 px box, variance 1/12),
+    # which the coverage already has
     render_sigma = float(np.sqrt(max(sigma_px**2 - 1.0 / 12.0, 0.09)))
-    matte = cv2.GaussianBlur(coverage, (0, 0), render_sigma, borderType=cv2.BORDER_REFLECT)
+    matte = cv2.GaussianBlur(np.asarray(coverage, np.float32), (0, 0), render_sigma,
+                             borderType=cv2.BORDER_REFLECT)
     return np.clip(matte, 0.0, 1.0, out=matte)
 
 
 # --------------------------------------------------------------------------- geometry
 
 
-def _intersection(a: _Line, b: _Line):
+def _intersect(a: _Line, b: _Line):
+    """``(point, |sin angle|)`` where lines `a` and `b` cross; ``(None, 0)`` if parallel."""
     cross = a.direction[0] * b.direction[1] - a.direction[1] * b.direction[0]
-    if abs(cross) < _MIN_CORNER_SIN:
-        return None
+    if abs(cross) < 1e-9:
+        return None, 0.0
     diff = b.point - a.point
     s = (diff[0] * b.direction[1] - diff[1] * b.direction[0]) / cross
-    return a.point + s * a.direction
+    return a.point + s * a.direction, abs(cross)
+
+
+def _project(line: _Line, p):
+    """The point of `line` nearest to `p`."""
+    return line.point + np.dot(p - line.point, line.direction) * line.direction
 
 
 def _corner(a: _Line, b: _Line, previous, max_move_px: float):
     """Where lines `a` and `b` meet, near their `previous` corner."""
     if a.kind == "border" and b.kind == "border":
         return previous
-    x = _intersection(a, b)
-    if x is None or np.hypot(*(x - previous)) > max_move_px:
+    x, sin_angle = _intersect(a, b)
+    if x is None or sin_angle < _MIN_CORNER_SIN or np.hypot(*(x - previous)) > max_move_px:
         # (nearly) parallel neighbours: join them where they pass the old corner
-        pa = a.point + np.dot(previous - a.point, a.direction) * a.direction
-        pb = b.point + np.dot(previous - b.point, b.direction) * b.direction
-        x = 0.5 * (pa + pb)
+        x = 0.5 * (_project(a, previous) + _project(b, previous))
     return x
 
 
