@@ -201,8 +201,15 @@ def test_penumbra_and_linear_correction_are_fitted(penumbra_px):
     assert abs(correction["shadow_offset_dn"] - SHADOW_OFFSET_DN) < 0.1 * 740
 
 
-def _band_far(penumbra_px, matte_true):
-    return boundary_bands(matte_true, penumbra_px)
+def cut(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(usable pixels, graph-cut labelling) of `image`, as `remove_shadow` starts its
+    correction from them (4 px frame border unused, regions under 1 % absorbed)."""
+    valid = np.zeros(image.shape, bool)
+    valid[4:-4, 4:-4] = True
+    mask = absorb_small_regions(
+        label_shadow(image, fit_histogram_mixture(image, valid), 16.0, valid=valid),
+        int(0.01 * image.size))
+    return valid, mask
 
 
 @pytest.mark.parametrize("penumbra_px", [3.0, 8.0, 15.0])
@@ -214,7 +221,7 @@ def test_soft_matte_beats_the_binary_correction_at_the_boundary(penumbra_px):
     matte_true, lit, image = scene(penumbra_px)
     res = result(penumbra_px)
     correction = res.params["correction"]
-    band, _ = _band_far(penumbra_px, matte_true)
+    band, _ = boundary_bands(matte_true, penumbra_px)
     distance = np.rint(signed_distance(matte_true >= 0.5)).astype(int)
 
     def errors(matte):
@@ -272,7 +279,7 @@ def test_the_whole_outline_fit_recovers_the_geometry_without_texture(penumbra_px
     lit = np.full(SHAPE, 1000.0, np.float32)
     depth = np.full(SHAPE, 650.0, np.float32)
     image = lit - depth * matte_true
-    band, _ = _band_far(penumbra_px, matte_true)
+    band, _ = boundary_bands(matte_true, penumbra_px)
     start, fit, polygons = _estimate_outline(image, labels, None, 32.0)
     refined = refine_outline(image, polygons, fit.sigma_px, lit, depth)
     rms_start = float(np.sqrt(np.mean((start - matte_true)[band] ** 2)))
@@ -290,13 +297,8 @@ def test_the_whole_outline_fit_improves_on_the_edge_by_edge_one(penumbra_px):
     starts from: the matte's error in the band at least a third lower, and the boundary
     ratio down with it."""
     matte_true, lit, image = scene(penumbra_px)
-    band, _ = _band_far(penumbra_px, matte_true)
-    valid = np.zeros(image.shape, bool)
-    valid[4:-4, 4:-4] = True
-    # the graph cut's labelling, as `remove_shadow` starts from it
-    mask = absorb_small_regions(
-        label_shadow(image, fit_histogram_mixture(image, valid), 16.0, valid=valid),
-        int(0.01 * image.size))
+    band, _ = boundary_bands(matte_true, penumbra_px)
+    valid, mask = cut(image)
     before = correct_shadow(image, mask, valid=valid, refine_outline_fit=False)
     after = correct_shadow(image, mask, valid=valid)
     assert after.matte_fit.outline_iterations > 0
@@ -316,7 +318,7 @@ def test_the_whole_outline_fit_improves_on_the_edge_by_edge_one(penumbra_px):
 def test_correction_far_from_the_edge_recovers_the_lit_scene():
     matte_true, lit, image = scene(8.0)
     res = result(8.0)
-    _, far = _band_far(8.0, matte_true)
+    _, far = boundary_bands(matte_true, 8.0)
     shadowed = far & (matte_true >= 0.5)
     err = res.corrected - lit
     # before: the shadow takes out ~1300 DN; after: noise amplified by the gain (~14 DN) and
@@ -502,11 +504,7 @@ def test_the_whole_outline_fit_never_makes_the_matte_worse(shape, coverage, penu
     simulated = shadowed_scene(shape, penumbra_px, seed, coverage=coverage,
                                transmission=transmission)
     image = simulated.observed
-    valid = np.zeros(image.shape, bool)
-    valid[4:-4, 4:-4] = True
-    mask = absorb_small_regions(
-        label_shadow(image, fit_histogram_mixture(image, valid), 16.0, valid=valid),
-        int(0.01 * image.size))
+    valid, mask = cut(image)
     band, _ = boundary_bands(simulated.matte, max(penumbra_px, 1.0))
 
     def matte_rms(refine):
