@@ -1113,6 +1113,11 @@ def _refine_matte(image, matte, matte_fit, polygons, gain_map, offset_map, usabl
     `distance` is the signed distance to ``matte >= 0.5``. The scene without the shadow is
     known outside the penumbra band (the correction) and interpolated across it (normalised
     Gaussian convolution at the band's scale); the fit is kept when the image prefers it.
+    The interpolation is used on both sides of the band's edge too, not the corrected image
+    itself: the misfit is then the texture the smooth scene leaves out everywhere, which is
+    what its spread model describes, instead of texture in the band and almost nothing
+    beyond it (that step in the misfit biased the edges; 15 px penumbra, 8 scenes: band/far
+    2.69 -> 2.30).
     """
     if not _refinable(polygons):
         return matte, matte_fit
@@ -1122,7 +1127,7 @@ def _refine_matte(image, matte, matte_fit, polygons, gain_map, offset_map, usabl
     scale = max(reach, 3.0)
     num = cv2.GaussianBlur(np.where(known, corrected, 0).astype(np.float32), (0, 0), scale)
     den = cv2.GaussianBlur(known.astype(np.float32), (0, 0), scale)
-    lit = np.where(known, corrected, num / np.maximum(den, 1e-6))
+    lit = num / np.maximum(den, 1e-6)
     # full shadow: observed = (lit - offset) / gain, i.e. it takes lit - that away
     depth = lit * (1.0 - 1.0 / gain_map) + offset_map / gain_map
     # a penumbra of several pixels is fitted on 2 x 2 binned pixels: as accurate, 4x faster

@@ -199,51 +199,82 @@ def _drop_collapsed(vertices, lines, max_move_px: float):
     return vertices, lines
 
 
-def _merge_collinear(vertices, lines, max_move_px: float, max_angle_deg: float = 5.0,
-                     max_gap_px: float = 1.5):
-    """Join consecutive free lines that are one straight edge (the labelling bent it)."""
+def _collinear_pairs(vertices, lines, max_angle_deg: float = 5.0, max_gap_px: float = 1.5):
+    """Indices ``i`` of consecutive free lines ``i, i + 1`` that may be one straight edge
+    the labelling bent: nearly parallel, each passing near the other's middle."""
     max_cross = np.sin(np.radians(max_angle_deg))
-    changed = True
-    while changed and len(lines) > 3:
-        changed = False
-        k = len(lines)
-        for i in range(k):
-            j = (i + 1) % k
-            a, b = lines[i], lines[j]
-            if "border" in (a.kind, b.kind):
-                continue
-            if abs(a.direction[0] * b.direction[1] - a.direction[1] * b.direction[0]) > max_cross:
-                continue
-            len_a = float(np.hypot(*(vertices[j] - vertices[i])))
-            len_b = float(np.hypot(*(vertices[(j + 1) % k] - vertices[j])))
-            mid_a = 0.5 * (vertices[i] + vertices[j])
-            mid_b = 0.5 * (vertices[j] + vertices[(j + 1) % k])
-            if (abs((mid_b - a.point) @ a.normal) > max_gap_px + 0.02 * len_b
-                    or abs((mid_a - b.point) @ b.normal) > max_gap_px + 0.02 * len_a):
-                continue
-            direction = len_a * a.direction + len_b * b.direction
-            direction /= np.hypot(*direction)
-            normal = np.array([-direction[1], direction[0]])
-            normal *= np.sign(normal @ a.normal)
-            point = (len_a * mid_a + len_b * mid_b) / max(len_a + len_b, 1e-9)
-            lines = lines[:i] + [_Line(point, direction, normal, "fitted")] + lines[i + 1:]
-            vertices, lines = _without_line(vertices, lines, j, max_move_px)
-            vertices = _corners(lines, vertices, max_move_px)
-            changed = True
-            break
-    return vertices, lines
+    k = len(lines)
+    out = []
+    for i in range(k if k > 3 else 0):
+        j = (i + 1) % k
+        a, b = lines[i], lines[j]
+        if "border" in (a.kind, b.kind):
+            continue
+        if abs(a.direction[0] * b.direction[1] - a.direction[1] * b.direction[0]) > max_cross:
+            continue
+        len_a = float(np.hypot(*(vertices[j] - vertices[i])))
+        len_b = float(np.hypot(*(vertices[(j + 1) % k] - vertices[j])))
+        mid_a = 0.5 * (vertices[i] + vertices[j])
+        mid_b = 0.5 * (vertices[j] + vertices[(j + 1) % k])
+        if (abs((mid_b - a.point) @ a.normal) > max_gap_px + 0.02 * len_b
+                or abs((mid_a - b.point) @ b.normal) > max_gap_px + 0.02 * len_a):
+            continue
+        out.append(i)
+    return out
 
 
-def _tidy(polygons, max_move_px: float, merge: bool = True):
-    """Corners re-intersected, collapsed lines dropped and (with `merge`) collinear
-    neighbours joined."""
+def _merge_pair(vertices, lines, i: int, max_move_px: float):
+    """Lines ``i`` and ``i + 1`` replaced by one: their length-weighted mean line."""
+    k = len(lines)
+    j = (i + 1) % k
+    a, b = lines[i], lines[j]
+    len_a = float(np.hypot(*(vertices[j] - vertices[i])))
+    len_b = float(np.hypot(*(vertices[(j + 1) % k] - vertices[j])))
+    mid_a = 0.5 * (vertices[i] + vertices[j])
+    mid_b = 0.5 * (vertices[j] + vertices[(j + 1) % k])
+    direction = len_a * a.direction + len_b * b.direction
+    direction /= np.hypot(*direction)
+    normal = np.array([-direction[1], direction[0]])
+    normal *= np.sign(normal @ a.normal)
+    point = (len_a * mid_a + len_b * mid_b) / max(len_a + len_b, 1e-9)
+    lines = lines[:i] + [_Line(point, direction, normal, "fitted")] + lines[i + 1:]
+    vertices, lines = _without_line(vertices, lines, j, max_move_px)
+    return _corners(lines, vertices, max_move_px), lines, min(len_a, len_b)
+
+
+def _chords(vertices, lines, tolerance_px: float = 0.05):
+    """Each free line that does not pass through its two corners (where a corner could
+    not be an intersection: nearly parallel neighbours, or one that would move too far)
+    replaced by the chord between them: the matte is rendered from the corners, and a
+    line's derivatives must describe the edge that is rendered."""
+    k = len(lines)
+    out = list(lines)
+    for i, line in enumerate(lines):
+        if line.kind == "border":
+            continue
+        p0, p1 = vertices[i], vertices[(i + 1) % k]
+        off = max(abs((p0 - line.point) @ line.normal), abs((p1 - line.point) @ line.normal))
+        length = float(np.hypot(*(p1 - p0)))
+        if off <= tolerance_px or length < 1e-6:
+            continue
+        direction = (p1 - p0) / length
+        if direction @ line.direction < 0:
+            direction = -direction
+        normal = np.array([-direction[1], direction[0]])
+        normal *= np.sign(normal @ line.normal)
+        out[i] = _Line(0.5 * (p0 + p1), direction, normal, line.kind)
+    return out
+
+
+def _tidy(polygons, max_move_px: float):
+    """Corners re-intersected, collapsed lines dropped, lines made to pass through their
+    corners (`_chords`)."""
     out = []
     for vertices, lines, sign, is_hole, area in polygons:
         lines = list(lines)
         vertices = _corners(lines, np.asarray(vertices, np.float64), max_move_px)
         vertices, lines = _drop_collapsed(vertices, lines, max_move_px)
-        if merge:
-            vertices, lines = _merge_collinear(vertices, lines, max_move_px)
+        lines = _chords(vertices, lines)
         out.append((vertices, lines, sign, is_hole, area))
     return out
 
@@ -278,7 +309,7 @@ def _moved(polygons, segments, step, max_move_px: float):
         )
     return _tidy(
         [(p[0], new, p[2], p[3], p[4]) for p, new in zip(polygons, lines, strict=True)],
-        max_move_px, merge=False,
+        max_move_px,
     )
 
 
@@ -299,8 +330,10 @@ class OutlineFit:
     iterations : int
         Gauss-Newton steps taken.
     misfit_ratio : float
-        ``1 - (initial - final) / |initial|`` of the loss: below 1 when the image prefers
-        the refined outline.
+        ``1 - (initial - final + simplification) / |initial|`` of the loss, where
+        ``simplification`` is what the accepted merges and prunings of lines cost (each
+        within what a line of its length must earn to be kept): below 1 when the image
+        prefers the refined outline.
     removed_lines : int
         Lines pruned as not needed by the image.
     """
@@ -320,6 +353,12 @@ class _State:
     matte: np.ndarray
     residual: np.ndarray
     cost: float = np.inf
+    simplification: float = 0.0  # loss accepted for fewer lines (merges, prunings)
+
+    def simplified(self, previous: _State) -> _State:
+        """This state, carrying `previous`'s simplification plus what it cost beyond it."""
+        self.simplification = previous.simplification + max(self.cost - previous.cost, 0.0)
+        return self
 
 
 @dataclass
@@ -462,12 +501,10 @@ class _Problem:
                                    float(np.clip(sigma, 0.3, 30.0)))
                 if trial.cost < state.cost:
                     gain = state.cost - trial.cost
-                    # lines the step has made one are joined (whatever it costs: one line
-                    # from all the pixels beats two from half each)
-                    merged = _tidy(trial.polygons, self.max_move)
-                    if _count_lines(merged) < _count_lines(trial.polygons):
-                        trial = self.state(merged, trial.sigma)
-                    state = trial
+                    trial.simplification = state.simplification
+                    # lines the step has made one are joined: one line from all the
+                    # pixels beats two from half each
+                    state = self.with_merges(trial)
                     damping = max(damping / 3.0, 1e-6)
                     accepted = True
                     break
@@ -476,6 +513,27 @@ class _Problem:
             if not accepted or np.abs(step).max() < 0.01 or gain < 1e-6 * abs(previous):
                 break
         return state, iterations
+
+    def with_merges(self, state: _State) -> _State:
+        """`state` with consecutive nearly collinear lines joined where the image agrees:
+        the joined line costs less than `keep_px` per px of the shorter one (the pruning's
+        rule; a real corner of a few degrees between long edges costs far more)."""
+        merged = True
+        while merged:
+            merged = False
+            for p, (vertices, lines, sign, is_hole, area) in enumerate(state.polygons):
+                for i in _collinear_pairs(vertices, lines):
+                    new_vertices, new_lines, shorter = _merge_pair(vertices, lines, i,
+                                                                   self.max_move)
+                    polygons = list(state.polygons)
+                    polygons[p] = (new_vertices, new_lines, sign, is_hole, area)
+                    trial = self.state(polygons, state.sigma)
+                    if trial.cost - state.cost < self.keep_px * max(shorter, 1.0):
+                        state, merged = trial.simplified(state), True
+                        break
+                if merged:
+                    break
+        return state
 
     def without_weakest_line(self, state: _State, max_prune_px: float):
         """The outline without the short line whose removal costs least, if that is less
@@ -501,7 +559,7 @@ class _Problem:
                 if increase < self.keep_px * max(length, 1.0) and (
                         best is None or increase < best[0]):
                     best = (increase, trial)
-        return None if best is None else best[1]
+        return None if best is None else best[1].simplified(state)
 
 
 def _count_lines(polygons) -> int:
@@ -607,6 +665,7 @@ def refine_outline(
         return OutlineFit(polygons, sigma, matte, 0, 1.0)
     state = _State(polygons, sigma, matte, problem.residual(matte))
     first = state.cost = problem.loss(state.residual, matte)
+    state = problem.with_merges(state)
     state, iterations = problem.gauss_newton(state, max_iterations)
     removed = 0
     while prune:
@@ -616,7 +675,7 @@ def refine_outline(
         state, more = problem.gauss_newton(pruned, max_iterations)
         iterations += more
         removed += 1
-    ratio = 1.0 - (first - state.cost) / max(abs(first), 1e-12)
+    ratio = 1.0 - (first - state.cost + state.simplification) / max(abs(first), 1e-12)
     return OutlineFit(state.polygons, state.sigma, state.matte, iterations, ratio, removed)
 
 
