@@ -2,14 +2,15 @@
 
 One scene says little: the band/far ratio of a given penumbra moves by +-30 % from one
 texture and occluder pose to the next. This runs `mitk_ops.shadow.correct_shadow` on
-``--seeds`` arm shadows (`mitk_ops.simulate_shadow.shadowed_scene`, 512x512) for each
+``--seeds`` arm shadows (`mitk_ops.simulate_shadow.shadowed_scene`, ``--size`` px square,
+default 512) for each
 penumbra and prints, per penumbra, the median and mean band/far error ratio, how many scenes
 are within 1.5x, the ratio the true matte would give with the same correction (the
 yardstick), the matte's RMS error in the band and the corrected shadow's level error far
 from the edge. ``--edge-by-edge`` also runs the edge-by-edge matte alone (no whole-outline
 fit) for comparison.
 
-    .venv/bin/python bench/bench_shadow_accuracy.py [--seeds 16] [--edge-by-edge]
+    .venv/bin/python bench/bench_shadow_accuracy.py [--seeds 16] [--edge-by-edge] [--size 1024]
 """
 
 from __future__ import annotations
@@ -42,9 +43,9 @@ PENUMBRAE_PX = (3.0, 8.0, 15.0)
 TARGET = 1.5
 
 
-def evaluate(penumbra_px: float, seed: int, refine: bool) -> dict[str, float]:
+def evaluate(penumbra_px: float, seed: int, refine: bool, size: int = 512) -> dict[str, float]:
     """Correct one scene as `remove_shadow` does (cut, then `correct_shadow`) and score it."""
-    scene = shadowed_scene((512, 512), penumbra_px, seed)
+    scene = shadowed_scene((size, size), penumbra_px, seed)
     image = scene.observed
     valid = np.zeros(image.shape, bool)
     valid[4:-4, 4:-4] = True  # remove_shadow's frame border
@@ -86,13 +87,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=16)
     parser.add_argument("--edge-by-edge", action="store_true")
+    parser.add_argument("--size", type=int, default=512,
+                        help="frame side, px (the MI's is 1024: edges twice as long)")
     args = parser.parse_args(argv)
     variants = [("whole-outline fit (default)", True)]
     if args.edge_by_edge:
         variants.append(("edge-by-edge matte only", False))
-    print(f"shadow correction on {args.seeds} simulated 512x512 arm shadows per penumbra")
+    print(f"shadow correction on {args.seeds} simulated {args.size}x{args.size} arm shadows "
+          "per penumbra")
     for name, refine in variants:
-        rows = {p: [evaluate(p, seed, refine) for seed in range(args.seeds)]
+        rows = {p: [evaluate(p, seed, refine, args.size) for seed in range(args.seeds)]
                 for p in PENUMBRAE_PX}
         report(name, rows)
     return 0

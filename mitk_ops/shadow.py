@@ -101,8 +101,10 @@ _PENUMBRA_PER_SIGMA = 2.0 * 1.2815516
 _BAND_SIGMAS = 2.33
 # penumbrae at least this wide (Gaussian sigma) are fitted on binned pixels
 _BINNED_OUTLINE_SIGMA_PX = 2.0
-# outlines of more lines than this are curved: not refined as a whole
+# outlines of more lines than this per 512 px of frame side, or with fewer than this share
+# of them fitted as lines, are curved: not refined as a whole
 _MAX_OUTLINE_LINES = 48
+_MIN_FITTED_SHARE = 0.25
 
 
 # --------------------------------------------------------------------------- mixture (EM)
@@ -1045,12 +1047,16 @@ def estimate_matte(
     return matte, fit
 
 
-def _refinable(polygons) -> bool:
+def _refinable(polygons, shape) -> bool:
     """Whether `_refine_matte` fits this outline as a whole: a curved one (many short
     pieces, most not fitted as lines) has nothing to gain from a joint fit of straight
-    lines, which would cost seconds."""
+    lines, which would cost seconds. The same straight outline is cut into more pieces on
+    a bigger frame (the real 1024 px MI frame's curved shadow: 112 pieces, 10 fitted; an
+    arm's: 30-60, a third to a half fitted)."""
     free_lines = sum(line.kind != "border" for p in polygons for line in p[1])
-    return 0 < free_lines <= _MAX_OUTLINE_LINES
+    fitted = sum(line.kind == "fitted" for p in polygons for line in p[1])
+    most = _MAX_OUTLINE_LINES * max(1.0, max(shape) / 512.0)
+    return 0 < free_lines <= most and fitted >= _MIN_FITTED_SHARE * free_lines
 
 
 def _matte_fit(sigma: float, profile: EdgeProfile, polygons, outline_iterations: int = 0
@@ -1091,7 +1097,7 @@ def _estimate_outline(image, mask, valid, window_px, refined_next: bool = False)
     # again with it
     half = float(np.clip(3.5 * sigma + 3.0, 6.0, 30.0))
     refit = _pooled_step(samples, half, np.geomspace(0.3, 20.0, 64))
-    if refit is not None and refined_next and _refinable(polygons):
+    if refit is not None and refined_next and _refinable(polygons, mask.shape):
         sigma = refit[1]
     elif refit is not None:
         sigma = refit[1]
@@ -1119,7 +1125,7 @@ def _refine_matte(image, matte, matte_fit, polygons, gain_map, offset_map, usabl
     beyond it (that step in the misfit biased the edges; 15 px penumbra, 8 scenes: band/far
     2.69 -> 2.30).
     """
-    if not _refinable(polygons):
+    if not _refinable(polygons, image.shape):
         return matte, matte_fit
     corrected = apply_correction(image, matte, gain_map, offset_map)
     reach = matte_fit.band_px + 2.0

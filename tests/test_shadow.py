@@ -253,11 +253,12 @@ def test_the_true_matte_would_leave_no_boundary_artifact(penumbra_px):
 
 
 _BAND_NOT_YET = pytest.mark.xfail(strict=True, reason=(
-    "issue 6 asks for band error <= 1.5x far error; the outline fitted as a whole "
-    "(shadow_outline.refine_outline) reaches it here for a 3 px penumbra (in 8 of 16 seeds) "
-    "but not for wider ones, where the texture, not the geometry, limits the edge position: "
-    "1.71 (8 px) and 2.00 (15 px) here, medians over 16 seeds 2.23 and 2.82; the true matte "
-    "1.12 and 1.25 with the same correction maps; see docs/shadow.md"))
+    "issue 6 asks for band error <= 1.5x far error; on a 512 px frame the arm's edges are "
+    "150-300 px long, and on this texture no unbiased estimate of an edge that long can "
+    "place it well enough: the Cramer-Rao bound (bench/bench_shadow_bound.py) gives "
+    "1.7-2.2 for 8 and 15 px penumbrae; measured 1.68 and 2.01 here, medians over 16 seeds "
+    "2.18 and 2.66. On the MI's 1024 px frame it is met at 3 and 8 px "
+    "(test_band_error_on_mi_sized_frames); see docs/shadow.md"))
 
 
 @pytest.mark.parametrize("penumbra_px", [
@@ -267,6 +268,33 @@ def test_band_error_within_one_and_a_half_far_error(penumbra_px):
     ratio = boundary_error_ratio(matte_true, lit, result(penumbra_px).corrected, penumbra_px)
     print(f"penumbra {penumbra_px} px: band/far error {ratio:.2f}")
     assert ratio <= 1.5
+
+
+MI_SHAPE = (1024, 1024)
+MI_SEEDS = range(8)
+
+_MI_15_PX = pytest.mark.xfail(strict=True, reason=(
+    "a 15 px penumbra on 1024 px frames: median 1.61 over these 8 scenes (1.56 over 16, "
+    "8 of 16 within 1.5x); the bound for edges of 300-600 px is 1.33-1.66 and the fitted "
+    "penumbra width reads ~2 % narrow, which alone costs ~1.1x; see docs/shadow.md"))
+
+
+@cache
+def mi_sized_ratio(penumbra_px: float, seed: int) -> float:
+    simulated = shadowed_scene(MI_SHAPE, penumbra_px, seed)
+    corrected = remove_shadow(simulated.observed).corrected
+    return boundary_error_ratio(simulated.matte, simulated.lit, corrected, penumbra_px)
+
+
+@pytest.mark.parametrize("penumbra_px", [3.0, 8.0, pytest.param(15.0, marks=_MI_15_PX)])
+def test_band_error_on_mi_sized_frames(penumbra_px):
+    """On full 1024 x 1024 MI frames (edges twice as long as on the 512 px test scene, so
+    the texture averages out along them) the corrected image's band error is within 1.5x
+    of the far error: the median over eight arm shadows."""
+    ratios = [mi_sized_ratio(penumbra_px, seed) for seed in MI_SEEDS]
+    print(f"penumbra {penumbra_px} px, 1024 px frames: band/far "
+          + " ".join(f"{r:.2f}" for r in ratios) + f", median {np.median(ratios):.2f}")
+    assert np.median(ratios) <= 1.5
 
 
 @pytest.mark.parametrize("penumbra_px", [8.0, 15.0])
