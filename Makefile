@@ -24,4 +24,6 @@ bench: install
 	$(BIN)/python bench/bench_pds.py
 	$(BIN)/python bench/bench_shadow.py
 	$(BIN)/python bench/bench_shadow_accuracy.py
+	$(BIN)/python bench/bench_shadow_accuracy.py --size 1024
+	$(BIN)/python bench/bench_shadow_bound.py
 	$(BIN)/python bench/bench_browser.py
