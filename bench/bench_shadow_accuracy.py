@@ -49,8 +49,10 @@ def evaluate(penumbra_px: float, seed: int, refine: bool, size: int = 512) -> di
     image = scene.observed
     valid = np.zeros(image.shape, bool)
     valid[4:-4, 4:-4] = True  # remove_shadow's frame border
+    binning = 2 if min(image.shape) >= 768 else 1  # remove_shadow's default
     labels = absorb_small_regions(
-        label_shadow(image, fit_histogram_mixture(image, valid), 16.0, valid=valid),
+        label_shadow(image, fit_histogram_mixture(image, valid), 16.0, valid=valid,
+                     binning=binning),
         int(0.01 * image.size))
     t0 = time.perf_counter()
     correction = correct_shadow(image, labels, valid=valid, refine_outline_fit=refine)

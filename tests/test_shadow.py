@@ -257,7 +257,7 @@ _BAND_NOT_YET = pytest.mark.xfail(strict=True, reason=(
     "150-300 px long, and on this texture no unbiased estimate of an edge that long can "
     "place it well enough: the Cramer-Rao bound (bench/bench_shadow_bound.py) gives "
     "1.7-2.2 for 8 and 15 px penumbrae; measured 1.68 and 2.01 here, medians over 16 seeds "
-    "2.18 and 2.66. On the MI's 1024 px frame it is met at 3 and 8 px "
+    "2.18 and 2.66. On the MI's 1024 px frames it is met (medians over 16 scenes) "
     "(test_band_error_on_mi_sized_frames); see docs/shadow.md"))
 
 
@@ -271,12 +271,7 @@ def test_band_error_within_one_and_a_half_far_error(penumbra_px):
 
 
 MI_SHAPE = (1024, 1024)
-MI_SEEDS = range(8)
-
-_MI_15_PX = pytest.mark.xfail(strict=True, reason=(
-    "a 15 px penumbra on 1024 px frames: median 1.61 over these 8 scenes (1.56 over 16, "
-    "8 of 16 within 1.5x); the bound for edges of 300-600 px is 1.33-1.66 and the fitted "
-    "penumbra width reads ~2 % narrow, which alone costs ~1.1x; see docs/shadow.md"))
+MI_SEEDS = range(16)
 
 
 @cache
@@ -286,15 +281,19 @@ def mi_sized_ratio(penumbra_px: float, seed: int) -> float:
     return boundary_error_ratio(simulated.matte, simulated.lit, corrected, penumbra_px)
 
 
-@pytest.mark.parametrize("penumbra_px", [3.0, 8.0, pytest.param(15.0, marks=_MI_15_PX)])
+@pytest.mark.parametrize("penumbra_px", [3.0, 8.0, 15.0])
 def test_band_error_on_mi_sized_frames(penumbra_px):
     """On full 1024 x 1024 MI frames (edges twice as long as on the 512 px test scene, so
     the texture averages out along them) the corrected image's band error is within 1.5x
-    of the far error: the median over eight arm shadows."""
-    ratios = [mi_sized_ratio(penumbra_px, seed) for seed in MI_SEEDS]
+    of the far error: the median over 16 arm shadows. No scene is far off (before the
+    whole-outline fit's corners were made consistent with its lines: up to 4-17x)."""
+    ratios = np.array([mi_sized_ratio(penumbra_px, seed) for seed in MI_SEEDS])
     print(f"penumbra {penumbra_px} px, 1024 px frames: band/far "
-          + " ".join(f"{r:.2f}" for r in ratios) + f", median {np.median(ratios):.2f}")
+          + " ".join(f"{r:.2f}" for r in ratios)
+          + f"; median {np.median(ratios):.2f}, {int((ratios <= 1.5).sum())} of "
+          f"{len(ratios)} within 1.5x")
     assert np.median(ratios) <= 1.5
+    assert ratios.max() < 3.5
 
 
 @pytest.mark.parametrize("penumbra_px", [8.0, 15.0])
