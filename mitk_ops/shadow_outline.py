@@ -535,12 +535,14 @@ class _Problem:
                     break
         return state
 
-    def without_weakest_line(self, state: _State, max_prune_px: float):
-        """The outline without the short line whose removal costs least, if that is less
-        than the texture's misfit along the line's own length would be: a piece the image
-        does not need (a wiggle or a chamfer of the labelling). None if every line is
-        needed."""
-        best = None
+    def without_weak_lines(self, state: _State, max_prune_px: float):
+        """The outline without the short lines whose removal costs less than the texture's
+        misfit along their own length would be: pieces the image does not need (wiggles
+        and chamfers of the labelling). Each is tried alone; those that pass and are not
+        neighbours are removed together if that costs less than their allowances summed,
+        else only the cheapest (one fit after each batch, not after each line). None if
+        every line is needed."""
+        passed = []  # (increase, polygon, line, allowance, state without it)
         for p, (vertices, lines, sign, is_hole, area) in enumerate(state.polygons):
             if len(lines) <= 3:
                 continue
@@ -555,11 +557,32 @@ class _Problem:
                 polygons = list(state.polygons)
                 polygons[p] = (new_vertices, new_lines, sign, is_hole, area)
                 trial = self.state(polygons, state.sigma)
-                increase = trial.cost - state.cost
-                if increase < self.keep_px * max(length, 1.0) and (
-                        best is None or increase < best[0]):
-                    best = (increase, trial)
-        return None if best is None else best[1].simplified(state)
+                allowance = self.keep_px * max(length, 1.0)
+                if trial.cost - state.cost < allowance:
+                    passed.append((trial.cost - state.cost, p, i, allowance, trial))
+        if not passed:
+            return None
+        passed.sort(key=lambda c: c[0])
+        chosen: dict[int, list[int]] = {}
+        allowance = 0.0
+        for _increase, p, i, allow, _trial in passed:
+            k = len(state.polygons[p][1])
+            taken = chosen.setdefault(p, [])
+            if any(j in taken for j in ((i - 1) % k, i, (i + 1) % k)) or k - len(taken) <= 3:
+                continue
+            taken.append(i)
+            allowance += allow
+        if sum(len(t) for t in chosen.values()) > 1:
+            polygons = list(state.polygons)
+            for p, taken in chosen.items():
+                vertices, lines, sign, is_hole, area = polygons[p]
+                for i in sorted(taken, reverse=True):
+                    vertices, lines = _without_line(vertices, lines, i, self.max_move)
+                polygons[p] = (vertices, lines, sign, is_hole, area)
+            together = self.state(polygons, state.sigma)
+            if together.cost - state.cost < allowance:
+                return together.simplified(state)
+        return passed[0][4].simplified(state)
 
 
 def _count_lines(polygons) -> int:
@@ -639,7 +662,7 @@ def refine_outline(
     fit_sigma : bool
         Also fit the penumbra width.
     prune : bool
-        After the fit, remove lines the image does not need (`_Problem.without_weakest_line`:
+        After the fit, remove lines the image does not need (`_Problem.without_weak_lines`:
         short pieces of the labelling's outline that only fit texture) and fit again.
     binning : int
         Fit on ``binning x binning`` binned pixels (a wide penumbra has its information at
@@ -669,12 +692,12 @@ def refine_outline(
     state, iterations = problem.gauss_newton(state, max_iterations)
     removed = 0
     while prune:
-        pruned = problem.without_weakest_line(state, max_prune_px=max(40.0, 8.0 * sigma))
+        pruned = problem.without_weak_lines(state, max_prune_px=max(40.0, 8.0 * sigma))
         if pruned is None:
             break
+        removed += _count_lines(state.polygons) - _count_lines(pruned.polygons)
         state, more = problem.gauss_newton(pruned, max_iterations)
         iterations += more
-        removed += 1
     ratio = 1.0 - (first - state.cost + state.simplification) / max(abs(first), 1e-12)
     return OutlineFit(state.polygons, state.sigma, state.matte, iterations, ratio, removed)
 
