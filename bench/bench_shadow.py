@@ -5,9 +5,12 @@ correction) on the real MI frame ``1m581290805ilfd2fcp2907m2m1.img`` (read once,
 timing) and on a simulated 1024x1024 frame with an arm shadow, and prints the median of each
 stage. The default cut runs on 2x2-binned pixels for full frames; ``--full-res-cut`` times
 the full-resolution cut as well. ``--figure PATH`` also draws the README's comparison figure
-(docs/shadow_comparison.png).
+(docs/shadow_comparison.png). ``--scenes N`` also times one run on each of N arm shadows
+(`shadowed_scene`, seeds 0..N-1) per penumbra of 3, 8 and 15 px: the time depends on the
+outline (how many lines the whole-outline fit has to place and prune).
 
     .venv/bin/python bench/bench_shadow.py [--repeat 9] [--full-res-cut] [--figure PATH]
+        [--scenes 8]
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from mitk_ops.simulate import add_sensor_noise  # noqa: E402
 from mitk_ops.simulate_shadow import (  # noqa: E402
     apply_shadow,
     cast_shadow_matte,
+    shadowed_scene,
     textured_scene,
 )
 
@@ -57,6 +61,23 @@ def time_frame(image: np.ndarray, repeat: int, **kwargs) -> dict[str, float]:
             samples[k].append(result.params["timings_s"][k])
         samples["total"].append(wall)
     return {k: statistics.median(v) for k, v in samples.items()}
+
+
+def time_scenes(n_scenes: int) -> None:
+    """One `remove_shadow` run on each of `n_scenes` 1024 px arm shadows per penumbra."""
+    print(f"remove_shadow on {n_scenes} simulated 1024x1024 arm shadows per penumbra "
+          "(one run each; seconds)")
+    for penumbra_px in (3.0, 8.0, 15.0):
+        seconds = []
+        for seed in range(n_scenes):
+            image = shadowed_scene((1024, 1024), penumbra_px, seed).observed
+            t0 = time.perf_counter()
+            remove_shadow(image)
+            seconds.append(time.perf_counter() - t0)
+        within = sum(t <= TARGET_S for t in seconds)
+        print(f"  penumbra {penumbra_px:4.1f} px: median {statistics.median(seconds):.2f} "
+              f"min {min(seconds):.2f} max {max(seconds):.2f}; {within}/{n_scenes} within "
+              f"{TARGET_S} s")
 
 
 def _panel(image, lo, hi, size, label):
@@ -129,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeat", type=int, default=9)
     parser.add_argument("--full-res-cut", action="store_true")
     parser.add_argument("--figure", type=Path, default=None, metavar="PATH")
+    parser.add_argument("--scenes", type=int, default=0, metavar="N")
     args = parser.parse_args(argv)
     frames = [("real MI frame 1M581290805", read_image(MI_FRAME)),
               ("simulated arm shadow", simulated_frame())]
@@ -147,6 +169,8 @@ def main(argv: list[str] | None = None) -> int:
                 worst = max(worst, medians["total"])
     if args.figure:
         draw_figure(args.figure, frames[0][1])
+    if args.scenes:
+        time_scenes(args.scenes)
     verdict = "meets" if worst <= TARGET_S else "MISSES"
     print(f"labelling + correction (whole remove_shadow): median {worst:.3f} s "
           f"({verdict} the {TARGET_S} s target)")
