@@ -101,6 +101,10 @@ _PENUMBRA_PER_SIGMA = 2.0 * 1.2815516
 _BAND_SIGMAS = 2.33
 # penumbrae at least this wide (Gaussian sigma) are fitted on binned pixels
 _BINNED_OUTLINE_SIGMA_PX = 2.0
+# on frames at least this big a narrower penumbra is fitted on binned pixels first, then
+# for at most this many steps at full resolution
+_COARSE_FIRST_PX = 768
+_FINE_ITERATIONS = 6
 # outlines of more lines than this per 512 px of frame side, or with fewer than this share
 # of them fitted as lines, are curved: not refined as a whole
 _MAX_OUTLINE_LINES = 48
@@ -1138,11 +1142,23 @@ def _refine_matte(image, matte, matte_fit, polygons, gain_map, offset_map, usabl
     depth = lit * (1.0 - 1.0 / gain_map) + offset_map / gain_map
     # a penumbra of several pixels is fitted on 2 x 2 binned pixels: as accurate, 4x faster
     binning = 2 if matte_fit.sigma_px >= _BINNED_OUTLINE_SIGMA_PX else 1
+    # on a big frame the outline's topology and most of the steps are found on pixels
+    # binned twice as much (as long as the penumbra stays a pixel wide there), the last
+    # steps at the fit's own binning
+    coarse_first = (min(image.shape) >= _COARSE_FIRST_PX
+                    and matte_fit.sigma_px >= _BINNED_OUTLINE_SIGMA_PX * binning / 2)
     fit = refine_outline(image, polygons, matte_fit.sigma_px, lit, depth, usable,
-                         binning=binning)
+                         binning=2 * binning if coarse_first else binning)
     if fit.iterations == 0 or not fit.misfit_ratio < 1.0:
         return matte, matte_fit
-    return fit.matte, _matte_fit(fit.sigma_px, matte_fit.profile, fit.polygons, fit.iterations)
+    iterations = fit.iterations
+    if coarse_first:
+        fine = refine_outline(image, fit.polygons, fit.sigma_px, lit, depth, usable,
+                              binning=binning, max_iterations=_FINE_ITERATIONS, prune=False)
+        if fine.iterations and fine.misfit_ratio < 1.0:
+            fit = fine
+            iterations += fine.iterations
+    return fit.matte, _matte_fit(fit.sigma_px, matte_fit.profile, fit.polygons, iterations)
 
 
 # --------------------------------------------------------------------------- correction
