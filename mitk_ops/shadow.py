@@ -65,8 +65,9 @@ from mitk_ops.shadow_outline import (
 )
 
 #: Products of another version are stale (backfill redoes them). 1.1: the whole outline
-#: fitted at once (`mitk_ops.shadow_outline`).
-ALGORITHM_VERSION = "shadow-1.1"
+#: fitted at once (`mitk_ops.shadow_outline`). 1.2: its lines pass through their rendered
+#: corners, merges and prunings checked against the image, coarse first on full frames.
+ALGORITHM_VERSION = "shadow-1.2"
 
 __all__ = [
     "ALGORITHM_VERSION",
