@@ -10,10 +10,11 @@ octaves of 1..32 px, 300 DN at 2000 DN; `add_sensor_noise`; transmission 0.35, o
 
     observed = lit * (1 - m (1 - t)) + m o + noise,   lit ~ N(2000, K_texture)
 
-(Fisher information of the mean and of the covariance, Fourier along the edge, exact
-across it), and what a shift of the true matte by that much does to the band/far ratio
-(`boundary_error_ratio` on `shadowed_scene`, seed 0). No unbiased estimator can do better
-on average; a fit of several lines (rotation too, corners) does worse.
+(Fisher information of the mean and of the covariance, texture and shot noise, Fourier
+along the edge, exact across it), and what a shift of the true matte by that much does to
+the band/far ratio (`boundary_error_ratio` on `shadowed_scene`, seed 0): the band/far
+ratio to expect from an unbiased estimate whose error is the bound (the ratio's square
+grows with the shift's). A fit of several lines (rotation too, corners) does worse.
 
     .venv/bin/python bench/bench_shadow_bound.py
 """
@@ -63,6 +64,7 @@ def edge_information(sigma_px: float, *, texture_dn: float = 300.0, lit_dn: floa
     d_light = -depth * d_matte
     d_mean = (offset_dn - lit_dn * depth) * d_matte
     noise = (lit_dn * light + matte * offset_dn) / electrons_per_dn + read_noise_dn**2 + 1 / 12
+    d_noise = d_mean / electrons_per_dn  # shot noise follows the mean
     fx = (np.arange(n_fx) + 0.5) / n_fx - 0.5
     lags = np.arange(-across_px + 1, across_px)
     lag_index = np.rint(x[:, None] - x[None, :]).astype(int) + across_px - 1
@@ -77,7 +79,8 @@ def edge_information(sigma_px: float, *, texture_dn: float = 300.0, lit_dn: floa
     for fy in (np.arange(n_fy) + 0.5) / n_fy - 0.5:
         k = covariance(fy)
         s = light[:, None] * k * light[None, :] + np.diag(noise)
-        ds = d_light[:, None] * k * light[None, :] + light[:, None] * k * d_light[None, :]
+        ds = (d_light[:, None] * k * light[None, :] + light[:, None] * k * d_light[None, :]
+              + np.diag(d_noise))
         a = np.linalg.solve(s, ds)
         info_spread += 0.5 * float(np.sum(a * a.T)) / n_fy
     k0 = covariance(0.0)

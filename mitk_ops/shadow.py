@@ -102,8 +102,8 @@ _PENUMBRA_PER_SIGMA = 2.0 * 1.2815516
 _BAND_SIGMAS = 2.33
 # penumbrae at least this wide (Gaussian sigma) are fitted on binned pixels
 _BINNED_OUTLINE_SIGMA_PX = 2.0
-# on frames at least this big a narrower penumbra is fitted on binned pixels first, then
-# for at most this many steps at full resolution
+# on frames at least this big the outline is fitted on pixels binned twice as much first,
+# then for at most this many steps at the fit's own binning
 _COARSE_FIRST_PX = 768
 _FINE_ITERATIONS = 6
 # outlines of more lines than this per 512 px of frame side, or with fewer than this share

@@ -237,8 +237,11 @@ def _merge_pair(vertices, lines, i: int, max_move_px: float):
     normal = np.array([-direction[1], direction[0]])
     normal *= np.sign(normal @ a.normal)
     point = (len_a * mid_a + len_b * mid_b) / max(len_a + len_b, 1e-9)
-    lines = lines[:i] + [_Line(point, direction, normal, "fitted")] + lines[i + 1:]
-    vertices, lines = _without_line(vertices, lines, j, max_move_px)
+    merged = _Line(point, direction, normal, "fitted")
+    lines = [merged if n == i else line for n, line in enumerate(lines) if n != j]
+    # the joined line ends where `b` ended: that corner is the guess for its new end (the
+    # middle of `b`, `_without_line`'s guess, is too far off on a long line)
+    vertices = np.delete(np.asarray(vertices, np.float64), j, axis=0)
     return _corners(lines, vertices, max_move_px), lines, min(len_a, len_b)
 
 
@@ -261,7 +264,7 @@ def _chords(vertices, lines, tolerance_px: float = 0.05):
         if direction @ line.direction < 0:
             direction = -direction
         normal = np.array([-direction[1], direction[0]])
-        normal *= np.sign(normal @ line.normal)
+        normal *= np.copysign(1.0, normal @ line.normal)
         out[i] = _Line(0.5 * (p0 + p1), direction, normal, line.kind)
     return out
 
@@ -332,8 +335,9 @@ class OutlineFit:
     misfit_ratio : float
         ``1 - (initial - final + simplification) / |initial|`` of the loss, where
         ``simplification`` is what the accepted merges and prunings of lines cost (each
-        within what a line of its length must earn to be kept): below 1 when the image
-        prefers the refined outline.
+        within what a line of its length must earn to be kept): below 1 when the refined
+        outline is better once every line is charged that price, so a simpler outline may
+        be preferred at a slightly higher loss.
     removed_lines : int
         Lines pruned as not needed by the image.
     """
@@ -564,14 +568,14 @@ class _Problem:
             return None
         passed.sort(key=lambda c: c[0])
         chosen: dict[int, list[int]] = {}
-        allowance = 0.0
+        total_allowance = 0.0
         for _increase, p, i, allow, _trial in passed:
             k = len(state.polygons[p][1])
             taken = chosen.setdefault(p, [])
             if any(j in taken for j in ((i - 1) % k, i, (i + 1) % k)) or k - len(taken) <= 3:
                 continue
             taken.append(i)
-            allowance += allow
+            total_allowance += allow
         if sum(len(t) for t in chosen.values()) > 1:
             polygons = list(state.polygons)
             for p, taken in chosen.items():
@@ -580,7 +584,7 @@ class _Problem:
                     vertices, lines = _without_line(vertices, lines, i, self.max_move)
                 polygons[p] = (vertices, lines, sign, is_hole, area)
             together = self.state(polygons, state.sigma)
-            if together.cost - state.cost < allowance:
+            if together.cost - state.cost < total_allowance:
                 return together.simplified(state)
         return passed[0][4].simplified(state)
 

@@ -254,11 +254,11 @@ def test_the_true_matte_would_leave_no_boundary_artifact(penumbra_px):
 
 _BAND_NOT_YET = pytest.mark.xfail(strict=True, reason=(
     "issue 6 asks for band error <= 1.5x far error; on a 512 px frame the arm's edges are "
-    "150-300 px long, and on this texture no unbiased estimate of an edge that long can "
-    "place it well enough: the Cramer-Rao bound (bench/bench_shadow_bound.py) gives "
-    "1.7-2.2 for 8 and 15 px penumbrae; measured 1.68 and 2.01 here, medians over 16 seeds "
-    "2.18 and 2.66. On the MI's 1024 px frames it is met (medians over 16 scenes) "
-    "(test_band_error_on_mi_sized_frames); see docs/shadow.md"))
+    "150-300 px long, and on this texture an unbiased estimate of an edge that long is off "
+    "by enough (Cramer-Rao bound, bench/bench_shadow_bound.py) to give 1.6-2.1 at 8 and "
+    "15 px penumbrae: comparable to the 1.68 and 2.02 measured here (medians over 16 seeds "
+    "2.18 and 2.66). On the MI's 1024 px frames it is met (medians over 16 scenes, "
+    "test_band_error_on_mi_sized_frames); see docs/shadow.md"))
 
 
 @pytest.mark.parametrize("penumbra_px", [
