@@ -30,6 +30,7 @@ from mitk_ops.shadow import (  # noqa: E402
     absorb_small_regions,
     apply_correction,
     correct_shadow,
+    default_label_binning,
     fit_histogram_mixture,
     label_shadow,
 )
@@ -49,10 +50,9 @@ def evaluate(penumbra_px: float, seed: int, refine: bool, size: int = 512) -> di
     image = scene.observed
     valid = np.zeros(image.shape, bool)
     valid[4:-4, 4:-4] = True  # remove_shadow's frame border
-    binning = 2 if min(image.shape) >= 768 else 1  # remove_shadow's default
     labels = absorb_small_regions(
         label_shadow(image, fit_histogram_mixture(image, valid), 16.0, valid=valid,
-                     binning=binning),
+                     binning=default_label_binning(image.shape)),
         int(0.01 * image.size))
     t0 = time.perf_counter()
     correction = correct_shadow(image, labels, valid=valid, refine_outline_fit=refine)

@@ -89,10 +89,9 @@ def edge_information(sigma_px: float, *, texture_dn: float = 300.0, lit_dn: floa
     return info_mean, info_spread
 
 
-def ratio_of_shifted_truth(penumbra_px: float, shift_px: float, seed: int = 0) -> float:
-    """Band/far ratio of the true matte moved `shift_px` outward (first order), with the
-    true correction: what an edge placed that far off costs."""
-    scene = shadowed_scene((512, 512), penumbra_px, seed)
+def ratio_of_shifted_truth(scene, penumbra_px: float, shift_px: float) -> float:
+    """Band/far ratio of `scene`'s (`shadowed_scene`) true matte moved `shift_px` outward
+    (first order), with the true correction: what an edge placed that far off costs."""
     matte = scene.matte.astype(np.float64)
     gy, gx = np.gradient(matte)
     moved = np.clip(matte + shift_px * np.hypot(gx, gy), 0, 1).astype(np.float32)
@@ -107,13 +106,14 @@ def main() -> int:
     for penumbra_px in (3.0, 8.0, 15.0):
         info_mean, info_spread = edge_information(penumbra_sigma(penumbra_px))
         bounds = [1 / np.sqrt((info_mean + info_spread) * n) for n in lengths]
-        ratios = [ratio_of_shifted_truth(penumbra_px, b) for b in bounds]
+        scene = shadowed_scene((512, 512), penumbra_px, seed=0)
+        ratios = [ratio_of_shifted_truth(scene, penumbra_px, b) for b in bounds]
         cells = ", ".join(f"{n} px: {b:.3f} px -> {r:.2f}"
                           for n, b, r in zip(lengths, bounds, ratios, strict=True))
         print(f"  penumbra {penumbra_px:4.1f} px: information per px of edge {info_mean:.4f} "
               f"(mean) + {info_spread:.4f} (spread); bound and band/far ratio of the truth "
               f"moved that much, edge of {cells}; truth itself "
-              f"{ratio_of_shifted_truth(penumbra_px, 0.0):.2f}")
+              f"{ratio_of_shifted_truth(scene, penumbra_px, 0.0):.2f}")
     return 0
 
 

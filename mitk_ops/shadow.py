@@ -82,6 +82,7 @@ __all__ = [
     "contrast_weights",
     "correct_shadow",
     "count_isolated",
+    "default_label_binning",
     "estimate_matte",
     "fit_edge_profile",
     "fit_histogram_mixture",
@@ -102,9 +103,10 @@ _PENUMBRA_PER_SIGMA = 2.0 * 1.2815516
 _BAND_SIGMAS = 2.33
 # penumbrae at least this wide (Gaussian sigma) are fitted on binned pixels
 _BINNED_OUTLINE_SIGMA_PX = 2.0
-# on frames at least this big the outline is fitted on pixels binned twice as much first,
-# then for at most this many steps at the fit's own binning
-_COARSE_FIRST_PX = 768
+# frames at least this big are full MI frames (1024 px; binned ones and test scenes are not):
+# they are cut on 2 x 2 blocks, and their outline is fitted on pixels binned twice as much
+# first, then for at most `_FINE_ITERATIONS` steps at the fit's own binning
+_FULL_FRAME_PX = 768
 _FINE_ITERATIONS = 6
 # outlines of more lines than this per 512 px of frame side, or with fewer than this share
 # of them fitted as lines, are curved: not refined as a whole
@@ -1146,7 +1148,7 @@ def _refine_matte(image, matte, matte_fit, polygons, gain_map, offset_map, usabl
     # on a big frame the outline's topology and most of the steps are found on pixels
     # binned twice as much (as long as the penumbra stays a pixel wide there), the last
     # steps at the fit's own binning
-    coarse_first = (min(image.shape) >= _COARSE_FIRST_PX
+    coarse_first = (min(image.shape) >= _FULL_FRAME_PX
                     and matte_fit.sigma_px >= _BINNED_OUTLINE_SIGMA_PX * binning / 2)
     fit = refine_outline(image, polygons, matte_fit.sigma_px, lit, depth, usable,
                          binning=2 * binning if coarse_first else binning)
@@ -1472,6 +1474,12 @@ class ShadowResult:
     params: dict
 
 
+def default_label_binning(shape) -> int:
+    """`remove_shadow`'s default `label_shadow` binning for a frame of `shape`: 2 for a full
+    MI frame (768 px and more), 1 below."""
+    return 2 if min(shape) >= _FULL_FRAME_PX else 1
+
+
 def _saturation_level(image: np.ndarray, saturation_dn) -> float | None:
     if saturation_dn is None:
         return None
@@ -1584,7 +1592,7 @@ def remove_shadow(
 
     t0 = time.perf_counter()
     if label_binning is None:
-        label_binning = 2 if min(image.shape) >= 768 else 1
+        label_binning = default_label_binning(image.shape)
     params["parameters"]["label_binning"] = label_binning
     labels = label_shadow(
         image, fit, smoothness, valid=valid, saturated=saturated, binning=label_binning

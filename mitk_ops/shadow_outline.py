@@ -206,16 +206,12 @@ def _collinear_pairs(vertices, lines, max_angle_deg: float = 5.0, max_gap_px: fl
     k = len(lines)
     out = []
     for i in range(k if k > 3 else 0):
-        j = (i + 1) % k
-        a, b = lines[i], lines[j]
+        a, b = lines[i], lines[(i + 1) % k]
         if "border" in (a.kind, b.kind):
             continue
         if abs(a.direction[0] * b.direction[1] - a.direction[1] * b.direction[0]) > max_cross:
             continue
-        len_a = float(np.hypot(*(vertices[j] - vertices[i])))
-        len_b = float(np.hypot(*(vertices[(j + 1) % k] - vertices[j])))
-        mid_a = 0.5 * (vertices[i] + vertices[j])
-        mid_b = 0.5 * (vertices[j] + vertices[(j + 1) % k])
+        len_a, len_b, mid_a, mid_b = _pair_segments(vertices, i)
         if (abs((mid_b - a.point) @ a.normal) > max_gap_px + 0.02 * len_b
                 or abs((mid_a - b.point) @ b.normal) > max_gap_px + 0.02 * len_a):
             continue
@@ -223,15 +219,19 @@ def _collinear_pairs(vertices, lines, max_angle_deg: float = 5.0, max_gap_px: fl
     return out
 
 
+def _pair_segments(vertices, i: int):
+    """``(length, length, middle, middle)`` of the segments of lines ``i`` and ``i + 1``."""
+    k = len(vertices)
+    v0, v1, v2 = vertices[i], vertices[(i + 1) % k], vertices[(i + 2) % k]
+    return (float(np.hypot(*(v1 - v0))), float(np.hypot(*(v2 - v1))), 0.5 * (v0 + v1),
+            0.5 * (v1 + v2))
+
+
 def _merge_pair(vertices, lines, i: int, max_move_px: float):
     """Lines ``i`` and ``i + 1`` replaced by one: their length-weighted mean line."""
-    k = len(lines)
-    j = (i + 1) % k
+    j = (i + 1) % len(lines)
     a, b = lines[i], lines[j]
-    len_a = float(np.hypot(*(vertices[j] - vertices[i])))
-    len_b = float(np.hypot(*(vertices[(j + 1) % k] - vertices[j])))
-    mid_a = 0.5 * (vertices[i] + vertices[j])
-    mid_b = 0.5 * (vertices[j] + vertices[(j + 1) % k])
+    len_a, len_b, mid_a, mid_b = _pair_segments(vertices, i)
     direction = len_a * a.direction + len_b * b.direction
     direction /= np.hypot(*direction)
     normal = np.array([-direction[1], direction[0]])
@@ -522,22 +522,22 @@ class _Problem:
         """`state` with consecutive nearly collinear lines joined where the image agrees:
         the joined line costs less than `keep_px` per px of the shorter one (the pruning's
         rule; a real corner of a few degrees between long edges costs far more)."""
-        merged = True
-        while merged:
-            merged = False
-            for p, (vertices, lines, sign, is_hole, area) in enumerate(state.polygons):
-                for i in _collinear_pairs(vertices, lines):
-                    new_vertices, new_lines, shorter = _merge_pair(vertices, lines, i,
-                                                                   self.max_move)
-                    polygons = list(state.polygons)
-                    polygons[p] = (new_vertices, new_lines, sign, is_hole, area)
-                    trial = self.state(polygons, state.sigma)
-                    if trial.cost - state.cost < self.keep_px * max(shorter, 1.0):
-                        state, merged = trial.simplified(state), True
-                        break
-                if merged:
-                    break
+        while (merged := self._first_merge(state)) is not None:
+            state = merged
         return state
+
+    def _first_merge(self, state: _State) -> _State | None:
+        """`state` with the first collinear pair the image agrees to join, joined."""
+        for p, (vertices, lines, sign, is_hole, area) in enumerate(state.polygons):
+            for i in _collinear_pairs(vertices, lines):
+                new_vertices, new_lines, shorter = _merge_pair(vertices, lines, i,
+                                                               self.max_move)
+                polygons = list(state.polygons)
+                polygons[p] = (new_vertices, new_lines, sign, is_hole, area)
+                trial = self.state(polygons, state.sigma)
+                if trial.cost - state.cost < self.keep_px * max(shorter, 1.0):
+                    return trial.simplified(state)
+        return None
 
     def without_weak_lines(self, state: _State, max_prune_px: float):
         """The outline without the short lines whose removal costs less than the texture's

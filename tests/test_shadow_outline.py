@@ -59,11 +59,9 @@ def test_a_line_off_its_corners_becomes_their_chord():
     lines[2] = _Line(off.point + 1.5 * off.normal, off.direction, off.normal, off.kind)
     fixed = _chords(vertices, lines)
     assert fixed[2] is not lines[2]
-    for i in (2,):
-        p0, p1 = vertices[i], vertices[(i + 1) % 5]
-        assert abs((p0 - fixed[i].point) @ fixed[i].normal) < 1e-9
-        assert abs((p1 - fixed[i].point) @ fixed[i].normal) < 1e-9
-        assert fixed[i].normal @ lines[i].normal > 0.99
+    for corner in (vertices[2], vertices[3]):
+        assert abs((corner - fixed[2].point) @ fixed[2].normal) < 1e-9
+    assert fixed[2].normal @ lines[2].normal > 0.99
     assert all(fixed[i] is lines[i] for i in (0, 1, 3, 4))
 
 
