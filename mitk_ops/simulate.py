@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 
 from mitk_ops.pyramid import outside_image
+from mitk_ops.textures import TEXTURES, add_specular_spots, make_named_texture, smooth_noise
 
 # Linear part of the real MI CAHVOR model (tests/data/mer/1m581290805ilfd2fcp2907m2m1.img.lbl):
 # hs = |A x H|, vs = |A x V|, hc = A.H, vc = A.V. Checked against the label in the tests.
@@ -190,59 +191,6 @@ def plane_homography(
     return H / H[2, 2]
 
 
-def smooth_noise(
-    shape: tuple[int, int], sigma_texels: float, rng: np.random.Generator
-) -> np.ndarray:
-    """Unit-variance Gaussian-filtered white noise of correlation length `sigma_texels`.
-
-    Wide filters run on a coarser grid and are resized up: the result is the same band-limited
-    noise at a fraction of the cost of a 1000-tap kernel.
-    """
-    factor = max(1, int(sigma_texels // 3))
-    coarse_shape = (shape[0] // factor + 2, shape[1] // factor + 2)
-    noise = rng.standard_normal(coarse_shape).astype(np.float32)
-    noise = cv2.GaussianBlur(noise, (0, 0), sigma_texels / factor)
-    if factor > 1:
-        noise = cv2.resize(
-            noise,
-            (coarse_shape[1] * factor, coarse_shape[0] * factor),
-            interpolation=cv2.INTER_CUBIC,
-        )
-    noise = noise[: shape[0], : shape[1]]
-    return (noise - noise.mean()) / (noise.std() + 1e-12)
-
-
-def make_texture(shape: tuple[int, int], rng: np.random.Generator, texel_mm: float) -> np.ndarray:
-    """Rock-like albedo in 0.1..0.95: multi-scale noise plus scattered grains.
-
-    Parameters
-    ----------
-    shape : (int, int)
-        Texture size in texels.
-    rng : numpy Generator
-    texel_mm : float
-        Texel size; sets the physical scale of the features (grains 0.1-0.6 mm).
-
-    Returns
-    -------
-    albedo : (rows, cols) float32
-    """
-    albedo = np.zeros(shape, np.float32)
-    # feature scales in mm with their amplitudes: from sand grains to mottling
-    for scale_mm, amplitude in ((0.03, 0.35), (0.08, 0.5), (0.25, 0.6), (0.8, 0.6), (2.5, 0.4)):
-        albedo += amplitude * smooth_noise(shape, max(scale_mm / texel_mm, 0.5), rng)
-    n_grains = int(shape[0] * shape[1] * texel_mm**2 / 0.6)  # ~1.7 grains per mm^2
-    grains = np.zeros(shape, np.float32)
-    centres = rng.integers(0, [shape[1], shape[0]], size=(n_grains, 2))
-    radii = rng.uniform(0.05, 0.3, n_grains) / texel_mm
-    values = rng.choice([-1.0, 1.0], n_grains) * rng.uniform(0.8, 1.6, n_grains)
-    for (cx, cy), radius, value in zip(centres, radii, values, strict=True):
-        cv2.circle(grains, (int(cx), int(cy)), int(round(radius)), float(value), -1, cv2.LINE_AA)
-    albedo += cv2.GaussianBlur(grains, (0, 0), 0.7)
-    albedo = (albedo - albedo.mean()) / (albedo.std() + 1e-12)
-    return np.clip(0.5 + 0.14 * albedo, 0.1, 0.95).astype(np.float32)
-
-
 def make_height_field(
     shape: tuple[int, int], rng: np.random.Generator, texel_mm: float, relief_mm: float
 ) -> np.ndarray:
@@ -325,6 +273,29 @@ def _project(camera: MICamera, rotation: np.ndarray, centre_mm: np.ndarray, poin
     return x.reshape(shape), y.reshape(shape), cam[2].reshape(shape)
 
 
+def vignetting_field(shape: tuple[int, int], strength: float) -> np.ndarray:
+    """Transmission of the optics over the frame: ``1 - strength * (r / r_corner)^2``.
+
+    Parameters
+    ----------
+    shape : (int, int)
+        Frame shape (rows, cols).
+    strength : float
+        Fall-off at the corners (0 = none).
+
+    Returns
+    -------
+    transmission : (rows, cols) float32
+        1 at the centre.
+    """
+    rows, cols = shape
+    ys, xs = np.mgrid[0:rows, 0:cols].astype(np.float32)
+    r2 = ((xs - (cols - 1) / 2) ** 2 + (ys - (rows - 1) / 2) ** 2) / (
+        ((cols - 1) / 2) ** 2 + ((rows - 1) / 2) ** 2
+    )
+    return (1.0 - strength * r2).astype(np.float32)
+
+
 def apply_defocus(sharp: np.ndarray, sigma_px: np.ndarray, n_levels: int = 12) -> np.ndarray:
     """Spatially varying Gaussian blur by interpolating between pre-blurred layers.
 
@@ -383,6 +354,10 @@ def simulate_stack(
     shadow_coverage: float = 0.2,
     shadow_penumbra_px: float = 8.0,
     noise: bool = True,
+    texture: str = "rock",
+    texture_options: dict | None = None,
+    vignetting: float = 0.0,
+    specular: bool = False,
 ) -> SimulatedStack:
     """Simulate an MI focus stack of a textured rock and return it with its ground truth.
 
@@ -413,6 +388,16 @@ def simulate_stack(
         Images that get a cast shadow (the arm's) covering ``shadow_coverage`` of the frame.
     noise : bool
         False gives noise-free float images (still clipped to 12 bits) for oracle tests.
+    texture : str
+        Albedo texture, one of `mitk_ops.textures.TEXTURES` ("rock" by default; "bricks",
+        "tiles", "laminated", "woven", "grains", "dust", "mosaic").
+    texture_options : dict, optional
+        Texture parameters, e.g. ``{"period_px": 60}`` (in this stack's image pixels).
+    vignetting : float
+        Fractional fall-off of the optics' transmission at the frame corners (0 = none,
+        0.4 = strong), fixed to the camera: it moves over the scene from image to image.
+    specular : bool
+        Add glints bright enough to clip at 4095 DN.
 
     Returns
     -------
@@ -420,6 +405,8 @@ def simulate_stack(
     """
     if n_images < 1:
         raise ValueError(f"n_images must be >= 1, got {n_images}")
+    if texture not in TEXTURES:
+        raise ValueError(f"unknown texture {texture!r}; choose one of {', '.join(TEXTURES)}")
     rng = np.random.default_rng(seed)
     camera = MICamera().binned(binning)
     focus_mm = camera.focus_distance_mm
@@ -435,8 +422,16 @@ def simulate_stack(
     texel_mm = 0.012 * binning  # finer than a pixel's footprint (~0.03 mm at 70 mm)
     half_extent_mm = 0.5 * base_distance_mm * (max(camera.shape) / camera.fx) + 3.0
     n_texels = int(np.ceil(2 * half_extent_mm / texel_mm))
+    footprint_mm = base_distance_mm / camera.fx  # object-side pixel size at the base plane
     scene = _Scene(
-        albedo=make_texture((n_texels, n_texels), rng, texel_mm),
+        albedo=make_named_texture(
+            texture,
+            (n_texels, n_texels),
+            rng,
+            texel_mm=texel_mm,
+            pixel_mm=footprint_mm,
+            options=texture_options,
+        ),
         height=make_height_field((n_texels, n_texels), rng, texel_mm, relief_mm),
         origin_mm=(-half_extent_mm, -half_extent_mm),
         texel_mm=texel_mm,
@@ -447,7 +442,8 @@ def simulate_stack(
     # the radiance before sampling, as the optics and pixel integration do: images are band
     # limited like real ones instead of aliasing sub-pixel texture differently in every image.
     psf_sigma_px = 0.6
-    footprint_mm = base_distance_mm / camera.fx  # object-side pixel size at the base plane
+    if specular:
+        scene.albedo = add_specular_spots(scene.albedo, rng, texel_mm)
     scene.albedo = cv2.GaussianBlur(scene.albedo, (0, 0), psf_sigma_px * footprint_mm / texel_mm)
 
     rotations, centres, gains_abs, offsets_abs = [], [], [], []
@@ -466,6 +462,7 @@ def simulate_stack(
         gains_abs.append(1.0 + rng.uniform(-1, 1) * gain_range)
         offsets_abs.append(base_offset_dn + rng.uniform(-1, 1) * offset_range_dn)
 
+    transmission = vignetting_field(camera.shape, vignetting)
     # Reference rays: the surface point behind every reference pixel and its depth.
     ref_x_mm, ref_y_mm, ref_depth = _cast_rays(scene, camera, rotations[0], centres[0])
     ref_points = np.stack([ref_x_mm, ref_y_mm, ref_depth])  # reference camera = world frame
@@ -475,7 +472,8 @@ def simulate_stack(
         x_mm, y_mm, depth = _cast_rays(scene, camera, rotations[k], centres[k])
         u, v = _texel_coords(scene, x_mm, y_mm)
         radiance = illumination_dn * _sample(scene.albedo, u, v)
-        dn = gains_abs[k] * apply_defocus(radiance, camera.blur_sigma_px(depth)) + offsets_abs[k]
+        radiance = apply_defocus(radiance, camera.blur_sigma_px(depth)) * transmission
+        dn = gains_abs[k] * radiance + offsets_abs[k]
         matte = None
         if k in shadow_images:
             from mitk_ops.simulate_shadow import apply_shadow, cast_shadow_matte
@@ -507,7 +505,8 @@ def simulate_stack(
         homographies.append(plane_homography(camera, rotations[k], centres[k], mean_plane_mm))
 
     u, v = _texel_coords(scene, ref_x_mm, ref_y_mm)
-    sharp = gains_abs[0] * illumination_dn * _sample(scene.albedo, u, v) + offsets_abs[0]
+    radiance_ref = illumination_dn * _sample(scene.albedo, u, v) * transmission
+    sharp = np.minimum(gains_abs[0] * radiance_ref + offsets_abs[0], MI_MAX_DN)
     # I_ref = gain_i * I_i + offset_i with I_i = a_i R + b_i and I_ref = a_0 R + b_0
     gains = [gains_abs[0] / a for a in gains_abs]
     offsets = [offsets_abs[0] - g * b for g, b in zip(gains, offsets_abs, strict=True)]
@@ -525,6 +524,10 @@ def simulate_stack(
         shadow_coverage=shadow_coverage,
         shadow_penumbra_px=shadow_penumbra_px,
         noise=noise,
+        texture=texture,
+        texture_options=dict(texture_options or {}),
+        vignetting=vignetting,
+        specular=specular,
     )
     return SimulatedStack(
         images=images,

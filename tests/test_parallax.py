@@ -6,7 +6,7 @@ import pytest
 
 from mitk_ops.parallax import correlate_3x3, estimate_parallax
 from mitk_ops.pyramid import homography_grid
-from mitk_ops.simulate import make_texture
+from mitk_ops.textures import make_named_texture
 from tests.conftest import seen_by_all
 
 
@@ -50,7 +50,11 @@ def test_parallax_removal_beats_the_homography_alone(rough_stack, rough_processe
 
 def test_window_correlation_measures_subpixel_shifts():
     rng = np.random.default_rng(0)
-    texture = cv2.GaussianBlur(make_texture((300, 300), rng, 0.02) * 3000, (0, 0), 0.8)
+    texture = cv2.GaussianBlur(
+        make_named_texture("rock", (300, 300), rng, texel_mm=0.02, pixel_mm=0.02) * 3000,
+        (0, 0),
+        0.8,
+    )
     reference = texture[20:276, 20:276]
     for true_shift in (0.0, 0.25, -0.6):
         # image(y) = texture(y + 20 - s), so reference(x) = image(x + s)
@@ -66,7 +70,11 @@ def test_window_correlation_measures_subpixel_shifts():
 
 def test_low_texture_pixels_get_low_confidence_and_a_smooth_fill():
     rng = np.random.default_rng(1)
-    texture = cv2.GaussianBlur(make_texture((300, 300), rng, 0.02) * 3000, (0, 0), 0.8)
+    texture = cv2.GaussianBlur(
+        make_named_texture("rock", (300, 300), rng, texel_mm=0.02, pixel_mm=0.02) * 3000,
+        (0, 0),
+        0.8,
+    )
     texture[116:180, 116:180] = 1500.0  # a featureless patch (e.g. a saturated or flat grain)
     reference = texture[20:276, 20:276].copy()
     shift = 0.4
@@ -84,7 +92,11 @@ def test_low_texture_pixels_get_low_confidence_and_a_smooth_fill():
 
 def test_unseen_reference_pixels_are_nan():
     rng = np.random.default_rng(2)
-    texture = cv2.GaussianBlur(make_texture((300, 340), rng, 0.02) * 3000, (0, 0), 0.8)
+    texture = cv2.GaussianBlur(
+        make_named_texture("rock", (300, 340), rng, texel_mm=0.02, pixel_mm=0.02) * 3000,
+        (0, 0),
+        0.8,
+    )
     reference = texture[20:276, 20:276]
     image = texture[20:276, 50:306]  # image is the scene moved 30 px: reference(x) = image(x - 30)
     h = np.array([[1, 0, -30.0], [0, 1, 0], [0, 0, 1]])
