@@ -101,8 +101,11 @@ _BLOCKS: dict[str, Any] = {
     "GEOMETRIC_CAMERA_MODEL_PARMS": _ALL,
     "DERIVED_IMAGE_PARMS": _ALL,
     "IDD_ARTICULATION_STATE": frozenset(
-        ["ARTICULATION_DEVICE_ANGLE", "ARTICULATION_DEVICE_ANGLE_NAME",
-         "ARTICULATION_DEV_INSTRUMENT_ID"]
+        [
+            "ARTICULATION_DEVICE_ANGLE",
+            "ARTICULATION_DEVICE_ANGLE_NAME",
+            "ARTICULATION_DEV_INSTRUMENT_ID",
+        ]
     ),
     "INSTRUMENT_STATE_PARMS": frozenset(["EXPOSURE_DURATION", "FILTER_NAME", "FILTER_NUMBER"]),
     "OBSERVATION_REQUEST_PARMS": frozenset(["FILTER_NAME"]),
@@ -296,8 +299,8 @@ def find_label(path: str | Path) -> tuple[Path, Path | None, bool]:
         return path, path, True
     label = detached_label_for(path)
     if label is None:
-        what = "a VICAR file without PDS3 label" if head.startswith(b"LBLSIZE=") else (
-            "no PDS3 label"
+        what = (
+            "a VICAR file without PDS3 label" if head.startswith(b"LBLSIZE=") else ("no PDS3 label")
         )
         raise BadInputError(
             f"{what}: neither attached (PDS_VERSION_ID at the start) nor detached "
@@ -498,9 +501,7 @@ def _layout_problems(label: Any, layout: _Layout, file_size: int, attached: bool
 def _decode_pixels(buffer: Any, layout: _Layout, path: Path) -> np.ndarray:
     """The (lines, samples) image of a single-band product, float32 DN."""
     if layout.bands != 1:
-        raise BadInputError(
-            f"{layout.bands} bands: mitk reads single-band images (BANDS=1)", path
-        )
+        raise BadInputError(f"{layout.bands} bands: mitk reads single-band images (BANDS=1)", path)
     item = layout.dtype.itemsize
     if layout.prefix == 0 and layout.suffix == 0:
         raw = np.frombuffer(

@@ -423,16 +423,29 @@ def write_synthetic_downlink(
             model = mi_like_camera_model(center, down, east, size, reference_index=rmc)
         target = folder / rel
         write_product(
-            target, _texture(rng, size), rover=rover, sol=sol, sclk=_sclk(rover, sol, seconds),
-            site=site, position=position, idd_counter=rmc[2], camera_model=model,
-            idd_joint_angles=rng.normal(0, 1, 5), **kw,
+            target,
+            _texture(rng, size),
+            rover=rover,
+            sol=sol,
+            sclk=_sclk(rover, sol, seconds),
+            site=site,
+            position=position,
+            idd_counter=rmc[2],
+            camera_model=model,
+            idd_joint_angles=rng.normal(0, 1, 5),
+            **kw,
         )
         return rel
 
     def name(rover: str, sol: int, seconds: float, seq: str, cover: str = "2", ext=".IMG"):
         stem = names.format_filename(
-            rover=rover, camera="MI", sclk=_sclk(rover, sol, seconds), site=12, position=34,
-            sequence_id=seq, filter=cover,
+            rover=rover,
+            camera="MI",
+            sclk=_sclk(rover, sol, seconds),
+            site=12,
+            position=34,
+            sequence_id=seq,
+            filter=cover,
         )
         return stem + ext
 
@@ -445,54 +458,133 @@ def write_synthetic_downlink(
     focus = []
     for step in range(5):
         t = 40000 + (4 - step) * 60
-        focus.append(mi(name(opp, 5104, t, "P2907"), opp, 5104, t,
-                        base + step * 0.003 * down + jitter(), sequence_id="p2907",
-                        idd_counter=step))
+        focus.append(
+            mi(
+                name(opp, 5104, t, "P2907"),
+                opp,
+                5104,
+                t,
+                base + step * 0.003 * down + jitter(),
+                sequence_id="p2907",
+                idd_counter=step,
+            )
+        )
     truth.stacks.append(("focus", focus))
     # B: dust cover closed, same sequence: a single
     t = 39000
-    truth.stacks.append(("single", [mi(name(opp, 5104, t, "P2907", "1"), opp, 5104, t,
-                                       base - 0.003 * down, sequence_id="p2907",
-                                       filter_name="MI_CLOSED")]))
+    truth.stacks.append(
+        (
+            "single",
+            [
+                mi(
+                    name(opp, 5104, t, "P2907", "1"),
+                    opp,
+                    5104,
+                    t,
+                    base - 0.003 * down,
+                    sequence_id="p2907",
+                    filter_name="MI_CLOSED",
+                )
+            ],
+        )
+    )
     # C: stereo pair, 10 mm lateral baseline (a third of the field)
-    pair = [mi(name(opp, 5104, 41000 + 30 * k, "P2936"), opp, 5104, 41000 + 30 * k,
-               base + 0.02 * north + k * 0.010 * east, sequence_id="p2936") for k in range(2)]
+    pair = [
+        mi(
+            name(opp, 5104, 41000 + 30 * k, "P2936"),
+            opp,
+            5104,
+            41000 + 30 * k,
+            base + 0.02 * north + k * 0.010 * east,
+            sequence_id="p2936",
+        )
+        for k in range(2)
+    ]
     truth.stacks.append(("stereo", pair))
     # D: mosaic of 3 tiles 22 mm apart on the next sol
-    tiles = [mi(name(opp, 5105, 30000 + 30 * k, "P2938").lower(), opp, 5105, 30000 + 30 * k,
-                base + k * 0.022 * east, sequence_id="p2938") for k in range(3)]
+    tiles = [
+        mi(
+            name(opp, 5105, 30000 + 30 * k, "P2938").lower(),
+            opp,
+            5105,
+            30000 + 30 * k,
+            base + k * 0.022 * east,
+            sequence_id="p2938",
+        )
+        for k in range(3)
+    ]
     truth.stacks.append(("mosaic", tiles))
     # G: a Pancam frame
     pancam = CAHVOR.from_pinhole(
-        [0.46, -0.15, -1.2], np.stack([east, down, -north]), 3625 * size / 1024,
-        3625 * size / 1024, (size - 1) / 2, (size - 1) / 2, R=[0.001, 0.004, -0.057],
+        [0.46, -0.15, -1.2],
+        np.stack([east, down, -north]),
+        3625 * size / 1024,
+        3625 * size / 1024,
+        (size - 1) / 2,
+        (size - 1) / 2,
+        R=[0.001, 0.004, -0.057],
     )
     t = 42000
-    stem = names.format_filename(rover=opp, camera="PANCAM", sclk=_sclk(opp, 5104, t),
-                                 product_type="RSD", site=12, position=34, sequence_id="P2398",
-                                 eye="L", filter="2")
+    stem = names.format_filename(
+        rover=opp,
+        camera="PANCAM",
+        sclk=_sclk(opp, 5104, t),
+        product_type="RSD",
+        site=12,
+        position=34,
+        sequence_id="P2398",
+        eye="L",
+        filter="2",
+    )
     rel = f"pancam/{stem}.IMG"
-    write_product(folder / rel, _texture(rng, size), rover=opp, sclk=_sclk(opp, 5104, t),
-                  instrument="PANCAM_LEFT", sequence_id="p2398", product_type="RSD", site=12,
-                  position=34, filter_name="PANCAM_L2_753NM", filter_number=2,
-                  camera_model=pancam.to_record(reference_frame="ROVER_FRAME",
-                                                reference_index=[12, 34, 0, 0, 0]))
+    write_product(
+        folder / rel,
+        _texture(rng, size),
+        rover=opp,
+        sclk=_sclk(opp, 5104, t),
+        instrument="PANCAM_LEFT",
+        sequence_id="p2398",
+        product_type="RSD",
+        site=12,
+        position=34,
+        filter_name="PANCAM_L2_753NM",
+        filter_number=2,
+        camera_model=pancam.to_record(
+            reference_frame="ROVER_FRAME", reference_index=[12, 34, 0, 0, 0]
+        ),
+    )
     truth.stacks.append(("single", [rel]))
     # E: Spirit focus stack with detached labels (X.IMG + X.LBL)
     sbase = np.array([1.1, 0.05, 0.15])
-    truth.stacks.append(("focus", [
-        mi("spirit/" + name(spi, 710, 50000 + 60 * k, "P2977"), spi, 710, 50000 + 60 * k,
-           sbase + k * 0.004 * down + jitter(), sequence_id="p2977", detached=True,
-           idd_counter=k)
-        for k in range(4)
-    ]))
+    truth.stacks.append(
+        (
+            "focus",
+            [
+                mi(
+                    "spirit/" + name(spi, 710, 50000 + 60 * k, "P2977"),
+                    spi,
+                    710,
+                    50000 + 60 * k,
+                    sbase + k * 0.004 * down + jitter(),
+                    sequence_id="p2977",
+                    detached=True,
+                    idd_counter=k,
+                )
+                for k in range(4)
+            ],
+        )
+    )
     # F: two focus stacks 60 mm apart (two targets), same sequence and sol
     for station in range(2):
         members = [
-            mi("spirit/" + name(spi, 711, 20000 + 600 * station + 60 * k, "P2977"), spi, 711,
-               20000 + 600 * station + 60 * k,
-               sbase + station * 0.06 * east + k * 0.003 * down + jitter(),
-               sequence_id="p2977")
+            mi(
+                "spirit/" + name(spi, 711, 20000 + 600 * station + 60 * k, "P2977"),
+                spi,
+                711,
+                20000 + 600 * station + 60 * k,
+                sbase + station * 0.06 * east + k * 0.003 * down + jitter(),
+                sequence_id="p2977",
+            )
             for k in range(3)
         ]
         truth.stacks.append(("focus", members))
@@ -523,8 +615,15 @@ def write_synthetic_downlink(
     shutil.copyfile(folder / focus[2], folder / duplicate)
     truth.quarantined[duplicate] = "duplicate"
     t += 60
-    no_model = mi("bad/" + name(opp, 5104, t, "P2907"), opp, 5104, t, base,
-                  sequence_id="p2907", camera_model=None)
+    no_model = mi(
+        "bad/" + name(opp, 5104, t, "P2907"),
+        opp,
+        5104,
+        t,
+        base,
+        sequence_id="p2907",
+        camera_model=None,
+    )
     truth.quarantined[no_model] = "camera model"
     t += 60
     letter = name(opp, 5104, t, "P2907")
@@ -532,16 +631,36 @@ def write_synthetic_downlink(
     mi(letter, opp, 5104, t, base, sequence_id="p2907")
     truth.quarantined[letter] = "camera letter"
     t += 60
-    bits = mi("bad/" + name(opp, 5104, t, "P2907"), opp, 5104, t, base, sequence_id="p2907",
-              image_extra={"SAMPLE_BITS": 12})
+    bits = mi(
+        "bad/" + name(opp, 5104, t, "P2907"),
+        opp,
+        5104,
+        t,
+        base,
+        sequence_id="p2907",
+        image_extra={"SAMPLE_BITS": 12},
+    )
     truth.quarantined[bits] = "SAMPLE_BITS"
     t += 60
-    past = mi("bad/" + name(opp, 5104, t, "P2907"), opp, 5104, t, base, sequence_id="p2907",
-              extra={"^IMAGE": 100000})
+    past = mi(
+        "bad/" + name(opp, 5104, t, "P2907"),
+        opp,
+        5104,
+        t,
+        base,
+        sequence_id="p2907",
+        extra={"^IMAGE": 100000},
+    )
     truth.quarantined[past] = "past the end"
     other = "bad/other_mission.IMG"
-    write_product(folder / other, _texture(rng, size), rover="sim", sol=1, sclk=1.0,
-                  extra={"INSTRUMENT_HOST_ID": "MRO"})
+    write_product(
+        folder / other,
+        _texture(rng, size),
+        rover="sim",
+        sol=1,
+        sclk=1.0,
+        extra={"INSTRUMENT_HOST_ID": "MRO"},
+    )
     truth.quarantined[other] = "not a MER product"
     (bad / "README.txt").write_text("notes from the downlink operator\n")
     truth.quarantined["bad/README.txt"] = "not an image"

@@ -14,7 +14,7 @@ import numpy as np
 from mitk_ops.merge import MergeResult, focal_section_merge, resample_to_reference
 from mitk_ops.parallax import ParallaxResult, estimate_stack_parallax
 from mitk_ops.pyramid import homography_grid, outside_image, sample_through_map
-from mitk_ops.register import Registration, check_stack, register_stack
+from mitk_ops.register import Registration, check_stack, register_stack, trusted_indices
 
 SHADOWED_PIXEL_DISCOUNT = 0.8
 
@@ -83,25 +83,126 @@ class StackResult:
         Homography + parallax maps (or homography only with ``parallax=False``).
     parallax : list of ParallaxResult or None
     merge : MergeResult
+        Of the trusted images only; its ``index`` counts in the input order.
     shadows : ShadowCompensation or None
         When shadow handling ran: what was found (the merge is then shadow-corrected).
+    used : list of int
+        The images the merge used (trusted registrations); the others have NaN maps and
+        their reasons in ``registrations[i].flags``.
     """
 
     registrations: list[Registration]
     correspondence_maps: list[np.ndarray]
-    parallax: list[ParallaxResult] | None
+    parallax: list[ParallaxResult | None] | None
     merge: MergeResult
     shadows: ShadowCompensation | None = None
+    used: list[int] | None = None
+
+    @property
+    def excluded(self) -> list[int]:
+        """Images left out of the merge (see their registrations' flags)."""
+        used = set(self.used if self.used is not None else range(len(self.registrations)))
+        return [i for i in range(len(self.registrations)) if i not in used]
 
 
-def homography_maps(registrations: list[Registration], shape: tuple[int, int]) -> list[np.ndarray]:
-    """Correspondence maps of the homographies alone (NaN where an image does not reach)."""
+def homography_maps(
+    registrations: list[Registration],
+    shape: tuple[int, int],
+    used: list[int] | None = None,
+) -> list[np.ndarray]:
+    """Correspondence maps of the homographies alone (NaN where an image does not reach).
+
+    Images not in `used` (default: all but failed registrations) get all-NaN maps: they see
+    nothing the products may use.
+    """
     maps = []
-    for reg in registrations:
+    for i, reg in enumerate(registrations):
         grid = homography_grid(reg.homography_ref_to_img, shape)
-        grid[outside_image(grid, shape)] = np.nan
+        excluded = reg.is_failed if used is None else i not in used
+        grid[excluded | outside_image(grid, shape)] = np.nan
         maps.append(grid)
     return maps
+
+
+def parallax_of_trusted(
+    images: list[np.ndarray],
+    registrations: list[Registration],
+    reference_index: int,
+    used: list[int],
+    **options,
+) -> list[ParallaxResult | None]:
+    """`estimate_stack_parallax` on the images in `used` only; None for the others.
+
+    Parameters
+    ----------
+    images, registrations : lists in stack order
+    reference_index : int
+    used : list of int
+        Trusted images (`mitk_ops.register.trusted_indices`), the reference among them.
+    **options
+        Passed to `estimate_stack_parallax` (``weights_ref``, ``progress``, ``workers``).
+
+    Returns
+    -------
+    list of ParallaxResult or None, in stack order
+    """
+    results = estimate_stack_parallax(
+        [images[i] for i in used],
+        [registrations[i] for i in used],
+        used.index(reference_index),
+        **options,
+    )
+    full: list[ParallaxResult | None] = [None] * len(images)
+    for k, i in enumerate(used):
+        full[i] = results[k]
+    return full
+
+
+def merge_trusted(
+    images: list[np.ndarray],
+    correspondence_maps: list[np.ndarray],
+    registrations: list[Registration],
+    reference_index: int,
+    used: list[int],
+    *,
+    camera_distances_mm: list[float] | None = None,
+    focus_distance_mm: float | None = None,
+    weights_ref: list[np.ndarray | None] | None = None,
+) -> MergeResult:
+    """`focal_section_merge` of the images in `used`; the winner index counts in stack order.
+
+    Parameters
+    ----------
+    images, correspondence_maps, registrations : lists in stack order
+    reference_index : int
+    used : list of int
+        Trusted images, the reference among them.
+    camera_distances_mm, focus_distance_mm, weights_ref : optional
+        As in `focal_section_merge` (lists in stack order).
+
+    Returns
+    -------
+    MergeResult
+    """
+
+    def subset(values):
+        return None if values is None else [values[i] for i in used]
+
+    weights = subset(weights_ref)
+    merge = focal_section_merge(
+        subset(images),
+        subset(correspondence_maps),
+        [registrations[i].gain for i in used],
+        [registrations[i].offset for i in used],
+        used.index(reference_index),
+        camera_distances_mm=subset(camera_distances_mm),
+        focus_distance_mm=focus_distance_mm,
+        weights_ref=weights
+        if weights is not None and any(w is not None for w in weights)
+        else None,
+    )
+    merge.index = np.asarray(used, np.uint8)[merge.index]
+    return merge
 
 
 def process_stack(
@@ -154,33 +255,42 @@ def process_stack(
             images, weights = shadows.images, shadows.weights
     shape = np.asarray(images[reference_index]).shape
     registrations = register_stack(
-        images, reference_index, weights=weights, names=names, progress=report("registered")
+        images,
+        reference_index,
+        weights=weights,
+        names=names,
+        camera_distances_mm=camera_distances_mm,
+        progress=report("registered"),
     )
+    # only trusted registrations go on; an untrustworthy stack stops here with the reasons
+    used = trusted_indices(registrations, reference_index, names)
     parallax_results = None
     if parallax:
-        parallax_results = estimate_stack_parallax(
+        parallax_results = parallax_of_trusted(
             images,
             registrations,
             reference_index,
+            used,
             weights_ref=weights[reference_index],
             progress=report("parallax removed"),
         )
-        maps = [p.correspondence_map for p in parallax_results]
+        unseen = np.full((*shape, 2), np.nan, np.float32)
+        maps = [unseen if p is None else p.correspondence_map for p in parallax_results]
     else:
-        maps = homography_maps(registrations, shape)
-    merge = focal_section_merge(
+        maps = homography_maps(registrations, shape, used)
+    merge = merge_trusted(
         images,
         maps,
-        [r.gain for r in registrations],
-        [r.offset for r in registrations],
+        registrations,
         reference_index,
+        used,
         camera_distances_mm=camera_distances_mm,
         focus_distance_mm=focus_distance_mm,
         weights_ref=[weights_in_reference(w, m) for w, m in zip(weights, maps, strict=True)],
     )
     if progress is not None:
         progress("merged", 1, 1)
-    return StackResult(registrations, maps, parallax_results, merge, shadows)
+    return StackResult(registrations, maps, parallax_results, merge, shadows, used)
 
 
 def registered_images(

@@ -27,12 +27,22 @@ from mitk_ops.pyramid import (
     homography_from_level,
     homography_grid,
     homography_to_level,
+    level_scaling,
     n_levels_for,
+)
+from mitk_ops.register_start import (
+    ImageFeatures,
+    StartHypothesis,
+    corner_distance,
+    feature_start,
+    lattice_vectors,
+    local_contrast_normalise,
+    phase_correlation_starts,
 )
 
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "register-1.0"
+ALGORITHM_VERSION = "register-2.0"
 
 CAUCHY_C = 2.385  # 95 % efficiency on Gaussian residuals
 MIN_TEXTURE_DN = 2.0  # below this standard deviation an image is "flat" for 12-bit MI data
@@ -62,6 +72,17 @@ class Registration:
         Fraction of overlapping pixels with a robust weight above 0.5.
     levels : list of dict
         Per-level diagnostics (model, iterations, rms).
+    start : StartEvidence or None
+        How the start was chosen among hypotheses (None for the reference).
+    ncc : float
+        Normalised cross-correlation of the contrast-normalised reference and registered image
+        on the first homography level (blind to exposure, mildly sensitive to defocus).
+    confidence : float
+        0..1, see `registration_confidence`; below `CONFIDENCE_GATE` the image is not trusted.
+    flags : list of str
+        Why the registration is doubtful (empty when it is trusted).
+    consistency : float or None
+        Departure of its scale from the stack's (`scale_consistency`), when distances are known.
     """
 
     homography_ref_to_img: np.ndarray
@@ -73,11 +94,42 @@ class Registration:
     iterations: int = 0
     inlier_fraction: float = 1.0
     levels: list[dict] = field(default_factory=list)
+    start: StartEvidence | None = None
+    ncc: float = 1.0
+    confidence: float = 1.0
+    flags: list[str] = field(default_factory=list)
+    consistency: float | None = None
 
     @classmethod
     def identity(cls) -> Registration:
         """The reference's own registration."""
         return cls(np.eye(3), 1.0, 0.0, 0.0, 1.0, True)
+
+    @classmethod
+    def failed(cls, reason: str) -> Registration:
+        """An image that could not be registered at all: zero confidence, the reason flagged."""
+        return cls(
+            np.eye(3),
+            1.0,
+            0.0,
+            float("inf"),
+            0.0,
+            False,
+            inlier_fraction=0.0,
+            ncc=0.0,
+            confidence=0.0,
+            flags=[f"registration failed: {reason}"],
+        )
+
+    @property
+    def is_failed(self) -> bool:
+        """No solution at all (its homography is a placeholder, not an estimate)."""
+        return any(f.startswith("registration failed") for f in self.flags)
+
+    @property
+    def trusted(self) -> bool:
+        """At or above `CONFIDENCE_GATE`: fit to be merged."""
+        return self.confidence >= CONFIDENCE_GATE
 
     def to_dict(self) -> dict:
         """JSON-ready summary (DESIGN.md's registration.json entry, without the path)."""
@@ -85,11 +137,17 @@ class Registration:
             "homography_ref_to_img": self.homography_ref_to_img.tolist(),
             "gain": self.gain,
             "offset": self.offset,
-            "rms_dn": self.rms_dn,
+            "rms_dn": self.rms_dn if np.isfinite(self.rms_dn) else None,
             "overlap": self.overlap,
             "converged": self.converged,
             "iterations": self.iterations,
             "inlier_fraction": self.inlier_fraction,
+            "ncc": round(self.ncc, 4),
+            "confidence": round(self.confidence, 4),
+            "flags": list(self.flags),
+            "trusted": self.trusted,
+            "scale_departure": None if self.consistency is None else round(self.consistency, 5),
+            **({} if self.start is None else self.start.to_dict()),
         }
 
 
@@ -122,72 +180,6 @@ def _normaliser(shape: tuple[int, int]) -> np.ndarray:
     return np.array(
         [[scale, 0, -scale * (cols - 1) / 2], [0, scale, -scale * (rows - 1) / 2], [0, 0, 1]]
     )
-
-
-def _similarity_about_centre(scale: float, angle_rad: float, shape: tuple[int, int]) -> np.ndarray:
-    rows, cols = shape
-    c, s = scale * np.cos(angle_rad), scale * np.sin(angle_rad)
-    cx, cy = (cols - 1) / 2, (rows - 1) / 2
-    return np.array([[c, -s, cx - c * cx + s * cy], [s, c, cy - s * cx - c * cy], [0, 0, 1.0]])
-
-
-def local_contrast_normalise(image: np.ndarray, sigma_px: float = 4.0) -> np.ndarray:
-    """``(I - local mean) / local std`` with Gaussian windows: invariant to local gain/offset."""
-    image = np.asarray(image, np.float32)
-    mean = cv2.GaussianBlur(image, (0, 0), sigma_px)
-    centred = image - mean
-    std = np.sqrt(cv2.GaussianBlur(centred * centred, (0, 0), sigma_px))
-    return centred / (std + 1e-3 * float(std.mean()) + 1e-6)
-
-
-def global_search(
-    reference: np.ndarray,
-    image: np.ndarray,
-    scales: np.ndarray | None = None,
-    angles_deg: np.ndarray | None = None,
-) -> np.ndarray:
-    """Coarse initial homography (a similarity) by phase correlation over scales and rotations.
-
-    Parameters
-    ----------
-    reference, image : (H, W) float32
-        Small (coarsest pyramid level) images of equal shape.
-    scales, angles_deg : 1-D arrays, optional
-        Candidate scale factors and rotations of ``H`` (ref -> img).
-
-    Returns
-    -------
-    homography_ref_to_img : (3, 3) float64
-    """
-    if scales is None:
-        scales = np.exp(np.linspace(np.log(0.75), np.log(1.33), 29))
-    if angles_deg is None:
-        angles_deg = np.arange(-5.0, 5.01, 1.0)
-    shape = reference.shape
-    window = cv2.createHanningWindow((shape[1], shape[0]), cv2.CV_32F)
-    # Local contrast normalisation makes the search blind to exposure and to cast shadows
-    # (a local gain change), which would otherwise dominate the correlation with their edges.
-    reference = local_contrast_normalise(reference)
-    image = local_contrast_normalise(image)
-    ref = (reference - reference.mean()).astype(np.float32)
-    best = (-np.inf, np.eye(3))
-    for scale in scales:
-        for angle in angles_deg:
-            similarity = _similarity_about_centre(scale, np.deg2rad(angle), shape)
-            warped = cv2.warpPerspective(
-                image,
-                similarity,
-                (shape[1], shape[0]),
-                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                borderMode=cv2.BORDER_REFLECT,
-            )
-            warped = (warped - warped.mean()).astype(np.float32)
-            (dx, dy), response = cv2.phaseCorrelate(ref, warped, window)
-            if response > best[0]:
-                # warped(x) = image(S x) matches ref(x - d): ref(x) = image(S (x + d))
-                shift = np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1.0]])
-                best = (response, similarity @ shift)
-    return best[1] / best[1][2, 2]
 
 
 def _warp(
@@ -466,7 +458,11 @@ def photometric_fit(
     defocus leaves only the exposure difference.
     """
     weight = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), sigma_px)
-    ok = weight > 0.99
+    # normalised convolution: half the window valid is plenty (clipped glints, shadow
+    # edges and the frame border leave holes that a full-window rule would empty the fit by)
+    ok = weight > 0.5
+    if ok.sum() < 64:
+        raise RegistrationError("too few usable pixels to fit the exposure")
     ref_lp = cv2.GaussianBlur(reference * valid, (0, 0), sigma_px)[ok] / weight[ok]
     img_lp = cv2.GaussianBlur(warped * valid, (0, 0), sigma_px)[ok] / weight[ok]
     step = max(1, ref_lp.size // 30_000)
@@ -485,11 +481,273 @@ def photometric_fit(
     return float(gain), float(offset)
 
 
+# Fixed residual scale of the hypothesis cost on locally contrast-normalised images (unit
+# local variance): the same yardstick for every hypothesis, unlike the LM's MAD scale.
+HYPOTHESIS_SCALE = 0.5
+# Registrations below this confidence are not trusted: flagged, and left out of merges.
+CONFIDENCE_GATE = 0.5
+# Distinct hypotheses must differ by more than this (full-resolution px, largest corner motion).
+DISTINCT_HYPOTHESIS_PX = 2.0
+# A relative cost margin below this, or a selection-level NCC below AMBIGUOUS_NCC, is doubt:
+# the feature-based hypothesis is then tried too.
+AMBIGUOUS_MARGIN = 0.15
+AMBIGUOUS_NCC = 0.6
+
+
+@dataclass
+class _Pyramids:
+    """Everything one image pair's LM levels need, built once for all hypotheses."""
+
+    ref: list[np.ndarray]
+    img: list[np.ndarray]
+    weights_ref: list[np.ndarray] | None
+    weights_img: list[np.ndarray] | None
+    ref_lcn: dict[int, np.ndarray] = field(default_factory=dict)
+    img_lcn: dict[int, np.ndarray] = field(default_factory=dict)
+
+    def lcn(self, level: int) -> tuple[np.ndarray, np.ndarray]:
+        if level not in self.ref_lcn:
+            self.ref_lcn[level] = local_contrast_normalise(self.ref[level])
+            self.img_lcn[level] = local_contrast_normalise(self.img[level])
+        return self.ref_lcn[level], self.img_lcn[level]
+
+    def weights(self, level: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+        return (
+            None if self.weights_ref is None else self.weights_ref[level],
+            None if self.weights_img is None else self.weights_img[level],
+        )
+
+
+def _stride_for(shape: tuple[int, int], samples: int = 100_000) -> int:
+    # ~100 000 sample pixels per level are plenty for 10 parameters
+    return max(1, int(round(np.sqrt(shape[0] * shape[1] / samples))))
+
+
+def _refine_similarity(
+    pyramids: _Pyramids, homography: np.ndarray, from_level: int, to_level: int
+) -> tuple[np.ndarray, list[dict]]:
+    """Similarity LM on contrast-normalised levels `from_level` .. `to_level` (level-0 H).
+
+    Coarse levels match locally contrast-normalised images: geometry only, blind to exposure
+    and to cast shadows, whose edges dominate a low-resolution image and would otherwise pull
+    the similarity and the photometry off together.
+    """
+    diagnostics = []
+    h_level = homography_to_level(homography, from_level)
+    for level in range(from_level, to_level - 1, -1):
+        ref_level, img_level = pyramids.lcn(level)
+        w_ref, w_img = pyramids.weights(level)
+        h_level, _, _, diag = _level_lm(
+            ref_level,
+            img_level,
+            h_level,
+            1.0,
+            0.0,
+            "similarity",
+            w_ref,
+            max_iterations=40 if level == from_level else 12,
+            tolerance_px=0.05,  # coarse levels only hand over a start inside the capture range
+            stride=_stride_for(ref_level.shape),
+            scale_floor=1e-3,
+            weights_img=w_img,
+        )
+        diag["level"] = level
+        diagnostics.append(diag)
+        h_level = h_level / h_level[2, 2]
+    return homography_from_level(h_level, to_level), diagnostics
+
+
+def _hypothesis_score(
+    pyramids: _Pyramids, homography: np.ndarray, level: int
+) -> tuple[float, float, float]:
+    """Fixed-scale Cauchy cost, NCC and overlap of a level-0 homography on one LCN level.
+
+    Both are over the reference pixels the image covers (trusted ones where weights exist):
+    the cost compares hypotheses (the same yardstick for all), the NCC says how well the best
+    one explains the image.
+    """
+    ref_lcn, img_lcn = pyramids.lcn(level)
+    h_level = homography_to_level(homography, level)
+    stride = _stride_for(ref_lcn.shape, 40_000)
+    points = _SamplePoints(ref_lcn.shape, stride)
+    u, v = points.warp(h_level)
+    rows, cols = ref_lcn.shape
+    uf, vf = u.ravel(), v.ravel()
+    valid = (uf >= 1) & (uf <= cols - 2) & (vf >= 1) & (vf <= rows - 2)
+    overlap = float(valid.mean())
+    w_ref, w_img = pyramids.weights(level)
+    if w_ref is not None:
+        valid &= w_ref[points.index] > 0.5
+    if w_img is not None:
+        valid &= _sample_at(w_img, u, v) > 0.5
+    if valid.sum() < 64:
+        return np.inf, 0.0, overlap
+    ref_values = ref_lcn[points.index][valid]
+    img_values = _sample_at(img_lcn, u, v)[valid]
+    cost = _cauchy_cost(ref_values - img_values, np.ones(ref_values.shape, bool), HYPOTHESIS_SCALE)
+    ncc = float(np.corrcoef(ref_values, img_values)[0, 1])
+    return cost, (ncc if np.isfinite(ncc) else 0.0), overlap
+
+
+@dataclass
+class StartEvidence:
+    """How the winning start was chosen, and how clearly.
+
+    Attributes
+    ----------
+    source : str
+        Where the winning hypothesis came from ("phase", "features", "given", "neighbour").
+    n_hypotheses : int
+        Distinct hypotheses compared (after refinement).
+    margin : float
+        Relative cost of the distinct runner-up over the winner, ``(c2 - c1) / c1``; inf
+        when every hypothesis converged to the same solution.
+    ncc : float
+        Normalised cross-correlation of the contrast-normalised images at the selection level.
+    selection_level : int
+        Pyramid level the hypotheses were compared on.
+    """
+
+    source: str
+    n_hypotheses: int
+    margin: float
+    ncc: float
+    selection_level: int
+
+    def to_dict(self) -> dict:
+        return {
+            "start_source": self.source,
+            "n_hypotheses": self.n_hypotheses,
+            "margin": None if not np.isfinite(self.margin) else round(self.margin, 4),
+            "start_ncc": round(self.ncc, 4),
+        }
+
+
+def _choose_start(
+    pyramids: _Pyramids,
+    hypotheses: list[StartHypothesis],
+    coarsest: int,
+    selection_level: int,
+    min_overlap: float,
+    feature_level: int,
+    reference_features: ImageFeatures | None,
+    always_features: bool = False,
+) -> tuple[np.ndarray, StartEvidence, list[dict]]:
+    """Refine every hypothesis on the coarse levels, score all on `selection_level`, pick one.
+
+    When the choice is in doubt (a close runner-up, or a poor match) the SIFT + MAGSAC
+    hypothesis is added, refined from the selection level (it already carries the fine
+    detail the coarse levels lose), and the choice is made again.
+    """
+    shape0 = pyramids.ref[0].shape
+    refined: list[tuple[float, float, float, np.ndarray, str, list[dict]]] = []
+
+    def add(homography: np.ndarray, source: str, from_level: int) -> None:
+        h, diags = (
+            _refine_similarity(pyramids, homography, from_level, selection_level + 1)
+            if from_level > selection_level
+            else (homography, [])
+        )
+        if not np.all(np.isfinite(h)):
+            return
+        cost, ncc, overlap = _hypothesis_score(pyramids, h, selection_level)
+        if overlap < min_overlap or not np.isfinite(cost):
+            return
+        for k, (other_cost, *_rest) in enumerate(refined):
+            if corner_distance(h, refined[k][3], shape0) < DISTINCT_HYPOTHESIS_PX:
+                if cost < other_cost:
+                    refined[k] = (cost, ncc, overlap, h, source, diags)
+                return
+        refined.append((cost, ncc, overlap, h, source, diags))
+
+    for hypothesis in hypotheses:
+        add(hypothesis.homography_ref_to_img, hypothesis.source, coarsest)
+
+    def evidence() -> StartEvidence:
+        refined.sort(key=lambda r: r[0])
+        best = refined[0]
+        margin = (refined[1][0] - best[0]) / max(best[0], 1e-9) if len(refined) > 1 else np.inf
+        return StartEvidence(best[4], len(refined), float(margin), best[1], selection_level)
+
+    def add_lattice_rivals() -> None:
+        # a periodic reference admits rivals a lattice vector away from any solution: they
+        # are the runner-ups that matter, whether or not a proposer found them
+        best_h = refined[0][3]
+        for v in lattice:
+            for sign in (1.0, -1.0):
+                shift = np.array([[1, 0, sign * v[0]], [0, 1, sign * v[1]], [0, 0, 1.0]])
+                add(best_h @ shift, "lattice", selection_level)
+
+    lattice = [v * 2.0**selection_level for v in lattice_vectors(pyramids.ref[selection_level])]
+    current = None
+    if refined:
+        evidence()
+        add_lattice_rivals()
+        current = evidence()
+    doubt = current is None or current.margin < AMBIGUOUS_MARGIN or current.ncc < AMBIGUOUS_NCC
+    if doubt or always_features:
+        scale_down = level_scaling(feature_level)
+        ref_level = pyramids.ref[feature_level]
+        found = feature_start(
+            reference_features if reference_features is not None else ref_level,
+            pyramids.img[feature_level],
+        )
+        if found is not None:
+            h_feature = np.linalg.inv(scale_down) @ found[0].homography_ref_to_img @ scale_down
+            add(h_feature / h_feature[2, 2], "features", selection_level)
+        if refined:
+            evidence()
+            add_lattice_rivals()
+            current = evidence()
+    if current is None:
+        raise RegistrationError("no start hypothesis overlaps the reference")
+    return refined[0][3], current, refined[0][5]
+
+
+def registration_confidence(*, ncc: float, margin: float, inlier_fraction: float) -> float:
+    """Confidence (0..1) of one registration from independent pieces of evidence.
+
+    The weakest piece decides: a registration is only as trustworthy as its worst sign.
+
+    - ``ncc`` of the contrast-normalised images after alignment: a wrong alignment, an image
+      of another target or a featureless pair correlates poorly (0.3 -> 0, 0.7 -> 1);
+    - ``margin`` of the winning start over the distinct runner-up: two near-equal solutions
+      (a period apart on a periodic texture) mean the choice could be wrong (0 -> 0, 0.2 -> 1;
+      inf, no distinct competitor, -> 1);
+    - ``inlier_fraction`` of the robust fit (0.3 -> 0, 0.6 -> 1).
+
+    Parameters
+    ----------
+    ncc, margin, inlier_fraction : float
+
+    Returns
+    -------
+    confidence : float
+
+    Examples
+    --------
+    >>> registration_confidence(ncc=0.95, margin=float("inf"), inlier_fraction=0.9)
+    1.0
+    >>> registration_confidence(ncc=0.95, margin=0.05, inlier_fraction=0.9)
+    0.25
+    """
+    pieces = (
+        (ncc - 0.3) / 0.4,
+        1.0 if not np.isfinite(margin) else margin / 0.2,
+        (inlier_fraction - 0.3) / 0.3,
+    )
+    return float(np.clip(min(pieces), 0.0, 1.0))
+
+
 def register_image(
     reference: np.ndarray,
     image: np.ndarray,
     *,
     initial_homography: np.ndarray | None = None,
+    start_homographies: list[np.ndarray] | None = None,
+    reference_features: ImageFeatures | None = None,
+    n_hypotheses: int = 4,
+    always_features: bool = False,
     weights_ref: np.ndarray | None = None,
     weights_img: np.ndarray | None = None,
     saturation_dn: float | str | None = "auto",
@@ -507,7 +765,20 @@ def register_image(
     reference, image : (H, W) array
         DN images of equal shape (any real dtype).
     initial_homography : (3, 3) array, optional
-        Starting point (ref -> img); by default a global search on the coarsest level.
+        The only starting point (ref -> img). By default the start is chosen among several
+        hypotheses: the strongest distinct phase-correlation peaks on the coarsest level,
+        `start_homographies`, and, when the choice is in doubt, SIFT matches + MAGSAC++ (see
+        `mitk_ops.register_start`). Each is refined on the coarse levels and the one with the
+        least robust cost on the first homography level wins; the margin to the runner-up is
+        kept in ``Registration.start``.
+    start_homographies : list of (3, 3) arrays, optional
+        Further hypotheses (e.g. a neighbour's solution or the camera models' prediction).
+    reference_features : ImageFeatures, optional
+        The reference's SIFT features on the feature level, when a stack shares them.
+    n_hypotheses : int
+        Phase-correlation peaks to try.
+    always_features : bool
+        Try the feature-based hypothesis even when the choice is clear (a second attempt).
     weights_ref : (H, W) float array in 0..1, optional
         Per reference pixel confidence (e.g. 0 across shadow boundaries).
     weights_img : (H, W) float array in 0..1, optional
@@ -573,60 +844,73 @@ def register_image(
     )
 
     coarsest = levels - 1
-    if initial_homography is None:
-        # the search runs one level below the coarsest (~50-100 px): a quarter of the cost
-        h_level = homography_to_level(
-            homography_from_level(
-                global_search(cv2.pyrDown(ref_pyr[coarsest]), cv2.pyrDown(img_pyr[coarsest])),
-                coarsest + 1,
-            ),
-            coarsest,
-        )
+    pyramids = _Pyramids(ref_pyr, img_pyr, w_pyr, w_img_pyr)
+    selection_level = max(min(homography_levels, coarsest + 1) - 1, 0)
+    if initial_homography is not None:
+        hypotheses = [StartHypothesis(np.asarray(initial_homography, np.float64), "given", 0.0)]
     else:
-        h_level = homography_to_level(np.asarray(initial_homography, np.float64), coarsest)
-    diagnostics = []
-    total_iterations = 0
+        # the search runs one level below the coarsest (~50-100 px): a quarter of the cost
+        search_down = level_scaling(coarsest + 1)
+        hypotheses = [
+            StartHypothesis(
+                np.linalg.inv(search_down) @ h.homography_ref_to_img @ search_down,
+                h.source,
+                h.score,
+            )
+            for h in phase_correlation_starts(
+                cv2.pyrDown(ref_pyr[coarsest]),
+                cv2.pyrDown(img_pyr[coarsest]),
+                n_hypotheses=n_hypotheses,
+            )
+        ]
+    hypotheses += [
+        StartHypothesis(np.asarray(h, np.float64), "neighbour", 0.0)
+        for h in (start_homographies or [])
+    ]
+    feature_level = min(coarsest, max(0, int(np.ceil(np.log2(max(reference.shape) / 512)))))
+    start_h, start, diagnostics = _choose_start(
+        pyramids,
+        hypotheses,
+        coarsest,
+        selection_level,
+        min_overlap,
+        feature_level,
+        reference_features,
+        always_features,
+    )
+    for diag in diagnostics:
+        if diag["overlap"] < min_overlap:
+            raise RegistrationError(
+                f"{name} does not overlap the reference (only {diag['overlap']:.0%} of the "
+                f"frame on pyramid level {diag['level']}; need {min_overlap:.0%})"
+            )
+    total_iterations = sum(d["iterations"] for d in diagnostics)
     converged = False
+    h_level = homography_to_level(start_h, selection_level)
     gain, offset = 1.0, 0.0
-    previous_model = None
-    for level in range(coarsest, -1, -1):
-        model = "homography" if level < homography_levels else "similarity"
-        if model == "similarity":
-            # Coarse levels match locally contrast-normalised images: geometry only, blind to
-            # exposure and to cast shadows, whose edges dominate a low-resolution image and
-            # would otherwise pull the similarity and the photometry off together.
-            ref_level = local_contrast_normalise(ref_pyr[level])
-            img_level = local_contrast_normalise(img_pyr[level])
-            level_gain, level_offset, floor = 1.0, 0.0, 1e-3
-        else:
-            ref_level, img_level = ref_pyr[level], img_pyr[level]
-            if model != previous_model:
-                # the paper's intensity model from here on, started by a high-breakdown fit
-                warped, grid = _warp(img_level, h_level, ref_level.shape)
-                inside = _inside(grid, img_level.shape)
-                if inside.sum() < 16:
-                    raise RegistrationError(f"{name} does not overlap the reference")
-                gain, offset = robust_line_fit(warped[inside], ref_level[inside])
-            level_gain, level_offset, floor = gain, offset, 0.5
-        previous_model = model
-        h_level, level_gain, level_offset, diag = _level_lm(
+    for level in range(selection_level, -1, -1):
+        ref_level, img_level = ref_pyr[level], img_pyr[level]
+        if level == selection_level:
+            # the paper's intensity model from here on, started by a high-breakdown fit
+            warped, grid = _warp(img_level, h_level, ref_level.shape)
+            inside = _inside(grid, img_level.shape)
+            if inside.sum() < 16:
+                raise RegistrationError(f"{name} does not overlap the reference")
+            gain, offset = robust_line_fit(warped[inside], ref_level[inside])
+        h_level, gain, offset, diag = _level_lm(
             ref_level,
             img_level,
             h_level,
-            level_gain,
-            level_offset,
-            model,
+            gain,
+            offset,
+            "homography",
             None if w_pyr is None else w_pyr[level],
-            max_iterations=40 if level == coarsest else 12,
-            # coarser levels only need to hand over a start well inside the capture range
+            max_iterations=12,
             tolerance_px=tolerance_px if level == 0 else 0.05,
-            # ~100 000 sample pixels per level are plenty for 10 parameters
-            stride=max(1, int(round(np.sqrt(ref_pyr[level].size / 100_000)))),
-            scale_floor=floor,
+            stride=_stride_for(ref_level.shape),
+            scale_floor=0.5,
             weights_img=None if w_img_pyr is None else w_img_pyr[level],
         )
-        if model == "homography":
-            gain, offset = level_gain, level_offset
         diag["level"] = level
         diagnostics.append(diag)
         total_iterations += diag["iterations"]
@@ -642,20 +926,27 @@ def register_image(
     homography = h_level / h_level[2, 2]
     final = diagnostics[-1]
     _check_plausible(homography, gain, final, reference.shape, name)
-    # photometry on a half-resolution level: the low-pass fit needs no more, at a quarter the cost
+    # Photometry: the raw image resampled into the reference grid first, so that every blur
+    # after it (the pyramid, the fit's low-pass) is the same filter on the scene for both. The
+    # pyramids above blur each image in its own grid, and the images of a stack differ in
+    # magnification: on fine periodic texture that alone biases the gain by several percent.
     photo_level = min(1, levels - 1)
-    ref_photo, img_photo = ref_pyr[photo_level], img_pyr[photo_level]
-    homography_photo = homography_to_level(homography, photo_level)
-    warped, grid = _warp(img_photo, homography_photo, ref_photo.shape)
-    valid = _inside(grid, img_photo.shape)
+    warped0, grid0 = _warp(raw_image, homography, raw_reference.shape)
+    valid0 = _inside(grid0, raw_image.shape).astype(np.float32)
     # only fully trusted pixels: shadow edges and clipped plateaus would bias the exposure
-    if w_pyr is not None:
-        valid &= w_pyr[photo_level] > 0.9
-    if w_img_pyr is not None:
-        valid &= _warp(w_img_pyr[photo_level], homography_photo, ref_photo.shape)[0] > 0.9
+    if weights_ref is not None:
+        valid0 *= np.asarray(weights_ref, np.float32) > 0.9
+    if weights_img is not None:
+        valid0 *= (
+            _warp(np.asarray(weights_img, np.float32), homography, raw_reference.shape)[0] > 0.9
+        )
+    ref_photo = gaussian_pyramid(raw_reference, photo_level + 1)[photo_level]
+    warped = gaussian_pyramid(warped0, photo_level + 1)[photo_level]
+    valid = gaussian_pyramid(valid0, photo_level + 1)[photo_level] > 0.99
     if valid.sum() < 64:
         raise RegistrationError(f"{name}: too few usable pixels to fit the exposure")
-    gain_lp, offset_lp = photometric_fit(ref_photo, warped, valid, sigma_px=4.0 / 2**photo_level)
+    gain_lp, offset_lp = photometric_fit(ref_photo, warped, valid, sigma_px=8.0 / 2**photo_level)
+    _, ncc, _ = _hypothesis_score(pyramids, homography, selection_level)
     return Registration(
         homography_ref_to_img=homography,
         gain=gain_lp,
@@ -668,6 +959,11 @@ def register_image(
         iterations=total_iterations,
         inlier_fraction=final["inlier_fraction"],
         levels=diagnostics,
+        start=start,
+        ncc=ncc,
+        confidence=registration_confidence(
+            ncc=ncc, margin=start.margin, inlier_fraction=final["inlier_fraction"]
+        ),
     )
 
 
@@ -759,20 +1055,103 @@ def check_stack(
     return names
 
 
+# Tolerance of the scale consistency check (relative scale, ~3 px at a 1024 px frame's corner).
+SCALE_CONSISTENCY_TOLERANCE = 0.004
+
+
+def homography_scale(homography: np.ndarray) -> float:
+    """Linear scale of a homography at the origin's affine part, ``sqrt(det(H[:2, :2]))``."""
+    return float(np.sqrt(abs(np.linalg.det(homography[:2, :2] / homography[2, 2]))))
+
+
+def scale_consistency(
+    registrations: list[Registration],
+    reference_index: int,
+    camera_distances_mm: list[float],
+) -> list[float | None]:
+    """Each image's departure (relative scale) from what the stack's geometry predicts.
+
+    Along one axis the homography's scale follows the camera distance: for a plane at depth
+    ``Z`` from the reference, ``s_i - 1 = (D_ref - D_i) / (Z - (D_ref - D_i))`` ~= ``k (D_ref -
+    D_i)``. ``k`` is fitted robustly (median of the images' own ratios) so that one wrong
+    image cannot move it.
+
+    Parameters
+    ----------
+    registrations : list of Registration
+    reference_index : int
+    camera_distances_mm : list of float
+        Camera-to-target distance of every image (from the labels or arm poses).
+
+    Returns
+    -------
+    list of float or None
+        ``|s_i - 1 - k (D_ref - D_i)|`` per image; None for the reference, failed images and
+        images at the reference's distance.
+    """
+    d_ref = camera_distances_mm[reference_index]
+    ratios = {}
+    for i, reg in enumerate(registrations):
+        step = d_ref - camera_distances_mm[i]
+        if i != reference_index and not reg.is_failed and abs(step) > 1e-3:
+            ratios[i] = ((homography_scale(reg.homography_ref_to_img) - 1.0) / step, step)
+    if not ratios:
+        return [None] * len(registrations)
+    slope = float(np.median([r for r, _ in ratios.values()]))
+    return [
+        None
+        if i not in ratios
+        else abs(
+            homography_scale(registrations[i].homography_ref_to_img) - 1.0 - slope * ratios[i][1]
+        )
+        for i in range(len(registrations))
+    ]
+
+
+def _apply_consistency(registration: Registration, departure: float | None) -> None:
+    if departure is None:
+        return
+    registration.consistency = departure
+    score = 1.0 - departure / (2 * SCALE_CONSISTENCY_TOLERANCE)
+    if departure > SCALE_CONSISTENCY_TOLERANCE:
+        registration.flags.append(
+            f"scale departs from the stack's by {departure:.2%} (tolerance "
+            f"{SCALE_CONSISTENCY_TOLERANCE:.1%}): inconsistent with its neighbours"
+        )
+    registration.confidence = float(np.clip(min(registration.confidence, score), 0.0, 1.0))
+
+
+def _flag_low_confidence(registration: Registration) -> None:
+    if not registration.trusted and not registration.is_failed:
+        registration.flags.append(
+            f"confidence {registration.confidence:.2f} below {CONFIDENCE_GATE} "
+            f"(ncc {registration.ncc:.2f}, start margin "
+            f"{'inf' if registration.start is None else f'{registration.start.margin:.2f}'}, "
+            f"inliers {registration.inlier_fraction:.0%})"
+        )
+
+
 def register_stack(
     images: list[np.ndarray],
     reference_index: int = 0,
     *,
     weights: list[np.ndarray | None] | None = None,
     names: list[str] | None = None,
+    camera_distances_mm: list[float] | None = None,
     progress: Callable[[int, int], None] | None = None,
     workers: int | None = None,
     **options,
 ) -> list[Registration]:
-    """Register every image of a stack to the reference image.
+    """Register every image of a stack to the reference image, each with a confidence.
 
     Each image is registered directly against the reference (no chaining, so errors do not
-    accumulate along the stack), starting from the coarse global search.
+    accumulate along the stack), from several start hypotheses (`register_image`). An image
+    that cannot be registered at all gets a failed registration (confidence 0, the reason in
+    its flags) instead of stopping the stack; `trusted_indices` decides what the stack can
+    still be used for. With camera distances the stack is checked for consistency (scale
+    against distance, `scale_consistency`); an image that disagrees, or whose confidence is
+    below `CONFIDENCE_GATE`, is solved once more with its neighbours' solutions and the
+    feature-based hypothesis as extra starts, and flagged if it still disagrees.
 
     Parameters
     ----------
@@ -783,6 +1162,8 @@ def register_stack(
         shadow boundary); None entries mean full trust.
     names : list of str, optional
         For error messages (file names).
+    camera_distances_mm : list of float, optional
+        Camera-to-target distances (mm), enabling the consistency check.
     progress : callable(done, total), optional
     workers : int, optional
         Threads registering images at once (default: one per core).
@@ -801,21 +1182,99 @@ def register_stack(
     results: list[Registration | None] = [None] * n
     results[reference_index] = Registration.identity()
     others = [i for i in range(n) if i != reference_index]
+
+    def solve(i: int, **extra) -> Registration:
+        try:
+            return register_image(
+                reference,
+                images[i],
+                weights_ref=weights_ref,
+                weights_img=weights[i],
+                name=names[i],
+                **options,
+                **extra,
+            )
+        except RegistrationError as exc:
+            return Registration.failed(str(exc).removeprefix(f"{names[i]}: "))
+
     registered = map_in_threads(
-        lambda i: register_image(
-            reference,
-            images[i],
-            weights_ref=weights_ref,
-            weights_img=weights[i],
-            name=names[i],
-            **options,
-        ),
-        others,
-        workers=workers,
-        progress=progress,
-        total=n,
-        already_done=1,
+        solve, others, workers=workers, progress=progress, total=n, already_done=1
     )
     for i, registration in registered.items():
         results[i] = registration
+    if camera_distances_mm is not None:
+        for i, departure in enumerate(
+            scale_consistency(results, reference_index, camera_distances_mm)
+        ):
+            _apply_consistency(results[i], departure)
+    for i in others:
+        if results[i].trusted:
+            continue
+        neighbours = sorted(
+            (j for j in others if j != i and results[j].trusted),
+            key=lambda j: (
+                abs(j - i)
+                if camera_distances_mm is None
+                else abs(camera_distances_mm[j] - camera_distances_mm[i])
+            ),
+        )[:2]
+        retry = solve(
+            i,
+            start_homographies=[results[j].homography_ref_to_img for j in neighbours],
+            always_features=True,
+        )
+        if camera_distances_mm is not None and not retry.is_failed:
+            trial = list(results)
+            trial[i] = retry
+            _apply_consistency(
+                retry, scale_consistency(trial, reference_index, camera_distances_mm)[i]
+            )
+        if retry.confidence > results[i].confidence:
+            results[i] = retry
+    for i in others:
+        _flag_low_confidence(results[i])
     return results  # type: ignore[return-value]
+
+
+def trusted_indices(
+    registrations: list[Registration], reference_index: int, names: list[str] | None = None
+) -> list[int]:
+    """The images a stack's products may use; raise when the stack itself is not trustworthy.
+
+    Parameters
+    ----------
+    registrations : list of Registration
+    reference_index : int
+    names : list of str, optional
+        File names for the message.
+
+    Returns
+    -------
+    list of int
+        Indices of the trusted images, the reference included.
+
+    Raises
+    ------
+    RegistrationError
+        Fewer than two trusted images, or at most half of the others trusted (then the
+        reference itself is doubtful: it matches its own stack no better than a stranger).
+    """
+    names = names or [f"image {i}" for i in range(len(registrations))]
+    others = [i for i in range(len(registrations)) if i != reference_index]
+    trusted = [i for i in others if registrations[i].trusted]
+    doubtful = [i for i in others if i not in trusted]
+    detail = "; ".join(
+        f"{names[i]}: {registrations[i].flags[-1] if registrations[i].flags else 'doubtful'}"
+        for i in doubtful
+    )
+    if not trusted:
+        raise RegistrationError(
+            f"no image registers to the reference {names[reference_index]} with confidence "
+            f">= {CONFIDENCE_GATE} ({detail})"
+        )
+    if len(others) >= 3 and len(trusted) * 2 <= len(others):
+        raise RegistrationError(
+            f"the reference {names[reference_index]} is doubtful: only {len(trusted)} of "
+            f"{len(others)} images register to it with confidence >= {CONFIDENCE_GATE} ({detail})"
+        )
+    return sorted([reference_index, *trusted])

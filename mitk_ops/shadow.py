@@ -175,8 +175,12 @@ class MixtureFit:
 def _component_log_density(values, weights, means, sigmas):
     """``log(w_k N(v; mu_k, s_k))``, shape ``(2, len(values))``."""
     v = np.asarray(values, np.float64)[None]
-    return (np.log(weights)[:, None] - np.log(sigmas)[:, None] - _LOG_SQRT_2PI
-            - 0.5 * ((v - means[:, None]) / sigmas[:, None]) ** 2)
+    return (
+        np.log(weights)[:, None]
+        - np.log(sigmas)[:, None]
+        - _LOG_SQRT_2PI
+        - 0.5 * ((v - means[:, None]) / sigmas[:, None]) ** 2
+    )
 
 
 def _otsu_split(centres: np.ndarray, counts: np.ndarray) -> int:
@@ -256,8 +260,10 @@ def fit_histogram_mixture(
     weights = np.array([counts[s].sum() for s in sides]) / total
     means = np.array([np.average(centres[s], weights=counts[s] + 1e-12) for s in sides])
     sigmas = np.array(
-        [np.sqrt(np.average((centres[s] - m) ** 2, weights=counts[s] + 1e-12))
-         for s, m in zip(sides, means, strict=True)]
+        [
+            np.sqrt(np.average((centres[s] - m) ** 2, weights=counts[s] + 1e-12))
+            for s, m in zip(sides, means, strict=True)
+        ]
     )
     # a component narrower than a bin is an artefact of binning, not a population
     sigma_floor = 0.5 * bin_width
@@ -303,9 +309,17 @@ def fit_histogram_mixture(
     elif valley_ratio > max_valley_ratio:
         reason = f"no dip between the modes (valley/peak {valley_ratio:.2f})"
     return MixtureFit(
-        weights=weights, means=means, sigmas=sigmas, bimodality=separation,
-        valley_ratio=valley_ratio, is_bimodal=not reason, reason=reason, threshold=threshold,
-        log_likelihood=log_likelihood, n_iter=int(n_iter), n_pixels=n,
+        weights=weights,
+        means=means,
+        sigmas=sigmas,
+        bimodality=separation,
+        valley_ratio=valley_ratio,
+        is_bimodal=not reason,
+        reason=reason,
+        threshold=threshold,
+        log_likelihood=log_likelihood,
+        n_iter=int(n_iter),
+        n_pixels=n,
     )
 
 
@@ -313,9 +327,17 @@ def _degenerate_fit(values: np.ndarray, reason: str) -> MixtureFit:
     mean = float(values.mean()) if values.size else 0.0
     sigma = max(float(values.std()) if values.size else 0.0, 1e-3)
     return MixtureFit(
-        weights=np.array([0.5, 0.5]), means=np.array([mean, mean]),
-        sigmas=np.array([sigma, sigma]), bimodality=0.0, valley_ratio=1.0, is_bimodal=False,
-        reason=reason, threshold=mean, log_likelihood=0.0, n_iter=0, n_pixels=int(values.size),
+        weights=np.array([0.5, 0.5]),
+        means=np.array([mean, mean]),
+        sigmas=np.array([sigma, sigma]),
+        bimodality=0.0,
+        valley_ratio=1.0,
+        is_bimodal=False,
+        reason=reason,
+        threshold=mean,
+        log_likelihood=0.0,
+        n_iter=0,
+        n_pixels=int(values.size),
     )
 
 
@@ -543,7 +565,7 @@ def count_isolated(mask: np.ndarray) -> int:
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):
             if dy or dx:
-                agrees |= m[1 + dy:h - 1 + dy, 1 + dx:w - 1 + dx] == core
+                agrees |= m[1 + dy : h - 1 + dy, 1 + dx : w - 1 + dx] == core
     return int((~agrees).sum())
 
 
@@ -678,14 +700,13 @@ def _fit_step_grid(dc, vc, cnt, centres, sigmas):
     i, j = np.unravel_index(np.argmin(resid), resid.shape)
     a, g, b = coef[i, j]
     centre = float(centres[i])
-    if 0 < i < len(centres) - 1 and np.isfinite(resid[i - 1:i + 2, j]).all():
+    if 0 < i < len(centres) - 1 and np.isfinite(resid[i - 1 : i + 2, j]).all():
         # parabola through the minimum and its neighbours: the centre between grid points
-        r0, r1, r2 = resid[i - 1:i + 2, j]
+        r0, r1, r2 = resid[i - 1 : i + 2, j]
         curvature = r0 - 2.0 * r1 + r2
         if curvature > 0:
             centre += 0.5 * (r0 - r2) / curvature * float(centres[i + 1] - centres[i])
-    return (centre, float(sigmas[j]), float(a), float(g), float(b),
-            float(np.sqrt(resid[i, j])))
+    return (centre, float(sigmas[j]), float(a), float(g), float(b), float(np.sqrt(resid[i, j])))
 
 
 def _fit_step(dc, vc, cnt, centre_range, sigmas, coarse_step=0.5, fine_step=0.05):
@@ -744,7 +765,8 @@ def fit_edge_profile(
         return None
     dc, vc, cnt = _binned_profile(
         np.asarray(distance)[near].astype(np.float64),
-        np.asarray(image)[near].astype(np.float64), max_distance_px,
+        np.asarray(image)[near].astype(np.float64),
+        max_distance_px,
     )
     if (dc < -1).sum() < 3 or (dc > 1).sum() < 3:
         return None
@@ -787,8 +809,9 @@ def _fit_line(ctx: _EdgeContext, p0, p1, normal):
     direction = (p1 - p0) / length
     # the ends are corners: their profile is not a straight edge's
     trim = min(2.0 * ctx.sigma + 2.0, 0.25 * length)
-    strip = _strip_pixels(p0, direction, normal, (trim, length - trim), ctx.half_width,
-                          ctx.image.shape)
+    strip = _strip_pixels(
+        p0, direction, normal, (trim, length - trim), ctx.half_width, ctx.image.shape
+    )
     if strip is None:
         return None
     ys, xs, u, v = strip
@@ -844,7 +867,7 @@ def _farthest_from_chord(points, i0, i1):
     if length < 1e-9:
         return None, 0.0
     normal = np.array([-chord[1], chord[0]]) / length
-    dist = np.abs((points[i0 + 1:i1] - p0) @ normal)
+    dist = np.abs((points[i0 + 1 : i1] - p0) @ normal)
     j = int(np.argmax(dist))
     return i0 + 1 + j, float(dist[j])
 
@@ -892,8 +915,10 @@ def _refine_contour(ctx: _EdgeContext, mask, contour, centre_px, eps_px, min_len
         return None
     sign = _lit_side(mask, points[starts])
     ring = np.vstack([points, points])  # index i + n is point i again
-    todo = [(starts[i], starts[i + 1] if i + 1 < len(starts) else starts[0] + n)
-            for i in range(len(starts))]
+    todo = [
+        (starts[i], starts[i + 1] if i + 1 < len(starts) else starts[0] + n)
+        for i in range(len(starts))
+    ]
     edges = []
     while todo:
         i0, i1 = todo.pop()
@@ -926,8 +951,9 @@ def _refine_contour(ctx: _EdgeContext, mask, contour, centre_px, eps_px, min_len
     lines = [line for _, line in edges]
     corners = [ring[i] for i, _ in edges]
     reach = 3.0 * ctx.sigma + 6.0
-    vertices = np.array([_vertex(lines[i - 1], lines[i], corners[i], reach)
-                         for i in range(len(lines))])
+    vertices = np.array(
+        [_vertex(lines[i - 1], lines[i], corners[i], reach) for i in range(len(lines))]
+    )
     return vertices, lines, sign
 
 
@@ -976,8 +1002,13 @@ class MatteFit:
 def _edge_pass(image, mask, valid, sigma, centre_px, window_px):
     half_width = float(np.clip(3.5 * sigma + 3.0, 6.0, 30.0))
     ctx = _EdgeContext(
-        image=image, valid=valid, sigma=sigma, half_width=half_width, window_px=window_px,
-        max_shift=6.0, max_residual=1.0,
+        image=image,
+        valid=valid,
+        sigma=sigma,
+        half_width=half_width,
+        window_px=window_px,
+        max_shift=6.0,
+        max_residual=1.0,
     )
     contours, hierarchy = cv2.findContours(
         mask.astype(np.uint8), cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE
@@ -1066,12 +1097,15 @@ def _refinable(polygons, shape) -> bool:
     return 0 < free_lines <= most and fitted >= _MIN_FITTED_SHARE * free_lines
 
 
-def _matte_fit(sigma: float, profile: EdgeProfile, polygons, outline_iterations: int = 0
-               ) -> MatteFit:
+def _matte_fit(
+    sigma: float, profile: EdgeProfile, polygons, outline_iterations: int = 0
+) -> MatteFit:
     """The `MatteFit` of an outline rendered with penumbra `sigma`."""
     return MatteFit(
-        sigma_px=float(sigma), penumbra_px=float(sigma * _PENUMBRA_PER_SIGMA),
-        band_px=float(_BAND_SIGMAS * sigma + 1.0), profile=profile,
+        sigma_px=float(sigma),
+        penumbra_px=float(sigma * _PENUMBRA_PER_SIGMA),
+        band_px=float(_BAND_SIGMAS * sigma + 1.0),
+        profile=profile,
         edges=int(sum(len(p[1]) for p in polygons)),
         fitted_edges=int(sum(line.kind == "fitted" for p in polygons for line in p[1])),
         outline_iterations=int(outline_iterations),
@@ -1115,8 +1149,9 @@ def _estimate_outline(image, mask, valid, window_px, refined_next: bool = False)
     if polygons:
         matte = render_matte(polygons, mask.shape, sigma)
     else:
-        matte = blur_coverage(np.clip(profile.centre_px - signed_distance(smooth) + 0.5, 0, 1),
-                              sigma)
+        matte = blur_coverage(
+            np.clip(profile.centre_px - signed_distance(smooth) + 0.5, 0, 1), sigma
+        )
     return matte, _matte_fit(sigma, profile, polygons), polygons
 
 
@@ -1148,16 +1183,34 @@ def _refine_matte(image, matte, matte_fit, polygons, gain_map, offset_map, usabl
     # on a big frame the outline's topology and most of the steps are found on pixels
     # binned twice as much (as long as the penumbra stays a pixel wide there), the last
     # steps at the fit's own binning
-    coarse_first = (min(image.shape) >= _FULL_FRAME_PX
-                    and matte_fit.sigma_px >= _BINNED_OUTLINE_SIGMA_PX * binning / 2)
-    fit = refine_outline(image, polygons, matte_fit.sigma_px, lit, depth, usable,
-                         binning=2 * binning if coarse_first else binning)
+    coarse_first = (
+        min(image.shape) >= _FULL_FRAME_PX
+        and matte_fit.sigma_px >= _BINNED_OUTLINE_SIGMA_PX * binning / 2
+    )
+    fit = refine_outline(
+        image,
+        polygons,
+        matte_fit.sigma_px,
+        lit,
+        depth,
+        usable,
+        binning=2 * binning if coarse_first else binning,
+    )
     if fit.iterations == 0 or not fit.misfit_ratio < 1.0:
         return matte, matte_fit
     iterations = fit.iterations
     if coarse_first:
-        fine = refine_outline(image, fit.polygons, fit.sigma_px, lit, depth, usable,
-                              binning=binning, max_iterations=_FINE_ITERATIONS, prune=False)
+        fine = refine_outline(
+            image,
+            fit.polygons,
+            fit.sigma_px,
+            lit,
+            depth,
+            usable,
+            binning=binning,
+            max_iterations=_FINE_ITERATIONS,
+            prune=False,
+        )
         if fine.iterations and fine.misfit_ratio < 1.0:
             fit = fine
             iterations += fine.iterations
@@ -1221,9 +1274,7 @@ class ShadowCorrection:
         }
 
 
-def apply_correction(
-    image: np.ndarray, matte: np.ndarray, gain, offset
-) -> np.ndarray:
+def apply_correction(image: np.ndarray, matte: np.ndarray, gain, offset) -> np.ndarray:
     """``(gain * image + matte * offset) / (gain - matte * (gain - 1))``: the model's inverse.
 
     Parameters
@@ -1260,11 +1311,14 @@ def _ring_statistics(image, fine, ring, block, reach_blocks):
     """Per tile: pixel count, mean of `image` and variance of `fine` over the ring pixels
     within `reach_blocks` tiles (a square neighbourhood)."""
     ring_f = ring.astype(np.float32)
-    sums = [_tile_sums(x, block) for x in (ring_f, image * ring_f, fine * ring_f,
-                                            fine * fine * ring_f)]
+    sums = [
+        _tile_sums(x, block) for x in (ring_f, image * ring_f, fine * ring_f, fine * fine * ring_f)
+    ]
     size = 2 * reach_blocks + 1
-    sums = [cv2.boxFilter(x, -1, (size, size), normalize=False,
-                          borderType=cv2.BORDER_CONSTANT) for x in sums]
+    sums = [
+        cv2.boxFilter(x, -1, (size, size), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        for x in sums
+    ]
     n, s_img, s_fine, s_fine2 = sums
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = s_img / n
@@ -1275,8 +1329,9 @@ def _ring_statistics(image, fine, ring, block, reach_blocks):
 def _upsample(grid: np.ndarray, block: int, shape) -> np.ndarray:
     """Bilinear interpolation of tile-centre values to every pixel."""
     ny, nx = grid.shape
-    full = cv2.resize(grid.astype(np.float32), (nx * block, ny * block),
-                      interpolation=cv2.INTER_LINEAR)
+    full = cv2.resize(
+        grid.astype(np.float32), (nx * block, ny * block), interpolation=cv2.INTER_LINEAR
+    )
     return full[: shape[0], : shape[1]]
 
 
@@ -1337,8 +1392,9 @@ def correct_shadow(
         No step at the boundary, too few pixels beside it, or no darker texture inside.
     """
     image = np.asarray(image, np.float32)
-    matte, matte_fit, polygons = _estimate_outline(image, mask, valid, window_px,
-                                                   refined_next=refine_outline_fit)
+    matte, matte_fit, polygons = _estimate_outline(
+        image, mask, valid, window_px, refined_next=refine_outline_fit
+    )
     distance = signed_distance(matte >= 0.5, precise=False)
     band = matte_fit.band_px
     usable = np.ones(image.shape, bool) if valid is None else np.asarray(valid, bool)
@@ -1352,8 +1408,7 @@ def correct_shadow(
             f"too few pixels beside the shadow edge to fit the correction "
             f"({int(lit_ring.sum())} lit, {int(shadow_ring.sum())} shadowed)"
         )
-    fine = image - cv2.GaussianBlur(image, (0, 0), contrast_scale_px,
-                                    borderType=cv2.BORDER_REFLECT)
+    fine = image - cv2.GaussianBlur(image, (0, 0), contrast_scale_px, borderType=cv2.BORDER_REFLECT)
     mean_lit, _ = _trimmed_stats(image[lit_ring])
     mean_shadow, _ = _trimmed_stats(image[shadow_ring])
     _, contrast_lit = _trimmed_stats(fine[lit_ring])
@@ -1390,14 +1445,22 @@ def correct_shadow(
             gain_map = _upsample(g_s, block, image.shape)
             offset_map = _upsample(o_s, block, image.shape)
     if refine_outline_fit:
-        matte, matte_fit = _refine_matte(image, matte, matte_fit, polygons, gain_map,
-                                         offset_map, usable, distance)
+        matte, matte_fit = _refine_matte(
+            image, matte, matte_fit, polygons, gain_map, offset_map, usable, distance
+        )
         band = matte_fit.band_px
     corrected = apply_correction(image, matte, gain_map, offset_map)
     return ShadowCorrection(
-        corrected=corrected, matte=matte, gain=float(gain), offset=float(offset),
-        gain_map=gain_map, offset_map=offset_map, transmission=float(1.0 / gain),
-        shadow_offset_dn=float(-offset / gain), band_px=float(band), local_windows=n_windows,
+        corrected=corrected,
+        matte=matte,
+        gain=float(gain),
+        offset=float(offset),
+        gain_map=gain_map,
+        offset_map=offset_map,
+        transmission=float(1.0 / gain),
+        shadow_offset_dn=float(-offset / gain),
+        band_px=float(band),
+        local_windows=n_windows,
         matte_fit=matte_fit,
     )
 
@@ -1566,22 +1629,32 @@ def remove_shadow(
             "border_px": int(border_px),
         },
         "parameters": {
-            "smoothness": smoothness, "saturation_dn": saturation_dn, "missing_dn": missing_dn,
-            "border_px": border_px, "min_region_fraction": min_region_fraction,
-            "window_px": window_px, "label_binning": label_binning,
+            "smoothness": smoothness,
+            "saturation_dn": saturation_dn,
+            "missing_dn": missing_dn,
+            "border_px": border_px,
+            "min_region_fraction": min_region_fraction,
+            "window_px": window_px,
+            "label_binning": label_binning,
         },
     }
 
     def no_shadow(reason: str, fit: MixtureFit | None = None) -> ShadowResult:
         timings["total"] = time.perf_counter() - t_start
         params.update(
-            has_shadow=False, reason=reason, shadow_fraction=0.0,
-            mixture=None if fit is None else fit.to_dict(), correction=None,
+            has_shadow=False,
+            reason=reason,
+            shadow_fraction=0.0,
+            mixture=None if fit is None else fit.to_dict(),
+            correction=None,
             timings_s={k: round(v, 4) for k, v in timings.items()},
         )
         return ShadowResult(
-            has_shadow=False, mask=np.zeros(image.shape, bool),
-            matte=np.zeros(image.shape, np.float32), corrected=image.copy(), params=params,
+            has_shadow=False,
+            mask=np.zeros(image.shape, bool),
+            matte=np.zeros(image.shape, np.float32),
+            corrected=image.copy(),
+            params=params,
         )
 
     t0 = time.perf_counter()
@@ -1602,8 +1675,10 @@ def remove_shadow(
     timings["labelling"] = time.perf_counter() - t0
     shadow_fraction = float(labels.mean())
     params["labelling"] = {
-        "smoothness": smoothness, "binning": label_binning,
-        "cut_shadow_fraction": shadow_fraction, "min_region_px": min_area,
+        "smoothness": smoothness,
+        "binning": label_binning,
+        "cut_shadow_fraction": shadow_fraction,
+        "min_region_px": min_area,
     }
     if shadow_fraction * image.size < min_area or (1 - shadow_fraction) * image.size < min_area:
         side = "lit" if shadow_fraction > 0.5 else "shadowed"
@@ -1622,8 +1697,11 @@ def remove_shadow(
     timings["total"] = time.perf_counter() - t_start
     mask = correction.matte >= 0.5
     params.update(
-        has_shadow=True, reason="", shadow_fraction=float(mask.mean()),
-        mixture=fit.to_dict(), correction=correction.to_dict(),
+        has_shadow=True,
+        reason="",
+        shadow_fraction=float(mask.mean()),
+        mixture=fit.to_dict(),
+        correction=correction.to_dict(),
         timings_s={k: round(v, 4) for k, v in timings.items()},
     )
     return ShadowResult(

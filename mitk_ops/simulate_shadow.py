@@ -61,8 +61,12 @@ def _arm_polygons(shape: tuple[int, int], rng: np.random.Generator, width_scale:
     tip = np.array(entry) + length * along
     half_bar = 0.06 * size * width_scale
     bar = np.array(
-        [entry + half_bar * across, tip + half_bar * across, tip - half_bar * across,
-         entry - half_bar * across]
+        [
+            entry + half_bar * across,
+            tip + half_bar * across,
+            tip - half_bar * across,
+            entry - half_bar * across,
+        ]
     )
     # turret: a box wider than the bar, slightly rotated, centred on the tip
     turn = rng.uniform(-0.5, 0.5)
@@ -71,10 +75,12 @@ def _arm_polygons(shape: tuple[int, int], rng: np.random.Generator, width_scale:
     half_len = 0.12 * size * width_scale
     half_wid = 0.10 * size * width_scale
     turret = np.array(
-        [tip + half_len * t_along + half_wid * t_across,
-         tip + half_len * t_along - half_wid * t_across,
-         tip - half_len * t_along - half_wid * t_across,
-         tip - half_len * t_along + half_wid * t_across]
+        [
+            tip + half_len * t_along + half_wid * t_across,
+            tip + half_len * t_along - half_wid * t_across,
+            tip - half_len * t_along - half_wid * t_across,
+            tip - half_len * t_along + half_wid * t_across,
+        ]
     )
     return [bar, turret]
 
@@ -84,8 +90,9 @@ def _raster(shape: tuple[int, int], polygons) -> np.ndarray:
     canvas = np.zeros(shape, np.uint8)
     scale = 1 << _SUBPIXEL_BITS
     for polygon in polygons:
-        cv2.fillPoly(canvas, [np.round(polygon * scale).astype(np.int32)], 1, cv2.LINE_8,
-                     _SUBPIXEL_BITS)
+        cv2.fillPoly(
+            canvas, [np.round(polygon * scale).astype(np.int32)], 1, cv2.LINE_8, _SUBPIXEL_BITS
+        )
     return canvas
 
 
@@ -105,9 +112,7 @@ def _coverage(shape: tuple[int, int], polygons) -> np.ndarray:
         fine = (polygon * k + (k - 1) / 2.0) * scale
         # one call per polygon: a single fillPoly call would leave their overlap unfilled
         cv2.fillPoly(canvas, [np.round(fine).astype(np.int32)], 1, cv2.LINE_8, _SUBPIXEL_BITS)
-    return cv2.resize(
-        canvas.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_AREA
-    )
+    return cv2.resize(canvas.astype(np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
 
 
 def cast_shadow_matte(
@@ -313,6 +318,7 @@ def boundary_error_ratio(
     for side in (shadowed, ~shadowed):
         err[side] -= err[far & side].mean()
     share = (band & shadowed).sum() / band.sum()
-    far_ms = (share * np.mean(err[far & shadowed] ** 2)
-              + (1 - share) * np.mean(err[far & ~shadowed] ** 2))
+    far_ms = share * np.mean(err[far & shadowed] ** 2) + (1 - share) * np.mean(
+        err[far & ~shadowed] ** 2
+    )
     return float(np.sqrt(np.mean(err[band] ** 2) / far_ms))

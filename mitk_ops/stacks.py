@@ -56,8 +56,10 @@ def _field_offsets(records: Sequence[ProductRecord]) -> np.ndarray:
     models = [cmod.from_record(r) for r in records]
     n = len(records)
     centres = np.array(
-        [m.C + NOMINAL_RANGE_M.get(r.camera_family, DEFAULT_RANGE_M) * m.A
-         for r, m in zip(records, models, strict=True)]
+        [
+            m.C + NOMINAL_RANGE_M.get(r.camera_family, DEFAULT_RANGE_M) * m.A
+            for r, m in zip(records, models, strict=True)
+        ]
     )
     out = np.zeros((n, n))
     for i, (rec_i, model_i) in enumerate(zip(records, models, strict=True)):
@@ -197,8 +199,7 @@ def sort_downlink(
         elif record.product_id and record.product_id.upper() in by_id:
             other = by_id[record.product_id.upper()]
             reason = (
-                f"duplicate PRODUCT_ID {record.product_id} of {other.path} with different "
-                "content"
+                f"duplicate PRODUCT_ID {record.product_id} of {other.path} with different content"
             )
         elif record.data_problems:
             reason = "; ".join(record.data_problems)
@@ -308,37 +309,44 @@ def group_plain_images(
         for k, entry in enumerate(_read_manifest(manifest)):
             members = []
             for name in entry["members"]:
-                member = (manifest.parent / name)
+                member = manifest.parent / name
                 if not member.is_file():
-                    quarantine.append(QuarantineEntry(
-                        path=str(member), reason=f"listed in {manifest} but not found"))
+                    quarantine.append(
+                        QuarantineEntry(
+                            path=str(member), reason=f"listed in {manifest} but not found"
+                        )
+                    )
                     continue
                 members.append(remaining.pop(member.resolve(), member))
             if not members:
                 continue
             kind = entry.get("kind") or ("focus" if len(members) > 1 else "single")
-            stacks.append(StackRecord(
-                stack_id=entry.get("stack_id") or _plain_stack_id("manifest", str(k), members),
-                rover=entry.get("rover"),
-                sol=entry.get("sol"),
-                kind=kind,
-                members=[str(m) for m in members],
-                reference=int(entry.get("reference", 0)),
-                source="manifest",
-            ))
+            stacks.append(
+                StackRecord(
+                    stack_id=entry.get("stack_id") or _plain_stack_id("manifest", str(k), members),
+                    rover=entry.get("rover"),
+                    sol=entry.get("sol"),
+                    kind=kind,
+                    members=[str(m) for m in members],
+                    reference=int(entry.get("reference", 0)),
+                    source="manifest",
+                )
+            )
     by_folder: dict[Path, list[Path]] = defaultdict(list)
     for p in remaining.values():
         by_folder[p.parent].append(p)
     for folder in sorted(by_folder, key=lambda f: str(f)):
         members = sorted(by_folder[folder], key=lambda p: _natural_key(p.name))
         label = os.path.relpath(folder, root) if root is not None else folder.name
-        stacks.append(StackRecord(
-            stack_id=_plain_stack_id("plain", label, members),
-            kind="focus" if len(members) > 1 else "single",
-            members=[str(m) for m in members],
-            reference=0,
-            source="folder",
-        ))
+        stacks.append(
+            StackRecord(
+                stack_id=_plain_stack_id("plain", label, members),
+                kind="focus" if len(members) > 1 else "single",
+                members=[str(m) for m in members],
+                reference=0,
+                source="folder",
+            )
+        )
     return stacks, quarantine
 
 
@@ -377,11 +385,13 @@ def find_products(folder: str | Path) -> tuple[list[Path], list[Path], list[Quar
             elif suffix in PLAIN_SUFFIXES:
                 plain.append(path)
             else:
-                rejected.append(QuarantineEntry(
-                    path=str(path),
-                    reason=f"not an image product (file type {suffix or 'none'!r}; "
-                    "expected .IMG/.LBL, PNG, TIFF or JPEG)",
-                ))
+                rejected.append(
+                    QuarantineEntry(
+                        path=str(path),
+                        reason=f"not an image product (file type {suffix or 'none'!r}; "
+                        "expected .IMG/.LBL, PNG, TIFF or JPEG)",
+                    )
+                )
     known = {p.resolve() for p in data}
     products = list(data)
     for label in labels:

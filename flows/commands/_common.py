@@ -38,3 +38,17 @@ class StageProgress:
     def stage(self, stage: str):
         """A ``progress(done, total)`` callback for `mitk_ops` functions, labelled `stage`."""
         return lambda done, total: self(stage, done, total)
+
+    def warn(self, message: str) -> None:
+        """``mitk <command>: warning: <message>`` on stderr, even when quiet."""
+        print(f"mitk {self.command}: warning: {message}", file=sys.stderr, flush=True)
+
+
+def warn_untrusted(
+    progress: StageProgress, names: list[str], registrations: list, used: list[int], what: str
+) -> None:
+    """One warning line per image whose registration is not trusted, with its reasons."""
+    for i, registration in enumerate(registrations):
+        if i not in used:
+            reasons = "; ".join(registration.flags) or "doubtful"
+            progress.warn(f"{names[i]}: {what} ({reasons})")

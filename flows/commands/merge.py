@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flows.commands._common import StageProgress, add_stack_inputs
+from flows.commands._common import StageProgress, add_stack_inputs, warn_untrusted
 from mitk_ops.errors import BadInputError
 from mitk_ops.imageio import atomic_write_bytes, write_npy, write_tiff
 from mitk_ops.process import process_stack
@@ -75,6 +75,9 @@ def run(args: argparse.Namespace) -> int:
         focus_distance_mm=MICamera().focus_distance_mm if stack.camera_distances_mm else None,
         names=stack.names,
         progress=progress,
+    )
+    warn_untrusted(
+        progress, stack.names, result.registrations, result.used, "left out of the merge"
     )
     # 12-bit data stay 12-bit; deeper inputs keep their range
     top = max(4095.0, max(float(im.max()) for im in stack.images))

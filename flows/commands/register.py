@@ -6,10 +6,10 @@ import argparse
 import json
 from pathlib import Path
 
-from flows.commands._common import StageProgress, add_stack_inputs
+from flows.commands._common import StageProgress, add_stack_inputs, warn_untrusted
 from mitk_ops.imageio import atomic_write_bytes, write_tiff
 from mitk_ops.process import homography_maps, registered_images
-from mitk_ops.register import register_stack, registration_document
+from mitk_ops.register import register_stack, registration_document, trusted_indices
 from mitk_ops.stackio import load_stack
 
 
@@ -38,8 +38,11 @@ def run(args: argparse.Namespace) -> int:
         names=stack.names,
         progress=progress.stage("registered"),
     )
+    # an untrustworthy stack is refused (exit 2) with every doubtful image's reason
+    used = trusted_indices(registrations, stack.reference_index, stack.names)
+    warn_untrusted(progress, stack.names, registrations, used, "its registered image is NaN")
     # everything is computed before anything is written: a failure leaves no partial output
-    maps = homography_maps(registrations, stack.images[stack.reference_index].shape)
+    maps = homography_maps(registrations, stack.images[stack.reference_index].shape, used)
     resampled = registered_images(stack.images, registrations, maps)
     document = registration_document(stack.names, registrations, stack.reference_index)
     args.out.mkdir(parents=True, exist_ok=True)
