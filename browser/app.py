@@ -12,6 +12,7 @@ name in ``previews.json``, never by a path from the URL.
 
 from __future__ import annotations
 
+import json
 import mimetypes
 import threading
 from dataclasses import dataclass
@@ -177,6 +178,26 @@ def _status_note(stack: StackSummary, now: datetime | None = None) -> str | None
     return None
 
 
+def _registration_quality(path: Path) -> list[dict[str, Any]]:
+    """Per image of ``registration.json``: confidence, whether it was used, and why not."""
+    try:
+        document = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return []
+    rows = []
+    for i, entry in enumerate(document.get("images", [])):
+        rows.append(
+            {
+                "index": i,
+                "name": Path(str(entry.get("path", ""))).name,
+                "confidence": entry.get("confidence"),
+                "trusted": entry.get("trusted", True),
+                "flags": "; ".join(entry.get("flags", [])),
+            }
+        )
+    return rows
+
+
 def create_app(store_root: str | Path, *, catalog: Catalog | None = None) -> FastAPI:
     """Build the browser app over a product store.
 
@@ -314,6 +335,7 @@ def create_app(store_root: str | Path, *, catalog: Catalog | None = None) -> Fas
             for i in range(n_frames)
         ]
         base = f"/rovers/{rover}/sols/{stack.sol}/stacks/{stack_id}"
+        registration = _registration_quality(paths.dir / "registered" / "registration.json")
         downloads = []
         if manifest is not None:
             for path, entry in sorted(manifest.products.items()):
@@ -334,6 +356,7 @@ def create_app(store_root: str | Path, *, catalog: Catalog | None = None) -> Fas
                 if prefix in frames
             ],
             "merged": merged,
+            "registration": registration,
             "maps": maps,
             "stretch": stretch,
             "downloads": downloads,

@@ -323,6 +323,11 @@ class ImageRegistration(_Record):
     rms_dn: float
     overlap: float
     converged: bool
+    inlier_fraction: float = 1.0
+    ncc: float = 1.0
+    confidence: float = Field(1.0, description="0..1; below the gate the image is left out")
+    flags: list[str] = Field(default_factory=list, description="why it is doubtful")
+    trusted: bool = True
 
 
 class RegistrationProducts(StepOutput):
@@ -332,6 +337,16 @@ class RegistrationProducts(StepOutput):
     record: ProductRef
     registered: list[ProductRef]
     images: list[ImageRegistration]
+
+    @property
+    def used(self) -> list[int]:
+        """Images the products may use (trusted registrations, the reference among them)."""
+        return [im.index for im in self.images if im.trusted]
+
+    @property
+    def flagged(self) -> list[ImageRegistration]:
+        """Images left out of the products, with their reasons."""
+        return [im for im in self.images if not im.trusted]
 
 
 class ParallaxImage(_Record):
@@ -393,6 +408,10 @@ class StackOutcome(_Record):
     max_parallax_px: float | None = None
     sharpness_gain: float | None = None
     shadow_images: list[int] = Field(default_factory=list)
+    flagged_images: dict[int, str] = Field(
+        default_factory=dict, description="images left out of the products: index -> reason"
+    )
+    min_confidence: float | None = None
 
 
 class RunReport(_Record):

@@ -48,8 +48,8 @@ def merge_stack(
 ) -> MergeProducts:
     """Merge the stack into one all-in-focus image, with its winner and depth maps."""
     from mitk_ops.imageio import to_uint16_dn
-    from mitk_ops.merge import focal_section_merge
-    from mitk_ops.process import weights_in_reference
+    from mitk_ops.process import merge_trusted, weights_in_reference
+    from tasks.register import registrations_of
 
     limit_threads()
     digest = step_digest("merge", {"stack": stack, "shadow": shadow,
@@ -66,13 +66,11 @@ def merge_stack(
             weights_in_reference(w, cmap)
             for w, cmap in zip(shadow_weights(shadow, store, len(images)), maps, strict=True)
         ]
-        result = focal_section_merge(
-            images, maps,
-            [im.gain for im in registration.images], [im.offset for im in registration.images],
-            ref,
+        result = merge_trusted(
+            images, maps, registrations_of(registration), ref, registration.used,
             camera_distances_mm=stack.camera_distances_mm,
             focus_distance_mm=stack.focus_distance_mm,
-            weights_ref=weights if any(w is not None for w in weights) else None,
+            weights_ref=weights,
         )
         provenance = provenance_for(
             "merge", [*(raw.data for raw in stack.raw), registration.record, *parallax.maps],

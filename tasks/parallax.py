@@ -62,7 +62,7 @@ def estimate_parallax(
 ) -> ParallaxProducts:
     """Estimate every image's correspondence map; write maps and de-parallaxed images."""
     from mitk_ops.merge import resample_to_reference
-    from mitk_ops.parallax import estimate_stack_parallax
+    from mitk_ops.process import parallax_of_trusted
 
     threads = limit_threads()
     digest = step_digest("parallax",
@@ -74,8 +74,9 @@ def estimate_parallax(
         images = stack_images(stack, shadow, store)
         weights = shadow_weights(shadow, store, len(images))
         registrations = registrations_of(registration)
-        results = estimate_stack_parallax(images, registrations, ref, weights_ref=weights[ref],
-                                          workers=threads)
+        # images left out by the register step's gate get all-NaN maps (they see nothing)
+        results = parallax_of_trusted(images, registrations, ref, registration.used,
+                                      weights_ref=weights[ref], workers=threads)
         provenance = provenance_for(
             "parallax", [registration.record, *registration.registered], {"reference_index": ref}
         )
@@ -84,7 +85,12 @@ def estimate_parallax(
         for i, (image, reg, result) in enumerate(
             zip(images, registrations, results, strict=True)
         ):
-            cmap = result.correspondence_map.astype(np.float32)
+            if result is None:
+                cmap = np.full((*images[ref].shape, 2), np.nan, np.float32)
+                magnitude_i, final_update = np.full(images[ref].shape, np.nan), 0.0
+            else:
+                cmap = result.correspondence_map.astype(np.float32)
+                magnitude_i, final_update = result.magnitude, result.final_update_px
             ref_map, _ = write_product(paths, f"parallax/map_{i}.npy", encode_npy(cmap),
                                        kind="correspondence_map", provenance=provenance,
                                        units="px", step="parallax", catalog=catalog)
@@ -94,10 +100,10 @@ def estimate_parallax(
                                        kind="deparallaxed", provenance=provenance, units="DN",
                                        step="parallax", catalog=catalog)
             deparallaxed.append(ref_dep)
-            magnitude = np.where(np.isfinite(cmap[..., 0]), result.magnitude, np.nan)
+            magnitude = np.where(np.isfinite(cmap[..., 0]), magnitude_i, np.nan)
             if i != ref:
                 largest = np.fmax(largest, magnitude.astype(np.float32))
-            stats.append(_stats(i, magnitude, result.final_update_px))
+            stats.append(_stats(i, magnitude, final_update))
         ref_mag, _ = write_product(paths, "parallax/parallax_magnitude.tif",
                                    largest.astype(np.float32), kind="parallax_magnitude",
                                    provenance=provenance, units="px", step="parallax",

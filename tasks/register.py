@@ -49,7 +49,7 @@ def register_images(
         From `mitk_ops.register` (no overlap, flat image, diverged...): bad data, no retry.
     """
     from mitk_ops.process import homography_maps, registered_images
-    from mitk_ops.register import register_stack, registration_document
+    from mitk_ops.register import register_stack, registration_document, trusted_indices
 
     threads = limit_threads()
     digest = step_digest("register", {"stack": stack, "shadow": shadow})
@@ -61,12 +61,15 @@ def register_images(
         registrations = register_stack(
             images, ref, weights=shadow_weights(shadow, store, len(images)),
             names=[raw.source.name for raw in stack.raw], workers=threads,
+            camera_distances_mm=stack.camera_distances_mm,
         )
+        # an untrustworthy stack fails here, naming every doubtful image and why
+        used = trusted_indices(registrations, ref, [raw.source.name for raw in stack.raw])
         inputs = [raw.data for raw in stack.raw] + [
             r for im in shadow.images for r in (im.corrected, im.weights) if r is not None
         ]
         provenance = provenance_for("register", inputs, {"reference_index": ref})
-        maps = homography_maps(registrations, images[ref].shape)
+        maps = homography_maps(registrations, images[ref].shape, used)
         registered = []
         for i, warped in enumerate(registered_images(images, registrations, maps)):
             product, _ = write_product(paths, f"registered/registered_{i}.tif", warped,
@@ -79,6 +82,8 @@ def register_images(
                 homography_ref_to_img=np.asarray(reg.homography_ref_to_img, float).tolist(),
                 gain=float(reg.gain), offset=float(reg.offset), rms_dn=float(reg.rms_dn),
                 overlap=float(reg.overlap), converged=bool(reg.converged),
+                inlier_fraction=float(reg.inlier_fraction), ncc=float(reg.ncc),
+                confidence=float(reg.confidence), flags=list(reg.flags), trusted=i in used,
             )
             for i, reg in enumerate(registrations)
         ]
@@ -102,7 +107,8 @@ def registrations_of(products: RegistrationProducts) -> list:
         Registration(
             homography_ref_to_img=np.asarray(im.homography_ref_to_img, np.float64),
             gain=im.gain, offset=im.offset, rms_dn=im.rms_dn, overlap=im.overlap,
-            converged=im.converged,
+            converged=im.converged, inlier_fraction=im.inlier_fraction, ncc=im.ncc,
+            confidence=im.confidence, flags=list(im.flags),
         )
         for im in products.images
     ]

@@ -216,7 +216,15 @@ def process_stack(
 
     outcome = steps.outcome
     outcome.wall_s = time.perf_counter() - started
-    outcome.max_rms_dn = max(im.rms_dn for im in registration.images)
+    outcome.max_rms_dn = max(im.rms_dn for im in registration.images if im.trusted)
+    outcome.min_confidence = min(im.confidence for im in registration.images)
+    outcome.flagged_images = {
+        im.index: "; ".join(im.flags) or "doubtful" for im in registration.flagged
+    }
+    for index, reason in outcome.flagged_images.items():
+        # a flagged stack completes, but never silently: the log and a warning artifact say so
+        logger.warning("stack %s: image %d left out of the products: %s", job.stack_id,
+                       index, reason)
     outcome.max_parallax_px = parallax.max_parallax_px
     outcome.sharpness_gain = merge.sharpness_gain
     outcome.shadow_images = [im.index for im in shadow.images if im.has_shadow]
@@ -248,6 +256,9 @@ def stack_table(
             "offset_dn": round(reg.offset, 2),
             "overlap": round(reg.overlap, 3),
             "converged": reg.converged,
+            "confidence": round(reg.confidence, 3),
+            "used": reg.trusted,
+            "flags": "; ".join(reg.flags),
             "parallax_p99_px": round(par.p99_px, 3),
             "parallax_max_px": round(par.max_px, 3),
             "shadow": bool(record and record.has_shadow),
@@ -265,6 +276,13 @@ def _table_artifact(job, ingested, shadow, registration, parallax, merge, outcom
         f"{outcome.max_rms_dn:.2f} DN; steps "
         + ", ".join(f"{s} {m}" for s, m in outcome.steps.items())
     )
+    if outcome.flagged_images:
+        description = (
+            f"**WARNING: {len(outcome.flagged_images)} image(s) left out of the products** "
+            + "; ".join(f"image {i}: {r}" for i, r in outcome.flagged_images.items())
+            + ". "
+            + description
+        )
     try:
         create_table_artifact(
             stack_table(ingested, shadow, registration, parallax),
