@@ -1055,8 +1055,9 @@ def check_stack(
     return names
 
 
-# Tolerance of the scale consistency check (relative scale, ~3 px at a 1024 px frame's corner).
-SCALE_CONSISTENCY_TOLERANCE = 0.004
+# Tolerance of the scale consistency check (relative scale): relief makes the fitted plane, and
+# so the scale, differ by tenths of a percent between images; a wrong solution is off by more.
+SCALE_CONSISTENCY_TOLERANCE = 0.02
 
 
 def homography_scale(homography: np.ndarray) -> float:
@@ -1072,9 +1073,9 @@ def scale_consistency(
     """Each image's departure (relative scale) from what the stack's geometry predicts.
 
     Along one axis the homography's scale follows the camera distance: for a plane at depth
-    ``Z`` from the reference, ``s_i - 1 = (D_ref - D_i) / (Z - (D_ref - D_i))`` ~= ``k (D_ref -
-    D_i)``. ``k`` is fitted robustly (median of the images' own ratios) so that one wrong
-    image cannot move it.
+    ``Z`` from the reference, ``s_i = Z / (Z - (D_ref - D_i))``, so ``1 - 1 / s_i = k (D_ref -
+    D_i)`` exactly, with ``k = 1 / Z``. ``k`` is fitted robustly (median of the images' own
+    ratios) so that one wrong image cannot move it.
 
     Parameters
     ----------
@@ -1086,15 +1087,15 @@ def scale_consistency(
     Returns
     -------
     list of float or None
-        ``|s_i - 1 - k (D_ref - D_i)|`` per image; None for the reference, failed images and
-        images at the reference's distance.
+        ``|1 - 1 / s_i - k (D_ref - D_i)|`` per image (~ relative scale error); None for the
+        reference, failed images and images at the reference's distance.
     """
     d_ref = camera_distances_mm[reference_index]
     ratios = {}
     for i, reg in enumerate(registrations):
         step = d_ref - camera_distances_mm[i]
         if i != reference_index and not reg.is_failed and abs(step) > 1e-3:
-            ratios[i] = ((homography_scale(reg.homography_ref_to_img) - 1.0) / step, step)
+            ratios[i] = ((1.0 - 1.0 / homography_scale(reg.homography_ref_to_img)) / step, step)
     if not ratios:
         return [None] * len(registrations)
     slope = float(np.median([r for r, _ in ratios.values()]))
@@ -1102,7 +1103,9 @@ def scale_consistency(
         None
         if i not in ratios
         else abs(
-            homography_scale(registrations[i].homography_ref_to_img) - 1.0 - slope * ratios[i][1]
+            1.0
+            - 1.0 / homography_scale(registrations[i].homography_ref_to_img)
+            - slope * ratios[i][1]
         )
         for i in range(len(registrations))
     ]

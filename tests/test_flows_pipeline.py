@@ -18,6 +18,7 @@ import tifffile
 
 import mitk_ops.merge
 import mitk_ops.parallax
+import mitk_ops.process
 import mitk_ops.register
 import mitk_ops.shadow
 import tasks.merge
@@ -136,8 +137,8 @@ def counters(monkeypatch):
 
     counted("shadow", mitk_ops.shadow, "remove_shadow")
     counted("register", mitk_ops.register, "register_stack")
-    counted("parallax", mitk_ops.parallax, "estimate_stack_parallax")
-    counted("merge", mitk_ops.merge, "focal_section_merge")
+    counted("parallax", mitk_ops.process, "estimate_stack_parallax")
+    counted("merge", mitk_ops.process, "focal_section_merge")
     counted("publish", tasks.publish, "publish_previews")
     return counts, faults
 
