@@ -316,3 +316,359 @@ def boundary_error_ratio(
     far_ms = (share * np.mean(err[far & shadowed] ** 2)
               + (1 - share) * np.mean(err[far & ~shadowed] ** 2))
     return float(np.sqrt(np.mean(err[band] ** 2) / far_ms))
+
+
+# --------------------------------------------------------------------------- the scene zoo
+#
+# Scenes the correction was not designed on: outlines that are not the arm's polygons,
+# penumbra profiles that are not a Gaussian of one width, skylight and spatially varying
+# transmission, relief shading, and shadow-free scenes of bimodal textures. The albedo comes
+# from `mitk_ops.textures` (the simulator's texture zoo).
+
+#: Outline families of `zoo_shadow_scene`.
+OUTLINE_KINDS = ("smooth", "polygon", "arm")
+#: Penumbra profiles of `penumbra_profile`.
+PROFILE_KINDS = ("gaussian", "disk", "linear", "asymmetric")
+#: Shadow-free bimodal textures of `bimodal_scene` ("veins" are coarse laminae and woven
+#: strands; "dust_on_rock" is bright dust patches on dark rock).
+BIMODAL_KINDS = ("grains", "bricks", "tiles", "veins", "woven", "dust_on_rock", "mosaic")
+
+_ZOO_SUPERSAMPLE = 2  # outlines are rasterised and their distance taken at 1/2 px
+
+
+def _disk_covered(u: np.ndarray) -> np.ndarray:
+    """Fraction of a unit disk beyond a chord at signed distance `u` (radii) from its centre
+    towards the covered side: 0 at ``u = -1``, 1/2 at 0, 1 at 1."""
+    u = np.clip(u, -1.0, 1.0)
+    return 1.0 - (np.arccos(u) - u * np.sqrt(1.0 - u * u)) / np.pi
+
+
+# 10-90 % rise distance of `_disk_covered`, in disk radii (solved once)
+_DISK_10_90 = float(2 * np.interp(0.9, _disk_covered(np.linspace(-1, 1, 20001)),
+                                  np.linspace(-1, 1, 20001)))
+
+
+def penumbra_profile(t: np.ndarray, kind: str) -> np.ndarray:
+    """A shadow edge's matte across the edge, as a function of ``t = d / width``.
+
+    Parameters
+    ----------
+    t : ndarray
+        Signed distance from the occluder's sharp silhouette (positive into the shadow) over
+        the penumbra's 10-90 % width.
+    kind : str
+        One of `PROFILE_KINDS`: "gaussian" (a blurred step), "disk" (the sun's disk
+        partly hidden by a straight edge), "linear" (a ramp), "asymmetric" (a step blurred
+        0.6x as wide on the lit side as on the shadowed side, 10-90 % width still 1).
+
+    Returns
+    -------
+    matte : ndarray
+        0 lit .. 1 full shadow, float32, same shape as `t`.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> m = penumbra_profile(np.array([-0.5, 0.0, 0.5]), "linear")
+    >>> [round(float(v), 2) for v in m]
+    [0.1, 0.5, 0.9]
+    """
+    from scipy.special import ndtr
+
+    t = np.asarray(t, np.float64)
+    if kind == "gaussian":
+        m = ndtr(t * PENUMBRA_10_90_PER_SIGMA)
+    elif kind == "disk":
+        m = _disk_covered(t * _DISK_10_90)
+    elif kind == "linear":
+        m = np.clip(0.5 + 0.8 * t, 0.0, 1.0)
+    elif kind == "asymmetric":
+        # two half-Gaussians, sigmas 0.6 s and 1.4 s... scaled so that the 10-90 % width is 1
+        scale = np.where(t < 0, 0.6, 1.4) / (0.6 + 1.4) * 2.0
+        m = ndtr(t * PENUMBRA_10_90_PER_SIGMA / scale)
+    else:
+        raise ValueError(f"unknown penumbra profile {kind!r}; choose one of {PROFILE_KINDS}")
+    return m.astype(np.float32)
+
+
+def _smooth_field(shape, rng, scale_px: float) -> np.ndarray:
+    """Smooth random field in 0..1 (correlation length `scale_px`)."""
+    from mitk_ops.textures import smooth_noise
+
+    field = smooth_noise(shape, scale_px, rng)
+    return ((field - field.min()) / (np.ptp(field) + 1e-12)).astype(np.float32)
+
+
+def _within(mask: np.ndarray, radius: float) -> np.ndarray:
+    """Pixels within `radius` of a nonzero pixel of `mask` (a dilation by a disk, uint8)."""
+    distance = cv2.distanceTransform((mask == 0).astype(np.uint8), cv2.DIST_L2, 5)
+    return (distance <= radius).astype(np.uint8)
+
+
+def _opening(mask: np.ndarray, radius: float) -> np.ndarray:
+    """Morphological opening by a disk of `radius` px: convex corners rounded to it."""
+    return _within(1 - _within(1 - mask, radius), radius)
+
+
+def _closing(mask: np.ndarray, radius: float) -> np.ndarray:
+    """Morphological closing by a disk of `radius` px: concave corners rounded to it."""
+    return 1 - _opening(1 - mask, radius)
+
+
+def _smooth_outline(fine_shape, rng, k: int) -> np.ndarray:
+    """A random smooth closed curve (radial Fourier series), filled, on the fine grid."""
+    h, w = fine_shape
+    size = min(h, w)
+    centre = rng.uniform(0.2, 0.8, 2) * (w, h)
+    radius = rng.uniform(0.18, 0.35) * size
+    theta = np.linspace(0, 2 * np.pi, 720, endpoint=False)
+    r = np.ones_like(theta)
+    for order in range(2, 7):
+        r += rng.uniform(0, 0.5 / order) * np.cos(order * theta + rng.uniform(0, 2 * np.pi))
+    xy = centre + radius * r[:, None] * np.stack([np.cos(theta), np.sin(theta)], 1)
+    canvas = np.zeros(fine_shape, np.uint8)
+    cv2.fillPoly(canvas, [np.round(xy * 16).astype(np.int32)], 1, cv2.LINE_8, 4)
+    return canvas
+
+
+def _rounded_polygon(fine_shape, rng, k: int) -> np.ndarray:
+    """A random star-shaped polygon, some corners rounded (radius 10-60 px), some sharp."""
+    h, w = fine_shape
+    size = min(h, w)
+    n = int(rng.integers(4, 8))
+    centre = rng.uniform(0.25, 0.75, 2) * (w, h)
+    theta = np.sort(rng.uniform(0, 2 * np.pi, n))
+    radius = rng.uniform(0.2, 0.42, n) * size
+    xy = centre + radius[:, None] * np.stack([np.cos(theta), np.sin(theta)], 1)
+    sharp = np.zeros(fine_shape, np.uint8)
+    cv2.fillPoly(sharp, [np.round(xy * 16).astype(np.int32)], 1, cv2.LINE_8, 4)
+    r_round = int(rng.uniform(10, 60) * k)
+    rounded = _closing(_opening(sharp, r_round), r_round)
+    # corners chosen to stay sharp keep the sharp outline within 3 rounding radii of them
+    keep = np.zeros(fine_shape, np.uint8)
+    for x, y in xy[rng.random(n) < 0.5]:
+        cv2.circle(keep, (int(x), int(y)), 3 * r_round, 1, -1)
+    return np.where(keep > 0, sharp, rounded).astype(np.uint8)
+
+
+def _arm_silhouette(fine_shape, rng, k: int) -> np.ndarray:
+    """An arm: two or three tapered segments with rounded joints from outside the frame,
+    ending in a turret (an ellipse or a rounded box)."""
+    h, w = fine_shape
+    size = min(h, w)
+    side = int(rng.integers(4))
+    t = rng.uniform(0.2, 0.8)
+    point = np.array({0: (t * w, -0.15 * h), 1: (1.15 * w, t * h), 2: (t * w, 1.15 * h),
+                      3: (-0.15 * w, t * h)}[side])
+    aim = np.array([w, h]) * rng.uniform(0.35, 0.65, 2) - point
+    angle = np.arctan2(aim[1], aim[0])
+    canvas = np.zeros(fine_shape, np.uint8)
+    half = rng.uniform(0.04, 0.08) * size
+    for _ in range(int(rng.integers(2, 4))):
+        length = rng.uniform(0.25, 0.45) * size
+        end = point + length * np.array([np.cos(angle), np.sin(angle)])
+        # taper: a chain of short thick lines whose width shrinks along the segment
+        for s0, s1 in zip(np.linspace(0, 1, 12)[:-1], np.linspace(0, 1, 12)[1:], strict=True):
+            a, b = point + s0 * (end - point), point + s1 * (end - point)
+            width = int(2 * half * (1 - 0.25 * s0))
+            cv2.line(canvas, tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int)),
+                     1, max(width, 2), cv2.LINE_8)
+        cv2.circle(canvas, tuple(np.round(end).astype(int)), int(half * 0.8), 1, -1)
+        point, half = end, half * 0.85
+        angle += rng.uniform(-0.9, 0.9)
+    axes = (int(rng.uniform(0.08, 0.16) * size), int(rng.uniform(0.06, 0.12) * size))
+    if rng.random() < 0.5:
+        cv2.ellipse(canvas, tuple(np.round(point).astype(int)), axes,
+                    float(np.degrees(angle)), 0, 360, 1, -1)
+    else:
+        box = cv2.boxPoints(((float(point[0]), float(point[1])), (2.0 * axes[0], 2.0 * axes[1]),
+                             float(np.degrees(angle))))
+        box_mask = np.zeros(fine_shape, np.uint8)
+        cv2.fillPoly(box_mask, [np.round(box).astype(np.int32)], 1)
+        canvas |= _opening(box_mask, max(1, int(0.2 * min(axes))))
+    return canvas
+
+
+_OUTLINES = {"smooth": _smooth_outline, "polygon": _rounded_polygon, "arm": _arm_silhouette}
+
+
+def zoo_matte(
+    shape: tuple[int, int],
+    rng: np.random.Generator,
+    *,
+    outline: str,
+    profile: str,
+    width_px: tuple[float, float] = (2.0, 20.0),
+) -> np.ndarray:
+    """Matte of a cast shadow of a random occluder, its penumbra's width varying along the edge.
+
+    Parameters
+    ----------
+    shape : (H, W) tuple of int
+    rng : numpy.random.Generator
+    outline : str
+        One of `OUTLINE_KINDS`.
+    profile : str
+        One of `PROFILE_KINDS` (`penumbra_profile`).
+    width_px : (float, float)
+        Range of the 10-90 % width: a smooth field over the frame (correlation ~1/4 frame),
+        so the width changes along the edge as the occluder's distance would.
+
+    Returns
+    -------
+    matte : (H, W) float32 ndarray
+        0 lit .. 1 full shadow; ``matte >= 0.5`` is the silhouette.
+    """
+    if outline not in _OUTLINES:
+        raise ValueError(f"unknown outline {outline!r}; choose one of {OUTLINE_KINDS}")
+    k = _ZOO_SUPERSAMPLE
+    fine_shape = (shape[0] * k, shape[1] * k)
+    for _ in range(50):  # a shadow of 8-60 % of the frame
+        silhouette = _OUTLINES[outline](fine_shape, rng, k)
+        if 0.08 <= float(silhouette.mean()) <= 0.6:
+            break
+    inside = cv2.distanceTransform(silhouette, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    outside = cv2.distanceTransform(1 - silhouette, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    # signed distance to the silhouette's edge, positive inside, in coarse pixels
+    signed = (np.where(silhouette > 0, inside - 0.5, 0.5 - outside) / k).astype(np.float32)
+    width = width_px[0] + (width_px[1] - width_px[0]) * _smooth_field(shape, rng,
+                                                                      min(shape) / 4)
+    width = cv2.resize(width, (fine_shape[1], fine_shape[0]), interpolation=cv2.INTER_LINEAR)
+    fine = penumbra_profile(signed / width, profile)
+    return cv2.resize(fine, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+
+
+def _shading(shape, rng, relief: float) -> np.ndarray:
+    """Lambertian shading of a random relief under an oblique sun (mean 1)."""
+    from mitk_ops.simulate import make_height_field
+
+    height = make_height_field(shape, rng, 0.03, 1.0) / 0.03  # px units, ~33 px of relief
+    gy, gx = np.gradient(cv2.GaussianBlur(height, (0, 0), 2.0) * relief)
+    azimuth = rng.uniform(0, 2 * np.pi)
+    sun = np.array([np.cos(azimuth) * 0.6, np.sin(azimuth) * 0.6, 0.8])
+    shade = (-gx * sun[0] - gy * sun[1] + sun[2]) / np.sqrt(gx * gx + gy * gy + 1)
+    shade = np.clip(shade, 0.05, None)
+    return (shade / shade.mean()).astype(np.float32)
+
+
+def _albedo(name: str, shape, rng, options=None) -> np.ndarray:
+    from mitk_ops.textures import make_named_texture
+
+    return make_named_texture(name, shape, rng, texel_mm=0.03, pixel_mm=0.03, options=options)
+
+
+@dataclass(frozen=True)
+class ZooScene:
+    """A simulated scene of the zoo with its ground truth.
+
+    Attributes
+    ----------
+    observed : (H, W) float32 ndarray
+        DN, with the MI's noise (12-bit).
+    lit : (H, W) float32 ndarray
+        The scene without the shadow, DN (noise-free).
+    matte : (H, W) float32 ndarray
+        True matte (all 0 for shadow-free scenes).
+    description : dict
+        Outline, profile, texture, photometry (JSON-serialisable).
+    """
+
+    observed: np.ndarray
+    lit: np.ndarray
+    matte: np.ndarray
+    description: dict
+
+
+def zoo_shadow_scene(seed: int, shape: tuple[int, int] = (1024, 1024)) -> ZooScene:
+    """A cast shadow of a random occluder on a textured relief, photometry ``a lit + b``.
+
+    Everything derives from `seed`: outline (`OUTLINE_KINDS`, in turn by seed), penumbra
+    profile (`PROFILE_KINDS`, in turn) with a 10-90 % width varying along the edge within
+    2-20 px (a random sub-range at least 6 px wide), a background (rock, the 1/f^2 rock of
+    `textured_scene`, or, one scene in six, bricks or grains) under relief shading, a
+    transmission ``a`` of 0.2-0.5 varying by up to +-20 % across the frame, skylight ``b`` of
+    0-15 % of the mean lit level, and the MI's shot and read noise. The shadow covers 8-60 %
+    of the frame.
+
+    Shadowed pixels are ``lit * (1 - (1 - a) m) + b m``.
+
+    Examples
+    --------
+    >>> scene = zoo_shadow_scene(3, (128, 128))
+    >>> scene.observed.shape, scene.description["outline"] in OUTLINE_KINDS
+    ((128, 128), True)
+    """
+    from mitk_ops.simulate import add_sensor_noise
+
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 7001]))
+    outline = OUTLINE_KINDS[seed % len(OUTLINE_KINDS)]
+    profile = PROFILE_KINDS[(seed // len(OUTLINE_KINDS)) % len(PROFILE_KINDS)]
+    w_lo = rng.uniform(2.0, 14.0)
+    w_hi = rng.uniform(w_lo + 6.0, 20.0)
+    matte = zoo_matte(shape, rng, outline=outline, profile=profile, width_px=(w_lo, w_hi))
+    choice = int(rng.integers(6))
+    if choice < 3:
+        background = "rock"
+        albedo = _albedo("rock", shape, rng)
+    elif choice < 5:
+        background = "rock_1/f^2"
+        albedo = textured_scene(shape, 0.5, 0.08, seed=int(rng.integers(1 << 30)))
+    else:
+        background = str(rng.choice(["bricks", "grains"]))
+        albedo = _albedo(background, shape, rng, {"period_px": float(rng.uniform(30, 90))})
+    relief = float(rng.uniform(0.0, 1.5))
+    illumination = float(rng.uniform(2500, 4000))
+    lit = (illumination * albedo * _shading(shape, rng, relief)).astype(np.float32)
+    a0 = float(rng.uniform(0.2, 0.5))
+    a = a0 * (1.0 + rng.uniform(0.0, 0.2) * (2.0 * _smooth_field(shape, rng, min(shape) / 3)
+                                             - 1.0))
+    b = float(rng.uniform(0.0, 0.15)) * float(lit.mean())
+    shadowed = lit * (1.0 - (1.0 - a) * matte) + b * matte
+    observed = add_sensor_noise(shadowed, rng).astype(np.float32)
+    description = {
+        "seed": seed, "outline": outline, "profile": profile,
+        "width_px": [round(w_lo, 2), round(w_hi, 2)], "background": background,
+        "relief": round(relief, 3), "transmission": round(a0, 3), "skylight_dn": round(b, 1),
+        "shadow_fraction": round(float((matte >= 0.5).mean()), 4),
+    }
+    return ZooScene(observed, lit, matte.astype(np.float32), description)
+
+
+def bimodal_scene(seed: int, shape: tuple[int, int] = (1024, 1024)) -> ZooScene:
+    """A shadow-free scene whose histogram has two modes (`BIMODAL_KINDS`, in turn by seed).
+
+    Textures from `mitk_ops.textures` with random periods, under relief shading and the
+    MI's noise; "dust_on_rock" blends bright dust over dark rock through a smooth random
+    mask (blobby patches with soft edges, the case most like a shadow in shape).
+    """
+    from mitk_ops.simulate import add_sensor_noise
+    from mitk_ops.textures import smooth_noise
+
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 7002]))
+    kind = BIMODAL_KINDS[seed % len(BIMODAL_KINDS)]
+    period = float(rng.uniform(25, 120))
+    if kind == "veins":
+        name = str(rng.choice(["laminated", "woven"]))
+        albedo = _albedo(name, shape, rng, {"period_px": period})
+    elif kind == "dust_on_rock":
+        rock = 0.45 * _albedo("rock", shape, rng)
+        dust = 0.3 + _albedo("dust", shape, rng)
+        patches = smooth_noise(shape, rng.uniform(20, 80), rng)
+        weight = ndtr_field(patches - rng.uniform(-0.5, 0.8), rng.uniform(0.05, 0.3))
+        albedo = rock + weight * (dust - rock)
+    else:
+        albedo = _albedo(kind, shape, rng, {"period_px": period})
+    relief = float(rng.uniform(0.0, 1.5))
+    lit = (float(rng.uniform(2500, 4000)) * albedo * _shading(shape, rng, relief))
+    lit = lit.astype(np.float32)
+    observed = add_sensor_noise(lit, rng).astype(np.float32)
+    description = {"seed": seed, "texture": kind, "period_px": round(period, 1),
+                   "relief": round(relief, 3)}
+    return ZooScene(observed, lit, np.zeros(shape, np.float32), description)
+
+
+def ndtr_field(values: np.ndarray, softness: float) -> np.ndarray:
+    """Soft threshold of a unit-variance field at 0: ``Phi(values / softness)`` (float32)."""
+    from scipy.special import ndtr
+
+    return ndtr(np.asarray(values, np.float64) / softness).astype(np.float32)
