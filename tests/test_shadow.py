@@ -17,7 +17,6 @@ import pytest
 from mitk_ops.errors import BadInputError
 from mitk_ops.imageio import read_image
 from mitk_ops.shadow import (
-    _estimate_outline,
     absorb_small_regions,
     apply_correction,
     boundary_weights,
@@ -29,7 +28,8 @@ from mitk_ops.shadow import (
     remove_shadow,
     signed_distance,
 )
-from mitk_ops.shadow_outline import refine_outline
+from mitk_ops.shadow.matte import estimate_outline
+from mitk_ops.shadow.outline import refine_outline
 from mitk_ops.simulate import add_sensor_noise
 from mitk_ops.simulate_shadow import (
     apply_shadow,
@@ -307,7 +307,7 @@ def test_the_whole_outline_fit_recovers_the_geometry_without_texture(penumbra_px
     depth = np.full(SHAPE, 650.0, np.float32)
     image = lit - depth * matte_true
     band, _ = boundary_bands(matte_true, penumbra_px)
-    start, fit, polygons = _estimate_outline(image, labels, None, 32.0)
+    start, fit, polygons = estimate_outline(image, labels, None, 32.0)
     refined = refine_outline(image, polygons, fit.sigma_px, lit, depth)
     rms_start = float(np.sqrt(np.mean((start - matte_true)[band] ** 2)))
     rms = float(np.sqrt(np.mean((refined.matte - matte_true)[band] ** 2)))

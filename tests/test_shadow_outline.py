@@ -1,4 +1,4 @@
-"""The outline geometry of `mitk_ops.shadow_outline`: joining lines and keeping each line on
+"""The outline geometry of `mitk_ops.shadow.outline`: joining lines and keeping each line on
 its rendered corners (the whole-outline fit's derivatives are taken along the lines, the
 matte is rendered from the corners)."""
 
@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mitk_ops.shadow_outline import _chords, _Line, _merge_pair, render_matte
+from mitk_ops.shadow.outline import Line, _chords, _merge_pair, render_matte
 
 
 def line(p0, p1, outward):
@@ -16,7 +16,7 @@ def line(p0, p1, outward):
     direction = (p1 - p0) / np.hypot(*(p1 - p0))
     normal = np.array([-direction[1], direction[0]])
     normal *= np.sign(normal @ np.asarray(outward, float))
-    return _Line(0.5 * (p0 + p1), direction, normal, "fitted")
+    return Line(0.5 * (p0 + p1), direction, normal, "fitted")
 
 
 def rectangle_with_split_top():
@@ -56,7 +56,7 @@ def test_a_line_off_its_corners_becomes_their_chord():
     chord (same side towards the light); lines through their corners are left alone."""
     vertices, lines = rectangle_with_split_top()
     off = lines[2]
-    lines[2] = _Line(off.point + 1.5 * off.normal, off.direction, off.normal, off.kind)
+    lines[2] = Line(off.point + 1.5 * off.normal, off.direction, off.normal, off.kind)
     fixed = _chords(vertices, lines)
     assert fixed[2] is not lines[2]
     for corner in (vertices[2], vertices[3]):
@@ -69,7 +69,7 @@ def test_a_chord_renders_the_same_matte():
     """The chord changes the line, not the outline: the matte is rendered from the corners."""
     vertices, lines = rectangle_with_split_top()
     off = lines[2]
-    lines[2] = _Line(off.point + 1.5 * off.normal, off.direction, off.normal, off.kind)
+    lines[2] = Line(off.point + 1.5 * off.normal, off.direction, off.normal, off.kind)
     before = render_matte([(vertices, lines, 1.0, False, 8e4)], (400, 600), 3.0)
     after = render_matte([(vertices, _chords(vertices, lines), 1.0, False, 8e4)], (400, 600),
                          3.0)

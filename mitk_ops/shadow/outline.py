@@ -44,7 +44,7 @@ _MIN_CORNER_SIN = np.sin(np.radians(3.0))
 
 
 @dataclass(frozen=True)
-class _Line:
+class Line:
     """A straight piece of the shadow boundary (the matte's 0.5 level)."""
 
     point: np.ndarray  # (x, y) on the line
@@ -53,7 +53,7 @@ class _Line:
     kind: str  # "fitted" (to the image), "cut" (labelling + global offset), "border"
 
 
-def _strip_pixels(p0, direction, normal, u_range, half_width, shape):
+def strip_pixels(p0, direction, normal, u_range, half_width, shape):
     """Pixels of the rectangle ``u in u_range, |v| <= half_width`` in the frame of a line
     through `p0`: ``(ys, xs, u, v)`` or None."""
     h, w = shape
@@ -98,7 +98,7 @@ def _render_coverage(polygons, shape) -> np.ndarray:
                 continue
             direction = (p1 - p0) / length
             normal = sign * np.array([-direction[1], direction[0]])
-            strip = _strip_pixels(p0, direction, normal, (-0.5, length + 0.5), 1.0, shape)
+            strip = strip_pixels(p0, direction, normal, (-0.5, length + 0.5), 1.0, shape)
             if strip is None:
                 continue
             ys, xs, _u, v = strip
@@ -139,7 +139,7 @@ def blur_coverage(coverage: np.ndarray, sigma_px: float) -> np.ndarray:
 # --------------------------------------------------------------------------- geometry
 
 
-def _intersect(a: _Line, b: _Line):
+def intersect_lines(a: Line, b: Line):
     """``(point, |sin angle|)`` where lines `a` and `b` cross; ``(None, 0)`` if parallel."""
     cross = a.direction[0] * b.direction[1] - a.direction[1] * b.direction[0]
     if abs(cross) < 1e-9:
@@ -149,19 +149,19 @@ def _intersect(a: _Line, b: _Line):
     return a.point + s * a.direction, abs(cross)
 
 
-def _project(line: _Line, p):
+def project_onto_line(line: Line, p):
     """The point of `line` nearest to `p`."""
     return line.point + np.dot(p - line.point, line.direction) * line.direction
 
 
-def _corner(a: _Line, b: _Line, previous, max_move_px: float):
+def _corner(a: Line, b: Line, previous, max_move_px: float):
     """Where lines `a` and `b` meet, near their `previous` corner."""
     if a.kind == "border" and b.kind == "border":
         return previous
-    x, sin_angle = _intersect(a, b)
+    x, sin_angle = intersect_lines(a, b)
     if x is None or sin_angle < _MIN_CORNER_SIN or np.hypot(*(x - previous)) > max_move_px:
         # (nearly) parallel neighbours: join them where they pass the old corner
-        x = 0.5 * (_project(a, previous) + _project(b, previous))
+        x = 0.5 * (project_onto_line(a, previous) + project_onto_line(b, previous))
     return x
 
 
@@ -237,7 +237,7 @@ def _merge_pair(vertices, lines, i: int, max_move_px: float):
     normal = np.array([-direction[1], direction[0]])
     normal *= np.sign(normal @ a.normal)
     point = (len_a * mid_a + len_b * mid_b) / max(len_a + len_b, 1e-9)
-    merged = _Line(point, direction, normal, "fitted")
+    merged = Line(point, direction, normal, "fitted")
     lines = [merged if n == i else line for n, line in enumerate(lines) if n != j]
     # the joined line ends where `b` ended: that corner is the guess for its new end (the
     # middle of `b`, `_without_line`'s guess, is too far off on a long line)
@@ -265,7 +265,7 @@ def _chords(vertices, lines, tolerance_px: float = 0.05):
             direction = -direction
         normal = np.array([-direction[1], direction[0]])
         normal *= np.copysign(1.0, normal @ line.normal)
-        out[i] = _Line(0.5 * (p0 + p1), direction, normal, line.kind)
+        out[i] = Line(0.5 * (p0 + p1), direction, normal, line.kind)
     return out
 
 
@@ -304,7 +304,7 @@ def _moved(polygons, segments, step, max_move_px: float):
         shift, rotation = step[2 * j], step[2 * j + 1] / max(0.5 * (u1 - u0), 1.0)
         d, n = line.direction, line.normal
         middle = line.point + 0.5 * (u0 + u1) * d
-        lines[p][i] = _Line(
+        lines[p][i] = Line(
             middle + shift * n,
             d * np.cos(rotation) + n * np.sin(rotation),
             n * np.cos(rotation) - d * np.sin(rotation),
@@ -710,7 +710,7 @@ def _scaled_polygons(polygons, factor: float, shift: float):
     """The outline in pixel coordinates ``x' = factor * x + shift``."""
     out = []
     for vertices, lines, sign, is_hole, area in polygons:
-        scaled = [_Line(line.point * factor + shift, line.direction, line.normal, line.kind)
+        scaled = [Line(line.point * factor + shift, line.direction, line.normal, line.kind)
                   for line in lines]
         out.append((np.asarray(vertices) * factor + shift, scaled, sign, is_hole,
                     area * factor * factor))

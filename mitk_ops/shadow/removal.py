@@ -1,0 +1,198 @@
+"""All stages at once: `remove_shadow`."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from mitk_ops.errors import BadInputError
+from mitk_ops.shadow.correction import correct_shadow
+from mitk_ops.shadow.labelling import FULL_FRAME_PX, absorb_small_regions, label_shadow
+from mitk_ops.shadow.mixture import MixtureFit, fit_histogram_mixture
+
+# --------------------------------------------------------------------------- all of it
+
+
+@dataclass(frozen=True)
+class ShadowResult:
+    """Outcome of `remove_shadow`.
+
+    Attributes
+    ----------
+    has_shadow : bool
+        False for images without a detectable cast shadow (then `mask` is all False,
+        `matte` all 0 and `corrected` the input); `params["reason"]` says why.
+    mask : (H, W) bool ndarray
+        True = shadow (the matte's 0.5 level).
+    matte : (H, W) float32 ndarray
+        0 lit .. 1 full shadow.
+    corrected : (H, W) float32 ndarray
+        DN.
+    params : dict
+        JSON-serialisable: mixture, labelling, correction, pixel classes, timings.
+    """
+
+    has_shadow: bool
+    mask: np.ndarray
+    matte: np.ndarray
+    corrected: np.ndarray
+    params: dict
+
+
+def default_label_binning(shape) -> int:
+    """`remove_shadow`'s default `label_shadow` binning for a frame of `shape`: 2 for a full
+    MI frame (768 px and more), 1 below."""
+    return 2 if min(shape) >= FULL_FRAME_PX else 1
+
+
+def _saturation_level(image: np.ndarray, saturation_dn) -> float | None:
+    if saturation_dn is None:
+        return None
+    if saturation_dn != "auto":
+        return float(saturation_dn)
+    if image.size == 0:  # every pixel missing (e.g. an all-zero frame): nothing is clipped
+        return None
+    top = float(image.max())
+    # a clipped sensor leaves a plateau at its maximum; an unclipped image has a few pixels
+    at_top = int((image >= top).sum())
+    return top if at_top >= max(16, image.size // 10_000) and at_top < image.size else None
+
+
+def remove_shadow(
+    image: np.ndarray,
+    *,
+    smoothness: float = 16.0,
+    saturation_dn: float | str | None = "auto",
+    missing_dn: float | None = 0.0,
+    border_px: int = 4,
+    min_region_fraction: float = 0.01,
+    window_px: float = 32.0,
+    label_binning: int | None = None,
+) -> ShadowResult:
+    """Detect the cast shadow, label it and correct it (all steps of this module).
+
+    Parameters
+    ----------
+    image : (H, W) array
+        DN (any real dtype).
+    smoothness : float
+        Prior strength of `label_shadow`.
+    saturation_dn : float, "auto" or None
+        Pixels at or above this level are clipped: lit, and not used in fits. "auto" takes
+        the image maximum when it is a plateau (a clipped sensor); None: no saturation.
+    missing_dn : float or None
+        Value of missing pixels (MI products use 0): no evidence, left unchanged.
+    border_px : int
+        Outer rows and columns not used as evidence (the MI's edge columns are artefacts).
+    min_region_fraction : float
+        Regions smaller than this fraction of the frame are not cast shadow (or cast light).
+    window_px : float
+        See `estimate_matte`.
+    label_binning : int, optional
+        `label_shadow`'s binning; by default 2 for frames of 768 px and more (a full MI
+        frame), 1 below. The cut only seeds the boundary, which is refitted to sub-pixel
+        precision on the full-resolution image.
+
+    Returns
+    -------
+    ShadowResult
+        ``has_shadow=False`` with a reason for flat, unimodal (including fully shadowed)
+        images, or when the labelling finds no region big enough: no invented shadow.
+
+    Raises
+    ------
+    BadInputError
+        Not a 2-D array, or non-finite pixels.
+    """
+    t_start = time.perf_counter()
+    image = np.asarray(image)
+    if image.ndim != 2:
+        raise BadInputError(f"expected a 2-D image, got shape {image.shape}")
+    image = image.astype(np.float32)
+    if not np.isfinite(image).all():
+        raise BadInputError(f"{int((~np.isfinite(image)).sum())} pixels are NaN or infinite")
+    timings: dict[str, float] = {}
+
+    valid = np.ones(image.shape, bool)
+    missing = (image == np.float32(missing_dn)) if missing_dn is not None else np.zeros_like(valid)
+    level = _saturation_level(image[~missing] if missing.any() else image, saturation_dn)
+    saturated = (image >= np.float32(level)) if level is not None else np.zeros_like(valid)
+    valid &= ~missing & ~saturated
+    if border_px > 0 and min(image.shape) > 4 * border_px:
+        border = np.ones(image.shape, bool)
+        border[border_px:-border_px, border_px:-border_px] = False
+        valid &= ~border
+    params: dict = {
+        "pixels": {
+            "total": int(image.size),
+            "saturated": int(saturated.sum()),
+            "saturation_dn": level,
+            "missing": int(missing.sum()),
+            "border_px": int(border_px),
+        },
+        "parameters": {
+            "smoothness": smoothness, "saturation_dn": saturation_dn, "missing_dn": missing_dn,
+            "border_px": border_px, "min_region_fraction": min_region_fraction,
+            "window_px": window_px, "label_binning": label_binning,
+        },
+    }
+
+    def no_shadow(reason: str, fit: MixtureFit | None = None) -> ShadowResult:
+        timings["total"] = time.perf_counter() - t_start
+        params.update(
+            has_shadow=False, reason=reason, shadow_fraction=0.0,
+            mixture=None if fit is None else fit.to_dict(), correction=None,
+            timings_s={k: round(v, 4) for k, v in timings.items()},
+        )
+        return ShadowResult(
+            has_shadow=False, mask=np.zeros(image.shape, bool),
+            matte=np.zeros(image.shape, np.float32), corrected=image.copy(), params=params,
+        )
+
+    t0 = time.perf_counter()
+    fit = fit_histogram_mixture(image, valid)
+    timings["mixture"] = time.perf_counter() - t0
+    if not fit.is_bimodal:
+        return no_shadow(f"no shadow: {fit.reason}", fit)
+
+    t0 = time.perf_counter()
+    if label_binning is None:
+        label_binning = default_label_binning(image.shape)
+    params["parameters"]["label_binning"] = label_binning
+    labels = label_shadow(
+        image, fit, smoothness, valid=valid, saturated=saturated, binning=label_binning
+    )
+    min_area = int(min_region_fraction * image.size)
+    labels = absorb_small_regions(labels, min_area)
+    timings["labelling"] = time.perf_counter() - t0
+    shadow_fraction = float(labels.mean())
+    params["labelling"] = {
+        "smoothness": smoothness, "binning": label_binning,
+        "cut_shadow_fraction": shadow_fraction, "min_region_px": min_area,
+    }
+    if shadow_fraction * image.size < min_area or (1 - shadow_fraction) * image.size < min_area:
+        side = "lit" if shadow_fraction > 0.5 else "shadowed"
+        return no_shadow(f"no shadow: no {side} region of at least {min_area} px", fit)
+
+    t0 = time.perf_counter()
+    try:
+        correction = correct_shadow(image, labels, valid=valid, window_px=window_px)
+    except BadInputError as exc:
+        return no_shadow(f"no shadow: {exc.problem}", fit)
+    timings["correction"] = time.perf_counter() - t0
+
+    corrected = correction.corrected
+    if missing.any():
+        corrected[missing] = image[missing]  # missing data stays missing
+    timings["total"] = time.perf_counter() - t_start
+    mask = correction.matte >= 0.5
+    params.update(
+        has_shadow=True, reason="", shadow_fraction=float(mask.mean()),
+        mixture=fit.to_dict(), correction=correction.to_dict(),
+        timings_s={k: round(v, 4) for k, v in timings.items()},
+    )
+    return ShadowResult(
+        has_shadow=True, mask=mask, matte=correction.matte, corrected=corrected, params=params
+    )
