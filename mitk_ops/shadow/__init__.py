@@ -44,6 +44,7 @@ shadow edge, so the edge neither drags the homography nor wins the sharpness con
 """
 
 from mitk_ops.shadow.correction import ShadowCorrection, boundary_weights, correct_shadow
+from mitk_ops.shadow.detection import ShadowDetection, detect_shadow
 from mitk_ops.shadow.labelling import (
     absorb_small_regions,
     contrast_weights,
@@ -61,7 +62,9 @@ from mitk_ops.shadow.removal import ShadowResult, default_label_binning, remove_
 #: Products of another version are stale (backfill redoes them). 1.1: the whole outline
 #: fitted at once (`mitk_ops.shadow.outline`). 1.2: its lines pass through their rendered
 #: corners, merges and prunings checked against the image, coarse first on full frames.
-ALGORITHM_VERSION = "shadow-1.2"
+#: 1.3: `detect_shadow` tells cast shadows from bimodal textures first (no false shadows on
+#: grains, joints, veins, darker materials; weak shadows found on a smoothed frame).
+ALGORITHM_VERSION = "shadow-1.3"
 
 __all__ = [
     "ALGORITHM_VERSION",
@@ -69,6 +72,7 @@ __all__ = [
     "MatteFit",
     "MixtureFit",
     "ShadowCorrection",
+    "ShadowDetection",
     "ShadowResult",
     "absorb_small_regions",
     "apply_correction",
@@ -77,6 +81,7 @@ __all__ = [
     "correct_shadow",
     "count_isolated",
     "default_label_binning",
+    "detect_shadow",
     "estimate_matte",
     "fit_edge_profile",
     "fit_histogram_mixture",

@@ -5,10 +5,12 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from mitk_ops.errors import BadInputError
 from mitk_ops.shadow.correction import correct_shadow
+from mitk_ops.shadow.detection import detect_shadow
 from mitk_ops.shadow.labelling import FULL_FRAME_PX, absorb_small_regions, label_shadow
 from mitk_ops.shadow.mixture import MixtureFit, fit_histogram_mixture
 
@@ -99,7 +101,8 @@ def remove_shadow(
     -------
     ShadowResult
         ``has_shadow=False`` with a reason for flat, unimodal (including fully shadowed)
-        images, or when the labelling finds no region big enough: no invented shadow.
+        images, bimodal textures (`detect_shadow`: grains, joints, veins, darker materials),
+        or when the labelling finds no region big enough: no invented shadow.
 
     Raises
     ------
@@ -152,7 +155,21 @@ def remove_shadow(
         )
 
     t0 = time.perf_counter()
+    detection = detect_shadow(image, valid=valid, saturated=saturated, smoothness=smoothness,
+                              min_region_fraction=min_region_fraction)
+    timings["detection"] = time.perf_counter() - t0
+    params["detection"] = detection.to_dict()
+    if not detection.has_shadow:
+        return no_shadow(f"no shadow: {detection.reason}", detection.mixture)
+
+    t0 = time.perf_counter()
+    evidence_image = image
     fit = fit_histogram_mixture(image, valid)
+    if not fit.is_bimodal and "smoothed_px" in detection.evidence:
+        # the detection needed a smoothed frame to see the two modes: so does the labelling
+        # (the cut only seeds the boundary; the matte is fitted on the image itself)
+        evidence_image = cv2.GaussianBlur(image, (0, 0), detection.evidence["smoothed_px"])
+        fit = fit_histogram_mixture(evidence_image, valid)
     timings["mixture"] = time.perf_counter() - t0
     if not fit.is_bimodal:
         return no_shadow(f"no shadow: {fit.reason}", fit)
@@ -162,7 +179,7 @@ def remove_shadow(
         label_binning = default_label_binning(image.shape)
     params["parameters"]["label_binning"] = label_binning
     labels = label_shadow(
-        image, fit, smoothness, valid=valid, saturated=saturated, binning=label_binning
+        evidence_image, fit, smoothness, valid=valid, saturated=saturated, binning=label_binning
     )
     min_area = int(min_region_fraction * image.size)
     labels = absorb_small_regions(labels, min_area)

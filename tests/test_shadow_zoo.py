@@ -1,0 +1,99 @@
+"""Shadows the correction was not designed on, and bimodal textures that are not shadows.
+
+Scenes from `mitk_ops.simulate_shadow`'s zoo: tuning seeds 0-99, validation seeds 100 and up
+(never tuned on). The targets: no false shadow on any bimodal texture, real shadows still
+found, the verdict with its reason.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mitk_ops.imageio import read_image
+from mitk_ops.shadow import remove_shadow
+from mitk_ops.shadow.detection import detect_shadow
+from mitk_ops.simulate import simulate_stack
+from mitk_ops.simulate_shadow import (
+    BIMODAL_KINDS,
+    OUTLINE_KINDS,
+    PROFILE_KINDS,
+    bimodal_scene,
+    penumbra_profile,
+    shadowed_scene,
+    zoo_matte,
+    zoo_shadow_scene,
+)
+from tests.conftest import MI_FRAME
+
+VALIDATION_BIMODAL = range(100, 128)  # 4 of each of the 7 kinds
+VALIDATION_SHADOWS = range(100, 140)
+
+
+@pytest.mark.parametrize("kind", PROFILE_KINDS)
+def test_profiles_rise_from_lit_to_shadow_with_unit_width(kind):
+    t = np.linspace(-3, 3, 6001)
+    m = penumbra_profile(t, kind)
+    assert m[0] < 1e-3 and m[-1] > 1 - 1e-3 and np.all(np.diff(m) >= 0)
+    width = np.interp(0.9, m, t) - np.interp(0.1, m, t)
+    assert width == pytest.approx(1.0, abs=0.01)
+
+
+@pytest.mark.parametrize("outline", OUTLINE_KINDS)
+def test_zoo_mattes_vary_in_width_along_the_edge(outline):
+    rng = np.random.default_rng(3)
+    matte = zoo_matte((256, 256), rng, outline=outline, profile="gaussian", width_px=(2, 20))
+    assert 0.08 <= (matte >= 0.5).mean() <= 0.6
+    assert matte.min() == 0.0 and matte.max() == 1.0
+    # soft pixels (0.1 < m < 0.9) per boundary pixel: wider than a 2 px and narrower than a
+    # 20 px edge everywhere would give
+    soft = ((matte > 0.1) & (matte < 0.9)).sum()
+    edge = np.count_nonzero(np.diff(matte >= 0.5, axis=0)) + np.count_nonzero(
+        np.diff(matte >= 0.5, axis=1))
+    assert 2.0 < soft / edge * 1.3 < 20.0
+
+
+@pytest.mark.parametrize("seed", range(len(BIMODAL_KINDS)))
+def test_bimodal_textures_are_not_shadows(seed):
+    scene = bimodal_scene(seed, (512, 512))
+    result = remove_shadow(scene.observed)
+    assert not result.has_shadow, scene.description
+    assert result.params["reason"].startswith("no shadow: ")
+    np.testing.assert_array_equal(result.corrected, scene.observed)
+
+
+@pytest.mark.slow
+def test_no_false_shadow_on_the_bimodal_validation_set():
+    """28 MI-sized (1024 px) shadow-free scenes of the 7 bimodal kinds: none is a shadow."""
+    false = [s for s in VALIDATION_BIMODAL if detect_shadow(bimodal_scene(s).observed).has_shadow]
+    assert false == []
+
+
+def test_real_and_simulated_arm_shadows_are_still_detected():
+    detection = detect_shadow(read_image(MI_FRAME))
+    assert detection.has_shadow, detection.reason
+    for seed in range(3):
+        assert detect_shadow(shadowed_scene((512, 512), 8.0, seed).observed).has_shadow
+
+
+@pytest.mark.slow
+def test_zoo_shadows_on_rock_are_detected():
+    """Validation shadows (512 px) on rock backgrounds: 29 of the 33 found when measured (at
+    1024 px 32 of 33, `bench/bench_shadow_zoo.py`); the misses are weak (transmission ~0.45)
+    or small shadows whose histogram has no second mode even smoothed. On bricks and grains
+    backgrounds, where the histogram's modes are the texture's, fewer are found."""
+    found = {}
+    for seed in VALIDATION_SHADOWS:
+        scene = zoo_shadow_scene(seed, (512, 512))
+        if scene.description["background"].startswith("rock"):
+            found[seed] = detect_shadow(scene.observed).has_shadow
+    assert len(found) == 33 and sum(found.values()) >= 29
+
+
+def test_a_flat_brick_stack_has_no_shadow():
+    stack = simulate_stack(n_images=2, relief_mm=0.0, seed=1, texture="bricks", binning=2,
+                           texture_options={"period_px": 40.0})
+    for image in stack.images:
+        result = remove_shadow(image)
+        assert not result.has_shadow, result.params["reason"]
+        assert "texture" in result.params["reason"] or "region" in result.params["reason"]
