@@ -97,3 +97,18 @@ def test_a_flat_brick_stack_has_no_shadow():
         result = remove_shadow(image)
         assert not result.has_shadow, result.params["reason"]
         assert "texture" in result.params["reason"] or "region" in result.params["reason"]
+
+
+def test_band_matte_recovers_a_soft_edge_without_an_outline_model():
+    """The non-parametric band matte (not yet used by `remove_shadow`: on textured zoo
+    scenes its matte error is 0.06-0.2 RMS in the band, see docs/shadow.md) on an arm
+    shadow without texture: the matte within 0.006 on average, the 8 px penumbra's width
+    read within 20 %."""
+    from mitk_ops.shadow.band_matte import estimate_band_matte
+    from mitk_ops.simulate_shadow import apply_shadow, cast_shadow_matte, textured_scene
+
+    truth = cast_shadow_matte((512, 512), 0.3, 8.0, seed=1)
+    image = apply_shadow(textured_scene((512, 512), 2000.0, 1.0, seed=2), truth, 0.3)
+    estimate = estimate_band_matte(image, truth >= 0.5, 1 / 0.3, 0.0)
+    assert np.abs(estimate.matte - truth).mean() < 0.006
+    assert estimate.width_px[1] == pytest.approx(8.0, rel=0.2)
