@@ -1,4 +1,4 @@
-"""Server render time of MI Browser pages (issue 5 target: a 50-stack sol page <= 100 ms).
+"""Server render time of MI Browser pages (target: a 50-stack sol page <= 100 ms).
 
 Builds a store with one sol of 50 published stacks (plus some failed ones) through the store
 API, then times GET requests in-process (the ASGI app with its catalog queries, file lookups and

@@ -1,4 +1,4 @@
-"""Read time of the real 2 MB MI frame (issue 3 target: <= 50 ms per full read).
+"""Read time of the real 2 MB MI frame (target: <= 50 ms per full read).
 
 Times `mitk_ops.pds.read_product` on ``tests/data/mer/1m581290805ilfd2fcp2907m2m1.img``
 (attached label; 1024x1024 16-bit pixels): file read, sha256, label parse, record, pixels to

@@ -5,7 +5,7 @@ MI frames, plus the demo's corrupt file), starts a real Prefect server on a free
 port (Dask workers need one), and runs the real downlink flow:
 
 1. threads (the default runner), twice on one store: the second run must take <= 10 % of the
-   first and rewrite nothing (issue 4 target);
+   first and rewrite nothing (target);
 2. a Dask cluster of 1, then 2, single-threaded worker processes (``dask://HOST:PORT``, the
    cluster started beforehand so its start-up is not counted), each on a fresh store:
    throughput in stacks/minute, target 2 workers >= 1.7x one;

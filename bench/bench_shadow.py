@@ -1,4 +1,4 @@
-"""Shadow removal time on 1024x1024 frames (issue 6 target: labelling + correction <= 0.5 s).
+"""Shadow removal time on 1024x1024 frames (target: labelling + correction <= 0.5 s).
 
 Times `mitk_ops.shadow.remove_shadow` (mixture fit, graph-cut labelling, matte fit,
 correction) on the real MI frame ``1m581290805ilfd2fcp2907m2m1.img`` (read once, outside the

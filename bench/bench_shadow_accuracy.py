@@ -1,4 +1,4 @@
-"""Shadow correction accuracy over many simulated scenes (issue 6: band error <= 1.5x far).
+"""Shadow correction accuracy over many simulated scenes (target: band error <= 1.5x far).
 
 One scene says little: the band/far ratio of a given penumbra moves by +-30 % from one
 texture and occluder pose to the next. This runs `mitk_ops.shadow.correct_shadow` on

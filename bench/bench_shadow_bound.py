@@ -1,4 +1,4 @@
-"""How well can any method place a soft shadow edge on the simulated texture? (issue 6)
+"""How well can any method place a soft shadow edge on the simulated texture?
 
 The band/far criterion asks the matte to be right to a small fraction of a pixel. Inside the
 penumbra the scene under the shadow is unknown, so the edge is located only through what the

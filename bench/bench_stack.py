@@ -6,7 +6,7 @@ Simulates a rough-rock stack (written to a temporary folder), then runs register
 merge in a fresh process so that its peak RSS is the processing's own, and prints wall time
 per stage (median of the repeats), peak RSS, accuracy against the ground truth and the
 comparison with the reference image alone and the ECC + Laplacian-energy baseline.
-Targets (issue 2, this 2-core machine): total <= 2 s, peak RSS <= 1 GB. `process_stack` is the
+Targets (this 2-core machine): total <= 2 s, peak RSS <= 1 GB. `process_stack` is the
 library call that runs the same three steps (shadow handling off, as above).
 """
 

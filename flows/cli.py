@@ -2,7 +2,7 @@
 
 Each sub-command lives in its own module under ``flows.commands`` exposing
 ``register(subparsers)``, which adds its parser and sets ``func`` (``args -> int``).
-`BadInputError` anywhere becomes one line on stderr and exit status 2 (DESIGN.md).
+`BadInputError` anywhere becomes one line on stderr and exit status 2 (docs/design.md).
 """
 
 from __future__ import annotations

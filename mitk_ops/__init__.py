@@ -1,6 +1,6 @@
 """mitk_ops: the MI toolkit's algorithms as a library (numpy arrays in, numpy arrays out).
 
-No Prefect and no product store here; see DESIGN.md for the conventions
+No Prefect and no product store here; see docs/design.md for the conventions
 (coordinates, homography direction, correspondence maps).
 """
 

@@ -3,7 +3,7 @@
 The equations follow JPL's ``cmod_cahv.c``, ``cmod_cahvor.c`` and ``cmod_cahvore.c``
 (NASA-AMMOS/VICAR). A model maps a 3-D point ``P`` in its reference frame (for MER products
 usually ROVER_FRAME, metres) to pixel coordinates ``(x, y)`` = (sample, line), 0-based with
-the centre of the top-left pixel at ``(0, 0)`` as in DESIGN.md:
+the centre of the top-left pixel at ``(0, 0)`` as in docs/design.md:
 
 * CAHV: ``x = (P - C).H / (P - C).A``, ``y = (P - C).V / (P - C).A``.
 * CAHVOR first moves ``P - C`` radially away from the optical axis ``O`` by

@@ -216,7 +216,7 @@ def estimate_parallax(
     reference, image : (H, W) array
         DN images of equal shape.
     homography_ref_to_img : (3, 3) array
-        From registration (DESIGN.md direction).
+        From registration (docs/design.md direction).
     gain, offset : float
         Registration photometry, ``I_ref ~= gain * I_img + offset``.
     n_levels : int

@@ -132,7 +132,7 @@ class Registration:
         return self.confidence >= CONFIDENCE_GATE
 
     def to_dict(self) -> dict:
-        """JSON-ready summary (DESIGN.md's registration.json entry, without the path)."""
+        """JSON-ready summary (docs/design.md's registration.json entry, without the path)."""
         return {
             "homography_ref_to_img": self.homography_ref_to_img.tolist(),
             "gain": self.gain,
@@ -154,7 +154,7 @@ class Registration:
 def registration_document(
     paths: list[str], registrations: list[Registration], reference_index: int
 ) -> dict:
-    """The ``registration.json`` of DESIGN.md: reference index and one entry per input."""
+    """The ``registration.json`` of docs/design.md: reference index and one entry per input."""
     return {
         "reference": reference_index,
         "images": [

@@ -124,7 +124,7 @@ class SimulatedStack:
         The all-in-focus scene seen by the reference camera in the reference's photometry
         (DN), noise free: what a perfect merge returns.
     homographies_ref_to_img : list of (3, 3) float64
-        Homography of the mean surface plane, reference pixel -> image pixel (DESIGN.md).
+        Homography of the mean surface plane, reference pixel -> image pixel (docs/design.md).
     correspondence_maps : list of (H, W, 2) float32
         True (x, y) location in image i of each reference pixel's surface point; NaN outside.
     depth_mm : (H, W) float32

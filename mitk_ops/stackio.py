@@ -1,7 +1,7 @@
 """Loading a stack of image files given by a user: pixels, names, reference and distances.
 
 PDS3 products carry a camera model: the camera displacement along the optical axis orders
-them and picks the reference (the farthest, DESIGN.md). Plain PNG/TIFF files have no
+them and picks the reference (the farthest, docs/design.md). Plain PNG/TIFF files have no
 metadata: the first file is the reference unless the caller says otherwise.
 """
 

@@ -5,7 +5,7 @@ the camera model's reference frame). Inside a group the camera models place ever
 where the centre of its field, at the camera's nominal working distance (70 mm for the MI),
 falls in another image's field, in fractions of the image width. Images whose fields share a
 centre (to 10 % of the field) are at one *station*: the camera moved along its axis, and two
-or more of them form a focus stack, ordered far to near (DESIGN.md: reference = farthest).
+or more of them form a focus stack, ordered far to near (docs/design.md: reference = farthest).
 Single images whose fields overlap or touch (closer than 1.5 fields) form a stereo pair (two,
 less than 0.6 field apart) or a mosaic; anything else is a single.
 

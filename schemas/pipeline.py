@@ -144,7 +144,7 @@ class StackJob(_Record):
     """A stack sorted out of a downlink (or rebuilt from the store), ready to process.
 
     Members run in stack order: for focus stacks far to near, the reference (the farthest)
-    at `reference` (DESIGN.md).
+    at `reference` (docs/design.md).
     """
 
     stack_id: str
@@ -314,7 +314,7 @@ class ShadowProducts(StepOutput):
 
 
 class ImageRegistration(_Record):
-    """Registration of one image to the reference (DESIGN.md: reference -> image)."""
+    """Registration of one image to the reference (docs/design.md: reference -> image)."""
 
     index: int
     homography_ref_to_img: list[list[float]]

@@ -3,7 +3,7 @@
 Plain pydantic v2 models: `mitk_ops.pds` fills `ProductRecord` from a PDS3 label,
 `mitk_ops.names` fills `MerFilename` from a product file name, and `mitk_ops.stacks` groups
 records into `StackRecord` objects and reports unusable files as `QuarantineEntry` objects.
-Units are in the field descriptions; coordinates follow DESIGN.md.
+Units are in the field descriptions; coordinates follow docs/design.md.
 """
 
 from __future__ import annotations
@@ -169,7 +169,7 @@ class StackRecord(BaseModel):
     """One stack sorted out of a downlink: the ordered images of one target.
 
     For a focus stack the members run far to near and the reference (index 0) is the farthest
-    from the target (DESIGN.md); stereo pairs and mosaics are in clock order; plain image files
+    from the target (docs/design.md); stereo pairs and mosaics are in clock order; plain image files
     keep the order of their folder or manifest (first = reference).
     """
 

@@ -1,6 +1,6 @@
 """Provenance of products: what a file was made from, how, and by which code.
 
-Every product in the store carries a `Provenance` record (DESIGN.md): the content hashes of its
+Every product in the store carries a `Provenance` record (docs/design.md): the content hashes of its
 inputs, the parameters, the mitk version and the algorithm version of the step that made it.
 `ProductRef` is the small descriptor passed between pipeline steps instead of arrays.
 """

@@ -1,4 +1,4 @@
-"""Atomic, content-checked writes of products (DESIGN.md: temp file + rename).
+"""Atomic, content-checked writes of products (docs/design.md: temp file + rename).
 
 A reader (the browser, another worker) never sees a half-written file, and a crash leaves at
 most a hidden ``.tmp`` file. An existing product is only replaced when its content differs

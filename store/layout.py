@@ -1,4 +1,4 @@
-"""Where a stack's products live: ``<store>/<rover>/sol<NNNN>/<stack_id>/`` (DESIGN.md).
+"""Where a stack's products live: ``<store>/<rover>/sol<NNNN>/<stack_id>/`` (docs/design.md).
 
 Every component is validated, so a path built here can never leave the store root; the browser
 relies on that when it maps URLs to files.

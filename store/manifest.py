@@ -80,7 +80,7 @@ def record_in_manifest(
     ------
     ProductConflictError
         If the manifest holds the product with other content under the *same* provenance
-        record: different bytes need a new record (DESIGN.md).
+        record: different bytes need a new record (docs/design.md).
     """
     with _manifest_lock(stack_paths):
         manifest = read_manifest(stack_paths)

@@ -1,4 +1,4 @@
-"""8-bit browser previews of a stack's products, with the stretch stated (DESIGN.md).
+"""8-bit browser previews of a stack's products, with the stretch stated (docs/design.md).
 
 The publish step calls `publish_previews` once per stack; the browser only reads what it wrote.
 All frames of a stack (original, registered, parallax removed, merged) share *one* stretch, so

@@ -1,6 +1,6 @@
 """Register step: every image of a stack to its reference (`mitk_ops.register.register_stack`).
 
-Writes ``registered/registration.json`` (DESIGN.md's shape: ``{"reference", "images": [{"path",
+Writes ``registered/registration.json`` (docs/design.md's shape: ``{"reference", "images": [{"path",
 "homography_ref_to_img", "gain", "offset", "rms_dn", ...}]}``) and
 ``registered/registered_<i>.tif``: image i resampled on the reference grid by its homography,
 in the reference's photometry (float32 DN, NaN where image i does not see the pixel).

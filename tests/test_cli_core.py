@@ -1,4 +1,4 @@
-"""`mitk simulate`, `mitk register` and `mitk merge` as DESIGN.md specifies them."""
+"""`mitk simulate`, `mitk register` and `mitk merge` as docs/design.md specifies them."""
 
 import json
 import subprocess

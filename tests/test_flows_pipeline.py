@@ -169,7 +169,7 @@ def test_downlink_processes_every_stack_and_quarantines_the_corrupt_file(downlin
 
 
 def test_merges_meet_the_core_accuracy(downlink):
-    """Issue 2's criteria: within 2 dB of the oracle merge, and >= 6 dB above the reference
+    """The merge criteria: within 2 dB of the oracle merge, and >= 6 dB above the reference
     alone wherever the stack allows it (the oracle itself gains >= 8 dB: a rock whose relief
     is mostly in focus in the reference has little to gain), and on average."""
     store, demo = downlink["store"], downlink["demo"]

@@ -1,4 +1,4 @@
-"""Shadow detection and correction (issue 6): what it must show, against ground truth.
+"""Shadow detection and correction: what it must show, against ground truth.
 
 Simulated scenes are textured like the lit part of the real MI frame (equal contrast per
 octave, ~300 DN at 2000 DN), shadowed by an arm-like occluder with a soft edge, with the MI's
@@ -253,7 +253,7 @@ def test_the_true_matte_would_leave_no_boundary_artifact(penumbra_px):
 
 
 _BAND_NOT_YET = pytest.mark.xfail(strict=True, reason=(
-    "issue 6 asks for band error <= 1.5x far error; on a 512 px frame the arm's edges are "
+    "the target is band error <= 1.5x far error; on a 512 px frame the arm's edges are "
     "150-300 px long, and on this texture an unbiased estimate of an edge that long is off "
     "by enough (Cramer-Rao bound, bench/bench_shadow_bound.py) to give 1.6-2.1 at 8 and "
     "15 px penumbrae: comparable to the 1.68 and 2.02 measured here (medians over 16 seeds "

@@ -1,4 +1,4 @@
-"""``mitk shadow IMG --out DIR``: the products DESIGN.md promises, and exit 2 on bad input."""
+"""``mitk shadow IMG --out DIR``: the products docs/design.md promises, and exit 2 on bad input."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Each step task, called directly (``task.fn``, no Prefect engine), on a simulated downlink.
 
-The steps must write the products the browser and DESIGN.md expect (names, dtypes, units),
+The steps must write the products the browser and docs/design.md expect (names, dtypes, units),
 record them in the manifest and catalog with provenance, return descriptors (paths and
 hashes, no arrays), and leave a failed step ``failed`` with its error in the catalog.
 """

@@ -17,7 +17,7 @@ from typing import Any
 
 from mitk_ops.errors import BadInputError
 
-# Keys every --json object carries (DESIGN.md, command-line contract); the rest of the record
+# Keys every --json object carries (docs/design.md, command-line contract); the rest of the record
 # follows them.
 JSON_KEYS = (
     "path", "rover", "sol", "sclk", "camera", "product_type", "sequence_id", "filter",

@@ -1,6 +1,6 @@
 """``mitk shadow IMG --out DIR``: detect the cast shadow in one image and correct it.
 
-Writes (DESIGN.md, command-line contract), each file atomically:
+Writes (docs/design.md, command-line contract), each file atomically:
 
 - ``DIR/shadow_mask.png``: uint8, 255 = shadow (the matte's 0.5 level), 0 = lit;
 - ``DIR/shadow_matte.tif``: float32, 0 = lit .. 1 = full shadow;

@@ -10,6 +10,7 @@ from flows.commands._common import StageProgress
 from mitk_ops.errors import BadInputError
 from mitk_ops.imageio import atomic_write_bytes, write_npy, write_tiff
 from mitk_ops.simulate import simulate_stack
+from mitk_ops.textures import TEXTURES
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -45,6 +46,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="I",
         help="images that get a cast shadow of the arm",
     )
+    parser.add_argument(
+        "--texture",
+        choices=sorted(TEXTURES),
+        default="rock",
+        help="albedo texture (periodic: bricks, tiles, laminated, woven; bimodal: grains; "
+        "low texture: dust; four in one: mosaic)",
+    )
+    parser.add_argument(
+        "--period-px", type=float, help="period of a periodic texture (px of this stack)"
+    )
+    parser.add_argument(
+        "--vignetting", type=float, default=0.0, help="corner fall-off of the optics (0..0.6)"
+    )
+    parser.add_argument("--specular", action="store_true", help="add clipping glints")
+    parser.add_argument(
+        "--lateral-error-mm", type=float, default=0.5, help="arm placement error, +- mm"
+    )
+    parser.add_argument(
+        "--rotation-error-deg", type=float, default=2.0, help="arm rotation error, +- degrees"
+    )
     parser.add_argument("--quiet", action="store_true")
     parser.set_defaults(func=run)
 
@@ -62,6 +83,12 @@ def run(args: argparse.Namespace) -> int:
         binning=args.binning,
         seed=args.seed,
         shadow_images=tuple(args.shadow),
+        texture=args.texture,
+        texture_options={} if args.period_px is None else {"period_px": args.period_px},
+        vignetting=args.vignetting,
+        specular=args.specular,
+        lateral_error_mm=args.lateral_error_mm,
+        rotation_error_deg=args.rotation_error_deg,
     )
     progress("simulated", len(stack.images), len(stack.images))
     truth = args.out / "truth"

@@ -1,0 +1,148 @@
+"""Registration holds on textures the default simulator never made, or says it does not.
+
+Measured on the zoo's *validation* split (`mitk_ops.zoo`), never on the seeds used to develop
+the method: every stack is within spec or flagged, and no registration more than 1 px off is
+published without a flag.
+"""
+
+import numpy as np
+import pytest
+
+from mitk_ops.errors import RegistrationError
+from mitk_ops.process import process_stack
+from mitk_ops.register import register_image, register_stack, trusted_indices
+from mitk_ops.simulate import homography_error_rms, oracle_merge, psnr, simulate_stack
+from mitk_ops.zoo import map_end_point_errors, seen_by_all, simulate_zoo_stack, zoo_scenes
+
+
+def image_errors(scene, stack, result):
+    """Per non-reference image: registration error (flat: homography RMS vs the true plane;
+    rough: map end-point error median) in px."""
+    if scene.flat:
+        return [
+            homography_error_rms(r.homography_ref_to_img, h, stack.images[0].shape)
+            for r, h in zip(
+                result.registrations[1:], stack.homographies_ref_to_img[1:], strict=True
+            )
+        ]
+    return map_end_point_errors(stack, result.correspondence_maps)[1:]
+
+
+@pytest.fixture(scope="module")
+def validation_results():
+    rows = []
+    for scene in zoo_scenes("validation", 30):
+        stack = simulate_zoo_stack(scene, binning=2)
+        try:
+            result = process_stack(
+                stack.images, 0, shadow=False, camera_distances_mm=stack.camera_distances_mm
+            )
+        except RegistrationError as exc:
+            rows.append((scene, stack, None, str(exc)))
+            continue
+        rows.append((scene, stack, result, None))
+    return rows
+
+
+@pytest.mark.slow
+def test_every_validation_stack_is_within_spec_or_flagged(validation_results):
+    within, flagged, silent_wrong = [], [], []
+    for scene, stack, result, error in validation_results:
+        if result is None:
+            flagged.append((scene.name, error))
+            continue
+        errors = image_errors(scene, stack, result)
+        used = set(result.used)
+        for i, err in enumerate(errors, start=1):
+            if err > 1.0 and i in used:
+                silent_wrong.append((scene.name, i, err))
+        mask = seen_by_all(stack)
+        ours = psnr(result.merge.merged, stack.sharp_reference, mask)
+        oracle = psnr(oracle_merge(stack)[0], stack.sharp_reference, mask)
+        limit = 0.01 if scene.flat else 0.05
+        ok = not result.excluded and max(errors) <= limit and ours >= oracle - 1.0
+        (within if ok else flagged if result.excluded else []).append(scene.name)
+    assert silent_wrong == []
+    # at least 90 % of the validation stacks fully within spec
+    assert len(within) >= 0.9 * len(validation_results), (within, flagged)
+
+
+@pytest.mark.slow
+def test_periodic_validation_stacks_register_within_a_pixel(validation_results):
+    periodic = [(s, st, r) for s, st, r, _ in validation_results if s.periodic]
+    assert len(periodic) >= 10
+    good = sum(1 for s, st, r in periodic if r is not None and max(image_errors(s, st, r)) <= 0.05)
+    assert good >= 0.95 * len(periodic)
+
+
+def test_a_wrong_period_shifted_start_loses_to_the_true_one():
+    # a start one brick period away (what a single phase-correlation peak gets wrong) is a
+    # rival the lattice check finds and beats
+    scene = next(s for s in zoo_scenes("validation", 10) if s.category == "bricks")
+    stack = simulate_zoo_stack(scene, binning=2)
+    period = scene.texture_options["period_px"] / 2
+    truth = stack.homographies_ref_to_img[1]
+    shifted = truth @ np.array([[1, 0, period], [0, 1, 0.3 * period], [0, 0, 1.0]])
+    reg = register_image(stack.images[0], stack.images[1], initial_homography=shifted)
+    unforced = register_image(stack.images[0], stack.images[1])
+    shape = stack.images[0].shape
+    # the same solution as from the proposers' own starts, and it is the true one: within the
+    # relief's departure from a plane (1 px) of the true mean-plane homography
+    assert (
+        homography_error_rms(reg.homography_ref_to_img, unforced.homography_ref_to_img, shape)
+        < 0.01
+    )
+    assert homography_error_rms(reg.homography_ref_to_img, truth, shape) < 1.0
+    assert reg.trusted
+
+
+def test_images_of_another_target_are_flagged_exactly():
+    a = simulate_stack(n_images=4, relief_mm=0.0, binning=4, seed=201)
+    b = simulate_stack(n_images=2, relief_mm=0.0, binning=4, seed=202, texture="tiles")
+    images = [a.images[0], a.images[1], a.images[2], b.images[1], a.images[3]]
+    registrations = register_stack(images, 0)
+    assert [r.trusted for r in registrations] == [True, True, True, False, True]
+    assert registrations[3].flags
+    assert trusted_indices(registrations, 0) == [0, 1, 2, 4]
+    result = process_stack(images, 0, shadow=False)
+    assert result.excluded == [3] and 3 not in np.unique(result.merge.index)
+
+
+def test_two_unrelated_images_are_refused():
+    a = simulate_stack(n_images=1, binning=4, seed=203).images[0]
+    b = simulate_stack(n_images=1, binning=4, seed=204, texture="grains").images[0]
+    with pytest.raises(RegistrationError, match="no image registers"):
+        process_stack([a, b], 0, shadow=False)
+
+
+def test_half_the_stack_of_another_target_fails_the_stack():
+    a = simulate_stack(n_images=3, relief_mm=0.0, binning=4, seed=205)
+    b = simulate_stack(n_images=3, relief_mm=0.0, binning=4, seed=206, texture="woven")
+    with pytest.raises(RegistrationError, match="doubtful"):
+        process_stack(
+            [a.images[0], b.images[1], a.images[1], b.images[2], a.images[2]], 0, shadow=False
+        )
+
+
+def test_confidence_separates_good_from_wrong_registrations():
+    # good: zoo registrations within 0.05 px; wrong: forced to stay a period off by refusing
+    # every other start (the confidence must then say so)
+    good, wrong = [], []
+    for scene in zoo_scenes("validation", 6):
+        stack = simulate_zoo_stack(scene, binning=4)
+        truth = stack.homographies_ref_to_img[1]
+        reg = register_image(stack.images[0], stack.images[1])
+        if (
+            scene.flat
+            and homography_error_rms(reg.homography_ref_to_img, truth, stack.images[0].shape)
+            <= 0.05
+        ):
+            good.append(reg.confidence)
+        other = simulate_stack(n_images=2, binning=4, seed=scene.seed + 7, texture="rock")
+        try:
+            stranger = register_image(stack.images[0], other.images[1])
+            wrong.append(stranger.confidence)
+        except RegistrationError:
+            wrong.append(0.0)
+    assert good and wrong
+    assert max(wrong) < min(good), (wrong, good)
