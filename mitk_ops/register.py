@@ -32,6 +32,7 @@ from mitk_ops.pyramid import (
 )
 from mitk_ops.register_start import (
     ImageFeatures,
+    SharedFeatures,
     StartHypothesis,
     corner_distance,
     feature_start,
@@ -486,11 +487,16 @@ def photometric_fit(
 HYPOTHESIS_SCALE = 0.5
 # Registrations below this confidence are not trusted: flagged, and left out of merges.
 CONFIDENCE_GATE = 0.5
-# Distinct hypotheses must differ by more than this (full-resolution px, largest corner motion).
-DISTINCT_HYPOTHESIS_PX = 2.0
+# Distinct hypotheses must differ by more than this (full-resolution px, largest corner motion):
+# a similarity refined on coarse levels misses the tilt by a few px at the corners, while rivals
+# on periodic textures are a period (>= ~10 px) apart.
+DISTINCT_HYPOTHESIS_PX = 6.0
 # A relative cost margin below this, or a selection-level NCC below AMBIGUOUS_NCC, is doubt:
 # the feature-based hypothesis is then tried too.
 AMBIGUOUS_MARGIN = 0.15
+# After the coarsest level, hypotheses whose NCC is below this fraction of the best's are
+# dropped (not refined further).
+PRUNE_NCC_FRACTION = 0.5
 AMBIGUOUS_NCC = 0.6
 
 
@@ -554,6 +560,8 @@ def _refine_similarity(
         diag["level"] = level
         diagnostics.append(diag)
         h_level = h_level / h_level[2, 2]
+        if level > to_level:
+            h_level = homography_to_level(homography_from_level(h_level, level), level - 1)
     return homography_from_level(h_level, to_level), diagnostics
 
 
@@ -630,7 +638,7 @@ def _choose_start(
     selection_level: int,
     min_overlap: float,
     feature_level: int,
-    reference_features: ImageFeatures | None,
+    reference_features: ImageFeatures | SharedFeatures | None,
     always_features: bool = False,
 ) -> tuple[np.ndarray, StartEvidence, list[dict]]:
     """Refine every hypothesis on the coarse levels, score all on `selection_level`, pick one.
@@ -642,12 +650,15 @@ def _choose_start(
     shape0 = pyramids.ref[0].shape
     refined: list[tuple[float, float, float, np.ndarray, str, list[dict]]] = []
 
-    def add(homography: np.ndarray, source: str, from_level: int) -> None:
+    def add(
+        homography: np.ndarray, source: str, from_level: int, diags_so_far: list | None = None
+    ) -> None:
         h, diags = (
             _refine_similarity(pyramids, homography, from_level, selection_level + 1)
             if from_level > selection_level
             else (homography, [])
         )
+        diags = (diags_so_far or []) + diags
         if not np.all(np.isfinite(h)):
             return
         cost, ncc, overlap = _hypothesis_score(pyramids, h, selection_level)
@@ -660,8 +671,24 @@ def _choose_start(
                 return
         refined.append((cost, ncc, overlap, h, source, diags))
 
+    # Every hypothesis is refined on the coarsest level first; only those that explain the
+    # image about as well as the best one there (a periodic texture's rivals do, a stray peak
+    # on rock does not) are refined further and compared on the selection level.
+    first = []
     for hypothesis in hypotheses:
-        add(hypothesis.homography_ref_to_img, hypothesis.source, coarsest)
+        if coarsest > selection_level:
+            h, diags = _refine_similarity(
+                pyramids, hypothesis.homography_ref_to_img, coarsest, coarsest
+            )
+            _, ncc, _ = _hypothesis_score(pyramids, h, coarsest)
+        else:
+            h, diags, ncc = hypothesis.homography_ref_to_img, [], 1.0
+        if np.all(np.isfinite(h)):
+            first.append((ncc, h, hypothesis.source, diags))
+    best_ncc = max((f[0] for f in first), default=0.0)
+    for ncc, h, source, diags in first:
+        if ncc >= PRUNE_NCC_FRACTION * best_ncc:
+            add(h, source, coarsest - 1, diags)
 
     def evidence() -> StartEvidence:
         refined.sort(key=lambda r: r[0])
@@ -689,7 +716,11 @@ def _choose_start(
         scale_down = level_scaling(feature_level)
         ref_level = pyramids.ref[feature_level]
         found = feature_start(
-            reference_features if reference_features is not None else ref_level,
+            reference_features.get(ref_level)
+            if isinstance(reference_features, SharedFeatures)
+            else reference_features
+            if reference_features is not None
+            else ref_level,
             pyramids.img[feature_level],
         )
         if found is not None:
@@ -745,7 +776,7 @@ def register_image(
     *,
     initial_homography: np.ndarray | None = None,
     start_homographies: list[np.ndarray] | None = None,
-    reference_features: ImageFeatures | None = None,
+    reference_features: ImageFeatures | SharedFeatures | None = None,
     n_hypotheses: int = 4,
     always_features: bool = False,
     weights_ref: np.ndarray | None = None,
@@ -773,7 +804,7 @@ def register_image(
         kept in ``Registration.start``.
     start_homographies : list of (3, 3) arrays, optional
         Further hypotheses (e.g. a neighbour's solution or the camera models' prediction).
-    reference_features : ImageFeatures, optional
+    reference_features : ImageFeatures or SharedFeatures, optional
         The reference's SIFT features on the feature level, when a stack shares them.
     n_hypotheses : int
         Phase-correlation peaks to try.
@@ -1185,6 +1216,7 @@ def register_stack(
     results: list[Registration | None] = [None] * n
     results[reference_index] = Registration.identity()
     others = [i for i in range(n) if i != reference_index]
+    options.setdefault("reference_features", SharedFeatures())
 
     def solve(i: int, **extra) -> Registration:
         try:

@@ -21,7 +21,8 @@ References
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import threading
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -158,7 +159,7 @@ def phase_correlation_starts(
     ref = local_contrast_normalise(reference)
     ref_spectrum = np.fft.rfft2((ref - ref.mean()) * window)
     image_lcn = local_contrast_normalise(image)
-    candidates: list[tuple[float, np.ndarray]] = []
+    surfaces: list[tuple[float, np.ndarray, np.ndarray]] = []
     for scale in scales:
         for angle in angles_deg:
             similarity = similarity_about_centre(scale, np.deg2rad(angle), shape)
@@ -172,10 +173,15 @@ def phase_correlation_starts(
             spectrum = np.fft.rfft2((warped - warped.mean()) * window)
             cross = spectrum * np.conj(ref_spectrum)
             surface = np.fft.irfft2(cross / (np.abs(cross) + 1e-9), s=shape).astype(np.float32)
-            for response, dx, dy in _correlation_peaks(surface, peaks_per_pose):
-                # warped(x) = image(S x) matches ref(x - d): ref(x) = image(S (x + d))
-                shift = np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1.0]])
-                candidates.append((response, similarity @ shift))
+            surfaces.append((float(surface.max()), similarity, surface))
+    # peaks of the strongest poses only: the rest would lose to them anyway
+    surfaces.sort(key=lambda item: -item[0])
+    candidates: list[tuple[float, np.ndarray]] = []
+    for _, similarity, surface in surfaces[: 2 * n_hypotheses]:
+        for response, dx, dy in _correlation_peaks(surface, peaks_per_pose):
+            # warped(x) = image(S x) matches ref(x - d): ref(x) = image(S (x + d))
+            shift = np.array([[1, 0, dx], [0, 1, dy], [0, 0, 1.0]])
+            candidates.append((response, similarity @ shift))
     candidates.sort(key=lambda c: -c[0])
     chosen: list[StartHypothesis] = []
     centre = np.array([(shape[1] - 1) / 2, (shape[0] - 1) / 2, 1.0])
@@ -265,6 +271,25 @@ class ImageFeatures:
 
     points: np.ndarray  # (N, 2) float32 pixel coordinates
     descriptors: np.ndarray | None  # (N, 128) float32
+
+
+@dataclass
+class SharedFeatures:
+    """The reference's features, computed once by whichever image needs them first.
+
+    Images of a stack are registered in threads and only those in doubt need features: the
+    first one computes the reference's, the others reuse them.
+    """
+
+    _value: ImageFeatures | None = None
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def get(self, reference: np.ndarray) -> ImageFeatures:
+        """The features of `reference` (computed on the first call)."""
+        with self._lock:
+            if self._value is None:
+                self._value = image_features(reference)
+            return self._value
 
 
 def _to_uint8(image: np.ndarray) -> np.ndarray:

@@ -350,8 +350,9 @@ def _disk_covered(u: np.ndarray) -> np.ndarray:
 
 
 # 10-90 % rise distance of `_disk_covered`, in disk radii (solved once)
-_DISK_10_90 = float(2 * np.interp(0.9, _disk_covered(np.linspace(-1, 1, 20001)),
-                                  np.linspace(-1, 1, 20001)))
+_DISK_10_90 = float(
+    2 * np.interp(0.9, _disk_covered(np.linspace(-1, 1, 20001)), np.linspace(-1, 1, 20001))
+)
 
 
 def penumbra_profile(t: np.ndarray, kind: str) -> np.ndarray:
@@ -464,8 +465,11 @@ def _arm_silhouette(fine_shape, rng, k: int) -> np.ndarray:
     size = min(h, w)
     side = int(rng.integers(4))
     t = rng.uniform(0.2, 0.8)
-    point = np.array({0: (t * w, -0.15 * h), 1: (1.15 * w, t * h), 2: (t * w, 1.15 * h),
-                      3: (-0.15 * w, t * h)}[side])
+    point = np.array(
+        {0: (t * w, -0.15 * h), 1: (1.15 * w, t * h), 2: (t * w, 1.15 * h), 3: (-0.15 * w, t * h)}[
+            side
+        ]
+    )
     aim = np.array([w, h]) * rng.uniform(0.35, 0.65, 2) - point
     angle = np.arctan2(aim[1], aim[0])
     canvas = np.zeros(fine_shape, np.uint8)
@@ -477,18 +481,37 @@ def _arm_silhouette(fine_shape, rng, k: int) -> np.ndarray:
         for s0, s1 in zip(np.linspace(0, 1, 12)[:-1], np.linspace(0, 1, 12)[1:], strict=True):
             a, b = point + s0 * (end - point), point + s1 * (end - point)
             width = int(2 * half * (1 - 0.25 * s0))
-            cv2.line(canvas, tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int)),
-                     1, max(width, 2), cv2.LINE_8)
+            cv2.line(
+                canvas,
+                tuple(np.round(a).astype(int)),
+                tuple(np.round(b).astype(int)),
+                1,
+                max(width, 2),
+                cv2.LINE_8,
+            )
         cv2.circle(canvas, tuple(np.round(end).astype(int)), int(half * 0.8), 1, -1)
         point, half = end, half * 0.85
         angle += rng.uniform(-0.9, 0.9)
     axes = (int(rng.uniform(0.08, 0.16) * size), int(rng.uniform(0.06, 0.12) * size))
     if rng.random() < 0.5:
-        cv2.ellipse(canvas, tuple(np.round(point).astype(int)), axes,
-                    float(np.degrees(angle)), 0, 360, 1, -1)
+        cv2.ellipse(
+            canvas,
+            tuple(np.round(point).astype(int)),
+            axes,
+            float(np.degrees(angle)),
+            0,
+            360,
+            1,
+            -1,
+        )
     else:
-        box = cv2.boxPoints(((float(point[0]), float(point[1])), (2.0 * axes[0], 2.0 * axes[1]),
-                             float(np.degrees(angle))))
+        box = cv2.boxPoints(
+            (
+                (float(point[0]), float(point[1])),
+                (2.0 * axes[0], 2.0 * axes[1]),
+                float(np.degrees(angle)),
+            )
+        )
         box_mask = np.zeros(fine_shape, np.uint8)
         cv2.fillPoly(box_mask, [np.round(box).astype(np.int32)], 1)
         canvas |= _opening(box_mask, max(1, int(0.2 * min(axes))))
@@ -537,8 +560,7 @@ def zoo_matte(
     outside = cv2.distanceTransform(1 - silhouette, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     # signed distance to the silhouette's edge, positive inside, in coarse pixels
     signed = (np.where(silhouette > 0, inside - 0.5, 0.5 - outside) / k).astype(np.float32)
-    width = width_px[0] + (width_px[1] - width_px[0]) * _smooth_field(shape, rng,
-                                                                      min(shape) / 4)
+    width = width_px[0] + (width_px[1] - width_px[0]) * _smooth_field(shape, rng, min(shape) / 4)
     width = cv2.resize(width, (fine_shape[1], fine_shape[0]), interpolation=cv2.INTER_LINEAR)
     fine = penumbra_profile(signed / width, profile)
     return cv2.resize(fine, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
@@ -626,15 +648,19 @@ def zoo_shadow_scene(seed: int, shape: tuple[int, int] = (1024, 1024)) -> ZooSce
     illumination = float(rng.uniform(2500, 4000))
     lit = (illumination * albedo * _shading(shape, rng, relief)).astype(np.float32)
     a0 = float(rng.uniform(0.2, 0.5))
-    a = a0 * (1.0 + rng.uniform(0.0, 0.2) * (2.0 * _smooth_field(shape, rng, min(shape) / 3)
-                                             - 1.0))
+    a = a0 * (1.0 + rng.uniform(0.0, 0.2) * (2.0 * _smooth_field(shape, rng, min(shape) / 3) - 1.0))
     b = float(rng.uniform(0.0, 0.15)) * float(lit.mean())
     shadowed = lit * (1.0 - (1.0 - a) * matte) + b * matte
     observed = add_sensor_noise(shadowed, rng).astype(np.float32)
     description = {
-        "seed": seed, "outline": outline, "profile": profile,
-        "width_px": [round(w_lo, 2), round(w_hi, 2)], "background": background,
-        "relief": round(relief, 3), "transmission": round(a0, 3), "skylight_dn": round(b, 1),
+        "seed": seed,
+        "outline": outline,
+        "profile": profile,
+        "width_px": [round(w_lo, 2), round(w_hi, 2)],
+        "background": background,
+        "relief": round(relief, 3),
+        "transmission": round(a0, 3),
+        "skylight_dn": round(b, 1),
         "shadow_fraction": round(float((matte >= 0.5).mean()), 4),
     }
     return ZooScene(observed, lit, matte.astype(np.float32), description)
@@ -665,11 +691,15 @@ def bimodal_scene(seed: int, shape: tuple[int, int] = (1024, 1024)) -> ZooScene:
     else:
         albedo = _albedo(kind, shape, rng, {"period_px": period})
     relief = float(rng.uniform(0.0, 1.5))
-    lit = (float(rng.uniform(2500, 4000)) * albedo * _shading(shape, rng, relief))
+    lit = float(rng.uniform(2500, 4000)) * albedo * _shading(shape, rng, relief)
     lit = lit.astype(np.float32)
     observed = add_sensor_noise(lit, rng).astype(np.float32)
-    description = {"seed": seed, "texture": kind, "period_px": round(period, 1),
-                   "relief": round(relief, 3)}
+    description = {
+        "seed": seed,
+        "texture": kind,
+        "period_px": round(period, 1),
+        "relief": round(relief, 3),
+    }
     return ZooScene(observed, lit, np.zeros(shape, np.float32), description)
 
 

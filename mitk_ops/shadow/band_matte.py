@@ -67,9 +67,13 @@ class BandMatte:
     width_px: tuple[float, float, float]
 
     def to_dict(self) -> dict:
-        return {"method": "band profile", "band_px": self.band_px, "along_px": self.along_px,
-                "contours": self.contours,
-                "width_10_50_90_px": [round(w, 2) for w in self.width_px]}
+        return {
+            "method": "band profile",
+            "band_px": self.band_px,
+            "along_px": self.along_px,
+            "contours": self.contours,
+            "width_10_50_90_px": [round(w, 2) for w in self.width_px],
+        }
 
 
 def _contour_coordinates(core: np.ndarray, min_length_px: float):
@@ -89,8 +93,9 @@ def _contour_coordinates(core: np.ndarray, min_length_px: float):
             seeds[pts[:, 1], pts[:, 0]] = 0
     if not kept:
         return None
-    _, labels = cv2.distanceTransformWithLabels(seeds, cv2.DIST_L2, 5,
-                                                labelType=cv2.DIST_LABEL_PIXEL)
+    _, labels = cv2.distanceTransformWithLabels(
+        seeds, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL
+    )
     # DIST_LABEL_PIXEL numbers the zero pixels in scan order from 1
     ys, xs = np.nonzero(seeds == 0)
     lookup_id = np.full(len(ys) + 1, -1, np.int32)
@@ -234,9 +239,15 @@ def estimate_band_matte(
         d0 = np.clip(np.floor(d_pos).astype(np.int64), 0, n_d - 2)
         fd = np.clip(d_pos - d0, 0.0, 1.0)
         s_a, s_b = s0 % n_s, (s0 + 1) % n_s
-        value = ((1 - fs) * ((1 - fd) * profile[s_a, d0] + fd * profile[s_a, d0 + 1])
-                 + fs * ((1 - fd) * profile[s_b, d0] + fd * profile[s_b, d0 + 1]))
+        value = (1 - fs) * ((1 - fd) * profile[s_a, d0] + fd * profile[s_a, d0 + 1]) + fs * (
+            (1 - fd) * profile[s_b, d0] + fd * profile[s_b, d0 + 1]
+        )
         matte[members] = value
     w = np.percentile(widths, [10, 50, 90]) if widths else np.zeros(3)
-    return BandMatte(matte.astype(np.float32), float(band_px), float(along_px), len(lengths),
-                     (float(w[0]), float(w[1]), float(w[2])))
+    return BandMatte(
+        matte.astype(np.float32),
+        float(band_px),
+        float(along_px),
+        len(lengths),
+        (float(w[0]), float(w[1]), float(w[2])),
+    )

@@ -84,11 +84,14 @@ def _ring_statistics(image, fine, ring, block, reach_blocks):
     """Per tile: pixel count, mean of `image` and variance of `fine` over the ring pixels
     within `reach_blocks` tiles (a square neighbourhood)."""
     ring_f = ring.astype(np.float32)
-    sums = [_tile_sums(x, block) for x in (ring_f, image * ring_f, fine * ring_f,
-                                            fine * fine * ring_f)]
+    sums = [
+        _tile_sums(x, block) for x in (ring_f, image * ring_f, fine * ring_f, fine * fine * ring_f)
+    ]
     size = 2 * reach_blocks + 1
-    sums = [cv2.boxFilter(x, -1, (size, size), normalize=False,
-                          borderType=cv2.BORDER_CONSTANT) for x in sums]
+    sums = [
+        cv2.boxFilter(x, -1, (size, size), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        for x in sums
+    ]
     n, s_img, s_fine, s_fine2 = sums
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = s_img / n
@@ -99,8 +102,9 @@ def _ring_statistics(image, fine, ring, block, reach_blocks):
 def _upsample(grid: np.ndarray, block: int, shape) -> np.ndarray:
     """Bilinear interpolation of tile-centre values to every pixel."""
     ny, nx = grid.shape
-    full = cv2.resize(grid.astype(np.float32), (nx * block, ny * block),
-                      interpolation=cv2.INTER_LINEAR)
+    full = cv2.resize(
+        grid.astype(np.float32), (nx * block, ny * block), interpolation=cv2.INTER_LINEAR
+    )
     return full[: shape[0], : shape[1]]
 
 
@@ -161,8 +165,9 @@ def correct_shadow(
         No step at the boundary, too few pixels beside it, or no darker texture inside.
     """
     image = np.asarray(image, np.float32)
-    matte, matte_fit, polygons = estimate_outline(image, mask, valid, window_px,
-                                                   refined_next=refine_outline_fit)
+    matte, matte_fit, polygons = estimate_outline(
+        image, mask, valid, window_px, refined_next=refine_outline_fit
+    )
     distance = signed_distance(matte >= 0.5, precise=False)
     band = matte_fit.band_px
     usable = np.ones(image.shape, bool) if valid is None else np.asarray(valid, bool)
@@ -176,8 +181,7 @@ def correct_shadow(
             f"too few pixels beside the shadow edge to fit the correction "
             f"({int(lit_ring.sum())} lit, {int(shadow_ring.sum())} shadowed)"
         )
-    fine = image - cv2.GaussianBlur(image, (0, 0), contrast_scale_px,
-                                    borderType=cv2.BORDER_REFLECT)
+    fine = image - cv2.GaussianBlur(image, (0, 0), contrast_scale_px, borderType=cv2.BORDER_REFLECT)
     mean_lit, _ = _trimmed_stats(image[lit_ring])
     mean_shadow, _ = _trimmed_stats(image[shadow_ring])
     _, contrast_lit = _trimmed_stats(fine[lit_ring])
@@ -214,14 +218,22 @@ def correct_shadow(
             gain_map = _upsample(g_s, block, image.shape)
             offset_map = _upsample(o_s, block, image.shape)
     if refine_outline_fit:
-        matte, matte_fit = refine_outline_matte(image, matte, matte_fit, polygons, gain_map,
-                                         offset_map, usable, distance)
+        matte, matte_fit = refine_outline_matte(
+            image, matte, matte_fit, polygons, gain_map, offset_map, usable, distance
+        )
         band = matte_fit.band_px
     corrected = apply_correction(image, matte, gain_map, offset_map)
     return ShadowCorrection(
-        corrected=corrected, matte=matte, gain=float(gain), offset=float(offset),
-        gain_map=gain_map, offset_map=offset_map, transmission=float(1.0 / gain),
-        shadow_offset_dn=float(-offset / gain), band_px=float(band), local_windows=n_windows,
+        corrected=corrected,
+        matte=matte,
+        gain=float(gain),
+        offset=float(offset),
+        gain_map=gain_map,
+        offset_map=offset_map,
+        transmission=float(1.0 / gain),
+        shadow_offset_dn=float(-offset / gain),
+        band_px=float(band),
+        local_windows=n_windows,
         matte_fit=matte_fit,
     )
 
@@ -267,5 +279,3 @@ def boundary_weights(
         return (~zero).astype(np.float32)
     beyond = cv2.distanceTransform((~zero).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     return np.clip(beyond / ramp_px, 0.0, 1.0).astype(np.float32)
-
-

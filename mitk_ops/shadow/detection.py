@@ -78,8 +78,12 @@ class ShadowDetection:
     evidence: dict
 
     def to_dict(self) -> dict:
-        return {"has_shadow": self.has_shadow, "reason": self.reason, "binning": self.binning,
-                **self.evidence}
+        return {
+            "has_shadow": self.has_shadow,
+            "reason": self.reason,
+            "binning": self.binning,
+            **self.evidence,
+        }
 
 
 def _bin(values: np.ndarray, b: int) -> np.ndarray:
@@ -93,8 +97,9 @@ def _bin(values: np.ndarray, b: int) -> np.ndarray:
 
 def _boundary_sides(mask: np.ndarray, b: int, side_px: int) -> float:
     """Length of the label boundary (4-neighbour changes, full-resolution px) in frame sides."""
-    changes = (np.count_nonzero(mask[1:] != mask[:-1])
-               + np.count_nonzero(mask[:, 1:] != mask[:, :-1]))
+    changes = np.count_nonzero(mask[1:] != mask[:-1]) + np.count_nonzero(
+        mask[:, 1:] != mask[:, :-1]
+    )
     return float(changes * b / side_px)
 
 
@@ -176,48 +181,73 @@ def detect_shadow(
         evidence["smoothed_px"] = smoothing_px
     if not fit.is_bimodal:
         return verdict(f"histogram: {fit.reason}", fit)
-    mask = label_shadow(coarse, fit, smoothness, valid=coarse_valid,
-                        saturated=coarse_saturated, binning=1)
+    mask = label_shadow(
+        coarse, fit, smoothness, valid=coarse_valid, saturated=coarse_saturated, binning=1
+    )
     min_area = int(min_region_fraction * mask.size)
     mask = absorb_small_regions(mask, min_area)
     fraction = float(mask.mean())
     evidence["dark_fraction"] = round(fraction, 4)
     if fraction * mask.size < min_area or (1 - fraction) * mask.size < min_area:
         side = "lit" if fraction > 0.5 else "dark"
-        return verdict(f"no {side} region of at least {min_region_fraction:.0%} of the frame "
-                       "once grain-sized regions are absorbed", fit, mask)
+        return verdict(
+            f"no {side} region of at least {min_region_fraction:.0%} of the frame "
+            "once grain-sized regions are absorbed",
+            fit,
+            mask,
+        )
 
     sides = _boundary_sides(mask, b, max(image.shape))
     depth_in = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, 5) * b
     depth_out = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, 5) * b
-    thick = min(float((depth_in[mask] >= thick_px).mean()),
-                float((depth_out[~mask] >= thick_px).mean()))
+    thick = min(
+        float((depth_in[mask] >= thick_px).mean()), float((depth_out[~mask] >= thick_px).mean())
+    )
     evidence.update(boundary_frame_sides=round(sides, 2), thick_share=round(thick, 3))
     if sides > _MAX_BOUNDARY_SIDES:
-        return verdict(f"texture, not a cast shadow: the dark regions' boundary is {sides:.1f} "
-                       f"frame sides long (a cast shadow's is at most {_MAX_BOUNDARY_SIDES:g})",
-                       fit, mask)
+        return verdict(
+            f"texture, not a cast shadow: the dark regions' boundary is {sides:.1f} "
+            f"frame sides long (a cast shadow's is at most {_MAX_BOUNDARY_SIDES:g})",
+            fit,
+            mask,
+        )
     if thick < _MIN_THICK_SHARE:
-        return verdict(f"texture, not a cast shadow: only {thick:.0%} of the dark or lit area "
-                       f"is more than {thick_px:g} px from the boundary (thin joints, grains, "
-                       "veins)", fit, mask)
+        return verdict(
+            f"texture, not a cast shadow: only {thick:.0%} of the dark or lit area "
+            f"is more than {thick_px:g} px from the boundary (thin joints, grains, "
+            "veins)",
+            fit,
+            mask,
+        )
 
     usable = np.ones(mask.shape, bool) if coarse_valid is None else coarse_valid
     shadow_ring = usable & mask & (depth_in >= ring_px[0]) & (depth_in <= ring_px[1])
     lit_ring = usable & ~mask & (depth_out >= ring_px[0]) & (depth_out <= ring_px[1])
     if min(shadow_ring.sum(), lit_ring.sum()) < 50:
-        return verdict("too little texture beside the boundary to tell a shadow from a "
-                       "texture", fit, mask)
+        return verdict(
+            "too little texture beside the boundary to tell a shadow from a texture", fit, mask
+        )
     ratios = _contrast_ratios(image, b, shadow_ring, lit_ring)
     median_ratio = max(r[1] for r in ratios)
     spread = max(max(r) / max(min(r), 1e-12) for r in ratios)
-    evidence.update(contrast_ratios=[[round(x, 3) for x in r] for r in ratios],
-                    contrast_ratio=round(median_ratio, 3), ratio_spread=round(spread, 3))
+    evidence.update(
+        contrast_ratios=[[round(x, 3) for x in r] for r in ratios],
+        contrast_ratio=round(median_ratio, 3),
+        ratio_spread=round(spread, 3),
+    )
     if median_ratio >= _MAX_CONTRAST_RATIO:
-        return verdict(f"a darker material, not a shadow: the dark side has {median_ratio:.2f}x "
-                       "the lit side's texture contrast (a shadow dims it)", fit, mask)
+        return verdict(
+            f"a darker material, not a shadow: the dark side has {median_ratio:.2f}x "
+            "the lit side's texture contrast (a shadow dims it)",
+            fit,
+            mask,
+        )
     if spread > _MAX_RATIO_SPREAD:
-        return verdict(f"a different texture, not a shadow: the dark side's contrast ratio "
-                       f"varies {spread:.2f}x between quiet and busy texture (a shadow dims "
-                       "all of it alike)", fit, mask)
+        return verdict(
+            f"a different texture, not a shadow: the dark side's contrast ratio "
+            f"varies {spread:.2f}x between quiet and busy texture (a shadow dims "
+            "all of it alike)",
+            fit,
+            mask,
+        )
     return verdict("", fit, mask)

@@ -240,7 +240,7 @@ def count_isolated(mask: np.ndarray) -> int:
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):
             if dy or dx:
-                agrees |= m[1 + dy:h - 1 + dy, 1 + dx:w - 1 + dx] == core
+                agrees |= m[1 + dy : h - 1 + dy, 1 + dx : w - 1 + dx] == core
     return int((~agrees).sum())
 
 

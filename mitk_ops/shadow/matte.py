@@ -40,6 +40,7 @@ _FINE_ITERATIONS = 6
 _MAX_OUTLINE_LINES = 48
 _MIN_FITTED_SHARE = 0.25
 
+
 @dataclass(frozen=True)
 class EdgeProfile:
     """Mean intensity across a shadow edge: ``A + G d - B Phi((c - d) / sigma)``.
@@ -106,14 +107,13 @@ def _fit_step_grid(dc, vc, cnt, centres, sigmas):
     i, j = np.unravel_index(np.argmin(resid), resid.shape)
     a, g, b = coef[i, j]
     centre = float(centres[i])
-    if 0 < i < len(centres) - 1 and np.isfinite(resid[i - 1:i + 2, j]).all():
+    if 0 < i < len(centres) - 1 and np.isfinite(resid[i - 1 : i + 2, j]).all():
         # parabola through the minimum and its neighbours: the centre between grid points
-        r0, r1, r2 = resid[i - 1:i + 2, j]
+        r0, r1, r2 = resid[i - 1 : i + 2, j]
         curvature = r0 - 2.0 * r1 + r2
         if curvature > 0:
             centre += 0.5 * (r0 - r2) / curvature * float(centres[i + 1] - centres[i])
-    return (centre, float(sigmas[j]), float(a), float(g), float(b),
-            float(np.sqrt(resid[i, j])))
+    return (centre, float(sigmas[j]), float(a), float(g), float(b), float(np.sqrt(resid[i, j])))
 
 
 def _fit_step(dc, vc, cnt, centre_range, sigmas, coarse_step=0.5, fine_step=0.05):
@@ -172,7 +172,8 @@ def fit_edge_profile(
         return None
     dc, vc, cnt = _binned_profile(
         np.asarray(distance)[near].astype(np.float64),
-        np.asarray(image)[near].astype(np.float64), max_distance_px,
+        np.asarray(image)[near].astype(np.float64),
+        max_distance_px,
     )
     if (dc < -1).sum() < 3 or (dc > 1).sum() < 3:
         return None
@@ -215,8 +216,9 @@ def _fit_line(ctx: _EdgeContext, p0, p1, normal):
     direction = (p1 - p0) / length
     # the ends are corners: their profile is not a straight edge's
     trim = min(2.0 * ctx.sigma + 2.0, 0.25 * length)
-    strip = strip_pixels(p0, direction, normal, (trim, length - trim), ctx.half_width,
-                          ctx.image.shape)
+    strip = strip_pixels(
+        p0, direction, normal, (trim, length - trim), ctx.half_width, ctx.image.shape
+    )
     if strip is None:
         return None
     ys, xs, u, v = strip
@@ -272,7 +274,7 @@ def _farthest_from_chord(points, i0, i1):
     if length < 1e-9:
         return None, 0.0
     normal = np.array([-chord[1], chord[0]]) / length
-    dist = np.abs((points[i0 + 1:i1] - p0) @ normal)
+    dist = np.abs((points[i0 + 1 : i1] - p0) @ normal)
     j = int(np.argmax(dist))
     return i0 + 1 + j, float(dist[j])
 
@@ -320,8 +322,10 @@ def _refine_contour(ctx: _EdgeContext, mask, contour, centre_px, eps_px, min_len
         return None
     sign = _lit_side(mask, points[starts])
     ring = np.vstack([points, points])  # index i + n is point i again
-    todo = [(starts[i], starts[i + 1] if i + 1 < len(starts) else starts[0] + n)
-            for i in range(len(starts))]
+    todo = [
+        (starts[i], starts[i + 1] if i + 1 < len(starts) else starts[0] + n)
+        for i in range(len(starts))
+    ]
     edges = []
     while todo:
         i0, i1 = todo.pop()
@@ -354,8 +358,9 @@ def _refine_contour(ctx: _EdgeContext, mask, contour, centre_px, eps_px, min_len
     lines = [line for _, line in edges]
     corners = [ring[i] for i, _ in edges]
     reach = 3.0 * ctx.sigma + 6.0
-    vertices = np.array([_vertex(lines[i - 1], lines[i], corners[i], reach)
-                         for i in range(len(lines))])
+    vertices = np.array(
+        [_vertex(lines[i - 1], lines[i], corners[i], reach) for i in range(len(lines))]
+    )
     return vertices, lines, sign
 
 
@@ -404,8 +409,13 @@ class MatteFit:
 def _edge_pass(image, mask, valid, sigma, centre_px, window_px):
     half_width = float(np.clip(3.5 * sigma + 3.0, 6.0, 30.0))
     ctx = _EdgeContext(
-        image=image, valid=valid, sigma=sigma, half_width=half_width, window_px=window_px,
-        max_shift=6.0, max_residual=1.0,
+        image=image,
+        valid=valid,
+        sigma=sigma,
+        half_width=half_width,
+        window_px=window_px,
+        max_shift=6.0,
+        max_residual=1.0,
     )
     contours, hierarchy = cv2.findContours(
         mask.astype(np.uint8), cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE
@@ -494,12 +504,15 @@ def _refinable(polygons, shape) -> bool:
     return 0 < free_lines <= most and fitted >= _MIN_FITTED_SHARE * free_lines
 
 
-def _matte_fit(sigma: float, profile: EdgeProfile, polygons, outline_iterations: int = 0
-               ) -> MatteFit:
+def _matte_fit(
+    sigma: float, profile: EdgeProfile, polygons, outline_iterations: int = 0
+) -> MatteFit:
     """The `MatteFit` of an outline rendered with penumbra `sigma`."""
     return MatteFit(
-        sigma_px=float(sigma), penumbra_px=float(sigma * _PENUMBRA_PER_SIGMA),
-        band_px=float(_BAND_SIGMAS * sigma + 1.0), profile=profile,
+        sigma_px=float(sigma),
+        penumbra_px=float(sigma * _PENUMBRA_PER_SIGMA),
+        band_px=float(_BAND_SIGMAS * sigma + 1.0),
+        profile=profile,
         edges=int(sum(len(p[1]) for p in polygons)),
         fitted_edges=int(sum(line.kind == "fitted" for p in polygons for line in p[1])),
         outline_iterations=int(outline_iterations),
@@ -543,8 +556,9 @@ def estimate_outline(image, mask, valid, window_px, refined_next: bool = False):
     if polygons:
         matte = render_matte(polygons, mask.shape, sigma)
     else:
-        matte = blur_coverage(np.clip(profile.centre_px - signed_distance(smooth) + 0.5, 0, 1),
-                              sigma)
+        matte = blur_coverage(
+            np.clip(profile.centre_px - signed_distance(smooth) + 0.5, 0, 1), sigma
+        )
     return matte, _matte_fit(sigma, profile, polygons), polygons
 
 
@@ -576,19 +590,35 @@ def refine_outline_matte(image, matte, matte_fit, polygons, gain_map, offset_map
     # on a big frame the outline's topology and most of the steps are found on pixels
     # binned twice as much (as long as the penumbra stays a pixel wide there), the last
     # steps at the fit's own binning
-    coarse_first = (min(image.shape) >= FULL_FRAME_PX
-                    and matte_fit.sigma_px >= _BINNED_OUTLINE_SIGMA_PX * binning / 2)
-    fit = refine_outline(image, polygons, matte_fit.sigma_px, lit, depth, usable,
-                         binning=2 * binning if coarse_first else binning)
+    coarse_first = (
+        min(image.shape) >= FULL_FRAME_PX
+        and matte_fit.sigma_px >= _BINNED_OUTLINE_SIGMA_PX * binning / 2
+    )
+    fit = refine_outline(
+        image,
+        polygons,
+        matte_fit.sigma_px,
+        lit,
+        depth,
+        usable,
+        binning=2 * binning if coarse_first else binning,
+    )
     if fit.iterations == 0 or not fit.misfit_ratio < 1.0:
         return matte, matte_fit
     iterations = fit.iterations
     if coarse_first:
-        fine = refine_outline(image, fit.polygons, fit.sigma_px, lit, depth, usable,
-                              binning=binning, max_iterations=_FINE_ITERATIONS, prune=False)
+        fine = refine_outline(
+            image,
+            fit.polygons,
+            fit.sigma_px,
+            lit,
+            depth,
+            usable,
+            binning=binning,
+            max_iterations=_FINE_ITERATIONS,
+            prune=False,
+        )
         if fine.iterations and fine.misfit_ratio < 1.0:
             fit = fine
             iterations += fine.iterations
     return fit.matte, _matte_fit(fit.sigma_px, matte_fit.profile, fit.polygons, iterations)
-
-

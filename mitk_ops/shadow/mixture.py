@@ -70,8 +70,12 @@ class MixtureFit:
 def _component_log_density(values, weights, means, sigmas):
     """``log(w_k N(v; mu_k, s_k))``, shape ``(2, len(values))``."""
     v = np.asarray(values, np.float64)[None]
-    return (np.log(weights)[:, None] - np.log(sigmas)[:, None] - _LOG_SQRT_2PI
-            - 0.5 * ((v - means[:, None]) / sigmas[:, None]) ** 2)
+    return (
+        np.log(weights)[:, None]
+        - np.log(sigmas)[:, None]
+        - _LOG_SQRT_2PI
+        - 0.5 * ((v - means[:, None]) / sigmas[:, None]) ** 2
+    )
 
 
 def _otsu_split(centres: np.ndarray, counts: np.ndarray) -> int:
@@ -151,8 +155,10 @@ def fit_histogram_mixture(
     weights = np.array([counts[s].sum() for s in sides]) / total
     means = np.array([np.average(centres[s], weights=counts[s] + 1e-12) for s in sides])
     sigmas = np.array(
-        [np.sqrt(np.average((centres[s] - m) ** 2, weights=counts[s] + 1e-12))
-         for s, m in zip(sides, means, strict=True)]
+        [
+            np.sqrt(np.average((centres[s] - m) ** 2, weights=counts[s] + 1e-12))
+            for s, m in zip(sides, means, strict=True)
+        ]
     )
     # a component narrower than a bin is an artefact of binning, not a population
     sigma_floor = 0.5 * bin_width
@@ -198,9 +204,17 @@ def fit_histogram_mixture(
     elif valley_ratio > max_valley_ratio:
         reason = f"no dip between the modes (valley/peak {valley_ratio:.2f})"
     return MixtureFit(
-        weights=weights, means=means, sigmas=sigmas, bimodality=separation,
-        valley_ratio=valley_ratio, is_bimodal=not reason, reason=reason, threshold=threshold,
-        log_likelihood=log_likelihood, n_iter=int(n_iter), n_pixels=n,
+        weights=weights,
+        means=means,
+        sigmas=sigmas,
+        bimodality=separation,
+        valley_ratio=valley_ratio,
+        is_bimodal=not reason,
+        reason=reason,
+        threshold=threshold,
+        log_likelihood=log_likelihood,
+        n_iter=int(n_iter),
+        n_pixels=n,
     )
 
 
@@ -208,9 +222,15 @@ def _degenerate_fit(values: np.ndarray, reason: str) -> MixtureFit:
     mean = float(values.mean()) if values.size else 0.0
     sigma = max(float(values.std()) if values.size else 0.0, 1e-3)
     return MixtureFit(
-        weights=np.array([0.5, 0.5]), means=np.array([mean, mean]),
-        sigmas=np.array([sigma, sigma]), bimodality=0.0, valley_ratio=1.0, is_bimodal=False,
-        reason=reason, threshold=mean, log_likelihood=0.0, n_iter=0, n_pixels=int(values.size),
+        weights=np.array([0.5, 0.5]),
+        means=np.array([mean, mean]),
+        sigmas=np.array([sigma, sigma]),
+        bimodality=0.0,
+        valley_ratio=1.0,
+        is_bimodal=False,
+        reason=reason,
+        threshold=mean,
+        log_likelihood=0.0,
+        n_iter=0,
+        n_pixels=int(values.size),
     )
-
-

@@ -12,9 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 
-def apply_correction(
-    image: np.ndarray, matte: np.ndarray, gain, offset
-) -> np.ndarray:
+def apply_correction(image: np.ndarray, matte: np.ndarray, gain, offset) -> np.ndarray:
     """``(gain * image + matte * offset) / (gain - matte * (gain - 1))``: the model's inverse.
 
     Parameters

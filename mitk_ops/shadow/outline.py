@@ -57,14 +57,15 @@ def strip_pixels(p0, direction, normal, u_range, half_width, shape):
     """Pixels of the rectangle ``u in u_range, |v| <= half_width`` in the frame of a line
     through `p0`: ``(ys, xs, u, v)`` or None."""
     h, w = shape
-    corners = np.array([p0 + u * direction + s * half_width * normal
-                        for u in u_range for s in (-1.0, 1.0)])
+    corners = np.array(
+        [p0 + u * direction + s * half_width * normal for u in u_range for s in (-1.0, 1.0)]
+    )
     x0, y0 = np.maximum(np.floor(corners.min(axis=0)).astype(int), 0)
     x1, y1 = np.ceil(corners.max(axis=0)).astype(int)
     x1, y1 = min(x1, w - 1), min(y1, h - 1)
     if x1 < x0 or y1 < y0:
         return None
-    ys, xs = np.mgrid[y0:y1 + 1, x0:x1 + 1]
+    ys, xs = np.mgrid[y0 : y1 + 1, x0 : x1 + 1]
     rx, ry = xs - p0[0], ys - p0[1]
     u = rx * direction[0] + ry * direction[1]
     v = rx * normal[0] + ry * normal[1]
@@ -82,8 +83,9 @@ def _render_coverage(polygons, shape) -> np.ndarray:
     scale = 1 << 4
     # outer boundaries and holes, largest first, so that nested regions come out right
     for vertices, _lines, _sign, is_hole, _area in sorted(polygons, key=lambda p: -p[4]):
-        cv2.fillPoly(cover, [np.round(vertices * scale).astype(np.int32)], 0 if is_hole else 1,
-                     cv2.LINE_8, 4)
+        cv2.fillPoly(
+            cover, [np.round(vertices * scale).astype(np.int32)], 0 if is_hole else 1, cv2.LINE_8, 4
+        )
     coverage = cover.astype(np.float32)
     # within a pixel of an edge, the covered fraction of the pixel is ~ 0.5 - v (v: signed
     # distance towards the light); cv2.fillPoly alone would round it to 0 or 1
@@ -131,8 +133,9 @@ def blur_coverage(coverage: np.ndarray, sigma_px: float) -> np.ndarray:
     # the profile's width includes the pixels' own footprint (a 1 px box, variance 1/12),
     # which the coverage already has
     render_sigma = float(np.sqrt(max(sigma_px**2 - 1.0 / 12.0, 0.09)))
-    matte = cv2.GaussianBlur(np.asarray(coverage, np.float32), (0, 0), render_sigma,
-                             borderType=cv2.BORDER_REFLECT)
+    matte = cv2.GaussianBlur(
+        np.asarray(coverage, np.float32), (0, 0), render_sigma, borderType=cv2.BORDER_REFLECT
+    )
     return np.clip(matte, 0.0, 1.0, out=matte)
 
 
@@ -167,13 +170,14 @@ def _corner(a: Line, b: Line, previous, max_move_px: float):
 
 def _corners(lines, previous, max_move_px: float):
     """Vertex ``i`` where lines ``i - 1`` and ``i`` meet (near `previous` vertex ``i``)."""
-    return np.array([_corner(lines[i - 1], lines[i], previous[i], max_move_px)
-                     for i in range(len(lines))])
+    return np.array(
+        [_corner(lines[i - 1], lines[i], previous[i], max_move_px) for i in range(len(lines))]
+    )
 
 
 def _without_line(vertices, lines, i: int, max_move_px: float):
     """The outline without line `i`: its neighbours meet where its two corners were."""
-    lines = lines[:i] + lines[i + 1:]
+    lines = lines[:i] + lines[i + 1 :]
     k = len(lines)
     joint = 0.5 * (vertices[i] + vertices[(i + 1) % len(vertices)])
     vertices = np.delete(vertices, i, axis=0)
@@ -212,8 +216,10 @@ def _collinear_pairs(vertices, lines, max_angle_deg: float = 5.0, max_gap_px: fl
         if abs(a.direction[0] * b.direction[1] - a.direction[1] * b.direction[0]) > max_cross:
             continue
         len_a, len_b, mid_a, mid_b = _pair_segments(vertices, i)
-        if (abs((mid_b - a.point) @ a.normal) > max_gap_px + 0.02 * len_b
-                or abs((mid_a - b.point) @ b.normal) > max_gap_px + 0.02 * len_a):
+        if (
+            abs((mid_b - a.point) @ a.normal) > max_gap_px + 0.02 * len_b
+            or abs((mid_a - b.point) @ b.normal) > max_gap_px + 0.02 * len_a
+        ):
             continue
         out.append(i)
     return out
@@ -223,8 +229,12 @@ def _pair_segments(vertices, i: int):
     """``(length, length, middle, middle)`` of the segments of lines ``i`` and ``i + 1``."""
     k = len(vertices)
     v0, v1, v2 = vertices[i], vertices[(i + 1) % k], vertices[(i + 2) % k]
-    return (float(np.hypot(*(v1 - v0))), float(np.hypot(*(v2 - v1))), 0.5 * (v0 + v1),
-            0.5 * (v1 + v2))
+    return (
+        float(np.hypot(*(v1 - v0))),
+        float(np.hypot(*(v2 - v1))),
+        0.5 * (v0 + v1),
+        0.5 * (v1 + v2),
+    )
 
 
 def _merge_pair(vertices, lines, i: int, max_move_px: float):
@@ -402,9 +412,17 @@ class _Problem:
             return None
         shape = image.shape
         diff = _difference_operator(ys, xs, shape, max(int(lag_px), 1))
-        problem = cls(shape, ys, xs, image[ys, xs].astype(np.float64),
-                      np.asarray(lit_dn, np.float64)[ys, xs],
-                      np.asarray(depth_dn, np.float64)[ys, xs], diff, fit_sigma, max_move)
+        problem = cls(
+            shape,
+            ys,
+            xs,
+            image[ys, xs].astype(np.float64),
+            np.asarray(lit_dn, np.float64)[ys, xs],
+            np.asarray(depth_dn, np.float64)[ys, xs],
+            diff,
+            fit_sigma,
+            max_move,
+        )
         residual = problem.residual(matte)
         problem.half_pairs = (abs(diff) * 0.5).tocsr()
         problem.attenuation = np.clip(problem.depth / np.maximum(problem.lit, 1.0), 0.0, 0.95)
@@ -418,8 +436,9 @@ class _Problem:
         shadow_side = (pair_m > 0.9) & (pair_m < 0.997)
         if lit_side.sum() < 50 or shadow_side.sum() < 50:
             return None
-        shadow_light = 1.0 - float(np.median(
-            (problem.half_pairs @ problem.attenuation)[shadow_side]))
+        shadow_light = 1.0 - float(
+            np.median((problem.half_pairs @ problem.attenuation)[shadow_side])
+        )
         v_lit = (1.4826 * float(np.median(np.abs(residual[lit_side])))) ** 2
         v_shadow = (1.4826 * float(np.median(np.abs(residual[shadow_side])))) ** 2
         problem.texture_var = max((v_lit - v_shadow) / max(1.0 - shadow_light**2, 1e-3), 0.0)
@@ -440,8 +459,7 @@ class _Problem:
         (a scale family's negative log density, weighted so that the estimating equation
         is unbiased for Gaussian misfits): a boulder or a saturated patch is an outlier."""
         v, _ = self.variance(matte)
-        return float(np.sum(np.log1p(residual**2 / (_CAUCHY_C**2 * v))
-                            + 0.5 * _KAPPA * np.log(v)))
+        return float(np.sum(np.log1p(residual**2 / (_CAUCHY_C**2 * v)) + 0.5 * _KAPPA * np.log(v)))
 
     def state(self, polygons, sigma) -> _State:
         matte = render_matte(polygons, self.shape, sigma)
@@ -459,11 +477,14 @@ class _Problem:
             vals += [d_shift * self.depth[idx], d_rotation * self.depth[idx]]
             vals_m += [d_shift, d_rotation]
         n_params = 2 * len(segments)
-        jac = sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                            shape=(len(self.ys), n_params))
-        jac_m = sp.csc_matrix((np.concatenate(vals_m), (np.concatenate(rows),
-                                                         np.concatenate(cols))),
-                              shape=(len(self.ys), n_params))
+        jac = sp.csc_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(len(self.ys), n_params),
+        )
+        jac_m = sp.csc_matrix(
+            (np.concatenate(vals_m), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(len(self.ys), n_params),
+        )
         if self.fit_sigma:
             # a Gaussian blur solves the heat equation: d matte / d sigma = sigma * laplacian
             laplacian = cv2.Laplacian(state.matte, cv2.CV_32F, borderType=cv2.BORDER_REFLECT)
@@ -490,7 +511,7 @@ class _Problem:
             weight = 2.0 / (c2v + r**2)
             weighted = (sp.diags(weight) @ a).T.tocsr()
             hessian = (weighted @ a).toarray()
-            d_v = -r**2 / (v * (c2v + r**2)) + 0.5 * _KAPPA / v
+            d_v = -(r**2) / (v * (c2v + r**2)) + 0.5 * _KAPPA / v
             dv_dparams = sp.diags(2.0 * self.texture_var * light) @ (self.d_light @ jac_m)
             gradient = weighted @ r + dv_dparams.T @ d_v
             step = np.zeros(a.shape[1])
@@ -501,8 +522,10 @@ class _Problem:
                 diagonal = np.maximum(np.diag(hessian), 1e-6 * np.diag(hessian).max() + 1e-12)
                 step = np.linalg.solve(hessian + damping * np.diag(diagonal), -gradient)
                 sigma = state.sigma + (step[-1] if self.fit_sigma else 0.0)
-                trial = self.state(_moved(state.polygons, segments, step, self.max_move),
-                                   float(np.clip(sigma, 0.3, 30.0)))
+                trial = self.state(
+                    _moved(state.polygons, segments, step, self.max_move),
+                    float(np.clip(sigma, 0.3, 30.0)),
+                )
                 if trial.cost < state.cost:
                     gain = state.cost - trial.cost
                     trial.simplification = state.simplification
@@ -530,8 +553,7 @@ class _Problem:
         """`state` with the first collinear pair the image agrees to join, joined."""
         for p, (vertices, lines, sign, is_hole, area) in enumerate(state.polygons):
             for i in _collinear_pairs(vertices, lines):
-                new_vertices, new_lines, shorter = _merge_pair(vertices, lines, i,
-                                                               self.max_move)
+                new_vertices, new_lines, shorter = _merge_pair(vertices, lines, i, self.max_move)
                 polygons = list(state.polygons)
                 polygons[p] = (new_vertices, new_lines, sign, is_hole, area)
                 trial = self.state(polygons, state.sigma)
@@ -608,8 +630,9 @@ def _difference_operator(ys, xs, shape, lag: int) -> sp.csr_matrix:
     i, j = np.concatenate(first), np.concatenate(second)
     rows = np.arange(len(i))
     data = np.concatenate([-np.ones(len(i)), np.ones(len(i))])
-    return sp.csr_matrix((data, (np.concatenate([rows, rows]), np.concatenate([i, j]))),
-                         shape=(len(i), len(ys)))
+    return sp.csr_matrix(
+        (data, (np.concatenate([rows, rows]), np.concatenate([i, j]))), shape=(len(i), len(ys))
+    )
 
 
 def _line_jacobian(line, u0, u1, xs, ys, sigma):
@@ -626,7 +649,8 @@ def _line_jacobian(line, u0, u1, xs, ys, sigma):
     along = ndtr(t1) - ndtr(t0)
     middle, half = 0.5 * (u0 + u1), max(0.5 * (u1 - u0), 1.0)
     moment = (u - middle) * along + sigma * _INV_SQRT_2PI * (
-        np.exp(-0.5 * t0**2) - np.exp(-0.5 * t1**2))
+        np.exp(-0.5 * t0**2) - np.exp(-0.5 * t1**2)
+    )
     return idx, across * along, across * moment / half
 
 
@@ -678,16 +702,28 @@ def refine_outline(
     OutlineFit
     """
     if binning > 1:
-        return _refine_binned(image, polygons, sigma_px, lit_dn, depth_dn, valid,
-                              max_iterations, lag_px, fit_sigma, int(binning), prune)
+        return _refine_binned(
+            image,
+            polygons,
+            sigma_px,
+            lit_dn,
+            depth_dn,
+            valid,
+            max_iterations,
+            lag_px,
+            fit_sigma,
+            int(binning),
+            prune,
+        )
     image = np.asarray(image, np.float32)
     shape = image.shape
     max_move = 6.0 * sigma_px + 20.0
     polygons = _tidy(polygons, max_move)
     sigma = float(sigma_px)
     matte = render_matte(polygons, shape, sigma)
-    problem = _Problem.build(image, matte, sigma, lit_dn, depth_dn, valid, lag_px, fit_sigma,
-                             max_move)
+    problem = _Problem.build(
+        image, matte, sigma, lit_dn, depth_dn, valid, lag_px, fit_sigma, max_move
+    )
     if problem is None:
         return OutlineFit(polygons, sigma, matte, 0, 1.0)
     state = _State(polygons, sigma, matte, problem.residual(matte))
@@ -710,10 +746,13 @@ def _scaled_polygons(polygons, factor: float, shift: float):
     """The outline in pixel coordinates ``x' = factor * x + shift``."""
     out = []
     for vertices, lines, sign, is_hole, area in polygons:
-        scaled = [Line(line.point * factor + shift, line.direction, line.normal, line.kind)
-                  for line in lines]
-        out.append((np.asarray(vertices) * factor + shift, scaled, sign, is_hole,
-                    area * factor * factor))
+        scaled = [
+            Line(line.point * factor + shift, line.direction, line.normal, line.kind)
+            for line in lines
+        ]
+        out.append(
+            (np.asarray(vertices) * factor + shift, scaled, sign, is_hole, area * factor * factor)
+        )
     return out
 
 
@@ -724,8 +763,9 @@ def _bin(values: np.ndarray, b: int) -> np.ndarray:
     return cv2.resize(cropped, (w // b, h // b), interpolation=cv2.INTER_AREA)
 
 
-def _refine_binned(image, polygons, sigma_px, lit_dn, depth_dn, valid, max_iterations,
-                   lag_px, fit_sigma, b, prune):
+def _refine_binned(
+    image, polygons, sigma_px, lit_dn, depth_dn, valid, max_iterations, lag_px, fit_sigma, b, prune
+):
     """`refine_outline` on binned pixels. A binned pixel's centre is at ``b x + (b - 1) / 2``
     full-resolution pixels; its footprint (variance b**2 / 12) replaces the pixel's own."""
     shape = np.asarray(image).shape
@@ -734,11 +774,24 @@ def _refine_binned(image, polygons, sigma_px, lit_dn, depth_dn, valid, max_itera
     penumbra_var = max(sigma_px**2 - 1.0 / 12.0, 0.01)
     small_sigma = float(np.sqrt((penumbra_var + b * b / 12.0) / (b * b)))
     fit = refine_outline(
-        _bin(image, b), _scaled_polygons(polygons, 1.0 / b, -shift / b), small_sigma,
-        _bin(lit_dn, b), _bin(depth_dn, b), small_valid, max_iterations=max_iterations,
-        lag_px=lag_px, fit_sigma=fit_sigma, prune=prune,
+        _bin(image, b),
+        _scaled_polygons(polygons, 1.0 / b, -shift / b),
+        small_sigma,
+        _bin(lit_dn, b),
+        _bin(depth_dn, b),
+        small_valid,
+        max_iterations=max_iterations,
+        lag_px=lag_px,
+        fit_sigma=fit_sigma,
+        prune=prune,
     )
     full = _scaled_polygons(fit.polygons, float(b), shift)
     sigma = float(np.sqrt(max(fit.sigma_px**2 * b * b - b * b / 12.0, 0.01) + 1.0 / 12.0))
-    return OutlineFit(full, sigma, render_matte(full, shape, sigma), fit.iterations,
-                      fit.misfit_ratio, fit.removed_lines)
+    return OutlineFit(
+        full,
+        sigma,
+        render_matte(full, shape, sigma),
+        fit.iterations,
+        fit.misfit_ratio,
+        fit.removed_lines,
+    )

@@ -136,27 +136,42 @@ def remove_shadow(
             "border_px": int(border_px),
         },
         "parameters": {
-            "smoothness": smoothness, "saturation_dn": saturation_dn, "missing_dn": missing_dn,
-            "border_px": border_px, "min_region_fraction": min_region_fraction,
-            "window_px": window_px, "label_binning": label_binning,
+            "smoothness": smoothness,
+            "saturation_dn": saturation_dn,
+            "missing_dn": missing_dn,
+            "border_px": border_px,
+            "min_region_fraction": min_region_fraction,
+            "window_px": window_px,
+            "label_binning": label_binning,
         },
     }
 
     def no_shadow(reason: str, fit: MixtureFit | None = None) -> ShadowResult:
         timings["total"] = time.perf_counter() - t_start
         params.update(
-            has_shadow=False, reason=reason, shadow_fraction=0.0,
-            mixture=None if fit is None else fit.to_dict(), correction=None,
+            has_shadow=False,
+            reason=reason,
+            shadow_fraction=0.0,
+            mixture=None if fit is None else fit.to_dict(),
+            correction=None,
             timings_s={k: round(v, 4) for k, v in timings.items()},
         )
         return ShadowResult(
-            has_shadow=False, mask=np.zeros(image.shape, bool),
-            matte=np.zeros(image.shape, np.float32), corrected=image.copy(), params=params,
+            has_shadow=False,
+            mask=np.zeros(image.shape, bool),
+            matte=np.zeros(image.shape, np.float32),
+            corrected=image.copy(),
+            params=params,
         )
 
     t0 = time.perf_counter()
-    detection = detect_shadow(image, valid=valid, saturated=saturated, smoothness=smoothness,
-                              min_region_fraction=min_region_fraction)
+    detection = detect_shadow(
+        image,
+        valid=valid,
+        saturated=saturated,
+        smoothness=smoothness,
+        min_region_fraction=min_region_fraction,
+    )
     timings["detection"] = time.perf_counter() - t0
     params["detection"] = detection.to_dict()
     if not detection.has_shadow:
@@ -186,8 +201,10 @@ def remove_shadow(
     timings["labelling"] = time.perf_counter() - t0
     shadow_fraction = float(labels.mean())
     params["labelling"] = {
-        "smoothness": smoothness, "binning": label_binning,
-        "cut_shadow_fraction": shadow_fraction, "min_region_px": min_area,
+        "smoothness": smoothness,
+        "binning": label_binning,
+        "cut_shadow_fraction": shadow_fraction,
+        "min_region_px": min_area,
     }
     if shadow_fraction * image.size < min_area or (1 - shadow_fraction) * image.size < min_area:
         side = "lit" if shadow_fraction > 0.5 else "shadowed"
@@ -206,8 +223,11 @@ def remove_shadow(
     timings["total"] = time.perf_counter() - t_start
     mask = correction.matte >= 0.5
     params.update(
-        has_shadow=True, reason="", shadow_fraction=float(mask.mean()),
-        mixture=fit.to_dict(), correction=correction.to_dict(),
+        has_shadow=True,
+        reason="",
+        shadow_fraction=float(mask.mean()),
+        mixture=fit.to_dict(),
+        correction=correction.to_dict(),
         timings_s={k: round(v, 4) for k, v in timings.items()},
     )
     return ShadowResult(

@@ -1,0 +1,97 @@
+"""Registration over the stack zoo: within spec, flagged, or silently wrong, per split.
+
+    .venv/bin/python bench/bench_zoo.py [--split validation] [--n 30] [--binning 2]
+
+Prints one line per stack (worst image error, merge PSNR against the oracle's, confidence,
+images left out, time) and a summary: the share within spec (flat <= 0.01 px homography RMS,
+rough <= 0.05 px map end-point median, PSNR >= oracle - 1 dB), flagged stacks, silent outputs
+with more than 1 px error (must be zero), and the confidence ranges of registrations within
+0.05 px and beyond 1 px.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from mitk_ops.errors import RegistrationError
+from mitk_ops.process import process_stack
+from mitk_ops.simulate import homography_error_rms, oracle_merge, psnr
+from mitk_ops.zoo import map_end_point_errors, seen_by_all, simulate_zoo_stack, zoo_scenes
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--split", default="validation", choices=["tuning", "validation"])
+    parser.add_argument("--n", type=int, default=30)
+    parser.add_argument("--binning", type=int, default=2)
+    args = parser.parse_args()
+    within = flagged = silent = 0
+    good_conf, bad_conf, times = [], [], []
+    periodic = periodic_ok = 0
+    for scene in zoo_scenes(args.split, args.n):
+        stack = simulate_zoo_stack(scene, binning=args.binning)
+        start = time.perf_counter()
+        try:
+            result = process_stack(
+                stack.images, 0, shadow=False, camera_distances_mm=stack.camera_distances_mm
+            )
+        except RegistrationError as exc:
+            flagged += 1
+            print(f"{scene.name:26s} REFUSED {str(exc)[:90]}")
+            continue
+        times.append(time.perf_counter() - start)
+        shape = stack.images[0].shape
+        if scene.flat:
+            errors = [
+                homography_error_rms(r.homography_ref_to_img, h, shape)
+                for r, h in zip(result.registrations, stack.homographies_ref_to_img, strict=True)
+            ]
+        else:
+            errors = map_end_point_errors(stack, result.correspondence_maps)
+        errors, regs = errors[1:], result.registrations[1:]
+        for err, reg in zip(errors, regs, strict=True):
+            if err <= 0.05:
+                good_conf.append(reg.confidence)
+            elif err > 1.0:
+                bad_conf.append(reg.confidence)
+                silent += reg.trusted
+        mask = seen_by_all(stack)
+        ours = psnr(result.merge.merged, stack.sharp_reference, mask)
+        oracle = psnr(oracle_merge(stack)[0], stack.sharp_reference, mask)
+        limit = 0.01 if scene.flat else 0.05
+        ok = not result.excluded and max(errors) <= limit and ours >= oracle - 1.0
+        within += ok
+        flagged += bool(result.excluded)
+        if scene.periodic:
+            periodic += 1
+            periodic_ok += max(errors) <= 0.05
+        print(
+            f"{scene.name:26s} relief {scene.relief_mm:5.1f} n={scene.n_images} worst "
+            f"{max(errors):6.3f} px  PSNR {ours:5.1f} (oracle {oracle:5.1f})  min conf "
+            f"{min(r.confidence for r in regs):.2f}  left out {result.excluded}  "
+            f"{times[-1]:.1f} s  {'ok' if ok else 'OUT OF SPEC'}",
+            flush=True,
+        )
+    n = args.n
+    print(f"\n{args.split}, {n} stacks at binning {args.binning}:")
+    print(
+        f"  within spec {within}/{n} ({within / n:.0%}), flagged or refused {flagged}, "
+        f"silent > 1 px: {silent}"
+    )
+    print(f"  periodic within 0.05 px: {periodic_ok}/{periodic}")
+    if good_conf:
+        print(
+            f"  confidence of registrations <= 0.05 px: {min(good_conf):.2f}..{max(good_conf):.2f}"
+        )
+    print(
+        "  confidence of registrations > 1 px: "
+        + (f"{min(bad_conf):.2f}..{max(bad_conf):.2f}" if bad_conf else "none occurred")
+    )
+    print(f"  process_stack time: median {np.median(times):.2f} s")
+
+
+if __name__ == "__main__":
+    main()
