@@ -95,20 +95,57 @@ class MICamera:
             pixel_pitch_mm=self.pixel_pitch_mm * factor,
         )
 
-    def blur_sigma_px(self, depth_mm: np.ndarray) -> np.ndarray:
-        """Gaussian-equivalent defocus blur (pixels) of points at camera-axis depth ``depth_mm``.
+    def blur_diameter_px(self, depth_mm: np.ndarray) -> np.ndarray:
+        """Diameter (this camera's pixels) of the defocus blur circle at axis depth ``depth_mm``.
 
         Thin lens: a point at depth z focuses at v' = f z / (z - f); on the sensor at v its
-        blur circle has diameter ``D |v - v'| / v'`` with aperture ``D = f / N``. A uniform disk
-        of radius R has a standard deviation of R / 2 along each axis.
+        blur circle has diameter ``D |v - v'| / v'`` with aperture ``D = f / N``.
+
+        Returns
+        -------
+        diameter_px : float64 array of the shape of `depth_mm`
         """
         f = self.lens_focal_mm
         v = self.image_distance_mm
         z = np.asarray(depth_mm, dtype=np.float64)
         v_point = f * z / (z - f)
         diameter_mm = (f / self.f_number) * np.abs(v - v_point) / v_point
-        diameter_px = diameter_mm / self.pixel_pitch_mm
-        return (diameter_px / 4.0).astype(np.float32)
+        return diameter_mm / self.pixel_pitch_mm
+
+    def blur_sigma_px(self, depth_mm: np.ndarray) -> np.ndarray:
+        """Gaussian-equivalent defocus blur (pixels) of points at camera-axis depth ``depth_mm``.
+
+        A uniform disk of radius R (`blur_diameter_px` / 2) has a standard deviation of R / 2
+        along each axis.
+        """
+        return (self.blur_diameter_px(depth_mm) / 4.0).astype(np.float32)
+
+    def in_focus_depths_mm(self, max_blur_diameter_px: float) -> tuple[float, float]:
+        """Nearest and farthest axis depths (mm) whose blur circle is at most the given diameter.
+
+        The inverse of `blur_diameter_px`: the blur is ``c = D |v / v' - 1|`` (in mm on the
+        sensor), so ``v' = v / (1 +- c / D)`` and ``z = f v' / (v' - f)``. The far side is a
+        little deeper than the near side is shallow.
+
+        Parameters
+        ----------
+        max_blur_diameter_px : float
+            Largest blur circle (this camera's pixels) that still counts as in focus.
+
+        Returns
+        -------
+        near_mm, far_mm : float
+        """
+        f, v = self.lens_focal_mm, self.image_distance_mm
+        ratio = max_blur_diameter_px * self.pixel_pitch_mm / (f / self.f_number)
+        if not 0 <= ratio < 1:
+            raise ValueError(f"blur diameter {max_blur_diameter_px} px is not a usable limit")
+        v_near, v_far = v / (1.0 - ratio), v / (1.0 + ratio)  # near points focus behind v
+
+        def depth(v_point: float) -> float:
+            return f * v_point / (v_point - f)
+
+        return depth(v_near), depth(v_far)
 
 
 @dataclass
@@ -383,6 +420,9 @@ def simulate_stack(
     shadow_coverage: float = 0.2,
     shadow_penumbra_px: float = 8.0,
     noise: bool = True,
+    first_focus_depth_mm: float | None = None,
+    normal_error_mm: float = 0.0,
+    placement_error_mm: float = 0.0,
 ) -> SimulatedStack:
     """Simulate an MI focus stack of a textured rock and return it with its ground truth.
 
@@ -413,6 +453,15 @@ def simulate_stack(
         Images that get a cast shadow (the arm's) covering ``shadow_coverage`` of the frame.
     noise : bool
         False gives noise-free float images (still clipped to 12 bits) for oracle tests.
+    first_focus_depth_mm : float, optional
+        Place the stack as a plan says: the reference's plane of best focus this far below the
+        target's highest point (mm; negative = above it). Default: the focus planes spread
+        from the highest points to the base plane as described under `step_mm`.
+    normal_error_mm, placement_error_mm : float
+        Arm positioning error along the normal (RMS, mm, Gaussian): `normal_error_mm` for each
+        image independently, `placement_error_mm` once for the whole stack. The true camera
+        distances (``camera_distances_mm``) include them; ``step_mm`` stays the commanded
+        step. Drawn from their own random stream, so 0 leaves every other draw unchanged.
 
     Returns
     -------
@@ -426,11 +475,21 @@ def simulate_stack(
     depth_of_field_mm = 3.0
     if step_mm is None:
         step_mm = (relief_mm + depth_of_field_mm) / max(n_images - 1, 1) if n_images > 1 else 0.0
-    # The reference focuses on the highest points; each step towards the rock moves the focus
-    # plane deeper, so the last image is sharp on the base plane.
-    base_distance_mm = focus_mm + relief_mm + 0.5 * depth_of_field_mm - 0.5 * step_mm
-    base_distance_mm = max(base_distance_mm, focus_mm + relief_mm)
-    camera_distances = [base_distance_mm - k * step_mm for k in range(n_images)]
+    if first_focus_depth_mm is None:
+        # The reference focuses on the highest points; each step towards the rock moves the
+        # focus plane deeper, so the last image is sharp on the base plane.
+        base_distance_mm = focus_mm + relief_mm + 0.5 * depth_of_field_mm - 0.5 * step_mm
+        base_distance_mm = max(base_distance_mm, focus_mm + relief_mm)
+    else:
+        # the highest point (height = relief) is first_focus_depth_mm nearer than best focus
+        base_distance_mm = focus_mm + relief_mm - first_focus_depth_mm
+    camera_distances = [
+        base_distance_mm - k * step_mm + error
+        for k, error in enumerate(
+            _normal_errors(n_images, seed, normal_error_mm, placement_error_mm)
+        )
+    ]
+    base_distance_mm = camera_distances[0]  # the reference camera is the world origin
 
     texel_mm = 0.012 * binning  # finer than a pixel's footprint (~0.03 mm at 70 mm)
     half_extent_mm = 0.5 * base_distance_mm * (max(camera.shape) / camera.fx) + 3.0
@@ -525,6 +584,9 @@ def simulate_stack(
         shadow_coverage=shadow_coverage,
         shadow_penumbra_px=shadow_penumbra_px,
         noise=noise,
+        first_focus_depth_mm=first_focus_depth_mm,
+        normal_error_mm=normal_error_mm,
+        placement_error_mm=placement_error_mm,
     )
     return SimulatedStack(
         images=images,
@@ -542,6 +604,45 @@ def simulate_stack(
         camera=camera,
         parameters=parameters,
     )
+
+
+def _normal_errors(
+    n_images: int, seed: int, normal_error_mm: float, placement_error_mm: float
+) -> np.ndarray:
+    """Arm positioning errors along the normal (mm, + = farther), one per image."""
+    if normal_error_mm == 0 and placement_error_mm == 0:
+        return np.zeros(n_images)
+    rng = np.random.default_rng([seed, 0x4E4F524D])  # a stream of its own ("NORM")
+    return placement_error_mm * rng.standard_normal() + normal_error_mm * rng.standard_normal(
+        n_images
+    )
+
+
+def surface_depths_mm(stack: SimulatedStack) -> list[np.ndarray]:
+    """Axis depth (mm) in image i of the surface point behind every reference pixel.
+
+    What decides whether that point is in focus in image i (`MICamera.blur_diameter_px`).
+
+    Returns
+    -------
+    list of (H, W) float32, in stack order; NaN where image i does not see the point.
+    """
+    camera = stack.camera
+    rows, cols = camera.shape
+    ys, xs = np.mgrid[0:rows, 0:cols].astype(np.float64)
+    depth = stack.depth_mm.astype(np.float64)
+    # reference camera = world frame: its pixel rays have z = 1
+    points = np.stack(
+        [(xs - camera.cx) / camera.fx * depth, (ys - camera.cy) / camera.fy * depth, depth]
+    )
+    depths = []
+    for rotation, centre, cmap in zip(
+        stack.rotations, stack.camera_centres_mm, stack.correspondence_maps, strict=True
+    ):
+        depth_k = _project(camera, rotation, centre, points)[2].astype(np.float32)
+        depth_k[~np.isfinite(cmap[..., 0])] = np.nan
+        depths.append(depth_k)
+    return depths
 
 
 def homography_error_rms(
