@@ -20,6 +20,7 @@ COMMANDS = (
     "register",
     "merge",
     "shadow",
+    "plan",
     "browse",
     "inspect",
     "demo",

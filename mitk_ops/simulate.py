@@ -421,7 +421,7 @@ def simulate_stack(
     shadow_penumbra_px: float = 8.0,
     noise: bool = True,
     first_focus_depth_mm: float | None = None,
-    normal_error_mm: float = 0.0,
+    step_error_mm: float = 0.0,
     placement_error_mm: float = 0.0,
 ) -> SimulatedStack:
     """Simulate an MI focus stack of a textured rock and return it with its ground truth.
@@ -457,8 +457,8 @@ def simulate_stack(
         Place the stack as a plan says: the reference's plane of best focus this far below the
         target's highest point (mm; negative = above it). Default: the focus planes spread
         from the highest points to the base plane as described under `step_mm`.
-    normal_error_mm, placement_error_mm : float
-        Arm positioning error along the normal (RMS, mm, Gaussian): `normal_error_mm` for each
+    step_error_mm, placement_error_mm : float
+        Arm positioning error along the normal (RMS, mm, Gaussian): `step_error_mm` for each
         image independently, `placement_error_mm` once for the whole stack. The true camera
         distances (``camera_distances_mm``) include them; ``step_mm`` stays the commanded
         step. Drawn from their own random stream, so 0 leaves every other draw unchanged.
@@ -485,9 +485,7 @@ def simulate_stack(
         base_distance_mm = focus_mm + relief_mm - first_focus_depth_mm
     camera_distances = [
         base_distance_mm - k * step_mm + error
-        for k, error in enumerate(
-            _normal_errors(n_images, seed, normal_error_mm, placement_error_mm)
-        )
+        for k, error in enumerate(_normal_errors(n_images, seed, step_error_mm, placement_error_mm))
     ]
     base_distance_mm = camera_distances[0]  # the reference camera is the world origin
 
@@ -585,7 +583,7 @@ def simulate_stack(
         shadow_penumbra_px=shadow_penumbra_px,
         noise=noise,
         first_focus_depth_mm=first_focus_depth_mm,
-        normal_error_mm=normal_error_mm,
+        step_error_mm=step_error_mm,
         placement_error_mm=placement_error_mm,
     )
     return SimulatedStack(
@@ -607,13 +605,13 @@ def simulate_stack(
 
 
 def _normal_errors(
-    n_images: int, seed: int, normal_error_mm: float, placement_error_mm: float
+    n_images: int, seed: int, step_error_mm: float, placement_error_mm: float
 ) -> np.ndarray:
     """Arm positioning errors along the normal (mm, + = farther), one per image."""
-    if normal_error_mm == 0 and placement_error_mm == 0:
+    if step_error_mm == 0 and placement_error_mm == 0:
         return np.zeros(n_images)
     rng = np.random.default_rng([seed, 0x4E4F524D])  # a stream of its own ("NORM")
-    return placement_error_mm * rng.standard_normal() + normal_error_mm * rng.standard_normal(
+    return placement_error_mm * rng.standard_normal() + step_error_mm * rng.standard_normal(
         n_images
     )
 

@@ -1,0 +1,256 @@
+"""``mitk plan stack`` and ``mitk plan compression``: the planning aid.
+
+- ``mitk plan stack (--relief-mm R | --depth-mm PATH | --xyz PATH) [--out DIR]``: how many
+  images and what step keep the target in focus with a stated probability, and the downlink
+  volume; ``DIR/plan.json`` and ``DIR/plan_coverage.png``.
+- ``mitk plan compression IMG... [--rates 0.5,1,2,4,8] [--out DIR]``: what JPEG 2000 (the
+  rovers' ICER's kind of wavelet codec) and JPEG at each rate do to registration, the
+  correspondence maps and the merge; ``DIR/plan.json`` and ``DIR/plan_compression.png``.
+
+Both print a table on stdout. Heavy modules are imported inside the commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from mitk_ops.errors import BadInputError
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "plan",
+        help="plan a stack: how many images, and how much compression the downlink can afford",
+        description="Planning aid for MI stacks: `plan stack` advises the number of images and "
+        "the step; `plan compression` measures what lossy compression does to the merge.",
+    )
+    plan_commands = parser.add_subparsers(dest="plan_command", metavar="WHAT")
+    plan_commands.required = True
+    _register_stack(plan_commands)
+    _register_compression(plan_commands)
+
+
+def _register_stack(plan_commands: argparse._SubParsersAction) -> None:
+    parser = plan_commands.add_parser(
+        "stack",
+        help="number of images and step that keep a target in focus",
+        description="From the target's relief, the MI's optics (f/15, 69.8 mm best focus, "
+        "in focus = blur circle of at most --blur-px pixels) and the arm's error along the "
+        "normal, the smallest stack (and its step) that keeps --coverage of the target in "
+        "focus in at least one image with probability --probability (Monte Carlo over the "
+        "arm's errors), and its downlink volume.",
+    )
+    relief = parser.add_mutually_exclusive_group(required=True)
+    relief.add_argument("--relief-mm", type=float, metavar="R", help="peak-to-valley relief")
+    relief.add_argument(
+        "--depth-mm",
+        type=Path,
+        metavar="PATH",
+        help="depth-from-focus map of an earlier stack (float TIFF, mm; `mitk merge --depth-mm`)",
+    )
+    relief.add_argument(
+        "--xyz",
+        type=Path,
+        metavar="PATH",
+        help="xyz product (float TIFF (H, W, 3), metres) of a stereo pair or range data",
+    )
+    parser.add_argument("--out", type=Path, metavar="DIR", help="write DIR/plan.json and a plot")
+    parser.add_argument("--probability", type=float, default=0.95)
+    parser.add_argument(
+        "--coverage",
+        type=float,
+        default=None,
+        help="fraction of the target's points that must be in focus (default 1 = every point)",
+    )
+    parser.add_argument(
+        "--blur-px",
+        type=float,
+        default=None,
+        help="largest defocus blur circle (MI pixels) counted as in focus (default 1)",
+    )
+    parser.add_argument(
+        "--placement-error-mm",
+        type=float,
+        default=None,
+        help="RMS error along the normal of the stack's placement, shared by its images "
+        "(default 1)",
+    )
+    parser.add_argument(
+        "--step-error-mm",
+        type=float,
+        default=None,
+        help="RMS error along the normal of each image's own position (default 0.2)",
+    )
+    parser.add_argument(
+        "--bits-per-pixel",
+        type=float,
+        default=None,
+        help="compressed rate for the downlink volume (default 12 = uncompressed)",
+    )
+    parser.add_argument("--max-images", type=int, default=40)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the Monte Carlo draws")
+    parser.set_defaults(func=run_stack)
+
+
+def _read_depth_map(path: Path):
+    from mitk_ops.imageio import read_image
+
+    return read_image(path)
+
+
+def _read_xyz(path: Path):
+    import numpy as np
+    import tifffile
+
+    if not path.is_file():
+        raise BadInputError("no such file", path)
+    try:
+        xyz = tifffile.imread(path)
+    except Exception as exc:  # tifffile raises many kinds for a file that is not a TIFF
+        raise BadInputError(f"not a readable TIFF ({exc})", path) from exc
+    if xyz.ndim != 3 or xyz.shape[2] != 3:
+        raise BadInputError(f"an xyz product is (H, W, 3), got shape {xyz.shape}", path)
+    return np.asarray(xyz, np.float64)
+
+
+def _target(args: argparse.Namespace):
+    """The TargetRelief and a provenance record of where it came from."""
+    from mitk_ops.imageio import sha256_file
+    from mitk_ops.planning import TargetRelief, relief_from_depth_map, relief_from_xyz
+
+    if args.relief_mm is not None:
+        return TargetRelief.uniform(args.relief_mm), {"relief_mm": args.relief_mm}
+    path = args.depth_mm if args.depth_mm is not None else args.xyz
+    try:
+        if args.depth_mm is not None:
+            relief = relief_from_depth_map(_read_depth_map(path))
+        else:
+            relief = relief_from_xyz(_read_xyz(path))
+    except BadInputError as exc:
+        if exc.path is None:  # name the file
+            raise BadInputError(exc.problem, path) from exc
+        raise
+    return relief, {"path": str(path), "sha256": sha256_file(path)}
+
+
+def _stack_options(args: argparse.Namespace) -> dict:
+    from mitk_ops import planning
+
+    return {
+        "probability": args.probability,
+        "coverage": planning.DEFAULT_COVERAGE if args.coverage is None else args.coverage,
+        "blur_diameter_px": planning.DEFAULT_BLUR_DIAMETER_PX
+        if args.blur_px is None
+        else args.blur_px,
+        "placement_error_mm": planning.DEFAULT_PLACEMENT_ERROR_MM
+        if args.placement_error_mm is None
+        else args.placement_error_mm,
+        "step_error_mm": planning.DEFAULT_STEP_ERROR_MM
+        if args.step_error_mm is None
+        else args.step_error_mm,
+        "bits_per_pixel": planning.MI_BITS_PER_PIXEL
+        if args.bits_per_pixel is None
+        else args.bits_per_pixel,
+        "max_images": args.max_images,
+        "seed": args.seed,
+    }
+
+
+def stack_table(plan) -> str:
+    """The text `mitk plan stack` prints."""
+    near, far = plan.in_focus_slab_mm
+    lines = [
+        f"target relief {plan.relief_mm:.2f} mm (from {plan.relief_source}); in focus = blur "
+        f"circle <= {plan.blur_diameter_px:g} px = {near:.2f} mm nearer to {far:.2f} mm "
+        "farther than best focus",
+        f"arm error along the normal: {plan.placement_error_mm:g} mm RMS placement, "
+        f"{plan.step_error_mm:g} mm RMS each image; goal: {plan.coverage:.0%} of the target "
+        f"in focus with probability {plan.target_probability:g}",
+        "",
+        f"{'images':>7} {'step_mm':>8} {'P(goal)':>8} {'mean in focus':>14}",
+    ]
+    for option in plan.options:
+        mark = "*" if option.n_images == plan.n_images else " "
+        lines.append(
+            f"{mark}{option.n_images:>6} {option.step_mm:>8.2f} "
+            f"{option.in_focus_probability:>8.3f} {option.mean_in_focus_fraction:>14.4f}"
+        )
+    verdict = "" if plan.meets_target else "  NOT MET: more images than --max-images needed"
+    lines += [
+        "",
+        f"advice: {plan.n_images} images {plan.step_mm:.2f} mm apart, the first (reference, "
+        f"farthest) focused {abs(plan.first_focus_depth_mm):.2f} mm "
+        f"{'below' if plan.first_focus_depth_mm >= 0 else 'above'} the highest point; "
+        f"P = {plan.in_focus_probability:.3f} +- {plan.probability_standard_error:.3f} "
+        f"({plan.trials} independent trials){verdict}",
+        f"downlink: {plan.n_images} x 1024^2 px at {plan.bits_per_pixel:g} bits/px = "
+        f"{plan.downlink_mbit:.1f} Mbit (uncompressed 12-bit: "
+        f"{plan.downlink_uncompressed_mbit:.1f} Mbit)",
+        f"field: about {plan.frame_in_focus_fraction:.0%} of the reference frame can be in "
+        "focus (the near images see only its centre); the goal is over the common field",
+    ]
+    return "\n".join(lines)
+
+
+def stack_chart(plan):
+    """RGB chart of the probability and the mean in-focus fraction against the image count."""
+    from mitk_ops.chart import Series, line_chart
+
+    counts = [o.n_images for o in plan.options]
+    return line_chart(
+        [
+            Series(counts, [o.in_focus_probability for o in plan.options], "P(goal)"),
+            Series(counts, [o.mean_in_focus_fraction for o in plan.options], "mean in focus"),
+        ],
+        title=f"In-focus coverage, {plan.relief_mm:.1f} mm relief "
+        f"(advice: {plan.n_images} images, {plan.step_mm:.2f} mm step)",
+        x_label="number of images",
+        y_label="probability / fraction",
+        y_range=(0.0, 1.0),
+        guides=[(plan.target_probability, f"P = {plan.target_probability:g}")],
+    )
+
+
+def run_stack(args: argparse.Namespace) -> int:
+    from mitk_ops import __version__
+    from mitk_ops.planning import plan_stack
+
+    relief, source = _target(args)
+    options = _stack_options(args)
+    plan = plan_stack(relief, **options)
+    print(stack_table(plan))
+    if not plan.meets_target:
+        print(
+            f"mitk plan stack: warning: probability {plan.target_probability:g} not reached "
+            f"with {args.max_images} images",
+            file=sys.stderr,
+        )
+    if args.out is not None:
+        document = plan.to_dict() | {
+            "input": source,
+            "parameters": options,
+            "mitk_version": __version__,
+        }
+        _write_outputs(args.out, document, {"plan_coverage.png": stack_chart(plan)})
+    return 0
+
+
+def _write_outputs(folder: Path, document: dict, charts: dict) -> None:
+    """plan.json and the charts, each written atomically (everything computed beforehand)."""
+    import cv2
+
+    from mitk_ops.imageio import atomic_write_bytes, write_png
+
+    if folder.exists() and not folder.is_dir():
+        raise BadInputError("--out must be a folder", folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, chart in charts.items():
+        write_png(folder / name, cv2.cvtColor(chart, cv2.COLOR_RGB2BGR))
+    atomic_write_bytes(folder / "plan.json", json.dumps(document, indent=2).encode())
+
+
+def _register_compression(plan_commands: argparse._SubParsersAction) -> None:
+    """Placeholder replaced below once the compression study exists."""
