@@ -35,6 +35,15 @@ def _nice_ticks(low: float, high: float, target: int = 6) -> np.ndarray:
     return np.arange(np.ceil(low / step) * step, high + step * 1e-6, step)
 
 
+def _dashed_line(canvas, p, q, colour, dash_px: int = 8) -> None:
+    length = float(np.hypot(q[0] - p[0], q[1] - p[1]))
+    for start in np.arange(0.0, length, 2 * dash_px):
+        a, b = start / max(length, 1e-9), min(start + dash_px, length) / max(length, 1e-9)
+        u = (int(round(p[0] + a * (q[0] - p[0]))), int(round(p[1] + a * (q[1] - p[1]))))
+        v = (int(round(p[0] + b * (q[0] - p[0]))), int(round(p[1] + b * (q[1] - p[1]))))
+        cv2.line(canvas, u, v, colour, 2, cv2.LINE_AA)
+
+
 def _text(canvas: np.ndarray, text: str, origin: tuple[int, int], scale: float = 0.45) -> None:
     cv2.putText(canvas, text, origin, _FONT, scale, (40, 40, 40), 1, cv2.LINE_AA)
 
@@ -57,7 +66,7 @@ def line_chart(
     series : sequence of Series
     title, x_label, y_label : str
     y_range : (low, high), optional
-        Default: the data's range.
+        Default: the range of the data and the guides.
     x_log : bool
         Logarithmic x axis (ticks at the data's x values).
     guides : sequence of (y, label)
@@ -90,7 +99,8 @@ def line_chart(
     if x_high == x_low:
         x_low, x_high = x_low - 1, x_high + 1
     if y_range is None:
-        y_range = (float(all_y.min()), float(all_y.max())) if all_y.size else (0.0, 1.0)
+        values = np.concatenate([all_y, [g[0] for g in guides]])
+        y_range = (float(values.min()), float(values.max())) if values.size else (0.0, 1.0)
     y_low, y_high = y_range
     if y_high == y_low:
         y_low, y_high = y_low - 1, y_high + 1
@@ -125,8 +135,10 @@ def line_chart(
             for u, v in zip(to_u(s.x), to_v(s.y), strict=True)
             if np.isfinite(u) and np.isfinite(v)
         ]
-        for j, (p, q) in enumerate(zip(points[:-1], points[1:], strict=False)):
-            if not s.dashed or j % 2 == 0:
+        for p, q in zip(points[:-1], points[1:], strict=False):
+            if s.dashed:
+                _dashed_line(canvas, p, q, colour)
+            else:
                 cv2.line(canvas, p, q, colour, 2, cv2.LINE_AA)
         for p in points:
             cv2.circle(canvas, p, 3, colour, -1, cv2.LINE_AA)

@@ -252,5 +252,172 @@ def _write_outputs(folder: Path, document: dict, charts: dict) -> None:
     atomic_write_bytes(folder / "plan.json", json.dumps(document, indent=2).encode())
 
 
+def _rates(text: str) -> list[float]:
+    try:
+        rates = [float(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a list of numbers: {text!r}") from None
+    if not rates or min(rates) <= 0:
+        raise argparse.ArgumentTypeError(f"rates must be > 0 bits per pixel: {text!r}")
+    return rates
+
+
 def _register_compression(plan_commands: argparse._SubParsersAction) -> None:
-    """Placeholder replaced below once the compression study exists."""
+    from flows.commands._common import add_stack_inputs
+
+    parser = plan_commands.add_parser(
+        "compression",
+        help="what lossy compression does to registration and the merge, rate by rate",
+        description="Compress every image with JPEG 2000 (a wavelet codec like the rovers' "
+        "ICER) and JPEG at each rate, run register -> parallax -> merge on the decompressed "
+        "stack and compare with the uncompressed run: registration difference (px), map "
+        "end-point difference (px), merge PSNR (dB), loss of the finest detail; recommend "
+        "the lowest rate within the tolerances.",
+    )
+    add_stack_inputs(parser)
+    parser.add_argument(
+        "--rates",
+        type=_rates,
+        default=None,
+        metavar="R1,R2,...",
+        help="target bits per pixel (default 0.5,1,2,4,8)",
+    )
+    parser.add_argument(
+        "--codecs",
+        default="jpeg2000,jpeg",
+        help="codecs to study, comma-separated: jpeg2000 (always), jpeg",
+    )
+    parser.add_argument("--max-registration-diff-px", type=float, default=None)
+    parser.add_argument("--min-psnr-db", type=float, default=None)
+    parser.add_argument("--no-parallax", action="store_true", help="homography-only path")
+    parser.add_argument("--no-shadow", action="store_true", help="no cast-shadow handling")
+    parser.add_argument("--out", type=Path, metavar="DIR", help="write DIR/plan.json and a plot")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.set_defaults(func=run_compression)
+
+
+def compression_table(study) -> str:
+    """The text `mitk plan compression` prints."""
+    header = (
+        f"{'codec':<9} {'target':>6} {'bpp':>6} {'reg_diff_px':>11} {'map_epe_px':>10} "
+        f"{'merge_dB':>8} {'hf_loss':>7} {'image_dB':>8}  ok"
+    )
+    lines = [header]
+    for r in study.rates + study.jpeg:
+        lines.append(
+            f"{r.codec:<9} {r.target_bits_per_pixel:>6g} {r.bits_per_pixel:>6.3f} "
+            f"{r.registration_diff_px:>11.4f} {r.map_epe_diff_px:>10.4f} "
+            f"{r.merge_psnr_db:>8.1f} {r.high_frequency_loss:>7.3f} {r.image_psnr_db:>8.1f}  "
+            f"{'yes' if r.within_tolerances else 'no'}{' (lossless)' if r.lossless else ''}"
+        )
+    tolerances = (
+        f"registration <= {study.max_registration_diff_px:g} px, merge >= "
+        f"{study.min_psnr_db:g} dB against the uncompressed run"
+    )
+    if study.recommended_bits_per_pixel is None:
+        lines.append(
+            f"recommended: none of the rates tried is within the tolerances ({tolerances})"
+        )
+    else:
+        lower = " (the lowest rate tried: a lower one may do)" if study.lowest_rate_passes else ""
+        lines.append(
+            f"recommended: JPEG 2000 at {study.recommended_bits_per_pixel:g} bits/pixel"
+            f"{lower} ({tolerances}); "
+            f"downlink {study.recommended_bits_per_pixel * 1.048576:.2f} Mbit per 1024^2 frame "
+            "instead of 12.58"
+        )
+    if study.jpeg:
+        jpeg = study.jpeg_recommended_bits_per_pixel
+        lines.append(f"JPEG would need: {'none of the rates' if jpeg is None else f'{jpeg:g} bpp'}")
+    if not study.baseline_converged:
+        lines.append("warning: the uncompressed run did not converge for every image")
+    return "\n".join(lines)
+
+
+def compression_chart(study):
+    """RGB chart: registration difference and merge PSNR against the rate, both codecs."""
+    import numpy as np
+
+    from mitk_ops.chart import Series, line_chart
+
+    def curves(attribute):
+        out = []
+        for name, results in (("JPEG 2000", study.rates), ("JPEG", study.jpeg)):
+            if results:
+                out.append(
+                    Series(
+                        [r.target_bits_per_pixel for r in results],
+                        [getattr(r, attribute) for r in results],
+                        name,
+                        dashed=name == "JPEG",
+                    )
+                )
+        return out
+
+    registration_curves = curves("registration_diff_px")
+    highest = max(max(s.y) for s in registration_curves)
+    registration = line_chart(
+        registration_curves,
+        title="Registration difference vs uncompressed",
+        x_label="bits per pixel",
+        y_label="px (worst image)",
+        x_log=True,
+        y_range=(0.0, 1.1 * max(highest, study.max_registration_diff_px)),
+        guides=[(study.max_registration_diff_px, f"{study.max_registration_diff_px:g} px")],
+        size=(420, 560),
+    )
+    psnr_curves = curves("merge_psnr_db")
+    top = max(max(s.y) for s in psnr_curves)
+    merge = line_chart(
+        psnr_curves,
+        title="Merged image PSNR vs uncompressed merge",
+        x_label="bits per pixel",
+        y_label="dB",
+        x_log=True,
+        y_range=(min(20.0, min(min(s.y) for s in psnr_curves)), min(top, 100.0) + 2),
+        guides=[(study.min_psnr_db, f"{study.min_psnr_db:g} dB")],
+        size=(420, 560),
+    )
+    return np.hstack([registration, merge])
+
+
+def run_compression(args: argparse.Namespace) -> int:
+    from flows.commands._common import StageProgress
+    from mitk_ops import __version__
+    from mitk_ops import compression as codec_study
+    from mitk_ops.imageio import sha256_file
+    from mitk_ops.stackio import load_stack
+
+    progress = StageProgress("plan compression", enabled=not args.quiet)
+    codecs = [c.strip() for c in args.codecs.split(",") if c.strip()]
+    stack = load_stack(args.images, args.reference)
+    progress("read", len(stack.images), len(stack.images))
+    options = {
+        "rates": args.rates or list(codec_study.DEFAULT_RATES),
+        "codecs": codecs,
+        "max_registration_diff_px": codec_study.DEFAULT_MAX_REGISTRATION_DIFF_PX
+        if args.max_registration_diff_px is None
+        else args.max_registration_diff_px,
+        "min_psnr_db": codec_study.DEFAULT_MIN_PSNR_DB
+        if args.min_psnr_db is None
+        else args.min_psnr_db,
+        "parallax": not args.no_parallax,
+        "shadow": not args.no_shadow,
+    }
+    study = codec_study.compression_study(
+        stack.images,
+        stack.reference_index,
+        names=stack.names,
+        progress=lambda line: progress(line),
+        **options,
+    )
+    print(compression_table(study))
+    if args.out is not None:
+        document = study.to_dict() | {
+            "reference": stack.reference_index,
+            "inputs": [{"path": str(p), "sha256": sha256_file(p)} for p in stack.paths],
+            "parameters": options,
+            "mitk_version": __version__,
+        }
+        _write_outputs(args.out, document, {"plan_compression.png": compression_chart(study)})
+    return 0
