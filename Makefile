@@ -27,3 +27,4 @@ bench: install
 	$(BIN)/python bench/bench_shadow_accuracy.py --size 1024
 	$(BIN)/python bench/bench_shadow_bound.py
 	$(BIN)/python bench/bench_browser.py
+	$(BIN)/python bench/bench_plan.py

@@ -44,6 +44,10 @@ from mitk_ops.errors import BadInputError
 from mitk_ops.parallel import map_in_threads
 from mitk_ops.simulate import MI_MAX_DN, homography_error_rms, psnr
 
+# Bump when the results change for the same inputs (the on-demand study's cache keys on it,
+# together with the versions of the steps it runs).
+ALGORITHM_VERSION = "compression-1.0"
+
 CODECS = ("jpeg2000", "jpeg")
 DEFAULT_RATES = (0.5, 1.0, 2.0, 4.0, 8.0)
 DEFAULT_MAX_REGISTRATION_DIFF_PX = 0.05
@@ -450,3 +454,49 @@ def compression_study(
         n_images=len(pixels),
         timings_s=timings,
     )
+
+
+def study_chart(study: CompressionStudy) -> np.ndarray:
+    """RGB uint8 chart: registration difference and merge PSNR against the rate, both codecs
+    (the PNG of ``mitk plan compression``)."""
+    from mitk_ops.chart import Series, line_chart
+
+    def curves(attribute):
+        out = []
+        for name, results in (("JPEG 2000", study.rates), ("JPEG", study.jpeg)):
+            if results:
+                out.append(
+                    Series(
+                        [r.target_bits_per_pixel for r in results],
+                        [getattr(r, attribute) for r in results],
+                        name,
+                        dashed=name == "JPEG",
+                    )
+                )
+        return out
+
+    registration_curves = curves("registration_diff_px")
+    highest = max(max(s.y) for s in registration_curves)
+    registration = line_chart(
+        registration_curves,
+        title="Registration difference vs uncompressed",
+        x_label="bits per pixel",
+        y_label="px (worst image)",
+        x_log=True,
+        y_range=(0.0, 1.1 * max(highest, study.max_registration_diff_px)),
+        guides=[(study.max_registration_diff_px, f"{study.max_registration_diff_px:g} px")],
+        size=(420, 560),
+    )
+    psnr_curves = curves("merge_psnr_db")
+    top = max(max(s.y) for s in psnr_curves)
+    merge = line_chart(
+        psnr_curves,
+        title="Merged image PSNR vs uncompressed merge",
+        x_label="bits per pixel",
+        y_label="dB",
+        x_log=True,
+        y_range=(min(20.0, min(min(s.y) for s in psnr_curves)), min(top, 100.0) + 2),
+        guides=[(study.min_psnr_db, f"{study.min_psnr_db:g} dB")],
+        size=(420, 560),
+    )
+    return np.hstack([registration, merge])

@@ -578,3 +578,23 @@ def plan_stack(
         trials=evaluation_trials,
         options=options,
     )
+
+
+def coverage_chart(plan: StackPlan) -> np.ndarray:
+    """RGB uint8 chart of the probability and the mean in-focus fraction against the count
+    of images (the PNG of ``mitk plan stack``)."""
+    from mitk_ops.chart import Series, line_chart
+
+    counts = [o.n_images for o in plan.options]
+    return line_chart(
+        [
+            Series(counts, [o.in_focus_probability for o in plan.options], "P(goal)"),
+            Series(counts, [o.mean_in_focus_fraction for o in plan.options], "mean in focus"),
+        ],
+        title=f"In-focus coverage, {plan.relief_mm:.1f} mm relief "
+        f"(advice: {plan.n_images} images, {plan.step_mm:.2f} mm step)",
+        x_label="number of images",
+        y_label="probability / fraction",
+        y_range=(0.0, 1.0),
+        guides=[(plan.target_probability, f"P = {plan.target_probability:g}")],
+    )

@@ -195,28 +195,9 @@ def stack_table(plan) -> str:
     return "\n".join(lines)
 
 
-def stack_chart(plan):
-    """RGB chart of the probability and the mean in-focus fraction against the image count."""
-    from mitk_ops.chart import Series, line_chart
-
-    counts = [o.n_images for o in plan.options]
-    return line_chart(
-        [
-            Series(counts, [o.in_focus_probability for o in plan.options], "P(goal)"),
-            Series(counts, [o.mean_in_focus_fraction for o in plan.options], "mean in focus"),
-        ],
-        title=f"In-focus coverage, {plan.relief_mm:.1f} mm relief "
-        f"(advice: {plan.n_images} images, {plan.step_mm:.2f} mm step)",
-        x_label="number of images",
-        y_label="probability / fraction",
-        y_range=(0.0, 1.0),
-        guides=[(plan.target_probability, f"P = {plan.target_probability:g}")],
-    )
-
-
 def run_stack(args: argparse.Namespace) -> int:
     from mitk_ops import __version__
-    from mitk_ops.planning import plan_stack
+    from mitk_ops.planning import coverage_chart, plan_stack
 
     relief, source = _target(args)
     options = _stack_options(args)
@@ -234,7 +215,7 @@ def run_stack(args: argparse.Namespace) -> int:
             "parameters": options,
             "mitk_version": __version__,
         }
-        _write_outputs(args.out, document, {"plan_coverage.png": stack_chart(plan)})
+        _write_outputs(args.out, document, {"plan_coverage.png": coverage_chart(plan)})
     return 0
 
 
@@ -334,53 +315,6 @@ def compression_table(study) -> str:
     return "\n".join(lines)
 
 
-def compression_chart(study):
-    """RGB chart: registration difference and merge PSNR against the rate, both codecs."""
-    import numpy as np
-
-    from mitk_ops.chart import Series, line_chart
-
-    def curves(attribute):
-        out = []
-        for name, results in (("JPEG 2000", study.rates), ("JPEG", study.jpeg)):
-            if results:
-                out.append(
-                    Series(
-                        [r.target_bits_per_pixel for r in results],
-                        [getattr(r, attribute) for r in results],
-                        name,
-                        dashed=name == "JPEG",
-                    )
-                )
-        return out
-
-    registration_curves = curves("registration_diff_px")
-    highest = max(max(s.y) for s in registration_curves)
-    registration = line_chart(
-        registration_curves,
-        title="Registration difference vs uncompressed",
-        x_label="bits per pixel",
-        y_label="px (worst image)",
-        x_log=True,
-        y_range=(0.0, 1.1 * max(highest, study.max_registration_diff_px)),
-        guides=[(study.max_registration_diff_px, f"{study.max_registration_diff_px:g} px")],
-        size=(420, 560),
-    )
-    psnr_curves = curves("merge_psnr_db")
-    top = max(max(s.y) for s in psnr_curves)
-    merge = line_chart(
-        psnr_curves,
-        title="Merged image PSNR vs uncompressed merge",
-        x_label="bits per pixel",
-        y_label="dB",
-        x_log=True,
-        y_range=(min(20.0, min(min(s.y) for s in psnr_curves)), min(top, 100.0) + 2),
-        guides=[(study.min_psnr_db, f"{study.min_psnr_db:g} dB")],
-        size=(420, 560),
-    )
-    return np.hstack([registration, merge])
-
-
 def run_compression(args: argparse.Namespace) -> int:
     from flows.commands._common import StageProgress
     from mitk_ops import __version__
@@ -419,5 +353,5 @@ def run_compression(args: argparse.Namespace) -> int:
             "parameters": options,
             "mitk_version": __version__,
         }
-        _write_outputs(args.out, document, {"plan_compression.png": compression_chart(study)})
+        _write_outputs(args.out, document, {"plan_compression.png": codec_study.study_chart(study)})
     return 0
