@@ -43,6 +43,7 @@ __all__ = [
     "ParallaxProducts",
     "MergeProducts",
     "PublishRecord",
+    "CompressionStudyRecord",
     "StackOutcome",
     "RunReport",
     "canonical_hash",
@@ -364,6 +365,17 @@ class MergeProducts(StepOutput):
     depth_mm: ProductRef | None = Field(None, description="merge/depth_mm.tif, float32 mm")
     sharpness_gain: float
     depth_range_mm: tuple[float, float] | None = None
+
+
+class CompressionStudyRecord(StepOutput):
+    """The on-demand compression study of a stack (`flows.plan`, not a pipeline step)."""
+
+    study: ProductRef = Field(description="plan/compression.json (`mitk plan compression`'s)")
+    chart: ProductRef = Field(description="plan/compression.png")
+    recommended_bits_per_pixel: float | None = Field(
+        None, description="lowest JPEG 2000 rate within the tolerances; None: none tried"
+    )
+    reused: bool = Field(False, description="an existing study under the same key was kept")
 
 
 class PublishRecord(StepOutput):

@@ -140,6 +140,12 @@ class StackPaths:
         return self.dir / "stereo"
 
     @property
+    def plan(self) -> Path:
+        """Planning products: ``compression.json`` and ``compression.png`` (the study of what
+        lossy compression does to this stack's merge, made on demand by `flows.plan`)."""
+        return self.dir / "plan"
+
+    @property
     def previews(self) -> Path:
         """8-bit browser previews and ``previews.json``."""
         return self.dir / "previews"

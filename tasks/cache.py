@@ -50,6 +50,8 @@ ALGORITHM_MODULES: dict[str, tuple[str, str, str]] = {
     "parallax": ("mitk_ops.parallax", "ALGORITHM_VERSION", "parallax-0"),
     "merge": ("mitk_ops.merge", "ALGORITHM_VERSION", "merge-0"),
     "publish": ("tasks.publish", "PUBLISH_VERSION", "publish-1"),
+    # not a pipeline step: the on-demand compression study (flows.plan)
+    "compression": ("mitk_ops.compression", "ALGORITHM_VERSION", "compression-0"),
 }
 
 #: Task arguments that say where to write, not what to compute.

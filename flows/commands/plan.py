@@ -7,7 +7,10 @@
   rovers' ICER's kind of wavelet codec) and JPEG at each rate do to registration, the
   correspondence maps and the merge; ``DIR/plan.json`` and ``DIR/plan_compression.png``.
 
-Both print a table on stdout. Heavy modules are imported inside the commands.
+- ``mitk plan sol --store STORE --rover R --sol N``: the compression study of every stack of
+  a sol of the product store (the `flows.plan` Prefect flow), for the MI Browser's plan page.
+
+They print a table on stdout. Heavy modules are imported inside the commands.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     plan_commands.required = True
     _register_stack(plan_commands)
     _register_compression(plan_commands)
+    _register_sol(plan_commands)
 
 
 def _register_stack(plan_commands: argparse._SubParsersAction) -> None:
@@ -355,3 +359,59 @@ def run_compression(args: argparse.Namespace) -> int:
         }
         _write_outputs(args.out, document, {"plan_compression.png": codec_study.study_chart(study)})
     return 0
+
+
+def _register_sol(plan_commands: argparse._SubParsersAction) -> None:
+    parser = plan_commands.add_parser(
+        "sol",
+        help="run the compression study on every stack of a sol of the store (Prefect flow)",
+        description="Run the compression-study flow: `plan compression` on each stack of the "
+        "sol from its raw/ copies, written to the stack's plan/ folder for the MI Browser's "
+        "plan page. A study made under the same inputs, parameters and algorithm versions "
+        "is kept unless --force.",
+    )
+    parser.add_argument("--store", required=True, type=Path, help="the product store folder")
+    parser.add_argument("--catalog", metavar="URL", help="SQLAlchemy URL of the catalog")
+    parser.add_argument("--rover", required=True, choices=("spirit", "opportunity", "sim"))
+    parser.add_argument("--sol", required=True, type=int)
+    parser.add_argument("--stack", action="append", metavar="ID", help="only these stacks")
+    parser.add_argument("--rates", type=_rates, default=None, metavar="R1,R2,...")
+    parser.add_argument("--codecs", default="jpeg2000,jpeg")
+    parser.add_argument("--force", action="store_true", help="redo studies already made")
+    parser.set_defaults(func=run_sol)
+
+
+def run_sol(args: argparse.Namespace) -> int:
+    from flows.plan import compression_study_flow
+    from store.catalog import Catalog
+
+    # an unknown store is bad input: say so before a flow run is made
+    with Catalog(args.catalog or args.store, create=False):
+        pass
+    state = compression_study_flow(
+        store=str(args.store),
+        rover=args.rover,
+        sol=args.sol,
+        stack_ids=args.stack,
+        rates=args.rates,
+        codecs=[c.strip() for c in args.codecs.split(",") if c.strip()],
+        force=args.force,
+        catalog_url=args.catalog,
+        return_state=True,
+    )
+    result = state.result(raise_on_failure=False)
+    if isinstance(result, BadInputError):
+        raise result
+    if not isinstance(result, dict):
+        print(f"mitk plan sol: the flow run ended {state.type.value}: {result}", file=sys.stderr)
+        return 1
+    for stack_id, outcome in result.items():
+        if "error" in outcome:
+            print(f"{stack_id}: failed: {outcome['error']}")
+        else:
+            kept = " (kept: same inputs and versions)" if outcome["reused"] else ""
+            print(
+                f"{stack_id}: recommended {outcome['recommended_bits_per_pixel']} bpp; "
+                f"{outcome['study']}{kept}"
+            )
+    return 1 if any("error" in o for o in result.values()) else 0
