@@ -147,6 +147,69 @@ class _JsonFileCache:
         return value
 
 
+class _StudyRate(BaseModel):
+    codec: str
+    target_bits_per_pixel: float
+    bits_per_pixel: float
+    registration_diff_px: float
+    map_epe_diff_px: float
+    merge_psnr_db: float
+    high_frequency_loss: float
+    within_tolerances: bool
+
+
+class _StudyDocument(BaseModel):
+    """What the plan page reads of ``plan/compression.json`` (`tasks.plan`)."""
+
+    rates: list[_StudyRate]
+    jpeg: list[_StudyRate] = []
+    recommended_bits_per_pixel: float | None = None
+    max_registration_diff_px: float
+    min_psnr_db: float
+
+
+class _PlanCache:
+    """`plan_stack` advice per depth map, kept until the file changes (the Monte Carlo takes
+    a good fraction of a second)."""
+
+    def __init__(self, max_entries: int = 256):
+        self._entries: dict[Path, _Cached] = {}
+        self._lock = threading.Lock()
+        self._max = max_entries
+
+    def of(self, depth_path: Path):
+        import tifffile
+
+        from mitk_ops.planning import plan_stack, relief_from_depth_map
+
+        st = depth_path.stat()
+        stamp = (st.st_mtime_ns, st.st_size)
+        with self._lock:
+            hit = self._entries.get(depth_path)
+        if hit is not None and hit.stamp == stamp:
+            return hit.value
+        plan = plan_stack(relief_from_depth_map(tifffile.imread(depth_path)))
+        with self._lock:
+            if len(self._entries) >= self._max:
+                self._entries.clear()
+            self._entries[depth_path] = _Cached(stamp, plan)
+        return plan
+
+
+def _taken_step_mm(paths: StackPaths) -> float | None:
+    """Mean camera step of the stack along its axis, from its ``stack.json`` (None if unknown)."""
+    import json
+
+    try:
+        record = json.loads((paths.dir / "stack.json").read_text())
+    except (OSError, ValueError):
+        return None
+    axis = record.get("axis_distance_mm") if isinstance(record, dict) else None
+    if not isinstance(axis, list) or len(axis) < 2:
+        return None
+    return float(abs(axis[-1] - axis[0]) / (len(axis) - 1))
+
+
 def _parse_sol(text: str) -> int:
     # Sols are plain non-negative integers in URLs; anything else is an unknown sol (404).
     if not text.isascii() or not text.isdigit() or len(text) > 7:
@@ -204,6 +267,7 @@ def create_app(store_root: str | Path, *, catalog: Catalog | None = None) -> Fas
     templates = Jinja2Templates(directory=str(HERE / "templates"))
     templates.env.globals.update(sol_dirname=sol_dirname, steps=STEPS)
     records = _JsonFileCache()
+    plans = _PlanCache()
 
     # No OpenAPI/Swagger pages: they load their assets from a CDN, and these machines are offline.
     app = FastAPI(title="MI Browser", docs_url=None, redoc_url=None, openapi_url=None)
@@ -347,6 +411,30 @@ def create_app(store_root: str | Path, *, catalog: Catalog | None = None) -> Fas
             },
         }
         return templates.TemplateResponse(request, "stack.html", context)
+
+    @app.get("/rovers/{rover}/sols/{sol}/stacks/{stack_id}/plan", response_class=HTMLResponse)
+    def plan_page(request: Request, rover: str, sol: str, stack_id: str):
+        stack, paths = known_stack(rover, _parse_sol(sol), stack_id)
+        folder = paths.relative(paths.dir)
+        plan, reason = None, "No depth-from-focus map yet (it needs products with camera models)."
+        depth = resolve_store_file(root, f"{folder}/merge/depth_mm.tif")
+        if depth is not None:
+            try:
+                plan = plans.of(depth)
+            except BadInputError as exc:
+                reason = f"The depth map gives no relief: {exc.problem}"
+        study = records.load(paths.plan / "compression.json", _StudyDocument)
+        chart = resolve_store_file(root, f"{folder}/plan/compression.png")
+        context = {
+            "stack": stack,
+            "stack_url": f"/rovers/{rover}/sols/{stack.sol}/stacks/{stack_id}",
+            "taken_step_mm": _taken_step_mm(paths),
+            "plan": plan,
+            "no_plan_reason": reason,
+            "study": study,
+            "chart_url": f"/files/{folder}/plan/compression.png" if chart else None,
+        }
+        return templates.TemplateResponse(request, "plan.html", context)
 
     # -- data ---------------------------------------------------------------------------
     @app.get("/previews/{rover}/{sol}/{stack_id}/{name}.png")
