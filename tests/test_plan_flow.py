@@ -75,17 +75,20 @@ def test_compression_study_flow_writes_each_stacks_study_and_the_page_shows_it(
     tmp_path, prefect_api
 ):
     from flows.demo import write_demo_downlink
-    from flows.downlink import downlink_flow
+    from flows.downlink import store_settings
     from flows.plan import compression_study_flow
     from mitk_ops.errors import BadInputError
     from store.catalog import Catalog
+    from tasks.ingest import ingest_stack, scan_inbox
 
     demo = write_demo_downlink(
         tmp_path / "inbox", n_rovers=1, n_sols=1, n_stacks=1, n_images=3, binning=4,
         shadow_stacks=0, seed=60,
     )  # fmt: skip
     store = tmp_path / "store"
-    downlink_flow(inbox=str(demo.folder), store=str(store))
+    # the study needs only what ingest stores (raw/ copies, stack.json, the catalog)
+    (job,) = scan_inbox.fn(str(demo.folder)).jobs
+    ingest_stack.fn(job, store_settings(store))
     with Catalog(store) as catalog:
         (stack,) = catalog.stacks("opportunity", 5104)
     results = compression_study_flow(
@@ -110,7 +113,7 @@ def test_compression_study_flow_writes_each_stacks_study_and_the_page_shows_it(
     with TestClient(create_app(store)) as client:
         html = client.get(f"/rovers/opportunity/sols/5104/stacks/{stack.stack_id}/plan").text
         assert 'id="compression-rates"' in html and html.count('data-codec="jpeg2000"') == 2
-        assert 'id="advice"' in html  # PDS3 camera models: depth from focus, so a relief
+        assert 'id="no-depth"' in html  # not merged: no depth-from-focus map yet
         chart = re.search(r'id="compression-chart" src="([^"]+)"', html).group(1)
         response = client.get(chart)
         assert response.status_code == 200 and response.headers["content-type"] == "image/png"

@@ -191,9 +191,9 @@ def test_simulated_arm_error_is_along_the_normal_and_leaves_other_draws_alone():
     zero = simulate_stack(n_images=3, binning=16, seed=5, step_error_mm=0.0)
     assert all(np.array_equal(a, b) for a, b in zip(plain.images, zero.images, strict=True))
     errors = []
-    for seed in range(60):
-        stack = simulate_stack(n_images=4, binning=16, seed=seed, step_mm=2.0, step_error_mm=0.5)
-        commanded = stack.camera_distances_mm[0] - 2.0 * np.arange(4)
+    for seed in range(25):
+        stack = simulate_stack(n_images=8, binning=16, seed=seed, step_mm=2.0, step_error_mm=0.5)
+        commanded = stack.camera_distances_mm[0] - 2.0 * np.arange(8)
         errors.append(np.diff(np.asarray(stack.camera_distances_mm) - commanded))
     # differences of two independent 0.5 mm errors: 0.71 mm RMS
     assert np.std(errors) == pytest.approx(0.5 * np.sqrt(2), rel=0.15)
