@@ -149,10 +149,14 @@ def relief_from_xyz(xyz_m: np.ndarray, *, trim_fraction: float = DEFAULT_TRIM_FR
 
     Examples
     --------
-    >>> ys, xs = np.mgrid[0:50, 0:50] * 1e-3
-    >>> xyz = np.dstack([xs, ys, 1.0 + 0.002 * xs / xs.max()])  # a 2 mm ramp 1 m away
+    >>> ys, xs = np.mgrid[0:50, 0:50]
+    >>> bumps = 0.002 * ((xs + ys) % 2)  # 2 mm up and down, 1 m away
+    >>> xyz = np.dstack([xs * 1e-3, ys * 1e-3, 1.0 + bumps])
     >>> round(relief_from_xyz(xyz, trim_fraction=0.0).relief_mm, 3)
     2.0
+    >>> ramp = np.dstack([xs * 1e-3, ys * 1e-3, 1.0 + 0.002 * xs / 49])  # a tilted plane
+    >>> round(relief_from_xyz(ramp, trim_fraction=0.0).relief_mm, 3)
+    0.0
     """
     xyz = np.asarray(xyz_m, np.float64)
     if xyz.ndim != 3 or xyz.shape[2] != 3:
