@@ -534,7 +534,14 @@ def plan_stack(
         raise BadInputError("arm errors are RMS values: they must be >= 0")
     if bits_per_pixel <= 0:
         raise BadInputError(f"bits per pixel must be > 0, got {bits_per_pixel}")
-    slab = in_focus_slab_mm(blur_diameter_px, camera)
+    if max_images < 1 or trials < 1 or evaluation_trials < 1:
+        raise BadInputError("max_images, trials and evaluation_trials must be >= 1")
+    try:
+        slab = in_focus_slab_mm(blur_diameter_px, camera)
+    except ValueError as exc:
+        raise BadInputError(str(exc)) from None
+    if min(slab) <= 0:
+        raise BadInputError(f"blur diameter must be > 0 px, got {blur_diameter_px}")
     arm = ArmErrorModel(step_error_mm, placement_error_mm)
     errors = arm.draws(trials, max_images + 2, seed)
     options: list[CountOption] = []

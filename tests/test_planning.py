@@ -227,4 +227,7 @@ def test_plan_stack_cli_from_a_depth_map_and_bad_inputs(tmp_path, capsys):
     assert main(["plan", "stack", "--depth-mm", str(tmp_path / "missing.tif")]) == 2
     assert "missing.tif" in capsys.readouterr().err
     assert main(["plan", "stack", "--relief-mm", "-3"]) == 2
+    assert main(["plan", "stack", "--relief-mm", "3", "--blur-px", "500"]) == 2
+    assert main(["plan", "stack", "--relief-mm", "3", "--blur-px", "0"]) == 2
+    assert "blur diameter" in capsys.readouterr().err
     assert not (tmp_path / "plan.json").exists()
