@@ -164,6 +164,7 @@ class _StudyDocument(BaseModel):
     rates: list[_StudyRate]
     jpeg: list[_StudyRate] = []
     recommended_bits_per_pixel: float | None = None
+    borderline: bool = False
     max_registration_diff_px: float
     min_psnr_db: float
 

@@ -52,6 +52,10 @@ CODECS = ("jpeg2000", "jpeg")
 DEFAULT_RATES = (0.5, 1.0, 2.0, 4.0, 8.0)
 DEFAULT_MAX_REGISTRATION_DIFF_PX = 0.05
 DEFAULT_MIN_PSNR_DB = 40.0
+# A rate missing the PSNR tolerance by less than this, or the registration one by less than
+# this fraction of it, is a near miss: the next target may well pass (or the recommended fail).
+NEAR_MISS_DB = 0.5
+NEAR_MISS_FRACTION = 0.1
 # OpenCV hands JPEG 2000 a compression ratio of 1000 / X1000 against the 16-bit container
 _J2K_CONTAINER_BITS = 16
 _HIGH_BAND_CYCLES_PER_PX = (0.25, 0.5)
@@ -263,6 +267,10 @@ class CompressionStudy:
     jpeg_recommended_bits_per_pixel : float or None
     lowest_rate_passes : bool
         The lowest rate tried already meets the tolerances: a lower one may too.
+    borderline : bool
+        The recommendation's confidence is low: the next lower rate misses the tolerances
+        narrowly (`NEAR_MISS_DB`, `NEAR_MISS_FRACTION`), so on another target of the same kind
+        it may pass, and the recommended rate may fail where the margin is as small.
     baseline_converged : bool
         Every image of the uncompressed run converged; when False the comparison describes
         an unreliable registration and should not be trusted.
@@ -273,6 +281,7 @@ class CompressionStudy:
     recommended_bits_per_pixel: float | None
     jpeg_recommended_bits_per_pixel: float | None
     lowest_rate_passes: bool
+    borderline: bool
     baseline_converged: bool
     max_registration_diff_px: float
     min_psnr_db: float
@@ -317,6 +326,17 @@ def compare_runs(baseline, result, reference_index: int) -> dict:
         "merge_psnr_db": psnr(merged, base, valid),
         "high_frequency_loss": high_frequency_loss(merged, base),
     }
+
+
+def near_miss(result: RateResult, max_registration_diff_px: float, min_psnr_db: float) -> bool:
+    """A rate outside the tolerances by a small margin only."""
+    if result.within_tolerances:
+        return False
+    psnr_close = result.merge_psnr_db >= min_psnr_db - NEAR_MISS_DB
+    registration_close = result.registration_diff_px <= max_registration_diff_px * (
+        1 + NEAR_MISS_FRACTION
+    )
+    return bool(psnr_close and registration_close)
 
 
 def recommend(results: Sequence[RateResult]) -> float | None:
@@ -441,12 +461,15 @@ def compression_study(
                 )
     j2k = studied["jpeg2000"]
     recommended = recommend(j2k)
+    below = [r for r in j2k if recommended is not None and r.target_bits_per_pixel < recommended]
+    borderline = bool(below) and near_miss(below[-1], max_registration_diff_px, min_psnr_db)
     return CompressionStudy(
         rates=j2k,
         jpeg=studied["jpeg"],
         recommended_bits_per_pixel=recommended,
         jpeg_recommended_bits_per_pixel=recommend(studied["jpeg"]) if studied["jpeg"] else None,
         lowest_rate_passes=recommended is not None and recommended == rates[0],
+        borderline=borderline,
         baseline_converged=all(r.converged for r in baseline.registrations),
         max_registration_diff_px=max_registration_diff_px,
         min_psnr_db=min_psnr_db,

@@ -15,11 +15,14 @@ import tifffile
 
 from flows.cli import main
 from mitk_ops.compression import (
+    RateResult,
     compare_runs,
     compress_jpeg,
     compress_jpeg2000,
     compression_study,
     high_frequency_loss,
+    near_miss,
+    recommend,
 )
 from mitk_ops.errors import BadInputError
 from mitk_ops.process import process_stack
@@ -137,3 +140,18 @@ def test_plan_compression_cli_names_bad_files(tmp_path, capsys):
     argv = ["plan", "compression", str(tmp_path / "a.tif"), str(tmp_path / "a.tif")]
     assert main([*argv, "--codecs", "ecw"]) == 2
     assert "ecw" in capsys.readouterr().err
+
+
+def _rate(bpp, registration_px, psnr_db):
+    within = registration_px <= 0.05 and psnr_db >= 40
+    return RateResult("jpeg2000", bpp, bpp, False, psnr_db, registration_px, 0.0, psnr_db, 0.0,
+                      within)  # fmt: skip
+
+
+def test_recommendation_is_the_lowest_rate_from_which_every_higher_one_passes():
+    results = [_rate(0.5, 0.04, 39.8), _rate(1, 0.06, 41), _rate(2, 0.02, 44), _rate(4, 0.01, 50)]
+    assert recommend(results) == 2  # 1 bpp passes PSNR but not registration
+    assert recommend([_rate(1, 0.2, 30)]) is None
+    assert near_miss(results[0], 0.05, 40.0)  # 0.2 dB short
+    assert not near_miss(_rate(0.5, 0.04, 38.0), 0.05, 40.0)
+    assert not near_miss(results[2], 0.05, 40.0)  # passing is no miss

@@ -314,6 +314,16 @@ def compression_table(study) -> str:
     if study.jpeg:
         jpeg = study.jpeg_recommended_bits_per_pixel
         lines.append(f"JPEG would need: {'none of the rates' if jpeg is None else f'{jpeg:g} bpp'}")
+    if study.borderline:
+        below = max(
+            r.target_bits_per_pixel
+            for r in study.rates
+            if r.target_bits_per_pixel < study.recommended_bits_per_pixel
+        )
+        lines.append(
+            f"borderline: {below:g} bpp misses the tolerances only narrowly; on other "
+            "targets the recommendation may move by one rate"
+        )
     if not study.baseline_converged:
         lines.append("warning: the uncompressed run did not converge for every image")
     return "\n".join(lines)
