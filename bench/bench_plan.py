@@ -6,7 +6,8 @@
    ``mitk plan compression IMG... --rates 0.5,1,2,4,8`` (JPEG 2000 and JPEG, shadows and
    parallax on: the full path) in a fresh process, median of the repeats; the peer timed in the
    same run is ``mitk merge`` on the same files (one register -> parallax -> merge), so the
-   ratio says how many merges' worth the study costs (11 runs: uncompressed + 2 codecs x 5).
+   ratio says how many merges' worth the study costs (the uncompressed run + 2 codecs x 5
+   rates, less the rates where JPEG 2000 is lossless). Also with ``--codecs jpeg2000``.
    Target: <= 60 s on this 2-core machine.
 2. The recommended JPEG 2000 rate on stacks of other seeds (validation seeds, never looked
    at while building), with the registration difference and merge PSNR at each rate: the
@@ -62,30 +63,39 @@ def main() -> None:
 
     os.chdir(root)  # `python -m flows.cli` runs this checkout
 
+    variants = {"both codecs": [], "JPEG 2000 only": ["--codecs", "jpeg2000"]}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         paths = write_stack(folder, seed=13, binning=binning)
-        study_times, merge_times = [], []
+        times: dict[str, list[float]] = {name: [] for name in ["merge", *variants]}
         for _ in range(args.repeats):
-            merge_times.append(timed(["merge", *paths, "--out", str(folder / "m.tif"), "--quiet"]))
-            study_times.append(
-                timed(
-                    ["plan", "compression", *paths, "--rates", RATES, "--out", str(folder / "s")]
-                    + ["--quiet"]
+            for name, extra in variants.items():
+                # a merge right before each study: the ratio compares like with like
+                times["merge"].append(
+                    timed(["merge", *paths, "--out", str(folder / "m.tif"), "--quiet"])
                 )
-            )
-        study = json.loads((folder / "s" / "plan.json").read_text())
-    study_s, merge_s = statistics.median(study_times), statistics.median(merge_times)
+                out = folder / name.replace(" ", "_")
+                times[name].append(
+                    timed(
+                        ["plan", "compression", *paths, "--rates", RATES, "--out", str(out)]
+                        + extra
+                        + ["--quiet"]
+                    )
+                )
+        study = json.loads((folder / "both_codecs" / "plan.json").read_text())
+    merge_s = statistics.median(times["merge"])
     print(
-        f"plan compression, 5 x {args.size}^2, rates {RATES}, JPEG 2000 + JPEG: "
-        f"median {study_s:.1f} s of {args.repeats} (target <= 60 s); mitk merge {merge_s:.1f} s; "
-        f"ratio {study_s / merge_s:.1f} merges"
+        f"plan compression, 5 x {args.size}^2, rates {RATES} (target <= 60 s), median of "
+        f"{args.repeats}; mitk merge {merge_s:.1f} s (timed before each study)"
     )
+    for name in variants:
+        study_s = statistics.median(times[name])
+        print(f"  {name:15s} {study_s:6.1f} s = {study_s / merge_s:4.1f} merges")
     print(
-        f"  inside: compress {study['timings_s']['compress']:.1f} s, process "
+        f"  inside (both codecs): compress {study['timings_s']['compress']:.1f} s, process "
         f"{study['timings_s']['process']:.1f} s; recommended "
         f"{study['recommended_bits_per_pixel']} bpp (JPEG "
-        f"{study['jpeg_recommended_bits_per_pixel']})"
+        f"{study['jpeg_recommended_bits_per_pixel']}), borderline {study['borderline']}"
     )
 
     from mitk_ops.compression import compression_study
@@ -105,7 +115,8 @@ def main() -> None:
             f"{r.merge_psnr_db:.1f} dB {r.high_frequency_loss:+.2f} hf"
             for r in result.rates
         )
-        print(f"  seed {seed}: {cells} -> {result.recommended_bits_per_pixel} bpp")
+        flag = " (borderline)" if result.borderline else ""
+        print(f"  seed {seed}: {cells} -> {result.recommended_bits_per_pixel} bpp{flag}")
     valid = [r for r in recommended if r is not None]
     spread = f"{min(valid):g}..{max(valid):g}" if valid else "none"
     print(f"  recommended: {recommended} (spread {spread} bpp)")
