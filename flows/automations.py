@@ -59,8 +59,9 @@ def heartbeat_seconds(environ: MutableMapping[str, str] | None = None) -> int:
     except ValueError:
         raise BadInputError(f"{HEARTBEAT_ENV}={value!r} is not a number of seconds") from None
     if seconds < 30:
-        raise BadInputError(f"{HEARTBEAT_ENV}={seconds}: Prefect's heartbeats are at least 30 s "
-                            "apart")
+        raise BadInputError(
+            f"{HEARTBEAT_ENV}={seconds}: Prefect's heartbeats are at least 30 s apart"
+        )
     return seconds
 
 
@@ -91,8 +92,10 @@ def zombie_run_automation(heartbeat_s: int) -> Any:
     window = timedelta(seconds=MISSED_HEARTBEATS * int(heartbeat_s))
     return Automation(
         name=ZOMBIE_AUTOMATION,
-        description=(f"A mitk flow run that sent no heartbeat for {window.seconds} s and did "
-                     "not end has lost its process: mark it Crashed (then Retry or rerun)."),
+        description=(
+            f"A mitk flow run that sent no heartbeat for {window.seconds} s and did "
+            "not end has lost its process: mark it Crashed (then Retry or rerun)."
+        ),
         trigger=EventTrigger(
             after={"prefect.flow-run.heartbeat"},
             expect={
@@ -103,21 +106,25 @@ def zombie_run_automation(heartbeat_s: int) -> Any:
                 "prefect.flow-run.Crashed",
             },
             match=ResourceSpecification({"prefect.resource.id": ["prefect.flow-run.*"]}),
-            match_related=ResourceSpecification({
-                "prefect.resource.role": "tag",
-                "prefect.resource.id": f"prefect.tag.{RUN_TAG}",
-            }),
+            match_related=ResourceSpecification(
+                {
+                    "prefect.resource.role": "tag",
+                    "prefect.resource.id": f"prefect.tag.{RUN_TAG}",
+                }
+            ),
             for_each={"prefect.resource.id"},
             posture=Posture.Proactive,
             threshold=1,
             within=window,
         ),
-        actions=[ChangeFlowRunState(
-            state=StateType.CRASHED,
-            message=f"No heartbeat for {window.seconds} s: the run's process is gone "
-                    "(killed, out of memory, machine lost). Its finished work is kept; "
-                    "Retry or rerun to finish the rest.",
-        )],
+        actions=[
+            ChangeFlowRunState(
+                state=StateType.CRASHED,
+                message=f"No heartbeat for {window.seconds} s: the run's process is gone "
+                "(killed, out of memory, machine lost). Its finished work is kept; "
+                "Retry or rerun to finish the rest.",
+            )
+        ],
     )
 
 
@@ -143,8 +150,11 @@ def ensure_zombie_automation(heartbeat_s: int) -> Any:
         return wanted.create()
     if existing.trigger.within > wanted.trigger.within:
         wanted.trigger.within = existing.trigger.within
-    if (existing.trigger.model_dump() == wanted.trigger.model_dump()
-            and existing.actions == wanted.actions and existing.enabled):
+    if (
+        existing.trigger.model_dump() == wanted.trigger.model_dump()
+        and existing.actions == wanted.actions
+        and existing.enabled
+    ):
         return existing
     wanted.id = existing.id
     wanted.update()

@@ -108,18 +108,20 @@ def backfill_flow(
     wanted = parse_sols(sols)
     settings = store_settings(store, catalog_url, results_dir)
     catalog = open_catalog(settings)
-    report = RunReport(flow="backfill", started_at=datetime.now(UTC), store=settings.root,
-                       inbox=archive)
+    report = RunReport(
+        flow="backfill", started_at=datetime.now(UTC), store=settings.root, inbox=archive
+    )
     stale = {step: n for step, n in mark_stale_steps(catalog).items() if n}
     if stale:
-        report.notes.append("marked stale (older algorithm version): "
-                            + ", ".join(f"{step} x{n}" for step, n in stale.items()))
+        report.notes.append(
+            "marked stale (older algorithm version): "
+            + ", ".join(f"{step} x{n}" for step, n in stale.items())
+        )
     needed = catalog.sols_needing_work(rover, wanted, force=force)
     done = sorted(set(wanted) - set(needed))
     if done:
         report.notes.append(f"{len(done)} sol(s) already done, skipped: {_ranges(done)}")
-    logger.info("%s sols %s: %d need work, %d done", rover, _ranges(wanted), len(needed),
-                len(done))
+    logger.info("%s sols %s: %d need work, %d done", rover, _ranges(wanted), len(needed), len(done))
 
     jobs: dict[str, StackJob] = {}
     if archive and needed:
@@ -136,16 +138,23 @@ def backfill_flow(
             try:
                 jobs[stack.stack_id] = job_from_store(settings, rover, sol, stack.stack_id)
             except BadInputError as exc:
-                report.notes.append(f"stack {stack.stack_id}: cannot rebuild from the store: "
-                                    f"{exc}")
+                report.notes.append(f"stack {stack.stack_id}: cannot rebuild from the store: {exc}")
     with_data = {job.sol for job in jobs.values()}
     missing = [sol for sol in needed if sol not in with_data and catalog.sol(rover, sol) is None]
     if missing:
-        report.notes.append(f"no data for sol(s) {_ranges(missing)} in the store"
-                            + (" or the archive" if archive else " (give an archive)"))
+        report.notes.append(
+            f"no data for sol(s) {_ranges(missing)} in the store"
+            + (" or the archive" if archive else " (give an archive)")
+        )
     ordered = sorted(jobs.values(), key=lambda j: (j.sol, j.stack_id))
-    report.stacks = run_stacks(ordered, settings, PipelineParameters(shadow=shadow),
-                               force=force, max_in_flight=max(1, concurrency), label="backfill")
+    report.stacks = run_stacks(
+        ordered,
+        settings,
+        PipelineParameters(shadow=shadow),
+        force=force,
+        max_in_flight=max(1, concurrency),
+        label="backfill",
+    )
     for sol in sorted(with_data):
         catalog.record_sol(rover, sol)
     report.sols = [(rover, sol) for sol in sorted(with_data)]

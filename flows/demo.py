@@ -73,8 +73,14 @@ def _sclk(rover: str, sol: int, seconds: float) -> float:
 
 
 def _file_name(rover: str, sol: int, seconds: float, sequence_id: str) -> str:
-    stem = names.format_filename(rover=rover, camera="MI", sclk=_sclk(rover, sol, seconds),
-                                 site=_SITE, position=_POSITION, sequence_id=sequence_id)
+    stem = names.format_filename(
+        rover=rover,
+        camera="MI",
+        sclk=_sclk(rover, sol, seconds),
+        site=_SITE,
+        position=_POSITION,
+        sequence_id=sequence_id,
+    )
     return stem + ".IMG"
 
 
@@ -132,8 +138,13 @@ def write_demo_downlink(
     for k in range(n_stacks):
         rover, sol = slots[k % len(slots)]
         shadow = (1,) if 1 <= k <= shadow_stacks else ()
-        sim = simulate_stack(n_images=n_images, relief_mm=relief_mm, binning=binning,
-                             seed=seed + k, shadow_images=shadow)
+        sim = simulate_stack(
+            n_images=n_images,
+            relief_mm=relief_mm,
+            binning=binning,
+            seed=seed + k,
+            shadow_images=shadow,
+        )
         sequence_id = f"p{2901 + k}"
         # Each stack on its own spot of the rover frame, 10 cm apart.
         base_m = np.array([0.9, -0.1 + 0.1 * k, 0.2])
@@ -145,16 +156,34 @@ def write_demo_downlink(
             rotation = sim.rotations[i]  # world -> camera; the simulator's world = rover axes
             model = mi_like_camera_model(
                 base_m + np.asarray(sim.camera_centres_mm[i]) / 1000.0,
-                axis=rotation[2], right=rotation[0], size=size,
+                axis=rotation[2],
+                right=rotation[0],
+                size=size,
                 reference_index=[_SITE, _POSITION, i, 0, 0],
             )
-            write_product(folder / rel, np.asarray(image), rover=rover, sol=sol,
-                          sclk=_sclk(rover, sol, seconds), sequence_id=sequence_id,
-                          site=_SITE, position=_POSITION, idd_counter=i, camera_model=model)
+            write_product(
+                folder / rel,
+                np.asarray(image),
+                rover=rover,
+                sol=sol,
+                sclk=_sclk(rover, sol, seconds),
+                sequence_id=sequence_id,
+                site=_SITE,
+                position=_POSITION,
+                idd_counter=i,
+                camera_model=model,
+            )
             members.append(rel)
-        demo.stacks.append(DemoStack(rover=rover, sol=sol, sequence_id=sequence_id,
-                                     members=members, shadow_images=shadow,
-                                     truth=sim if keep_truth else None))
+        demo.stacks.append(
+            DemoStack(
+                rover=rover,
+                sol=sol,
+                sequence_id=sequence_id,
+                members=members,
+                shadow_images=shadow,
+                truth=sim if keep_truth else None,
+            )
+        )
     demo.corrupt.append(_write_corrupt(folder, demo.stacks[0], seed))
     return demo
 

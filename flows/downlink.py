@@ -81,8 +81,9 @@ def store_settings(
         try:
             retry_delays_s = [float(v) for v in text.split(",")] if text else []
         except ValueError:
-            raise BadInputError(f"${RETRY_DELAYS_ENV} must be seconds separated by commas, "
-                                f"got {text!r}") from None
+            raise BadInputError(
+                f"${RETRY_DELAYS_ENV} must be seconds separated by commas, got {text!r}"
+            ) from None
         retries = len(retry_delays_s) if retries is None else retries
     if retries is not None:
         extra["retries"] = retries
@@ -151,8 +152,15 @@ def _failed_outcome(job: StackJob, state: Any, store: StoreSettings) -> StackOut
             failed_step, error = summary.failed_step, summary.error or error
     except Exception:
         pass
-    return StackOutcome(stack_id=job.stack_id, rover=job.rover, sol=job.sol, status="failed",
-                        failed_step=failed_step, error=error, n_images=len(job.members))
+    return StackOutcome(
+        stack_id=job.stack_id,
+        rover=job.rover,
+        sol=job.sol,
+        status="failed",
+        failed_step=failed_step,
+        error=error,
+        n_images=len(job.members),
+    )
 
 
 def run_stacks(
@@ -214,15 +222,19 @@ def run_stacks(
         else:
             outcomes[position] = _failed_outcome(job, state, store)
             outcome = outcomes[position]
-            logger.error("stack %s failed%s: %s", job.stack_id,
-                         f" at {outcome.failed_step}" if outcome.failed_step else "",
-                         outcome.error)
+            logger.error(
+                "stack %s failed%s: %s",
+                job.stack_id,
+                f" at {outcome.failed_step}" if outcome.failed_step else "",
+                outcome.error,
+            )
         if progress_id is not None:
             n_done = len(outcomes)
             n_failed = sum(o.status == "failed" for o in outcomes.values())
             try:
                 update_progress_artifact(
-                    progress_id, 100.0 * n_done / max(total, 1),
+                    progress_id,
+                    100.0 * n_done / max(total, 1),
                     description=f"{n_done} of {total} stack(s) processed, {n_failed} failed",
                 )
             except Exception as exc:
@@ -243,25 +255,44 @@ def summary_markdown(report: RunReport, title: str) -> str:
             computed = ", ".join(k for k, v in s.steps.items() if v == "computed") or "-"
             gain = f"{s.sharpness_gain:.3f}" if s.sharpness_gain is not None else "-"
             parallax = f"{s.max_parallax_px:.2f}" if s.max_parallax_px is not None else "-"
-            error = (f"{s.failed_step}: {s.error}" if s.failed_step else s.error or "")
+            error = f"{s.failed_step}: {s.error}" if s.failed_step else s.error or ""
             error = error.replace("|", "/")
-            lines.append(f"| {s.stack_id} | {s.rover} | {s.sol} | {s.n_images} | "
-                         f"**{s.status}** | {computed} | {gain} | {parallax} | {error} |")
+            lines.append(
+                f"| {s.stack_id} | {s.rover} | {s.sol} | {s.n_images} | "
+                f"**{s.status}** | {computed} | {gain} | {parallax} | {error} |"
+            )
+        lines.append("")
+    flagged = [s for s in report.stacks if s.flagged_images]
+    if flagged:
+        lines += ["## Flagged images (left out of their stack's products)", ""]
+        lines += [
+            f"- `{s.stack_id}` image {index}: {reason}"
+            for s in flagged
+            for index, reason in s.flagged_images.items()
+        ]
         lines.append("")
     if report.failed:
         lines += ["## Failed stacks", ""]
-        lines += [f"- `{s.stack_id}` failed at **{s.failed_step or '?'}**: {s.error}"
-                  for s in report.failed]
-        lines += ["", "Fix the cause, then press **Retry** on this flow run: finished work is "
-                  "reused from the cache, only the failed steps run again.", ""]
+        lines += [
+            f"- `{s.stack_id}` failed at **{s.failed_step or '?'}**: {s.error}"
+            for s in report.failed
+        ]
+        lines += [
+            "",
+            "Fix the cause, then press **Retry** on this flow run: finished work is "
+            "reused from the cache, only the failed steps run again.",
+            "",
+        ]
     if report.quarantine:
         lines += ["## Quarantined files", ""]
         lines += [f"- `{q.path}`: {q.reason}" for q in report.quarantine]
         lines.append("")
     if report.skipped:
         lines += ["## Not processed", ""]
-        lines += [f"- `{s.stack_id}` ({s.kind}, {len(s.members)} file(s)): {s.reason}"
-                  for s in report.skipped]
+        lines += [
+            f"- `{s.stack_id}` ({s.kind}, {len(s.members)} file(s)): {s.reason}"
+            for s in report.skipped
+        ]
         lines.append("")
     if report.notes:
         lines += ["## Notes", ""] + [f"- {note}" for note in report.notes] + [""]
@@ -284,16 +315,15 @@ def finish_run(report: RunReport, title: str, key: str) -> Any:
     path = Path(report.store) / REPORTS_DIR / f"{stamp}-{report.flow}.json"
     write_bytes_atomic(path, encode_json(report))
     try:
-        create_markdown_artifact(summary_markdown(report, title), key=key,
-                                 description=report.summary_line())
+        create_markdown_artifact(
+            summary_markdown(report, title), key=key, description=report.summary_line()
+        )
     except Exception as exc:
         logger.warning("no summary artifact: %s", short_error(exc))
     logger.info("%s (report %s)", report.summary_line(), path)
     if not report.failed:
         return report
-    reasons = "; ".join(
-        f"{s.stack_id} at {s.failed_step or '?'}: {s.error}" for s in report.failed
-    )
+    reasons = "; ".join(f"{s.stack_id} at {s.failed_step or '?'}: {s.error}" for s in report.failed)
     message = f"{len(report.failed)} of {len(report.stacks)} stack(s) failed: {reasons}"
     if len(message) > _MESSAGE_LIMIT:
         message = message[: _MESSAGE_LIMIT - 3] + "..."
@@ -338,13 +368,17 @@ def downlink_flow(
     downlink: Downlink = scan_inbox(inbox)
     if downlink.quarantine:
         quarantine_files(downlink.quarantine, settings)
-    report.stacks = run_stacks(downlink.jobs, settings, PipelineParameters(shadow=shadow),
-                               force=force, label="downlink")
+    report.stacks = run_stacks(
+        downlink.jobs, settings, PipelineParameters(shadow=shadow), force=force, label="downlink"
+    )
     catalog = open_catalog(settings)
     for rover, sol in downlink.sols:
         catalog.record_sol(rover, sol)
     report.inbox = downlink.inbox
     report.skipped, report.quarantine, report.sols = (
-        downlink.skipped, downlink.quarantine, downlink.sols)
+        downlink.skipped,
+        downlink.quarantine,
+        downlink.sols,
+    )
     report.wall_s = time.perf_counter() - started
     return finish_run(report, f"Downlink {downlink.inbox}", key="downlink-summary")

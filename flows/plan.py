@@ -58,8 +58,14 @@ def compression_study_flow(
     results: dict[str, dict] = {}
     for stack_id in stack_ids or known:
         state = study_stack_compression(
-            rover, sol, stack_id, settings, list(rates or DEFAULT_RATES),
-            list(codecs or CODECS), force, return_state=True,
+            rover,
+            sol,
+            stack_id,
+            settings,
+            list(rates or DEFAULT_RATES),
+            list(codecs or CODECS),
+            force,
+            return_state=True,
         )
         if state.is_completed():
             record = state.result()
@@ -68,8 +74,12 @@ def compression_study_flow(
                 "study": record.study.path,
                 "reused": record.reused,
             }
-            logger.info("stack %s: recommended %s bpp%s", stack_id,
-                        record.recommended_bits_per_pixel, " (kept)" if record.reused else "")
+            logger.info(
+                "stack %s: recommended %s bpp%s",
+                stack_id,
+                record.recommended_bits_per_pixel,
+                " (kept)" if record.reused else "",
+            )
         else:
             error = state.result(raise_on_failure=False)
             results[stack_id] = {"error": short_error(error)}

@@ -49,11 +49,14 @@ def reprocess_stack_flow(
     report = RunReport(flow="reprocess-stack", started_at=datetime.now(UTC), store=settings.root)
     stale = {step: n for step, n in mark_stale_steps(catalog).items() if n}
     if stale:
-        report.notes.append("marked stale (older algorithm version): "
-                            + ", ".join(f"{step} x{n}" for step, n in stale.items()))
+        report.notes.append(
+            "marked stale (older algorithm version): "
+            + ", ".join(f"{step} x{n}" for step, n in stale.items())
+        )
     job = job_from_store(settings, summary.rover, summary.sol, stack_id)
-    report.stacks = run_stacks([job], settings, PipelineParameters(shadow=shadow), force=force,
-                               label="reprocess")
+    report.stacks = run_stacks(
+        [job], settings, PipelineParameters(shadow=shadow), force=force, label="reprocess"
+    )
     report.sols = [(summary.rover, summary.sol)]
     report.wall_s = time.perf_counter() - started
     return finish_run(report, f"Reprocess {stack_id}", key="reprocess-summary")

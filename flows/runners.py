@@ -78,7 +78,7 @@ def parse_runner(spec: str | None) -> tuple[str, str | None]:
         return spec, None
     for prefix in ("dask://", "tcp://"):
         if spec.startswith(prefix):
-            host_port = spec[len(prefix):]
+            host_port = spec[len(prefix) :]
             host, _, port = host_port.rpartition(":")
             if host and port.isdigit() and 0 < int(port) < 65536:
                 return "dask", f"tcp://{host}:{port}"
@@ -105,12 +105,16 @@ def install_zombie_automation() -> bool:
     from flows.automations import ensure_zombie_automation, heartbeat_seconds
 
     try:
-        ensure_zombie_automation(get_current_settings().flows.heartbeat_frequency
-                                 or heartbeat_seconds())
+        ensure_zombie_automation(
+            get_current_settings().flows.heartbeat_frequency or heartbeat_seconds()
+        )
     except Exception as exc:  # noqa: BLE001 - a missing safety net must not stop the run
-        print(f"mitk: warning: could not install the automation that marks killed runs "
-              f"Crashed ({type(exc).__name__}: {exc}); such runs stay Running until "
-              "cancelled", file=sys.stderr)
+        print(
+            f"mitk: warning: could not install the automation that marks killed runs "
+            f"Crashed ({type(exc).__name__}: {exc}); such runs stay Running until "
+            "cancelled",
+            file=sys.stderr,
+        )
         return False
     return True
 
@@ -276,11 +280,13 @@ def local_prefect_server(
     env = dict(os.environ)
     for name in ("PREFECT_API_URL", "PREFECT_UI_API_URL"):
         env.pop(name, None)
-    env.update({
-        "PREFECT_HOME": str(home),
-        "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
-        "PREFECT_UI_API_URL": f"http://{host}:{port}/api",
-    })
+    env.update(
+        {
+            "PREFECT_HOME": str(home),
+            "PREFECT_SERVER_ANALYTICS_ENABLED": "false",
+            "PREFECT_UI_API_URL": f"http://{host}:{port}/api",
+        }
+    )
     if database_url:
         env["PREFECT_API_DATABASE_CONNECTION_URL"] = database_url
     prefect = shutil.which("prefect", path=str(Path(sys.executable).parent)) or "prefect"
@@ -288,7 +294,10 @@ def local_prefect_server(
     log = open(log_path, "ab")  # the child keeps writing to it; our copy is closed below
     process = subprocess.Popen(
         [prefect, "server", "start", "--host", host, "--port", str(port)],
-        stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        env=env,
+        start_new_session=True,
     )
     log.close()
     server = LocalPrefectServer(host, port, home, process, log_path, env)

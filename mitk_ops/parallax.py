@@ -16,7 +16,7 @@ level's) instead of noise.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -49,6 +49,14 @@ class ParallaxResult:
     confidence : (H, W) float32
         0..1: how well the local texture pins the correspondence (1 = as good as the median
         textured pixel). Low-confidence pixels carry smoothed/filled values.
+    residual_dn, homography_residual_dn : float
+        Robust RMS (1.4826 MAD, DN) of ``I_ref - (gain I_img(map) + offset)`` through this
+        map and through the homography alone (see `warp_residual`).
+    flags : list of str
+        Why the map is not trusted (`check_stack_parallax`); empty when it is.
+    notes : list of str
+        What the check changed without distrusting the image (a map replaced by the
+        homography's where the correlation made the alignment worse).
     iterations : list of int
         Correlation iterations per pyramid level (coarse to fine).
     final_update_px : float
@@ -60,12 +68,21 @@ class ParallaxResult:
     confidence: np.ndarray
     iterations: list[int]
     final_update_px: float
+    residual_dn: float = 0.0
+    homography_residual_dn: float = 0.0
+    flags: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
 
     @classmethod
     def identity(cls, shape: tuple[int, int]) -> ParallaxResult:
         """The reference's own result: the identity map, no parallax, full confidence."""
         grid = homography_grid(np.eye(3), shape)
         return cls(grid, np.zeros_like(grid), np.ones(shape, np.float32), [], 0.0)
+
+    @property
+    def trusted(self) -> bool:
+        """No flag: the map may be merged."""
+        return not self.flags
 
     @property
     def magnitude(self) -> np.ndarray:
@@ -364,6 +381,86 @@ def _normalise_confidence(curvature: np.ndarray) -> np.ndarray:
     return np.clip(curvature / max(reference_level, 1e-12), 0.0, 1.0).astype(np.float32)
 
 
+# A map whose residual exceeds the homography's by this factor made things worse; one whose
+# residual exceeds the median of the stack's other maps by NEIGHBOUR_RESIDUAL_RATIO is an outlier.
+WORSE_THAN_HOMOGRAPHY = 1.15
+NEIGHBOUR_RESIDUAL_RATIO = 3.0
+
+
+def warp_residual(
+    reference: np.ndarray,
+    image: np.ndarray,
+    correspondence_map: np.ndarray,
+    gain: float,
+    offset: float,
+    *,
+    sigma_px: float = 1.5,
+) -> float:
+    """Robust RMS (DN) of ``I_ref - (gain I_img(map) + offset)`` over the pixels the map sees.
+
+    Both images are low-passed by `sigma_px` first, so that sensor noise and the finest
+    defocus differences count less than misplaced texture. The scale is 1.4826 x the median
+    absolute residual, so a shadow or a dust grain cannot dominate it.
+
+    Parameters
+    ----------
+    reference, image : (H, W) arrays (DN)
+    correspondence_map : (H, W, 2) float32
+    gain, offset : float
+        Photometry from registration.
+    sigma_px : float
+
+    Returns
+    -------
+    residual : float
+        DN; inf when the map sees nothing.
+    """
+    ref = cv2.GaussianBlur(np.asarray(reference, np.float32), (0, 0), sigma_px)
+    img = cv2.GaussianBlur(np.asarray(image, np.float32), (0, 0), sigma_px)
+    seen = np.isfinite(correspondence_map[..., 0])
+    if not seen.any():
+        return float("inf")
+    mx = np.where(seen, correspondence_map[..., 0], -1).astype(np.float32)
+    my = np.where(seen, correspondence_map[..., 1], -1).astype(np.float32)
+    warped = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    residual = (ref - (gain * warped + offset))[seen]
+    return float(1.4826 * np.median(np.abs(residual - np.median(residual))))
+
+
+def check_stack_parallax(results: list[ParallaxResult], reference_index: int) -> None:
+    """Fall back to the homography where a map made the alignment worse; flag outliers.
+
+    A map whose residual exceeds its homography's by `WORSE_THAN_HOMOGRAPHY` is replaced by
+    the homography's map (noted). A map whose residual is over `NEIGHBOUR_RESIDUAL_RATIO`
+    times the median of the stack's other maps is flagged: its image must not be merged.
+
+    Parameters
+    ----------
+    results : list of ParallaxResult
+        With ``residual_dn`` and ``homography_residual_dn`` set; changed in place.
+    reference_index : int
+    """
+    others = [i for i in range(len(results)) if i != reference_index]
+    for i in others:
+        r = results[i]
+        if r.residual_dn > WORSE_THAN_HOMOGRAPHY * max(r.homography_residual_dn, 1e-6):
+            # the correlation made things worse (a flat or featureless target): the
+            # homography alone is the better map, and the image stays in the merge
+            r.notes.append(
+                f"parallax map discarded: it left {r.residual_dn:.1f} DN residual, the "
+                f"homography alone {r.homography_residual_dn:.1f} DN"
+            )
+            r.correspondence_map = r.correspondence_map - r.parallax
+            r.parallax = np.where(np.isfinite(r.parallax), 0.0, r.parallax).astype(np.float32)
+            r.residual_dn = r.homography_residual_dn
+        rest = [results[j].residual_dn for j in others if j != i]
+        if rest and r.residual_dn > NEIGHBOUR_RESIDUAL_RATIO * max(float(np.median(rest)), 1e-6):
+            r.flags.append(
+                f"parallax residual {r.residual_dn:.1f} DN is over {NEIGHBOUR_RESIDUAL_RATIO:g}x "
+                f"the other images' median ({float(np.median(rest)):.1f} DN)"
+            )
+
+
 def estimate_stack_parallax(
     images: list[np.ndarray],
     registrations: list,
@@ -387,6 +484,12 @@ def estimate_stack_parallax(
         Threads working on images at once (default: one per core).
     **options
         Passed to `estimate_parallax`.
+
+    Returns
+    -------
+    list of ParallaxResult
+        In stack order; every map's residual is measured and doubtful maps are flagged
+        (`check_stack_parallax`): their images must not be merged.
     """
     reference = np.asarray(images[reference_index], np.float32)
 
@@ -394,7 +497,7 @@ def estimate_stack_parallax(
         if i == reference_index:
             return ParallaxResult.identity(reference.shape)
         reg = registrations[i]
-        return estimate_parallax(
+        result = estimate_parallax(
             reference,
             images[i],
             reg.homography_ref_to_img,
@@ -403,6 +506,19 @@ def estimate_stack_parallax(
             weights_ref=weights_ref,
             **options,
         )
+        result.residual_dn = warp_residual(
+            reference, images[i], result.correspondence_map, reg.gain, reg.offset
+        )
+        result.homography_residual_dn = warp_residual(
+            reference,
+            images[i],
+            result.correspondence_map - result.parallax,
+            reg.gain,
+            reg.offset,
+        )
+        return result
 
     results = map_in_threads(one, list(range(len(images))), workers=workers, progress=progress)
-    return [results[i] for i in range(len(images))]
+    ordered = [results[i] for i in range(len(images))]
+    check_stack_parallax(ordered, reference_index)
+    return ordered

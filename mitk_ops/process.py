@@ -100,9 +100,19 @@ class StackResult:
 
     @property
     def excluded(self) -> list[int]:
-        """Images left out of the merge (see their registrations' flags)."""
+        """Images left out of the merge (see `reasons`)."""
         used = set(self.used if self.used is not None else range(len(self.registrations)))
         return [i for i in range(len(self.registrations)) if i not in used]
+
+    def reasons(self) -> dict[int, str]:
+        """Why each left-out image was left out (registration and parallax flags)."""
+        out = {}
+        for i in self.excluded:
+            flags = list(self.registrations[i].flags)
+            if self.parallax is not None and self.parallax[i] is not None:
+                flags += self.parallax[i].flags
+            out[i] = "; ".join(flags) or "doubtful"
+        return out
 
 
 def homography_maps(
@@ -276,6 +286,8 @@ def process_stack(
         )
         unseen = np.full((*shape, 2), np.nan, np.float32)
         maps = [unseen if p is None else p.correspondence_map for p in parallax_results]
+        # a flagged map gets no say in the merge (its image is left out, its reason kept)
+        used = [i for i in used if parallax_results[i].trusted]
     else:
         maps = homography_maps(registrations, shape, used)
     merge = merge_trusted(

@@ -358,6 +358,12 @@ class ParallaxImage(_Record):
     p99_px: float
     median_px: float
     final_update_px: float
+    residual_dn: float = 0.0
+    flags: list[str] = Field(default_factory=list, description="why the map is not trusted")
+
+    @property
+    def trusted(self) -> bool:
+        return not self.flags
 
 
 class ParallaxProducts(StepOutput):

@@ -67,7 +67,9 @@ def merge_stack(
             for w, cmap in zip(shadow_weights(shadow, store, len(images)), maps, strict=True)
         ]
         result = merge_trusted(
-            images, maps, registrations_of(registration), ref, registration.used,
+            images, maps, registrations_of(registration), ref,
+            # trusted registrations whose parallax maps are trusted too
+            [i for i in registration.used if parallax.images[i].trusted],
             camera_distances_mm=stack.camera_distances_mm,
             focus_distance_mm=stack.focus_distance_mm,
             weights_ref=weights,

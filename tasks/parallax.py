@@ -103,7 +103,9 @@ def estimate_parallax(
             magnitude = np.where(np.isfinite(cmap[..., 0]), magnitude_i, np.nan)
             if i != ref:
                 largest = np.fmax(largest, magnitude.astype(np.float32))
-            stats.append(_stats(i, magnitude, final_update))
+            stats.append(_stats(i, magnitude, final_update).model_copy(update={
+                "residual_dn": 0.0 if result is None else float(result.residual_dn),
+                "flags": [] if result is None else list(result.flags)}))
         ref_mag, _ = write_product(paths, "parallax/parallax_magnitude.tif",
                                    largest.astype(np.float32), kind="parallax_magnitude",
                                    provenance=provenance, units="px", step="parallax",

@@ -221,6 +221,9 @@ def process_stack(
     outcome.flagged_images = {
         im.index: "; ".join(im.flags) or "doubtful" for im in registration.flagged
     }
+    outcome.flagged_images.update(
+        {p.index: "; ".join(p.flags) for p in parallax.images if not p.trusted}
+    )
     for index, reason in outcome.flagged_images.items():
         # a flagged stack completes, but never silently: the log and a warning artifact say so
         logger.warning("stack %s: image %d left out of the products: %s", job.stack_id,

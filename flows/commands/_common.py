@@ -45,10 +45,8 @@ class StageProgress:
 
 
 def warn_untrusted(
-    progress: StageProgress, names: list[str], registrations: list, used: list[int], what: str
+    progress: StageProgress, names: list[str], reasons: dict[int, str], what: str
 ) -> None:
-    """One warning line per image whose registration is not trusted, with its reasons."""
-    for i, registration in enumerate(registrations):
-        if i not in used:
-            reasons = "; ".join(registration.flags) or "doubtful"
-            progress.warn(f"{names[i]}: {what} ({reasons})")
+    """One warning line per left-out image, with its reasons."""
+    for i, reason in reasons.items():
+        progress.warn(f"{names[i]}: {what} ({reason})")

@@ -33,12 +33,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     add_store_arguments(parser)
     parser.add_argument("--rover", required=True, choices=("spirit", "opportunity", "sim"))
-    parser.add_argument("--sols", required=True, metavar="A-B",
-                        help="sol range: A-B, A, or a comma-separated list of those")
-    parser.add_argument("--archive", type=Path, metavar="DIR",
-                        help="folder of old downlinks (needed for sols the store lacks)")
-    parser.add_argument("--concurrency", type=int, default=2, metavar="N",
-                        help="stacks in flight at once (default 2)")
+    parser.add_argument(
+        "--sols",
+        required=True,
+        metavar="A-B",
+        help="sol range: A-B, A, or a comma-separated list of those",
+    )
+    parser.add_argument(
+        "--archive",
+        type=Path,
+        metavar="DIR",
+        help="folder of old downlinks (needed for sols the store lacks)",
+    )
+    parser.add_argument(
+        "--concurrency",
+        type=int,
+        default=2,
+        metavar="N",
+        help="stacks in flight at once (default 2)",
+    )
     add_runner_arguments(parser)
     parser.add_argument("--json", action="store_true", help="print the run report as JSON")
     parser.set_defaults(func=run)
@@ -54,8 +67,12 @@ def run(args: argparse.Namespace) -> int:
     if args.concurrency < 1:
         raise BadInputError(f"--concurrency must be >= 1, got {args.concurrency}")
     state, report = run_flow(
-        backfill_flow, args, rover=args.rover, sols=args.sols,
+        backfill_flow,
+        args,
+        rover=args.rover,
+        sols=args.sols,
         archive=str(args.archive.resolve()) if args.archive else None,
-        concurrency=args.concurrency, **_store_parameters(args),
+        concurrency=args.concurrency,
+        **_store_parameters(args),
     )
     return print_report(report, state, as_json=args.json)

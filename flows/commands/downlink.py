@@ -28,27 +28,47 @@ __all__ = [
 
 def add_store_arguments(parser: argparse.ArgumentParser, *, required: bool = True) -> None:
     """``--store``, ``--catalog``, ``--results``."""
-    parser.add_argument("--store", required=required, type=Path,
-                        help="the product store folder (created if needed)")
-    parser.add_argument("--catalog", metavar="URL",
-                        help="SQLAlchemy URL of the catalog (default: $MITK_CATALOG_URL or "
-                        "STORE/catalog.sqlite), e.g. postgresql+psycopg://host/mitk")
-    parser.add_argument("--results", metavar="DIR", type=Path,
-                        help="Prefect result storage (default STORE/.results)")
+    parser.add_argument(
+        "--store", required=required, type=Path, help="the product store folder (created if needed)"
+    )
+    parser.add_argument(
+        "--catalog",
+        metavar="URL",
+        help="SQLAlchemy URL of the catalog (default: $MITK_CATALOG_URL or "
+        "STORE/catalog.sqlite), e.g. postgresql+psycopg://host/mitk",
+    )
+    parser.add_argument(
+        "--results",
+        metavar="DIR",
+        type=Path,
+        help="Prefect result storage (default STORE/.results)",
+    )
 
 
 def add_runner_arguments(parser: argparse.ArgumentParser) -> None:
     """``--runner``, ``--workers``, ``--no-shadow``, ``--force``."""
-    parser.add_argument("--runner", default="thread", metavar="RUNNER",
-                        help="thread (default), dask (a local Dask cluster) or dask://HOST:PORT "
-                        "(an existing scheduler); Dask needs a real Prefect server "
-                        "(PREFECT_API_URL)")
-    parser.add_argument("--workers", type=int, metavar="N",
-                        help="threads or local Dask workers (default: the number of cores)")
-    parser.add_argument("--no-shadow", dest="shadow", action="store_false",
-                        help="skip the shadow step")
-    parser.add_argument("--force", action="store_true",
-                        help="recompute every step even when its products are current")
+    parser.add_argument(
+        "--runner",
+        default="thread",
+        metavar="RUNNER",
+        help="thread (default), dask (a local Dask cluster) or dask://HOST:PORT "
+        "(an existing scheduler); Dask needs a real Prefect server "
+        "(PREFECT_API_URL)",
+    )
+    parser.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="threads or local Dask workers (default: the number of cores)",
+    )
+    parser.add_argument(
+        "--no-shadow", dest="shadow", action="store_false", help="skip the shadow step"
+    )
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="recompute every step even when its products are current",
+    )
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -107,25 +127,29 @@ def print_report(report: Any, state: Any, *, as_json: bool = False) -> int:
     from schemas.pipeline import RunReport
 
     if not isinstance(report, RunReport):
-        print(f"the flow run ended {state.type.value}: {state.message or report}",
-              file=sys.stderr)
+        print(f"the flow run ended {state.type.value}: {state.message or report}", file=sys.stderr)
         return 1
     if as_json:
         print(report.model_dump_json(indent=2))
         return 0 if state.is_completed() else 1
     where = f"{report.inbox} -> " if report.inbox else ""
-    print(f"{report.flow} {where}{report.store}: {report.summary_line()} in "
-          f"{report.wall_s:.1f} s")
+    print(f"{report.flow} {where}{report.store}: {report.summary_line()} in {report.wall_s:.1f} s")
     for s in report.stacks:
         if s.status == "done":
             computed = [k for k, v in s.steps.items() if v == "computed"]
             work = "computed " + ", ".join(computed) if computed else "all cached"
             gain = f", sharpness gain {s.sharpness_gain:.2f}" if s.sharpness_gain else ""
-            print(f"  done    {s.rover} sol {s.sol}  {s.stack_id}  ({s.n_images} images; "
-                  f"{work}{gain})")
+            print(
+                f"  done    {s.rover} sol {s.sol}  {s.stack_id}  ({s.n_images} images; "
+                f"{work}{gain})"
+            )
+            for index, reason in s.flagged_images.items():
+                print(f"    FLAGGED image {index} left out of the products: {reason}")
         else:
-            print(f"  FAILED  {s.rover} sol {s.sol}  {s.stack_id}  at "
-                  f"{s.failed_step or '?'}: {s.error}")
+            print(
+                f"  FAILED  {s.rover} sol {s.sol}  {s.stack_id}  at "
+                f"{s.failed_step or '?'}: {s.error}"
+            )
     for q in report.quarantine:
         print(f"  quarantined {q.path}: {q.reason}")
     for s in report.skipped:
@@ -133,8 +157,11 @@ def print_report(report: Any, state: Any, *, as_json: bool = False) -> int:
     for note in report.notes:
         print(f"  note: {note}")
     if report.failed:
-        print("Fix the cause, then Retry the flow run in the Prefect dashboard (or run this "
-              "command again): finished work is reused.", file=sys.stderr)
+        print(
+            "Fix the cause, then Retry the flow run in the Prefect dashboard (or run this "
+            "command again): finished work is reused.",
+            file=sys.stderr,
+        )
     return 0 if state.is_completed() else 1
 
 
@@ -144,6 +171,7 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.inbox.is_dir():
         raise BadInputError("inbox folder not found", args.inbox)
-    state, report = run_flow(downlink_flow, args, inbox=str(args.inbox.resolve()),
-                             **_store_parameters(args))
+    state, report = run_flow(
+        downlink_flow, args, inbox=str(args.inbox.resolve()), **_store_parameters(args)
+    )
     return print_report(report, state, as_json=args.json)

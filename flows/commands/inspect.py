@@ -20,7 +20,14 @@ from mitk_ops.errors import BadInputError
 # Keys every --json object carries (docs/design.md, command-line contract); the rest of the record
 # follows them.
 JSON_KEYS = (
-    "path", "rover", "sol", "sclk", "camera", "product_type", "sequence_id", "filter",
+    "path",
+    "rover",
+    "sol",
+    "sclk",
+    "camera",
+    "product_type",
+    "sequence_id",
+    "filter",
     "camera_model",
 )
 
@@ -35,16 +42,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "searched like a downlink. Unreadable products are reported and skipped (exit 2).",
     )
     parser.add_argument(
-        "products", nargs="+", type=Path, metavar="PRODUCT",
+        "products",
+        nargs="+",
+        type=Path,
+        metavar="PRODUCT",
         help="a .IMG product, its .LBL label, or a folder of them",
     )
     parser.add_argument("--json", action="store_true", help="print JSON instead of text")
     parser.add_argument(
-        "--stacks", action="store_true",
+        "--stacks",
+        action="store_true",
         help="also show how the products would be sorted into stacks (and what is quarantined)",
     )
     parser.add_argument(
-        "--pixels", action="store_true",
+        "--pixels",
+        action="store_true",
         help="also read the pixels (checks the data; shows the DN range)",
     )
     parser.set_defaults(func=run)
@@ -81,8 +93,10 @@ def _json_record(record: Any, pixel_range: tuple[float, float] | None) -> dict[s
 
 
 def _text_record(record: Any, pixel_range: tuple[float, float] | None) -> str:
-    lines = [f"{record.path}" + (f"  (label {record.label_path})"
-                                  if record.label_path != record.path else "")]
+    lines = [
+        f"{record.path}"
+        + (f"  (label {record.label_path})" if record.label_path != record.path else "")
+    ]
     sol_from = "PLANET_DAY_NUMBER" if record.sol_source == "label" else "from SCLK"
     lines.append(
         f"  {record.rover} sol {record.sol} ({sol_from})  SCLK {record.sclk:.3f}  "

@@ -76,9 +76,7 @@ def run(args: argparse.Namespace) -> int:
         names=stack.names,
         progress=progress,
     )
-    warn_untrusted(
-        progress, stack.names, result.registrations, result.used, "left out of the merge"
-    )
+    warn_untrusted(progress, stack.names, result.reasons(), "left out of the merge")
     # 12-bit data stay 12-bit; deeper inputs keep their range
     top = max(4095.0, max(float(im.max()) for im in stack.images))
     merged = np.clip(np.rint(result.merge.merged), 0, top).astype(np.uint16)

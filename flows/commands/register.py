@@ -40,7 +40,10 @@ def run(args: argparse.Namespace) -> int:
     )
     # an untrustworthy stack is refused (exit 2) with every doubtful image's reason
     used = trusted_indices(registrations, stack.reference_index, stack.names)
-    warn_untrusted(progress, stack.names, registrations, used, "its registered image is NaN")
+    left_out = {
+        i: "; ".join(r.flags) or "doubtful" for i, r in enumerate(registrations) if i not in used
+    }
+    warn_untrusted(progress, stack.names, left_out, "its registered image is NaN")
     # everything is computed before anything is written: a failure leaves no partial output
     maps = homography_maps(registrations, stack.images[stack.reference_index].shape, used)
     resampled = registered_images(stack.images, registrations, maps)

@@ -32,21 +32,34 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description="Serve the pipeline's deployments (prefect flow.serve): the daily "
         "downlink of INBOX on a cron schedule, and on-demand backfill and reprocess runs.",
     )
-    parser.add_argument("--store", type=Path, default=_env_path("MITK_STORE"),
-                        help="the product store folder (default $MITK_STORE)")
-    parser.add_argument("--inbox", type=Path, default=_env_path("MITK_INBOX"),
-                        help="folder the daily downlink run processes (default $MITK_INBOX)")
+    parser.add_argument(
+        "--store",
+        type=Path,
+        default=_env_path("MITK_STORE"),
+        help="the product store folder (default $MITK_STORE)",
+    )
+    parser.add_argument(
+        "--inbox",
+        type=Path,
+        default=_env_path("MITK_INBOX"),
+        help="folder the daily downlink run processes (default $MITK_INBOX)",
+    )
     parser.add_argument("--archive", type=Path, help="default archive for backfill runs")
-    parser.add_argument("--cron", default=DAILY_CRON,
-                        help=f"downlink schedule (default {DAILY_CRON!r})")
+    parser.add_argument(
+        "--cron", default=DAILY_CRON, help=f"downlink schedule (default {DAILY_CRON!r})"
+    )
     parser.add_argument("--timezone", default="UTC", help="of the schedule (default UTC)")
     parser.add_argument("--catalog", metavar="URL", help="SQLAlchemy URL of the catalog")
-    parser.add_argument("--runner", default=None,
-                        help="task runner of the served runs (thread, dask, dask://HOST:PORT)")
+    parser.add_argument(
+        "--runner",
+        default=None,
+        help="task runner of the served runs (thread, dask, dask://HOST:PORT)",
+    )
     parser.add_argument("--workers", type=int, metavar="N")
     parser.add_argument("--limit", type=int, metavar="N", help="flow runs at once")
-    parser.add_argument("--dry-run", action="store_true",
-                        help="print the deployments and exit without serving")
+    parser.add_argument(
+        "--dry-run", action="store_true", help="print the deployments and exit without serving"
+    )
     parser.set_defaults(func=run)
 
 
@@ -72,22 +85,36 @@ def run(args: argparse.Namespace) -> int:
         check_runner(args.runner)
     if not args.inbox.is_dir() and not args.dry_run:
         raise BadInputError("inbox folder not found", args.inbox)
-    options = {"cron": args.cron, "timezone": args.timezone, "archive": args.archive,
-               "catalog_url": args.catalog}
+    options = {
+        "cron": args.cron,
+        "timezone": args.timezone,
+        "archive": args.archive,
+        "catalog_url": args.catalog,
+    }
     if args.dry_run:
         for deployment in build_deployments(args.store, args.inbox, **options):
             schedules = ", ".join(
                 str(getattr(s.schedule, "cron", s.schedule)) for s in deployment.schedules or []
             )
-            print(f"{deployment.flow_name}/{deployment.name}: "
-                  f"{('schedule ' + schedules) if schedules else 'on demand'}; parameters "
-                  f"{deployment.parameters}")
+            print(
+                f"{deployment.flow_name}/{deployment.name}: "
+                f"{('schedule ' + schedules) if schedules else 'on demand'}; parameters "
+                f"{deployment.parameters}"
+            )
         return 0
     if embedded_server_mode():
-        print("mitk serve: note: no PREFECT_API_URL, so the runs go to a temporary embedded "
-              "server without a dashboard; start `prefect server start` and set "
-              "PREFECT_API_URL to see them and press Retry (docs/operations.md)",
-              file=sys.stderr)
-    serve_deployments(args.store, args.inbox, runner=args.runner, workers=args.workers,
-                      limit=args.limit, **options)
+        print(
+            "mitk serve: note: no PREFECT_API_URL, so the runs go to a temporary embedded "
+            "server without a dashboard; start `prefect server start` and set "
+            "PREFECT_API_URL to see them and press Retry (docs/operations.md)",
+            file=sys.stderr,
+        )
+    serve_deployments(
+        args.store,
+        args.inbox,
+        runner=args.runner,
+        workers=args.workers,
+        limit=args.limit,
+        **options,
+    )
     return 0

@@ -41,11 +41,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("image", type=Path, metavar="IMG", help="PDS3 .IMG, PNG or TIFF file")
     parser.add_argument("--out", required=True, type=Path, metavar="DIR")
     parser.add_argument(
-        "--smoothness", type=float, default=16.0,
+        "--smoothness",
+        type=float,
+        default=16.0,
         help="strength of the labelling's smoothness prior (default 16; 0 = pixel-wise)",
     )
     parser.add_argument(
-        "--border-px", type=int, default=4,
+        "--border-px",
+        type=int,
+        default=4,
         help="outer rows/columns not used as evidence (MI edge columns; default 4)",
     )
     parser.set_defaults(func=run)
@@ -82,4 +86,3 @@ def run(args: argparse.Namespace) -> int:
     else:
         print(f"{args.image}: {result.params['reason']} -> {out}")
     return 0
-
