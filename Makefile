@@ -9,7 +9,7 @@ $(BIN)/mitk: pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test]'
 	touch $@
 
-.PHONY: install demo test lint bench
+.PHONY: install demo test test-fast lint bench
 install: $(BIN)/mitk
 
 demo: install
@@ -19,8 +19,13 @@ test: install
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
+test-fast: install
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q -m "not slow"
+
 bench: install
 	$(BIN)/python bench/bench_stack.py
+	$(BIN)/python bench/bench_zoo.py --split validation --n 30
 	$(BIN)/python bench/bench_pds.py
 	$(BIN)/python bench/bench_shadow.py
 	$(BIN)/python bench/bench_shadow_accuracy.py

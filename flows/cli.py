@@ -53,6 +53,9 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``mitk`` console script; returns the exit status."""
     # Offline machines: Prefect's analytics heartbeat only produces lock errors there.
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    # Prefect's temporary server gets 20 s to start by default; a busy 2-core machine has
+    # been seen to need more, and a run should never fail for that alone
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
     from flows.automations import configure_heartbeat
 
     try:

@@ -369,3 +369,27 @@ def test_stack_paths_of_fixture_match_the_urls(store):
     # The URL scheme mirrors the store layout: rover, sol number, stack id.
     s = store.first("done")
     assert s.paths(store.root) == StackPaths(store.root, "sim", 1, "sim-0001-a")
+
+
+def test_images_left_out_of_the_products_are_listed_with_their_reasons(client, store):
+    stack = next(s for s in store.stacks if s.stack_id == "opp-1234-a")
+    registered = stack.paths(store.root).registered
+    registered.mkdir(parents=True, exist_ok=True)
+    reason = "confidence 0.12 below 0.5 (ncc 0.21, start margin 0.01, inliers 40%)"
+    document = {
+        "reference": 0,
+        "images": [
+            {"path": "a.img", "confidence": 1.0, "trusted": True, "flags": []},
+            {"path": "b.img", "confidence": 0.12, "trusted": False, "flags": [reason]},
+            {"path": "c.img", "confidence": 0.97, "trusted": True, "flags": []},
+        ],
+    }
+    (registered / "registration.json").write_text(json.dumps(document))
+    html = client.get("/rovers/opportunity/sols/1234/stacks/opp-1234-a").text
+    block = re.search(r'<div class="alert[^"]*" id="flagged-images".*?</div>', html, re.S)
+    assert block is not None
+    items = re.findall(r'<li class="flagged-image" data-index="(\d+)">(.*?)</li>', block.group(0))
+    assert [i for i, _ in items] == ["1"]
+    assert "b.img" in items[0][1] and "0.12" in items[0][1] and "ncc 0.21" in items[0][1]
+    # a stack whose images were all used shows no such block
+    assert 'id="flagged-images"' not in client.get(DONE).text
