@@ -1,0 +1,194 @@
+"""Simulated MI stereo pairs with ground truth: the arm moves the MI sideways, no toe-in.
+
+Reuses the focus-stack simulator's scene (`mitk_ops.simulate`: texture, relief, ray casting,
+defocus, sensor noise) and camera. The world frame (the "site" frame of the camera models) has
+the left camera at the origin looking along +Z, X to the right, Y down, so the base plane is
+``Z = base_distance`` and the surface ``Z = base_distance - height(X, Y)``; camera models are
+in metres as on MER labels. The arm reports the right camera's position with an error of
+`arm_error_mm` in a random direction (and optionally its attitude with `arm_rotation_error_deg`):
+the images are rendered from the true cameras, `right_model_arm` is what a label would say.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from mitk_ops.camera import CAHV
+from mitk_ops.simulate import (
+    MI_MAX_DN,
+    MICamera,
+    _cast_rays,
+    _sample,
+    _Scene,
+    _texel_coords,
+    add_sensor_noise,
+    apply_defocus,
+    make_height_field,
+    make_texture,
+    rotation_from_rotvec,
+)
+
+MM = 1e-3  # metres per millimetre
+
+
+@dataclass
+class SimulatedStereoPair:
+    """An MI stereo pair and its ground truth.
+
+    Attributes
+    ----------
+    left, right : (H, W) uint16
+        12-bit DN images.
+    left_model, right_model : CAHV
+        The true camera models (world frame, metres).
+    right_model_arm : CAHV
+        The right camera as the arm reports it (position off by `arm_error_mm`).
+    xyz : (H, W, 3) float32
+        True surface point seen by each LEFT pixel, metres, world frame.
+    overlap : (H, W) bool
+        Left pixels whose surface point the right camera also sees.
+    height_mm : (H, W) float32
+        True height above the base plane of each left pixel's point, mm.
+    base_distance_mm : float
+        Distance of the base plane from the cameras along +Z.
+    parameters : dict
+        The arguments the pair was made with.
+    """
+
+    left: np.ndarray
+    right: np.ndarray
+    left_model: CAHV
+    right_model: CAHV
+    right_model_arm: CAHV
+    xyz: np.ndarray
+    overlap: np.ndarray
+    height_mm: np.ndarray
+    base_distance_mm: float
+    parameters: dict = field(default_factory=dict)
+
+
+def _model(camera: MICamera, rotation: np.ndarray, centre_mm: np.ndarray) -> CAHV:
+    """CAHV model (metres) of a simulator camera with world-to-camera `rotation`."""
+    return CAHV.from_pinhole(
+        np.asarray(centre_mm) * MM, rotation, camera.fx, camera.fy, camera.cx, camera.cy
+    )
+
+
+def _render(scene: _Scene, camera: MICamera, rotation: np.ndarray, centre_mm: np.ndarray,
+            rng: np.random.Generator, illumination_dn: float, offset_dn: float, noise: bool):
+    """Image of the scene from one camera, and the world points its pixels see (mm)."""
+    x_mm, y_mm, depth = _cast_rays(scene, camera, rotation, centre_mm)
+    u, v = _texel_coords(scene, x_mm, y_mm)
+    radiance = illumination_dn * _sample(scene.albedo, u, v)
+    dn = apply_defocus(radiance, camera.blur_sigma_px(depth)) + offset_dn
+    image = add_sensor_noise(dn, rng) if noise else np.clip(dn, 0, MI_MAX_DN).astype(np.float32)
+    z_mm = scene.base_distance_mm - _sample(scene.height, u, v).astype(np.float64)
+    return image, np.stack([x_mm, y_mm, z_mm], axis=-1)
+
+
+def simulate_stereo_pair(
+    seed: int = 0,
+    relief_mm: float | None = None,
+    baseline_mm: float = 15.0,
+    arm_error_mm: float = 1.0,
+    arm_rotation_error_deg: float = 0.0,
+    binning: int = 1,
+    illumination_dn: float = 3400.0,
+    offset_dn: float = 120.0,
+    noise: bool = True,
+) -> SimulatedStereoPair:
+    """Simulate an MI stereo pair of a textured rock and return it with its ground truth.
+
+    Parameters
+    ----------
+    seed : int
+        Everything random derives from it: same seed, same pair.
+    relief_mm : float, optional
+        Peak-to-valley relief; default drawn uniformly in 2..5 mm from the seed.
+    baseline_mm : float
+        Sideways arm move from the left to the right image (along +X).
+    arm_error_mm : float
+        Length of the error of the right camera's reported position, random direction.
+    arm_rotation_error_deg : float
+        Size of the error of its reported attitude, random axis.
+    binning : int
+        1 = full 1024 x 1024 MI frame.
+    illumination_dn, offset_dn : float
+        Radiance of albedo 1 and the electronic offset, DN.
+    noise : bool
+        False gives noise-free float images.
+
+    Returns
+    -------
+    SimulatedStereoPair
+
+    Examples
+    --------
+    >>> pair = simulate_stereo_pair(seed=1, binning=4)
+    >>> pair.left.shape, round(float(np.linalg.norm(pair.right_model.C - pair.left_model.C)), 3)
+    ((256, 256), 0.015)
+    """
+    rng = np.random.default_rng(seed)
+    if relief_mm is None:
+        relief_mm = float(rng.uniform(2.0, 5.0))
+    camera = MICamera().binned(binning)
+    base_distance_mm = camera.focus_distance_mm + 0.5 * relief_mm
+    texel_mm = 0.012 * binning
+    half_field_mm = 0.5 * base_distance_mm * (max(camera.shape) / camera.fx)
+    margin_mm = 3.0
+    x0, x1 = -half_field_mm - margin_mm, baseline_mm + half_field_mm + margin_mm
+    y0, y1 = -half_field_mm - margin_mm, half_field_mm + margin_mm
+    shape = (int(np.ceil((y1 - y0) / texel_mm)), int(np.ceil((x1 - x0) / texel_mm)))
+    scene = _Scene(
+        albedo=make_texture(shape, rng, texel_mm),
+        height=make_height_field(shape, rng, texel_mm, relief_mm),
+        origin_mm=(x0, y0),
+        texel_mm=texel_mm,
+        base_distance_mm=base_distance_mm,
+    )
+    # the in-focus PSF on the rock, as in simulate_stack (band-limited like real images)
+    footprint_mm = base_distance_mm / camera.fx
+    scene.albedo = cv2.GaussianBlur(scene.albedo, (0, 0), 0.6 * footprint_mm / texel_mm)
+
+    identity = np.eye(3)
+    left_centre = np.zeros(3)
+    right_centre = np.array([baseline_mm, 0.0, 0.0])
+    left, left_points = _render(scene, camera, identity, left_centre, rng, illumination_dn,
+                                offset_dn, noise)
+    right, _ = _render(scene, camera, identity, right_centre, rng, illumination_dn, offset_dn,
+                       noise)
+    left_model = _model(camera, identity, left_centre)
+    right_model = _model(camera, identity, right_centre)
+    direction = rng.normal(size=3)
+    arm_centre = right_centre + arm_error_mm * direction / np.linalg.norm(direction)
+    axis = rng.normal(size=3)
+    arm_rotation = rotation_from_rotvec(
+        np.deg2rad(arm_rotation_error_deg) * axis / np.linalg.norm(axis)
+    )
+    right_model_arm = _model(camera, arm_rotation, arm_centre)
+
+    xyz_m = left_points * MM
+    seen = right_model.project(xyz_m.reshape(-1, 3)).reshape(camera.shape + (2,))
+    rows, cols = camera.shape
+    overlap = (
+        (seen[..., 0] >= 0) & (seen[..., 0] <= cols - 1)
+        & (seen[..., 1] >= 0) & (seen[..., 1] <= rows - 1)
+    )
+    parameters = dict(seed=seed, relief_mm=relief_mm, baseline_mm=baseline_mm,
+                      arm_error_mm=arm_error_mm, arm_rotation_error_deg=arm_rotation_error_deg,
+                      binning=binning, noise=noise)
+    return SimulatedStereoPair(
+        left=left,
+        right=right,
+        left_model=left_model,
+        right_model=right_model,
+        right_model_arm=right_model_arm,
+        xyz=xyz_m.astype(np.float32),
+        overlap=overlap,
+        height_mm=(base_distance_mm - left_points[..., 2]).astype(np.float32),
+        base_distance_mm=base_distance_mm,
+        parameters=parameters,
+    )
