@@ -20,6 +20,7 @@ COMMANDS = (
     "register",
     "merge",
     "shadow",
+    "stereo",
     "browse",
     "inspect",
     "demo",

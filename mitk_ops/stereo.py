@@ -53,26 +53,38 @@ _MAP_STEP_PX = 8  # rectification maps are computed on this lattice and interpol
 
 
 # --- small helpers --------------------------------------------------------------------------
+def stretch_limits(image: np.ndarray) -> tuple[float, float]:
+    """The DN at the 0.5 and 99.5 percentiles of an image's finite pixels (the 8-bit stretch)."""
+    finite = np.asarray(image, np.float32)
+    finite = finite[np.isfinite(finite)]
+    if finite.size == 0:
+        return 0.0, 1.0
+    low, high = np.percentile(finite[:: max(1, finite.size // 200_000)], _STRETCH_PERCENTILES)
+    return float(low), float(high)
+
+
 def stretch_to_uint8(image: np.ndarray, limits: tuple[float, float] | None = None) -> np.ndarray:
-    """Linear stretch of a DN image to uint8 between its 0.5 and 99.5 percentiles.
+    """Linear stretch of a DN image to uint8 (default between its 0.5 and 99.5 percentiles).
 
     Parameters
     ----------
     image : (H, W) array
         DN image; NaN pixels become 0.
     limits : (float, float), optional
-        DN mapped to 0 and 255 (default: the image's 0.5 and 99.5 percentiles).
+        DN mapped to 0 and 255 (default `stretch_limits`).
 
     Returns
     -------
     (H, W) uint8 ndarray
+
+    Examples
+    --------
+    >>> stretch_to_uint8(np.array([[0.0, 2000.0], [4000.0, np.nan]]), (0, 4000)).tolist()
+    [[0, 128], [255, 0]]
     """
     image = np.asarray(image, np.float32)
-    if limits is None:
-        finite = image[np.isfinite(image)]
-        limits = tuple(np.percentile(finite[:: max(1, finite.size // 200_000)],
-                                     _STRETCH_PERCENTILES)) if finite.size else (0.0, 1.0)
-    low, high = float(limits[0]), max(float(limits[1]), float(limits[0]) + 1e-6)
+    low, high = stretch_limits(image) if limits is None else limits
+    high = max(float(high), float(low) + 1e-6)
     scaled = (np.nan_to_num(image, nan=low) - low) * (255.0 / (high - low))
     return np.clip(np.rint(scaled), 0, 255).astype(np.uint8)
 
@@ -139,7 +151,9 @@ def match_features(
     kp_r, desc_r = sift.detectAndCompute(stretch_to_uint8(right), None)
     if desc_l is None or desc_r is None or len(kp_l) < 2 or len(kp_r) < 2:
         return np.zeros((0, 2)), np.zeros((0, 2))
-    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(desc_l, desc_r, k=2)
+    # approximate nearest neighbours (FLANN k-d trees): ~10x faster than brute force here
+    matcher = cv2.FlannBasedMatcher({"algorithm": 1, "trees": 4}, {"checks": 64})
+    pairs = matcher.knnMatch(desc_l, desc_r, k=2)
     good = [p[0] for p in pairs if len(p) == 2 and p[0].distance < ratio * p[1].distance]
     points_l = np.array([kp_l[m.queryIdx].pt for m in good], np.float64).reshape(-1, 2)
     points_r = np.array([kp_r[m.trainIdx].pt for m in good], np.float64).reshape(-1, 2)
@@ -532,11 +546,12 @@ class DisparityResult:
     confidence: np.ndarray
 
 
-def _sgbm(left8: np.ndarray, right8: np.ndarray, num: int, block_px: int) -> np.ndarray:
+def _sgbm(left8: np.ndarray, right8: np.ndarray, num: int, block_px: int,
+          speckle_px: int) -> np.ndarray:
     """OpenCV SGBM (8 paths), padded on the left so the first `num` columns get a result."""
     matcher = cv2.StereoSGBM.create(
         minDisparity=0, numDisparities=num, blockSize=block_px, P1=8 * block_px**2,
-        P2=32 * block_px**2, disp12MaxDiff=-1, uniquenessRatio=5, speckleWindowSize=100,
+        P2=32 * block_px**2, disp12MaxDiff=-1, uniquenessRatio=5, speckleWindowSize=speckle_px,
         speckleRange=2, mode=cv2.STEREO_SGBM_MODE_HH,
     )
     pad_l = cv2.copyMakeBorder(left8, 0, 0, num, 0, cv2.BORDER_REPLICATE)
@@ -573,6 +588,40 @@ def left_right_check(
     return np.where(ok, disparity_left, np.nan).astype(np.float32)
 
 
+def fill_outside(image: np.ndarray) -> np.ndarray:
+    """NaN pixels take the nearest finite value of their row (then of their column), so that
+    the matcher's paths and the refinement's filters see no artificial edge where a
+    rectified image leaves its input image."""
+    out = np.asarray(image, np.float32).copy()
+    for axis in (1, 0):
+        view = out if axis == 1 else out.T
+        finite = np.isfinite(view)
+        if finite.all() or not finite.any():
+            break
+        cols = view.shape[1]
+        position = np.arange(cols)[None, :]
+        before = np.maximum.accumulate(np.where(finite, position, -1), axis=1)
+        after = np.minimum.accumulate(np.where(finite, position, cols)[:, ::-1], axis=1)[:, ::-1]
+        nearest = np.where((position - before <= after - position) & (before >= 0)
+                           | (after >= cols), before, after)
+        ok = (nearest >= 0) & (nearest < cols)
+        filled = np.take_along_axis(view, np.clip(nearest, 0, cols - 1), axis=1)
+        view[~finite & ok] = filled[~finite & ok]
+    out[~np.isfinite(out)] = float(np.nanmean(out)) if np.isfinite(out).any() else 0.0
+    return out
+
+
+def _local_median(image: np.ndarray) -> np.ndarray:
+    """5 x 5 median of a float image with NaN holes (holes filled from their surroundings
+    first, so they do not drag the median); NaN where the input is NaN."""
+    finite = np.isfinite(image)
+    values = np.where(finite, image, 0).astype(np.float32)
+    weight = cv2.GaussianBlur(finite.astype(np.float32), (0, 0), 3.0)
+    fill = cv2.GaussianBlur(values, (0, 0), 3.0) / np.maximum(weight, 1e-6)
+    median = cv2.medianBlur(np.where(finite, values, fill).astype(np.float32), 5)
+    return np.where(finite, median, np.nan)
+
+
 def _gradient_shift(
     reference: np.ndarray, warped: np.ndarray, valid: np.ndarray, sigma_px: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -599,7 +648,7 @@ def _gradient_shift(
 def _bandpass(image: np.ndarray, fine_px: float, coarse_px: float) -> np.ndarray:
     """Difference of Gaussians: no local mean (exposure, shading) and no texture finer than
     the resampling of the warped image can reproduce."""
-    filled = np.nan_to_num(image, nan=float(np.nanmean(image)))
+    filled = fill_outside(image)
     fine = cv2.GaussianBlur(filled, (0, 0), fine_px) if fine_px > 0 else filled
     return (fine - cv2.GaussianBlur(filled, (0, 0), coarse_px)).astype(np.float32)
 
@@ -615,6 +664,8 @@ def refine_disparity(
     max_change_px: float = 1.5,
     presmooth_px: float = 0.0,
     method: str = "gradient",
+    outlier_px: float = 1.0,
+    highpass_px: float = 2.5,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Subpixel refinement by iterative warping and windowed correlation (no pixel locking).
 
@@ -638,9 +689,14 @@ def refine_disparity(
         Gaussian sigma of the correction's confidence-weighted smoothing.
     iterations : int
     max_change_px : float
-        Largest correction from the start; beyond it the pixel is marked invalid.
+        Largest correction from the start; beyond it the start value is kept.
     presmooth_px : float
         Gaussian sigma applied to both images first (0: none).
+    outlier_px : float
+        Refined values farther than this from their neighbourhood's median become NaN.
+    highpass_px : float
+        Sigma of the local mean removed from both images (exposure and shading); pixels
+        whose match lies within twice this of either image's edge are left invalid.
     method : {"gradient", "correlation"}
         Residual-shift estimator: windowed least squares on the image gradient (default;
         unbiased at the solution) or `mitk_ops.parallax.correlate_3x3`'s quadratic fit to
@@ -664,7 +720,7 @@ def refine_disparity(
     band = np.ones((window_px, window_px), np.uint8)
     interior = cv2.erode(valid.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     edge = cv2.dilate(((slope > 0.7) & interior).astype(np.uint8), band) > 0
-    sigma_hp = 1.5 * window_px
+    sigma_hp = highpass_px
     left_hp = _bandpass(left, presmooth_px, sigma_hp)
     right_hp = _bandpass(right, presmooth_px, sigma_hp)
     left_ok = np.isfinite(left)
@@ -694,11 +750,24 @@ def refine_disparity(
         updated = current - shift_x
         smoothed = smooth_by_confidence(updated[..., None], confidence * ~edge,
                                         smoothing_px)[..., 0]
-        current = np.where(edge, updated, smoothed).astype(np.float32)
-    out = current
-    bad = ~valid | (np.abs(out - start) > max_change_px)
-    out = np.where(edge & valid & ~np.isfinite(out), disparity, out)
-    out[bad] = np.nan
+        current = np.where(edge, start, smoothed).astype(np.float32)
+    # At depth jumps a window mixes two surfaces, and a correction beyond `max_change_px` is
+    # no subpixel correction (a low-texture fill): the matcher's value stands there.
+    keep = edge | ~(np.abs(current - disparity) <= max_change_px)
+    out = np.where(keep, disparity, current)
+    out[~valid] = np.nan
+    # windows reaching past either image's edge (or the right image's) are unreliable
+    margin = int(np.ceil(2 * sigma_hp))
+    inside_left = cv2.erode(left_ok.astype(np.uint8), np.ones((1, 2 * margin + 1), np.uint8)) > 0
+    x_right = xs - out
+    inside_right = cv2.remap(cv2.erode(np.isfinite(right).astype(np.uint8),
+                                       np.ones((1, 2 * margin + 1), np.uint8)),
+                             np.ascontiguousarray(np.nan_to_num(x_right, nan=-1.0)), ys,
+                             cv2.INTER_NEAREST, borderValue=0) > 0
+    out[~(inside_left & inside_right)] = np.nan
+    # isolated values that disagree with their neighbourhood's median are mismatches
+    local = _local_median(out)
+    out[~edge & (np.abs(out - local) > outlier_px)] = np.nan
     return out.astype(np.float32), confidence.astype(np.float32)
 
 
@@ -710,6 +779,7 @@ def dense_disparity(
     block_px: int = 5,
     refine: bool = True,
     lr_tolerance_px: float = 1.0,
+    speckle_fraction: float = 1e-3,
 ) -> DisparityResult:
     """Semi-global matching, left-right check and subpixel refinement of a rectified pair.
 
@@ -726,6 +796,9 @@ def dense_disparity(
         Apply `refine_disparity` (False: SGBM and the check only).
     lr_tolerance_px : float
         Left-right consistency tolerance.
+    speckle_fraction : float
+        Connected blobs of disparity (2 px steps) smaller than this fraction of the image
+        (at least 100 px) are invalid: mismatches, not surfaces.
 
     Returns
     -------
@@ -742,14 +815,15 @@ def dense_disparity(
     7.0
     """
     num = int(16 * np.ceil(max(num_disparities, 16) / 16))
-    finite = np.concatenate([left[np.isfinite(left)].ravel(), right[np.isfinite(right)].ravel()])
-    limits = tuple(np.percentile(finite[:: max(1, finite.size // 200_000)],
-                                 _STRETCH_PERCENTILES))
-    left8, right8 = stretch_to_uint8(left, limits), stretch_to_uint8(right, limits)
-    disp_l = _sgbm(left8, right8, num, block_px)
+    limits = stretch_limits(np.concatenate([left[np.isfinite(left)], right[np.isfinite(right)]]))
+    left8 = stretch_to_uint8(fill_outside(left), limits)
+    right8 = stretch_to_uint8(fill_outside(right), limits)
+    # blobs of wrong disparity smaller than this are removed (SGBM's speckle filter)
+    speckle = int(max(100, speckle_fraction * left.size))
+    disp_l = _sgbm(left8, right8, num, block_px, speckle)
     # the right image's disparity: match the mirrored pair (right becomes the left image)
     disp_r = _sgbm(np.ascontiguousarray(right8[:, ::-1]), np.ascontiguousarray(left8[:, ::-1]),
-                   num, block_px)[:, ::-1]
+                   num, block_px, speckle)[:, ::-1]
     outside = ~(np.isfinite(left))
     disp_l[outside] = np.nan
     checked = left_right_check(disp_l, np.ascontiguousarray(disp_r), lr_tolerance_px)

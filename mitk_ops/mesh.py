@@ -1,0 +1,233 @@
+"""Textured triangle meshes from a stereo point grid, decimated, exported as GLB, PLY and OBJ.
+
+The mesh is built on the LEFT image's pixel grid (`mitk_ops.stereo` xyz): every 2 x 2 block of
+reconstructed pixels gives two triangles, except across depth jumps (an edge much longer than
+the grid's typical edge) so occluding edges are not bridged, and holes stay open. Open3D's
+quadric decimation (Garland & Heckbert) reduces it to a stated triangle count; texture
+coordinates come from projecting the final vertices into the left camera model, so they are
+exact after decimation too. Coordinates stay in the camera models' frame, metres (no axis
+swap, also in the GLB).
+
+References
+----------
+.. [1] M. Garland and P. Heckbert, "Surface Simplification Using Quadric Error Metrics",
+   SIGGRAPH 1997.
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+
+import numpy as np
+
+from mitk_ops.camera import CAHV
+
+DEFAULT_TARGET_TRIANGLES = 50_000
+MESH_FILES = ("mesh.glb", "mesh.ply", "mesh.obj", "mesh.mtl", "mesh.png")
+
+
+@dataclass
+class GridMesh:
+    """A triangle mesh and the texture that goes with it.
+
+    Attributes
+    ----------
+    vertices : (N, 3) float64
+        Model-frame points, m.
+    faces : (M, 3) int64
+        Vertex indices, counter-clockwise seen from the left camera.
+    uv : (N, 2) float64
+        Texture coordinates, 0..1, origin at the texture's bottom-left (glTF/OpenGL as
+        trimesh expects).
+    texture : (H, W) uint8
+        The left image stretched to 8 bits.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray
+    texture: np.ndarray
+
+
+def grid_triangles(
+    xyz: np.ndarray, *, stride: int = 1, max_edge_ratio: float = 4.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Triangulate the reconstructed pixels of an xyz grid, not across depth jumps.
+
+    Parameters
+    ----------
+    xyz : (H, W, 3) float array
+        Points, NaN where nothing was reconstructed.
+    stride : int
+        Use every `stride`-th row and column.
+    max_edge_ratio : float
+        Triangles with an edge longer than this times the median grid edge are dropped.
+
+    Returns
+    -------
+    vertices : (N, 3) float64
+    faces : (M, 3) int64
+    pixels : (N, 2) float64
+        ``(x, y)`` of each vertex on the input grid.
+
+    Examples
+    --------
+    >>> ys, xs = np.mgrid[0:3, 0:4].astype(float)
+    >>> grid = np.dstack([xs, ys, np.ones_like(xs)])
+    >>> v, f, _ = grid_triangles(grid)
+    >>> len(v), len(f)
+    (12, 12)
+    """
+    sub = np.asarray(xyz, np.float64)[::stride, ::stride]
+    rows, cols = sub.shape[:2]
+    valid = np.isfinite(sub).all(axis=-1)
+    index = np.full((rows, cols), -1, np.int64)
+    index[valid] = np.arange(int(valid.sum()))
+    a, b = index[:-1, :-1], index[:-1, 1:]
+    c, d = index[1:, :-1], index[1:, 1:]
+    # (a, c, b) and (b, c, d): counter-clockwise seen from a camera looking along the grid
+    tris = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3),
+                           np.stack([b, c, d], -1).reshape(-1, 3)])
+    tris = tris[(tris >= 0).all(axis=1)]
+    vertices = sub[valid]
+    if len(tris):
+        edges = np.stack([np.linalg.norm(vertices[tris[:, i]] - vertices[tris[:, (i + 1) % 3]],
+                                         axis=1) for i in range(3)], axis=1)
+        typical = float(np.median(edges))
+        tris = tris[edges.max(axis=1) <= max_edge_ratio * max(typical, 1e-12)]
+    ys, xs = np.nonzero(valid)
+    pixels = np.column_stack([xs * stride, ys * stride]).astype(np.float64)
+    return vertices, tris.astype(np.int64), pixels
+
+
+def decimate(
+    vertices: np.ndarray, faces: np.ndarray, target_triangles: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Quadric decimation (Open3D) to about `target_triangles` triangles.
+
+    Returns the input unchanged when it is already small enough.
+    """
+    if len(faces) <= target_triangles:
+        return vertices, faces
+    import open3d as o3d
+
+    mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices),
+                                     o3d.utility.Vector3iVector(faces.astype(np.int32)))
+    simple = mesh.simplify_quadric_decimation(target_number_of_triangles=int(target_triangles))
+    simple.remove_unreferenced_vertices()
+    simple.remove_degenerate_triangles()
+    return np.asarray(simple.vertices), np.asarray(simple.triangles, np.int64)
+
+
+def texture_coordinates(
+    vertices: np.ndarray, camera: CAHV, shape: tuple[int, int]
+) -> np.ndarray:
+    """UVs of vertices in an image of `shape` seen through `camera` (origin bottom-left).
+
+    Pixel centre ``(x, y)`` maps to ``((x + 0.5) / W, 1 - (y + 0.5) / H)``.
+    """
+    rows, cols = shape
+    pix = camera.project(vertices)
+    uv = np.column_stack([(pix[:, 0] + 0.5) / cols, 1.0 - (pix[:, 1] + 0.5) / rows])
+    return np.clip(np.nan_to_num(uv, nan=0.0), 0.0, 1.0)
+
+
+def mesh_from_xyz(
+    xyz: np.ndarray,
+    texture: np.ndarray,
+    camera: CAHV,
+    *,
+    target_triangles: int = DEFAULT_TARGET_TRIANGLES,
+    max_edge_ratio: float = 4.0,
+) -> GridMesh:
+    """Textured, decimated mesh of a left-grid point cloud.
+
+    Parameters
+    ----------
+    xyz : (H, W, 3) float array
+        Points (m), NaN where nothing was reconstructed.
+    texture : (H, W) uint8
+        The image to drape (the left image, or its focus stack's merge), on the same grid.
+    camera : CAHV family
+        The left camera model (for the texture coordinates).
+    target_triangles : int
+        Size of the decimated mesh.
+    max_edge_ratio : float
+        Depth-jump threshold of `grid_triangles`.
+
+    Returns
+    -------
+    GridMesh
+    """
+    if texture.shape != xyz.shape[:2]:
+        raise ValueError(f"texture shape {texture.shape} differs from the grid {xyz.shape[:2]}")
+    # start from a grid with 1-4 times the target's triangles (a grid of n pixels has ~2n):
+    # decimation has room to choose, and its cost (growing with the input) stays bounded
+    valid = int(np.isfinite(xyz).all(axis=-1).sum())
+    stride = max(1, int(np.floor(np.sqrt(valid / max(target_triangles, 1)))))
+    vertices, faces, _ = grid_triangles(xyz, stride=stride, max_edge_ratio=max_edge_ratio)
+    vertices, faces = decimate(vertices, faces, target_triangles)
+    uv = texture_coordinates(vertices, camera, xyz.shape[:2])
+    return GridMesh(vertices=vertices, faces=faces, uv=uv, texture=np.asarray(texture, np.uint8))
+
+
+def to_trimesh(mesh: GridMesh):
+    """The mesh as a `trimesh.Trimesh` with its texture (a PIL image) and UVs."""
+    import trimesh
+    from PIL import Image
+
+    visual = trimesh.visual.TextureVisuals(
+        uv=mesh.uv, image=Image.fromarray(mesh.texture).convert("RGB")
+    )
+    return trimesh.Trimesh(vertices=mesh.vertices, faces=mesh.faces, visual=visual,
+                           process=False)
+
+
+def export_files(mesh: GridMesh, stem: str = "mesh") -> dict[str, bytes]:
+    """Encode the mesh as ``{stem}.glb`` (textured), ``.ply`` (vertex colours from the texture),
+    ``.obj`` + ``.mtl`` + ``.png`` (textured).
+
+    Returns
+    -------
+    dict of file name -> bytes
+        Nothing is written: the caller writes them (atomically).
+    """
+    import trimesh
+    from trimesh.exchange.obj import export_obj
+
+    tm = to_trimesh(mesh)
+    files: dict[str, bytes] = {f"{stem}.glb": tm.export(file_type="glb")}
+    coloured = trimesh.Trimesh(vertices=mesh.vertices, faces=mesh.faces, process=False,
+                               vertex_colors=_vertex_colours(mesh))
+    files[f"{stem}.ply"] = coloured.export(file_type="ply")
+    text, extras = export_obj(tm, include_texture=True, return_texture=True,
+                              mtl_name=f"{stem}.mtl")
+    files[f"{stem}.obj"] = text.encode()
+    textures = [name for name in extras if not name.lower().endswith(".mtl")]
+    for name in textures:
+        files[f"{stem}.png"] = extras[name]
+    # trimesh names the texture after the material: point the MTL at {stem}.png instead
+    mtl = extras[f"{stem}.mtl"].decode()
+    for name in textures:
+        mtl = mtl.replace(f"map_Kd {name}", f"map_Kd {stem}.png")
+    files[f"{stem}.mtl"] = mtl.encode()
+    return files
+
+
+def _vertex_colours(mesh: GridMesh) -> np.ndarray:
+    """RGBA uint8 per vertex sampled from the texture at its UV."""
+    rows, cols = mesh.texture.shape
+    x = np.clip(np.rint(mesh.uv[:, 0] * cols - 0.5), 0, cols - 1).astype(int)
+    y = np.clip(np.rint((1.0 - mesh.uv[:, 1]) * rows - 0.5), 0, rows - 1).astype(int)
+    grey = mesh.texture[y, x]
+    return np.column_stack([grey, grey, grey, np.full_like(grey, 255)])
+
+
+def load_glb(data: bytes):
+    """Read GLB bytes back with trimesh (one geometry), e.g. to check the texture survived."""
+    import trimesh
+
+    scene = trimesh.load(io.BytesIO(data), file_type="glb")
+    geometries = list(scene.geometry.values()) if hasattr(scene, "geometry") else [scene]
+    return geometries[0]
