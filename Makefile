@@ -26,4 +26,5 @@ bench: install
 	$(BIN)/python bench/bench_shadow_accuracy.py
 	$(BIN)/python bench/bench_shadow_accuracy.py --size 1024
 	$(BIN)/python bench/bench_shadow_bound.py
+	$(BIN)/python bench/bench_stereo.py
 	$(BIN)/python bench/bench_browser.py

@@ -112,7 +112,9 @@ def _tiff_bytes(array) -> bytes:
     import tifffile
 
     buffer = io.BytesIO()
-    tifffile.imwrite(buffer, np.ascontiguousarray(array))
+    array = np.ascontiguousarray(array)
+    # (H, W, 3) xyz: three samples per pixel, not an RGB picture
+    tifffile.imwrite(buffer, array, photometric="minisblack", planarconfig="contig")
     return buffer.getvalue()
 
 
