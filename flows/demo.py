@@ -23,7 +23,8 @@ from mitk_ops import names
 from mitk_ops.pds_write import mi_like_camera_model, write_product
 from mitk_ops.simulate import SimulatedStack, simulate_stack
 
-__all__ = ["DEMO_SOLS", "DemoStack", "DemoDownlink", "write_demo_downlink", "run_demo"]
+__all__ = ["DEMO_SOLS", "DemoStack", "DemoDownlink", "write_demo_downlink",
+           "write_stereo_pair", "run_demo"]
 
 #: First sol of each rover in the demo (real mission sols, so names and clocks are real).
 DEMO_SOLS = {"opportunity": 5104, "spirit": 710}
@@ -157,6 +158,48 @@ def write_demo_downlink(
                                      truth=sim if keep_truth else None))
     demo.corrupt.append(_write_corrupt(folder, demo.stacks[0], seed))
     return demo
+
+
+def write_stereo_pair(
+    folder: str | Path,
+    *,
+    rover: str = "opportunity",
+    sol: int | None = None,
+    seed: int = 0,
+    binning: int = 2,
+    sequence_id: str = "p2950",
+):
+    """Simulate an MI stereo pair (`mitk_ops.simulate_stereo`) and write it as two PDS3
+    products whose labels carry the arm's camera models (right camera 1 mm off).
+
+    Returns
+    -------
+    members : list of str
+        The two files, relative to `folder` (left first, in clock order).
+    pair : SimulatedStereoPair
+        The pair with its ground truth (world frame = the rover frame shifted by the pair's
+        spot, see below).
+    """
+    from mitk_ops.camera import CAHV
+    from mitk_ops.simulate_stereo import simulate_stereo_pair
+
+    folder = Path(folder)
+    sol = DEMO_SOLS[rover] if sol is None else sol
+    pair = simulate_stereo_pair(seed=seed, binning=binning)
+    spot_m = np.array([0.9, 0.4, 0.2])  # the pair's place in the rover frame
+    members = []
+    for k, (image, model) in enumerate(((pair.left, pair.left_model),
+                                        (pair.right, pair.right_model_arm))):
+        seconds = 50000 + 60 * k
+        rel = f"{rover}/sol{sol:04d}/{_file_name(rover, sol, seconds, sequence_id)}"
+        moved = CAHV(model.C + spot_m, model.A, model.H, model.V)
+        record = moved.to_record(reference_frame="ROVER_FRAME",
+                                 reference_index=[_SITE, _POSITION, k, 0, 0])
+        write_product(folder / rel, np.asarray(image), rover=rover, sol=sol,
+                      sclk=_sclk(rover, sol, seconds), sequence_id=sequence_id, site=_SITE,
+                      position=_POSITION, idd_counter=k, camera_model=record)
+        members.append(rel)
+    return members, pair
 
 
 def _write_corrupt(folder: Path, stack: DemoStack, seed: int) -> str:

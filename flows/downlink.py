@@ -308,8 +308,9 @@ def downlink_flow(
     results_dir: str | None = None,
     shadow: bool = True,
     force: bool = False,
+    three_d: bool = True,
 ) -> RunReport:
-    """Process a downlink: every focus stack of `inbox` into the product store `store`.
+    """Process a downlink: every focus stack and stereo pair of `inbox` into `store`.
 
     Parameters
     ----------
@@ -325,6 +326,9 @@ def downlink_flow(
         Run the shadow step.
     force : bool
         Recompute every step even if its cached products are intact.
+    three_d : bool
+        Run the 3-D branch (stereo pairs through the stereo and mesh steps into
+        ``<stack>/stereo/``); False reports them as skipped.
 
     Returns
     -------
@@ -335,10 +339,11 @@ def downlink_flow(
     report = RunReport(flow="downlink", started_at=datetime.now(UTC), store="", inbox=inbox)
     settings = store_settings(store, catalog_url, results_dir)
     report.store = settings.root
-    downlink: Downlink = scan_inbox(inbox)
+    downlink: Downlink = scan_inbox(inbox, three_d)
     if downlink.quarantine:
         quarantine_files(downlink.quarantine, settings)
-    report.stacks = run_stacks(downlink.jobs, settings, PipelineParameters(shadow=shadow),
+    report.stacks = run_stacks(downlink.jobs, settings,
+                               PipelineParameters(shadow=shadow, three_d=three_d),
                                force=force, label="downlink")
     catalog = open_catalog(settings)
     for rover, sol in downlink.sols:

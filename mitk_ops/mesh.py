@@ -23,6 +23,8 @@ import numpy as np
 
 from mitk_ops.camera import CAHV
 
+# Bump when the results change for the same inputs (caches and the catalog key on it).
+ALGORITHM_VERSION = "mesh-1.0"
 DEFAULT_TARGET_TRIANGLES = 50_000
 MESH_FILES = ("mesh.glb", "mesh.ply", "mesh.obj", "mesh.mtl", "mesh.png")
 

@@ -116,10 +116,14 @@ class PipelineParameters(_Record):
         a cast shadow is found). False skips it: registration and merge use the raw images.
     stretch_from : {'merged', 'reference', 'all'}
         Which data set the one 8-bit stretch of a stack's frame previews comes from.
+    three_d : bool
+        Run the 3-D branch: stereo pairs become jobs (stereo and mesh steps). False leaves
+        them out of the run, reported as skipped.
     """
 
     shadow: bool = True
     stretch_from: Literal["merged", "reference", "all"] = "merged"
+    three_d: bool = True
 
 
 # --------------------------------------------------------------------------- sorting a downlink
@@ -371,6 +375,31 @@ class PublishRecord(StepOutput):
 
     previews: ProductRef = Field(description="previews/previews.json")
     n_previews: int
+
+
+class StereoProducts(StepOutput):
+    """The stereo step's output (`mitk_ops.stereo.reconstruct_pair` on a stereo pair)."""
+
+    disparity: ProductRef = Field(description="stereo/disparity.tif, float32 px, rectified")
+    xyz: ProductRef = Field(description="stereo/xyz.tif, float32 (H, W, 3) m, left grid")
+    record: ProductRef = Field(description="stereo/stereo.json: pose, baseline, coverage")
+    coverage: float
+    confidence: float
+    reliable: bool
+    baseline_m: float
+    scale_uncertainty: float
+    residual_rms_px: float
+
+
+class MeshProducts(StepOutput):
+    """The mesh step's output: the textured mesh of a stereo pair in three formats."""
+
+    glb: ProductRef = Field(description="stereo/mesh.glb, textured")
+    ply: ProductRef = Field(description="stereo/mesh.ply, vertex colours")
+    obj: ProductRef = Field(description="stereo/mesh.obj")
+    mtl: ProductRef = Field(description="stereo/mesh.mtl")
+    texture: ProductRef = Field(description="stereo/mesh.png")
+    n_triangles: int
 
 
 # --------------------------------------------------------------------------- run reports

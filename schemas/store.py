@@ -15,6 +15,7 @@ from schemas.provenance import ProductRef, Provenance
 
 __all__ = [
     "STEPS",
+    "FINAL_STEPS",
     "STEP_STATUSES",
     "Step",
     "StepStatus",
@@ -29,12 +30,16 @@ __all__ = [
     "PreviewIndex",
 ]
 
-#: Pipeline steps of a stack, in the order they run.
-STEPS: tuple[str, ...] = ("ingest", "shadow", "register", "parallax", "merge", "publish")
+#: Pipeline steps of a stack, in the order they run: a focus stack's, then a stereo pair's
+#: (ingest, stereo, mesh).
+STEPS: tuple[str, ...] = ("ingest", "shadow", "register", "parallax", "merge", "publish",
+                          "stereo", "mesh")
+#: The step whose completion makes a stack done: per stack kind.
+FINAL_STEPS: dict[str, str] = {"focus": "publish", "stereo": "mesh"}
 #: Status values of one step.
 STEP_STATUSES: tuple[str, ...] = ("pending", "running", "done", "failed", "stale")
 
-Step = Literal["ingest", "shadow", "register", "parallax", "merge", "publish"]
+Step = Literal["ingest", "shadow", "register", "parallax", "merge", "publish", "stereo", "mesh"]
 StepStatus = Literal["pending", "running", "done", "failed", "stale"]
 #: A stack's or a sol's overall status: the worst of its parts, see `StackSummary`.
 StackStatus = Literal["pending", "running", "done", "failed", "stale"]
@@ -68,7 +73,8 @@ class StackSummary(_Record):
     """One stack as the catalog knows it.
 
     ``status`` is derived from the steps: ``failed`` if any step failed, else ``running`` if one
-    is running, else ``stale`` if one is stale, else ``done`` once ``publish`` is done, else
+    is running, else ``stale`` if one is stale, else ``done`` once the last step of its kind
+(``publish``, or ``mesh`` for a stereo pair) is done, else
     ``pending``. ``failed_step`` / ``error`` name the first failed step in pipeline order.
     """
 

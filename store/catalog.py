@@ -40,6 +40,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column
 from mitk_ops.errors import BadInputError
 from schemas.provenance import Provenance
 from schemas.store import (
+    FINAL_STEPS,
     STEP_STATUSES,
     STEPS,
     ProductRecord,
@@ -147,13 +148,15 @@ def stack_overall_status(step_statuses: Mapping[str, str]) -> str:
     """A stack's status from its steps' statuses (step -> status).
 
     ``failed`` if any step failed, else ``running``, else ``stale``; ``done`` only when
-    ``publish`` is done and every recorded step is done; otherwise ``pending``.
+    a final step (``publish``; ``mesh`` for stereo pairs) is done and every recorded step is
+    done; otherwise ``pending``.
     """
     values = set(step_statuses.values())
     for status in ("failed", "running", "stale"):
         if status in values:
             return status
-    if step_statuses.get("publish") == "done" and values <= {"done"}:
+    finished = any(step_statuses.get(step) == "done" for step in FINAL_STEPS.values())
+    if finished and values <= {"done"}:
         return "done"
     return "pending"
 
@@ -332,7 +335,7 @@ class Catalog:
         ----------
         stack_id : str
             A stack already recorded with `upsert_stack`.
-        step : {'ingest', 'shadow', 'register', 'parallax', 'merge', 'publish'}
+        step : {'ingest', 'shadow', 'register', 'parallax', 'merge', 'publish', 'stereo', 'mesh'}
         status : {'pending', 'running', 'done', 'failed', 'stale'}
         error : str, optional
             What went wrong (kept only with ``failed``; cleared otherwise).

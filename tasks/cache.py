@@ -50,6 +50,8 @@ ALGORITHM_MODULES: dict[str, tuple[str, str, str]] = {
     "parallax": ("mitk_ops.parallax", "ALGORITHM_VERSION", "parallax-0"),
     "merge": ("mitk_ops.merge", "ALGORITHM_VERSION", "merge-0"),
     "publish": ("tasks.publish", "PUBLISH_VERSION", "publish-1"),
+    "stereo": ("mitk_ops.stereo", "ALGORITHM_VERSION", "stereo-0"),
+    "mesh": ("mitk_ops.mesh", "ALGORITHM_VERSION", "mesh-0"),
 }
 
 #: Task arguments that say where to write, not what to compute.

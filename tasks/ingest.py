@@ -1,9 +1,11 @@
 """Ingest: read an inbox and sort it into stacks; copy a stack's inputs into the store.
 
 `scan_inbox` reads every label (and hashes every file) of a downlink folder with
-`mitk_ops.stacks.scan_downlink` and turns the focus stacks into `StackJob` records; everything
+`mitk_ops.stacks.scan_downlink` and turns the focus stacks and stereo pairs into `StackJob`
+records; everything
 else is reported: quarantined files with the reason, and stacks the 2-D pipeline does not
-process (singles, stereo pairs, mosaics, plain images without rover and sol).
+process (singles, mosaics, plain images without rover and sol; stereo pairs when the 3-D
+branch is off).
 
 `ingest_stack` copies the members into ``raw/`` (so the store can reprocess a stack without
 the inbox), writes ``stack.json`` (the job) and records the stack in the catalog.
@@ -53,7 +55,7 @@ INGEST_VERSION = "ingest-1"
 #: The job as ingested, at the stack folder's top (read back by reprocess and backfill).
 STACK_RECORD = "stack.json"
 #: Steps after ingest, whose products depend on the raw inputs.
-_LATER_STEPS = ("shadow", "register", "parallax", "merge", "publish")
+_LATER_STEPS = ("shadow", "register", "parallax", "merge", "publish", "stereo", "mesh")
 
 
 def _member_names(paths: list[str]) -> list[str]:
@@ -89,9 +91,9 @@ def _source_files(stack: StackRecord) -> list[SourceFile]:
 
 
 def jobs_from_stacks(
-    stacks: list[StackRecord], source: str
+    stacks: list[StackRecord], source: str, three_d: bool = True
 ) -> tuple[list[StackJob], list[SkippedStack]]:
-    """Split sorted stacks into the focus stacks to process and the ones to report.
+    """Split sorted stacks into the ones to process and the ones to report.
 
     Parameters
     ----------
@@ -99,11 +101,14 @@ def jobs_from_stacks(
         From `mitk_ops.stacks.scan_downlink`.
     source : str
         Where they came from (the inbox folder), recorded in each job.
+    three_d : bool
+        Stereo pairs become jobs too (the 3-D branch); False reports them as skipped.
 
     Returns
     -------
     jobs : list of StackJob
-        Focus stacks of two or more images with a rover and sol.
+        Focus stacks of two or more images and (with `three_d`) stereo pairs, with a rover
+        and sol.
     skipped : list of SkippedStack
         The others, each with the reason.
     """
@@ -111,8 +116,10 @@ def jobs_from_stacks(
     skipped: list[SkippedStack] = []
     for stack in stacks:
         reason = None
-        if stack.kind != "focus":
-            reason = f"{stack.kind} stacks are not processed by the 2-D pipeline"
+        if stack.kind == "stereo" and not three_d:
+            reason = "stereo pairs are not processed: the 3-D branch is off (--no-3d)"
+        elif stack.kind not in ("focus", "stereo"):
+            reason = f"{stack.kind} stacks are not processed by the pipeline"
         elif len(stack.members) < 2:
             reason = "a focus stack needs at least 2 images"
         elif stack.rover is None or stack.sol is None:
@@ -144,10 +151,11 @@ def jobs_from_stacks(
 
 @task(name="scan-inbox", persist_result=False, retries=2, retry_delay_seconds=[2, 10],
       retry_condition_fn=retry_if_transient)
-def scan_inbox(inbox: str) -> Downlink:
+def scan_inbox(inbox: str, three_d: bool = True) -> Downlink:
     """Read and sort a downlink folder (labels and hashes of every file).
 
-    Not cached: it is what notices new or changed files.
+    Not cached: it is what notices new or changed files. With `three_d` stereo pairs are
+    jobs too (`jobs_from_stacks`).
 
     Raises
     ------
@@ -158,14 +166,15 @@ def scan_inbox(inbox: str) -> Downlink:
 
     folder = Path(inbox).resolve()
     stacks, quarantine = scan_downlink(folder)
-    jobs, skipped = jobs_from_stacks(stacks, str(folder))
+    jobs, skipped = jobs_from_stacks(stacks, str(folder), three_d)
     sols = sorted({(s.rover, s.sol) for s in stacks if s.rover is not None and s.sol is not None})
     logger = task_logger()
     for entry in quarantine:
         logger.warning("quarantined %s: %s", entry.path, entry.reason)
     logger.info(
-        "%s: %d focus stack(s) to process, %d other stack(s), %d file(s) quarantined",
-        folder, len(jobs), len(skipped), len(quarantine),
+        "%s: %d stack(s) to process (%d stereo), %d other stack(s), %d file(s) quarantined",
+        folder, len(jobs), sum(j.kind == "stereo" for j in jobs), len(skipped),
+        len(quarantine),
     )
     return Downlink(inbox=str(folder), jobs=jobs, skipped=skipped, quarantine=quarantine,
                     sols=sols)

@@ -1,5 +1,7 @@
 """The per-stack driver: ingest -> shadow -> register -> parallax -> merge -> publish.
 
+Stereo pairs (the 3-D branch) go ingest -> stereo -> mesh instead.
+
 `process_stack` is one Prefect task per stack that calls the step tasks in order. The task
 runner spreads stacks over threads or Dask workers, and each stack's steps then run where its
 data already is. For every step it
@@ -44,10 +46,12 @@ from tasks.cache import outputs_intact, step_digest
 from tasks.common import open_catalog, short_error, task_logger
 from tasks.ingest import ingest_stack
 from tasks.merge import merge_stack
+from tasks.mesh import mesh_stereo
 from tasks.parallax import estimate_parallax
 from tasks.publish import publish_stack
 from tasks.register import register_images
 from tasks.shadow import detect_shadows, disabled_shadow
+from tasks.stereo import reconstruct_stereo
 
 __all__ = [
     "STALE_TEMP_S",
@@ -186,6 +190,10 @@ def process_stack(
         logger.warning("removed %s, left by an interrupted write", path)
     try:
         ingested: IngestedStack = steps.run("ingest", ingest_stack, job=job, store=store)
+        if job.kind == "stereo":
+            stereo = steps.run("stereo", reconstruct_stereo, stack=ingested, store=store)
+            steps.run("mesh", mesh_stereo, stack=ingested, stereo=stereo, store=store)
+            return _finish(steps, job, started, logger)
         if params.shadow:
             shadow: ShadowProducts = steps.run("shadow", detect_shadows, stack=ingested,
                                                store=store)
@@ -204,23 +212,33 @@ def process_stack(
                   registration=registration, parallax=parallax, merge=merge, store=store,
                   stretch_from=params.stretch_from)
     except Exception as exc:
-        outcome = steps.outcome
-        outcome.status = "failed"
-        outcome.failed_step = exc.step if isinstance(exc, StepFailedError) else None
-        outcome.error = exc.error if isinstance(exc, StepFailedError) else short_error(exc)
-        outcome.wall_s = time.perf_counter() - started
-        where = f" at {outcome.failed_step}" if outcome.failed_step else ""
-        message = f"stack {job.stack_id} failed{where}: {outcome.error}"
-        logger.error(message)
-        raise StackFailedError(message, outcome.model_dump_json()) from None
+        _fail(steps, job, started, logger, exc)
 
     outcome = steps.outcome
-    outcome.wall_s = time.perf_counter() - started
     outcome.max_rms_dn = max(im.rms_dn for im in registration.images)
     outcome.max_parallax_px = parallax.max_parallax_px
     outcome.sharpness_gain = merge.sharpness_gain
     outcome.shadow_images = [im.index for im in shadow.images if im.has_shadow]
     _table_artifact(job, ingested, shadow, registration, parallax, merge, outcome)
+    return _finish(steps, job, started, logger)
+
+
+def _fail(steps: _Steps, job: StackJob, started: float, logger: Any, exc: Exception) -> None:
+    """Record the failure in the outcome and raise `StackFailedError`."""
+    outcome = steps.outcome
+    outcome.status = "failed"
+    outcome.failed_step = exc.step if isinstance(exc, StepFailedError) else None
+    outcome.error = exc.error if isinstance(exc, StepFailedError) else short_error(exc)
+    outcome.wall_s = time.perf_counter() - started
+    where = f" at {outcome.failed_step}" if outcome.failed_step else ""
+    message = f"stack {job.stack_id} failed{where}: {outcome.error}"
+    logger.error(message)
+    raise StackFailedError(message, outcome.model_dump_json()) from None
+
+
+def _finish(steps: _Steps, job: StackJob, started: float, logger: Any) -> StackOutcome:
+    outcome = steps.outcome
+    outcome.wall_s = time.perf_counter() - started
     computed = [s for s, mode in outcome.steps.items() if mode == "computed"]
     logger.info("stack %s done (%s)", job.stack_id,
                 "computed: " + ", ".join(computed) if computed else "all cached")

@@ -195,13 +195,18 @@ def test_job_from_store_rebuilds_the_same_work(processed):
     assert step_digest("ingest", {"job": again}) == step_digest("ingest", {"job": job})
 
 
-def test_only_focus_stacks_with_rover_and_sol_become_jobs(tmp_path):
+def test_only_focus_stacks_and_stereo_pairs_with_rover_and_sol_become_jobs(tmp_path):
     truth = write_synthetic_downlink(tmp_path / "downlink", seed=3, size=64)
     stacks, _quarantine = scan_downlink(truth.folder)
     jobs, skipped = jobs_from_stacks(stacks, str(truth.folder))
-    assert sorted(len(j.members) for j in jobs) == [3, 3, 4, 5]
+    assert sorted((j.kind, len(j.members)) for j in jobs) == [
+        ("focus", 3), ("focus", 3), ("focus", 4), ("focus", 5), ("stereo", 2)]
     reasons = {s.kind: s.reason for s in skipped}
-    assert set(reasons) == {"single", "stereo", "mosaic", "focus"}
-    assert "not processed" in reasons["stereo"] and "rover and sol" in reasons["focus"]
+    assert set(reasons) == {"single", "mosaic", "focus"}
+    assert "not processed" in reasons["mosaic"] and "rover and sol" in reasons["focus"]
+    # without the 3-D branch the pair is reported, not processed
+    jobs, skipped = jobs_from_stacks(stacks, str(truth.folder), three_d=False)
+    assert all(j.kind == "focus" for j in jobs)
+    assert "--no-3d" in next(s.reason for s in skipped if s.kind == "stereo")
     detached = next(j for j in jobs if len(j.members) == 4)
     assert all(m.label_path and m.label_path.endswith(".LBL") for m in detached.members)

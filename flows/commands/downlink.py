@@ -57,12 +57,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "downlink",
         help="process a downlink folder into the product store (Prefect flow)",
         description="Run the downlink flow: sort INBOX into stacks, quarantine bad files, and "
-        "register, de-parallax, merge and publish every focus stack into STORE. Finished "
+        "register, de-parallax, merge and publish every focus stack into STORE; stereo pairs "
+        "go to textured meshes (unless --no-3d). Finished "
         "work is cached: a second run recomputes nothing.",
     )
     parser.add_argument("inbox", type=Path, help="folder of new products (searched recursively)")
     add_store_arguments(parser)
     add_runner_arguments(parser)
+    parser.add_argument("--no-3d", dest="three_d", action="store_false",
+                        help="skip the 3-D branch (stereo pairs are reported, not processed)")
     parser.add_argument("--json", action="store_true", help="print the run report as JSON")
     parser.set_defaults(func=run)
 
@@ -145,5 +148,5 @@ def run(args: argparse.Namespace) -> int:
     if not args.inbox.is_dir():
         raise BadInputError("inbox folder not found", args.inbox)
     state, report = run_flow(downlink_flow, args, inbox=str(args.inbox.resolve()),
-                             **_store_parameters(args))
+                             three_d=args.three_d, **_store_parameters(args))
     return print_report(report, state, as_json=args.json)
