@@ -12,6 +12,7 @@ name in ``previews.json``, never by a path from the URL.
 
 from __future__ import annotations
 
+import json
 import mimetypes
 import threading
 from dataclasses import dataclass
@@ -59,7 +60,9 @@ _IMMUTABLE = "public, max-age=31536000, immutable"
 # Content security: everything from this server, nothing inline that executes.
 _SECURITY_HEADERS = {
     "Content-Security-Policy": (
-        "default-src 'self'; img-src 'self' data:; script-src 'self'; style-src 'self'; "
+        # blob: for the 3-D viewer: three.js decodes a GLB's embedded texture from a blob URL
+        "default-src 'self'; img-src 'self' data: blob:; connect-src 'self' blob:; "
+        "script-src 'self'; style-src 'self'; "
         "object-src 'none'; frame-ancestors 'none'; base-uri 'none'; form-action 'none'"
     ),
     "X-Content-Type-Options": "nosniff",
@@ -326,6 +329,7 @@ def create_app(store_root: str | Path, *, catalog: Catalog | None = None) -> Fas
                     }
                 )
         context = {
+            "mesh": _mesh_view(root, paths, manifest),
             "stack": stack,
             "note": _status_note(stack),
             "views": [
@@ -393,6 +397,30 @@ def create_app(store_root: str | Path, *, catalog: Catalog | None = None) -> Fas
         return FileResponse(file, media_type=media_type, filename=file.name)
 
     return app
+
+
+def _mesh_view(root: Path, paths: StackPaths, manifest: Manifest | None) -> dict | None:
+    """The 3-D viewer's data for a stereo pair's mesh: GLB URL and the left camera's pose."""
+    if manifest is None:
+        return None
+    glb = next((p for p in manifest.products if p.endswith("/stereo/mesh.glb")), None)
+    if glb is None:
+        return None
+    camera = None
+    record = resolve_store_file(root, glb.rsplit("/", 1)[0] + "/stereo.json")
+    if record is not None:
+        try:
+            document = json.loads(record.read_text())
+        except (OSError, ValueError):
+            document = {}
+        model = document.get("left_model")
+        if isinstance(model, dict) and {"A", "V"} <= set(model):
+            a = model["A"]
+            v = model["V"]
+            # image "down" is V minus its component along A (the CAHV V = vs * down + vc * A)
+            along = sum(x * y for x, y in zip(v, a, strict=True))
+            camera = {"axis": a, "down": [x - along * y for x, y in zip(v, a, strict=True)]}
+    return {"url": f"/files/{glb}", "camera": camera}
 
 
 def _etags(header: str) -> set[str]:

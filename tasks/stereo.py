@@ -82,7 +82,8 @@ def reconstruct_stereo(stack: IngestedStack, store: StoreSettings) -> StereoProd
         result = reconstruct_pair(images[left], images[right], models[left], models[right])
         provenance = provenance_for("stereo", [stack.raw[left].data, stack.raw[right].data],
                                     {"left": left, "right": right})
-        document = {"left_member": left, "right_member": right, **result.as_dict()}
+        document = {"left_member": left, "right_member": right, **result.as_dict(),
+                    "left_model": models[left].to_record().model_dump(exclude_none=True)}
 
         def put(relpath, data, kind, units=None):
             ref, _ = write_product(paths, relpath, data, kind=kind, provenance=provenance,
