@@ -82,7 +82,7 @@ def time_sgbm_alone(pair, repeats: int) -> tuple[float, tuple[int, int], int]:
     focal = pair.left_model.focal_length_px
     sparse = st.triangulate_points(pair.left_model, pose.right_model, pose.inlier_left,
                                    pose.inlier_right)
-    d_range = st._disparity_range(sparse, pair.left_model, pose.right_model, focal)
+    d_range = st.disparity_range_from_points(sparse, pair.left_model, pose.right_model, focal)
     rect = st.rectify(pair.left_model, pose.right_model, pair.left.shape, pair.right.shape,
                       d_range)
     left = st.stretch_to_uint8(st.fill_outside(st.resample(pair.left, rect.map_left)))

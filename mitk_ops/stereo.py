@@ -14,10 +14,11 @@ range is millimetres of depth error), so the relative pose is refined from the i
    the camera models (exact for CAHVOR), cropped to the overlap with the right image shifted by
    the smallest expected disparity, so the search covers only the scene's depth range.
 4. OpenCV's semi-global matcher (Hirschmuller 2008), a left-right check, then a subpixel
-   refinement that does not pixel-lock: the right image is warped by the current disparity
-   and the residual shift is measured by the windowed correlation of `mitk_ops.parallax`
-   (`correlate_3x3`), smoothed by confidence and composed into the disparity, repeatedly, so
-   the quadratic's bias towards integer shifts vanishes as the residual goes to zero.
+   refinement that does not pixel-lock: the right image is warped by the current disparity,
+   the residual shift is measured by Gaussian-windowed least squares on the image gradient
+   (Lucas-Kanade; exact at the solution, unlike a quadratic fitted to integer-shift costs)
+   and the disparity field is re-smoothed by confidence (`mitk_ops.parallax`'s normalised
+   convolution), repeatedly.
 5. Triangulation on the LEFT input image's grid in the camera models' frame, metres.
 
 Disparity (DESIGN conventions) is ``d = x_left - x_right`` of the rectified pair, float32 on
@@ -667,14 +668,32 @@ def refine_disparity(
     outlier_px: float = 1.0,
     highpass_px: float = 2.5,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Subpixel refinement by iterative warping and windowed correlation (no pixel locking).
+    """Subpixel refinement by iterative warping and windowed matching (no pixel locking).
 
     Each iteration warps the right image by the current disparity, measures the residual
-    shift of every window against the left image (`mitk_ops.parallax.correlate_3x3`) and
-    composes it into a correction field, regularised by confidence-weighted smoothing.
-    Because every measurement is of a residual already near zero, the quadratic fit's bias
-    towards integer shifts vanishes; pixels next to depth jumps (large disparity gradients)
-    get no say in the smoothing.
+    horizontal shift of every window against the left image (Gaussian-windowed least
+    squares on the gradient of both band-passed images) and re-smooths the updated field by
+    confidence (`mitk_ops.parallax.smooth_by_confidence`). The estimate is exact at the
+    solution, so no bias towards integer shifts remains; pixels next to depth jumps (large
+    disparity gradients) keep the matcher's value and get no say in the smoothing. Values
+    disagreeing with their neighbourhood's median by more than `outlier_px`, and matches
+    too close to either image's edge, are set invalid.
+
+    References
+    ----------
+    .. [1] B. D. Lucas and T. Kanade, "An Iterative Image Registration Technique with an
+       Application to Stereo Vision", IJCAI 1981.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(1)
+    >>> right = cv2.GaussianBlur(rng.uniform(0, 4000, (48, 96)).astype(np.float32), (0, 0), 1)
+    >>> xs = np.arange(96, dtype=np.float32)[None].repeat(48, 0)
+    >>> ys = np.arange(48, dtype=np.float32)[:, None].repeat(96, 1)
+    >>> left = cv2.remap(right, xs - 5.3, ys, cv2.INTER_CUBIC)  # left(x) = right(x - 5.3)
+    >>> d, _ = refine_disparity(left, right, np.full((48, 96), 5.0, np.float32))
+    >>> round(float(np.nanmedian(d[8:-8, 16:-8])), 2)
+    5.3
 
     Parameters
     ----------
@@ -929,9 +948,12 @@ def check_pair(left: np.ndarray, right: np.ndarray) -> None:
         raise BadInputError("the left and right images are identical: no parallax")
 
 
-def _disparity_range(points: np.ndarray, left_model: CAHV, right_model: CAHV, focal: float,
-                     margin_px: float = 8.0) -> tuple[float, float]:
-    """Disparity range ``f b / Z`` spanned by the triangulated matches, widened by a margin."""
+def disparity_range_from_points(
+    points: np.ndarray, left_model: CAHV, right_model: CAHV, focal: float,
+    margin_px: float = 8.0,
+) -> tuple[float, float]:
+    """Disparity range ``f b / Z`` (px) spanned by triangulated matches (0.5-99.5 percentiles),
+    widened by `margin_px` plus 15 % of the span; for `rectify`."""
     baseline_dir = _unit(right_model.C - left_model.C)
     axis = _unit(left_model.A + right_model.A)
     axis = _unit(axis - (axis @ baseline_dir) * baseline_dir)
@@ -995,7 +1017,7 @@ def reconstruct_pair(
     right_model = pose.right_model
     focal = 0.5 * (left_model.focal_length_px + right_model.focal_length_px)
     sparse = triangulate_points(left_model, right_model, pose.inlier_left, pose.inlier_right)
-    auto_range = _disparity_range(sparse, left_model, right_model, focal)
+    auto_range = disparity_range_from_points(sparse, left_model, right_model, focal)
     d_range = (auto_range[0] if disparity_range[0] is None else float(disparity_range[0]),
                auto_range[1] if disparity_range[1] is None else float(disparity_range[1]))
     if d_range[1] <= d_range[0]:
