@@ -26,10 +26,13 @@ LAUNCH_ARGS = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swift
                "--ignore-gpu-blocklist", "--disable-background-networking", "--no-first-run"]
 STACK = ("opportunity", 5104, "opportunity-sol5104-mi-p2950-1")
 
-pytestmark = pytest.mark.skipif(
-    not CHROMIUM.exists(),
-    reason="Debian chromium is not installed at /usr/bin/chromium (apt-get install chromium)",
-)
+pytestmark = [
+    pytest.mark.skipif(
+        not CHROMIUM.exists(),
+        reason="Debian chromium is not installed at /usr/bin/chromium (apt-get install chromium)",
+    ),
+    pytest.mark.slow,
+]
 
 
 def _mesh_store(root: Path) -> Path:
