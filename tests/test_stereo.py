@@ -200,3 +200,56 @@ def test_binned_pair_reconstructs(small_pair):
     assert result.xyz.shape == small_pair.left.shape + (3,)
     assert result.xyz.dtype == np.float32
     assert fig["coverage"] >= 0.9 and fig["shape_rmse_um"] <= 30
+
+
+def _distorted(pair, image: np.ndarray, pinhole, distorted) -> tuple[np.ndarray, np.ndarray]:
+    """Re-image `image` (taken through `pinhole`) through `distorted` (same centre): every
+    distorted pixel samples the pinhole image where its ray lands. Returns the image and the
+    pinhole pixel of every distorted pixel."""
+    rows, cols = image.shape
+    ys, xs = np.mgrid[0:rows, 0:cols].astype(np.float64)
+    origins, rays = distorted.backproject(np.column_stack([xs.ravel(), ys.ravel()]))
+    source = pinhole.project(origins + 0.07 * rays).reshape(rows, cols, 2).astype(np.float32)
+    out = cv2.remap(image.astype(np.float32), source[..., 0], source[..., 1], cv2.INTER_CUBIC,
+                    borderMode=cv2.BORDER_REFLECT)
+    return out, source
+
+
+def test_cahvor_distortion_is_removed_by_the_models(small_pair):
+    """Ten times the real MI's radial distortion (R terms of 1M581290805's CAHVOR, whose own
+    move pixels by < 1 px at this binning), axis O 2.4 degrees off A. The pair re-imaged
+    through CAHVOR models reconstructs with those models about as well as the pinhole pair
+    (the re-imaging itself resamples the texture once more, which costs some accuracy), and
+    far better than when the distortion is ignored."""
+    from mitk_ops.camera import CAHVOR
+
+    radial = [0.01715, 0.70042, -7.24357]
+
+    def with_distortion(model):
+        tilt = np.deg2rad(2.4)
+        axis = np.cos(tilt) * model.A + np.sin(tilt) * model.H / np.linalg.norm(model.H)
+        return CAHVOR(model.C, model.A, model.H, model.V, axis / np.linalg.norm(axis), radial)
+
+    left_model = with_distortion(small_pair.left_model)
+    right_model = with_distortion(small_pair.right_model)
+    left, source = _distorted(small_pair, small_pair.left, small_pair.left_model, left_model)
+    right, _ = _distorted(small_pair, small_pair.right, small_pair.right_model, right_model)
+    grid = np.dstack(np.meshgrid(np.arange(512), np.arange(512)))
+    inside = ((source[..., 0] >= 0) & (source[..., 0] <= 511) & (source[..., 1] >= 0)
+              & (source[..., 1] <= 511))
+    shift = np.linalg.norm(source - grid, axis=-1)[inside].max()
+    truth_xyz = np.dstack([cv2.remap(small_pair.xyz[..., k], source[..., 0], source[..., 1],
+                                     cv2.INTER_LINEAR) for k in range(3)])
+    overlap = cv2.remap(small_pair.overlap.astype(np.uint8), source[..., 0], source[..., 1],
+                        cv2.INTER_NEAREST) > 0
+    truth = type("Truth", (), {"xyz": truth_xyz, "overlap": overlap & inside})
+    with_models = height_figures(
+        st.reconstruct_pair(left, right, left_model, right_model, refine_pose=False), truth)
+    ignored = height_figures(
+        st.reconstruct_pair(left, right, small_pair.left_model, small_pair.right_model,
+                            refine_pose=False), truth)
+    print(f"\ndistortion moves pixels by up to {shift:.1f} px; with the CAHVOR models "
+          f"{with_models}; distortion ignored {ignored}")
+    assert shift > 5
+    assert with_models["coverage"] >= 0.9 and with_models["rmse_um"] <= 15.0
+    assert ignored["rmse_um"] > 3 * with_models["rmse_um"]
