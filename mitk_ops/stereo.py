@@ -548,12 +548,12 @@ class DisparityResult:
 
 
 def _sgbm(left8: np.ndarray, right8: np.ndarray, num: int, block_px: int,
-          speckle_px: int) -> np.ndarray:
+          speckle_px: int, uniqueness: int = 5) -> np.ndarray:
     """OpenCV SGBM (8 paths), padded on the left so the first `num` columns get a result."""
     matcher = cv2.StereoSGBM.create(
         minDisparity=0, numDisparities=num, blockSize=block_px, P1=8 * block_px**2,
-        P2=32 * block_px**2, disp12MaxDiff=-1, uniquenessRatio=5, speckleWindowSize=speckle_px,
-        speckleRange=2, mode=cv2.STEREO_SGBM_MODE_HH,
+        P2=32 * block_px**2, disp12MaxDiff=-1, uniquenessRatio=uniqueness,
+        speckleWindowSize=speckle_px, speckleRange=2, mode=cv2.STEREO_SGBM_MODE_HH,
     )
     pad_l = cv2.copyMakeBorder(left8, 0, 0, num, 0, cv2.BORDER_REPLICATE)
     pad_r = cv2.copyMakeBorder(right8, 0, 0, num, 0, cv2.BORDER_REPLICATE)
@@ -795,10 +795,11 @@ def dense_disparity(
     right: np.ndarray,
     num_disparities: int,
     *,
-    block_px: int = 5,
+    block_px: int = 3,
     refine: bool = True,
     lr_tolerance_px: float = 1.0,
     speckle_fraction: float = 1e-3,
+    uniqueness: int = 5,
 ) -> DisparityResult:
     """Semi-global matching, left-right check and subpixel refinement of a rectified pair.
 
@@ -818,6 +819,8 @@ def dense_disparity(
     speckle_fraction : float
         Connected blobs of disparity (2 px steps) smaller than this fraction of the image
         (at least 100 px) are invalid: mismatches, not surfaces.
+    uniqueness : int
+        SGBM's uniqueness margin, percent: the best cost must beat the second best by it.
 
     Returns
     -------
@@ -839,10 +842,10 @@ def dense_disparity(
     right8 = stretch_to_uint8(fill_outside(right), limits)
     # blobs of wrong disparity smaller than this are removed (SGBM's speckle filter)
     speckle = int(max(100, speckle_fraction * left.size))
-    disp_l = _sgbm(left8, right8, num, block_px, speckle)
+    disp_l = _sgbm(left8, right8, num, block_px, speckle, uniqueness)
     # the right image's disparity: match the mirrored pair (right becomes the left image)
     disp_r = _sgbm(np.ascontiguousarray(right8[:, ::-1]), np.ascontiguousarray(left8[:, ::-1]),
-                   num, block_px, speckle)[:, ::-1]
+                   num, block_px, speckle, uniqueness)[:, ::-1]
     outside = ~(np.isfinite(left))
     disp_l[outside] = np.nan
     checked = left_right_check(disp_l, np.ascontiguousarray(disp_r), lr_tolerance_px)

@@ -65,7 +65,7 @@ def test_motorcycle_beats_opencv_sgbm(motorcycle_result):
     assert epe < peer_epe
 
 
-@pytest.mark.xfail(strict=True, reason="measured bad-2px 15.1 % (target 12 %), EPE 0.87 px "
+@pytest.mark.xfail(strict=True, reason="measured bad-2px 15.0 % (target 12 %), EPE 0.78 px "
                    "(target 0.7): 8.8 % of the ground truth is occluded in the right image "
                    "and stays NaN")
 def test_motorcycle_targets(motorcycle_result):
