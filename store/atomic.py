@@ -157,13 +157,15 @@ def write_json_atomic(
 def encode_tiff(array: np.ndarray) -> bytes:
     """Uncompressed TIFF bytes of a 2-D/3-D uint8, uint16 or float32 array, values as they are.
 
-    tifffile writes no timestamp, so equal arrays give equal bytes (and equal hashes).
+    tifffile writes no timestamp, so equal arrays give equal bytes (and equal hashes). A 3-D
+    array (H, W, C) is C samples per pixel (e.g. xyz), not an RGB picture.
     """
     array = np.ascontiguousarray(array)
     if array.dtype not in (np.uint8, np.uint16, np.float32):
         raise TypeError(f"TIFF products are uint8, uint16 or float32, got {array.dtype}")
     buf = io.BytesIO()
-    tifffile.imwrite(buf, array)
+    extra = {"photometric": "minisblack", "planarconfig": "contig"} if array.ndim == 3 else {}
+    tifffile.imwrite(buf, array, **extra)
     return buf.getvalue()
 
 

@@ -15,7 +15,6 @@ failure leaves no partial output.
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import os
 import shutil
@@ -107,17 +106,6 @@ def load_cameras(path: Path, left: Path, right: Path):
     return models
 
 
-def _tiff_bytes(array) -> bytes:
-    import numpy as np
-    import tifffile
-
-    buffer = io.BytesIO()
-    array = np.ascontiguousarray(array)
-    # (H, W, 3) xyz: three samples per pixel, not an RGB picture
-    tifffile.imwrite(buffer, array, photometric="minisblack", planarconfig="contig")
-    return buffer.getvalue()
-
-
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
@@ -153,6 +141,7 @@ def run(args: argparse.Namespace) -> int:
     from mitk_ops import __version__
     from mitk_ops import stereo as st
     from mitk_ops.imageio import sha256_file
+    from store.atomic import encode_tiff
 
     progress = StageProgress("stereo", enabled=not args.quiet)
     if args.out.exists() and not args.out.is_dir():
@@ -167,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
                             f"{d_range[0]}")
     if args.rectified:
         disparity = st.rectified_disparity(left, right, d_range)
-        write_outputs(args.out, {DISPARITY_FILE: _tiff_bytes(disparity)})
+        write_outputs(args.out, {DISPARITY_FILE: encode_tiff(disparity)})
         valid = float(np.isfinite(disparity).mean())
         progress(f"disparity valid on {valid:.1%} of the left image -> {args.out}")
         return 0
@@ -209,7 +198,7 @@ def run(args: argparse.Namespace) -> int:
                             f"{texture_limits[0]:.1f} and {texture_limits[1]:.1f}"},
         "outputs": [DISPARITY_FILE, "xyz.tif", *files, "stereo.json"],
     }
-    files = {DISPARITY_FILE: _tiff_bytes(result.disparity), "xyz.tif": _tiff_bytes(result.xyz),
+    files = {DISPARITY_FILE: encode_tiff(result.disparity), "xyz.tif": encode_tiff(result.xyz),
              **files, "stereo.json": (json.dumps(document, indent=2) + "\n").encode()}
     write_outputs(args.out, files)
     flag = "" if result.reliable else " (LOW CONFIDENCE: check stereo.json)"
