@@ -125,3 +125,18 @@ def test_bad_camera_json(pair_files, tmp_path, capsys):
     assert run_cli(folder / "left.tif", folder / "right.tif", "--cameras",
                    tmp_path / "cams.json", "--out", out) == 2
     _assert_bad(capsys, out, "cams.json")
+
+
+@pytest.mark.slow
+def test_models_from_pds3_labels(tmp_path):
+    from flows.demo import write_stereo_pair
+
+    members, pair = write_stereo_pair(tmp_path / "inbox", seed=12, binning=2)
+    out = tmp_path / "out"
+    left, right = (tmp_path / "inbox" / m for m in members)
+    assert run_cli(left, right, "--out", out) == 0
+    document = json.loads((out / "stereo.json").read_text())
+    # the labels' models are in the rover frame: the pair's spot is added to the simulator's
+    assert document["left_model"]["C"] == pytest.approx([0.9, 0.4, 0.2], abs=1e-9)
+    assert document["pose"]["n_inliers"] > 100 and document["reliable"]
+    assert tifffile.imread(out / "xyz.tif").shape == pair.left.shape + (3,)
