@@ -21,9 +21,9 @@ range is millimetres of depth error), so the relative pose is refined from the i
    convolution), repeatedly.
 5. Triangulation on the LEFT input image's grid in the camera models' frame, metres.
 
-Disparity (DESIGN conventions) is ``d = x_left - x_right`` of the rectified pair, float32 on
-the rectified left grid, NaN where invalid; `xyz` is float32 (H, W, 3) on the left image's
-grid, NaN where nothing was reconstructed.
+Conventions (docs/design.md): disparity is ``d = x_left - x_right`` of the rectified pair,
+float32 on the rectified left grid, NaN where invalid; `xyz` is float32 (H, W, 3) on the left
+image's grid, NaN where nothing was reconstructed.
 
 References
 ----------
