@@ -21,6 +21,7 @@ COMMANDS = (
     "merge",
     "shadow",
     "plan",
+    "stereo",
     "browse",
     "inspect",
     "demo",

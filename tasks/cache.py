@@ -52,6 +52,8 @@ ALGORITHM_MODULES: dict[str, tuple[str, str, str]] = {
     "publish": ("tasks.publish", "PUBLISH_VERSION", "publish-1"),
     # not a pipeline step: the on-demand compression study (flows.plan)
     "compression": ("mitk_ops.compression", "ALGORITHM_VERSION", "compression-0"),
+    "stereo": ("mitk_ops.stereo", "ALGORITHM_VERSION", "stereo-0"),
+    "mesh": ("mitk_ops.mesh", "ALGORITHM_VERSION", "mesh-0"),
 }
 
 #: Task arguments that say where to write, not what to compute.
