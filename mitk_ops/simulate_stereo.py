@@ -27,9 +27,9 @@ from mitk_ops.simulate import (
     add_sensor_noise,
     apply_defocus,
     make_height_field,
-    make_texture,
     rotation_from_rotvec,
 )
+from mitk_ops.textures import make_named_texture
 
 MM = 1e-3  # metres per millimetre
 
@@ -143,7 +143,7 @@ def simulate_stereo_pair(
     y0, y1 = -half_field_mm - margin_mm, half_field_mm + margin_mm
     shape = (int(np.ceil((y1 - y0) / texel_mm)), int(np.ceil((x1 - x0) / texel_mm)))
     scene = _Scene(
-        albedo=make_texture(shape, rng, texel_mm),
+        albedo=make_named_texture("rock", shape, rng, texel_mm=texel_mm, pixel_mm=texel_mm),
         height=make_height_field(shape, rng, texel_mm, relief_mm),
         origin_mm=(x0, y0),
         texel_mm=texel_mm,
