@@ -42,11 +42,14 @@ LAUNCH_ARGS = [
 ]
 FRAME_VIEWS = ("original", "registered", "parallax")
 
-pytestmark = pytest.mark.skipif(
-    not CHROMIUM.exists(),
-    reason="Debian chromium is not installed at /usr/bin/chromium (apt-get install chromium; "
-    ".ci/run installs it)",
-)
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(
+        not CHROMIUM.exists(),
+        reason="Debian chromium is not installed at /usr/bin/chromium (apt-get install "
+        "chromium; .ci/run installs it)",
+    ),
+]
 
 # Reads a displayed <img> back through a canvas: what the page shows, not what it was told.
 SAMPLE_JS = """([selector, step]) => {

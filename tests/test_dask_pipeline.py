@@ -27,6 +27,9 @@ from store.catalog import Catalog
 from store.layout import StackPaths
 from store.manifest import read_manifest
 
+# Dask clusters and killed runs take minutes: out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 REPO = Path(__file__).resolve().parents[1]
 STALL_SCRIPT = '''
 import os, sys, tempfile, time

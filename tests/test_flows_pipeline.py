@@ -35,6 +35,9 @@ from store.catalog import Catalog
 from store.layout import StackPaths
 from store.manifest import read_manifest
 
+# the real flows on a temporary Prefect server take minutes: out of `make test-fast`
+pytestmark = pytest.mark.slow
+
 STEPS = ("ingest", "shadow", "register", "parallax", "merge", "publish")
 # Bookkeeping that changes on every run by design; everything else is a product.
 NOT_PRODUCTS = ("catalog.sqlite", "reports/", ".results/")

@@ -281,6 +281,7 @@ def mi_sized_ratio(penumbra_px: float, seed: int) -> float:
     return boundary_error_ratio(simulated.matte, simulated.lit, corrected, penumbra_px)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("penumbra_px", [3.0, 8.0, 15.0])
 def test_band_error_on_mi_sized_frames(penumbra_px):
     """On full 1024 x 1024 MI frames (edges twice as long as on the 512 px test scene, so
