@@ -56,3 +56,29 @@ def rough_processed(rough_stack):
     registrations = register_stack(rough_stack.images)
     parallax = estimate_stack_parallax(rough_stack.images, registrations)
     return registrations, parallax
+
+
+@pytest.fixture(scope="module")
+def prefect_api(tmp_path_factory):
+    """Prefect's test harness (its own database) and a throw-away result folder, per module."""
+    from prefect.settings import (
+        PREFECT_RESULTS_LOCAL_STORAGE_PATH,
+        PREFECT_SERVER_ANALYTICS_ENABLED,
+        temporary_settings,
+    )
+    from prefect.testing.utilities import prefect_test_harness
+
+    results = tmp_path_factory.mktemp("prefect-results")
+    with pytest.MonkeyPatch.context() as patch:
+        # offline machines: the analytics heartbeat only makes "database is locked" noise
+        patch.setenv("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+        with (
+            temporary_settings(
+                {
+                    PREFECT_SERVER_ANALYTICS_ENABLED: False,
+                    PREFECT_RESULTS_LOCAL_STORAGE_PATH: results,
+                }
+            ),
+            prefect_test_harness(server_startup_timeout=60),
+        ):
+            yield

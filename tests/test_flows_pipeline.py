@@ -36,7 +36,7 @@ from store.layout import StackPaths
 from store.manifest import read_manifest
 
 # the real flows on a temporary Prefect server take minutes: out of `make test-fast`
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("prefect_api")]
 
 STEPS = ("ingest", "shadow", "register", "parallax", "merge", "publish")
 # Bookkeeping that changes on every run by design; everything else is a product.
@@ -44,24 +44,6 @@ NOT_PRODUCTS = ("catalog.sqlite", "reports/", ".results/")
 
 
 # --------------------------------------------------------------------------- fixtures
-@pytest.fixture(scope="module", autouse=True)
-def prefect_api(tmp_path_factory):
-    """Prefect's test harness (its own database) and a throw-away result folder."""
-    from prefect.settings import (
-        PREFECT_RESULTS_LOCAL_STORAGE_PATH,
-        PREFECT_SERVER_ANALYTICS_ENABLED,
-        temporary_settings,
-    )
-    from prefect.testing.utilities import prefect_test_harness
-
-    results = tmp_path_factory.mktemp("prefect-results")
-    with pytest.MonkeyPatch.context() as patch:
-        # offline machines: the analytics heartbeat only makes "database is locked" noise
-        patch.setenv("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-        with temporary_settings({PREFECT_SERVER_ANALYTICS_ENABLED: False,
-                                 PREFECT_RESULTS_LOCAL_STORAGE_PATH: results}), \
-                prefect_test_harness(server_startup_timeout=60):
-            yield
 
 
 def run(flow, **parameters) -> tuple[object, RunReport]:

@@ -15,26 +15,7 @@ from store.catalog import Catalog
 from store.layout import StackPaths
 from store.manifest import read_manifest
 
-pytestmark = pytest.mark.slow
-
-
-@pytest.fixture(scope="module", autouse=True)
-def prefect_api(tmp_path_factory):
-    """Prefect's test harness (its own database) and a throw-away result folder."""
-    from prefect.settings import (
-        PREFECT_RESULTS_LOCAL_STORAGE_PATH,
-        PREFECT_SERVER_ANALYTICS_ENABLED,
-        temporary_settings,
-    )
-    from prefect.testing.utilities import prefect_test_harness
-
-    results = tmp_path_factory.mktemp("prefect-results")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-        with temporary_settings({PREFECT_SERVER_ANALYTICS_ENABLED: False,
-                                 PREFECT_RESULTS_LOCAL_STORAGE_PATH: results}), \
-                prefect_test_harness(server_startup_timeout=60):
-            yield
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("prefect_api")]
 
 
 def run(**parameters) -> tuple[object, RunReport]:

@@ -45,31 +45,6 @@ def test_plan_page_shows_the_relief_and_the_images_it_would_have_needed(fixture_
         assert client.get("/rovers/sim/sols/1/stacks/nope/plan").status_code == 404
 
 
-@pytest.fixture(scope="module")
-def prefect_api(tmp_path_factory):
-    """Prefect's test harness (its own database) and a throw-away result folder."""
-    from prefect.settings import (
-        PREFECT_RESULTS_LOCAL_STORAGE_PATH,
-        PREFECT_SERVER_ANALYTICS_ENABLED,
-        temporary_settings,
-    )
-    from prefect.testing.utilities import prefect_test_harness
-
-    results = tmp_path_factory.mktemp("prefect-results")
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setenv("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
-        with (
-            temporary_settings(
-                {
-                    PREFECT_SERVER_ANALYTICS_ENABLED: False,
-                    PREFECT_RESULTS_LOCAL_STORAGE_PATH: results,
-                }
-            ),
-            prefect_test_harness(server_startup_timeout=60),
-        ):
-            yield
-
-
 @pytest.mark.slow
 def test_compression_study_flow_writes_each_stacks_study_and_the_page_shows_it(
     tmp_path, prefect_api
