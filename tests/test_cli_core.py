@@ -1,6 +1,8 @@
 """`mitk simulate`, `mitk register` and `mitk merge` as docs/design.md specifies them."""
 
 import json
+import os
+import stat
 import subprocess
 import sys
 
@@ -95,6 +97,20 @@ def test_merge_writes_merge_maps_and_depth_index(simulated_dir, tmp_path):
         "map_4.npy",
         "registration.json",
     ]
+
+
+def test_merge_outputs_are_readable_by_others_under_umask_022(flat_dir, tmp_path):
+    previous = os.umask(0o022)
+    try:
+        argv = ["merge", *images_of(flat_dir), "--out", str(tmp_path / "merged.tif")]
+        argv += ["--maps", str(tmp_path / "maps"), "--quiet"]
+        assert main(argv) == 0
+    finally:
+        os.umask(previous)
+    files = [p for p in tmp_path.rglob("*") if p.is_file()]
+    assert len(files) == 1 + 5 + 1  # merged, five maps, registration.json
+    assert {oct(stat.S_IMODE(p.stat().st_mode)) for p in files} == {oct(0o644)}
+    assert stat.S_IMODE((tmp_path / "maps").stat().st_mode) == 0o755
 
 
 def run_cli(*argv, cwd=None):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import stat
 
 import cv2
 import numpy as np
@@ -322,3 +323,16 @@ def test_publish_previews_is_idempotent_and_checks_frame_counts(tmp_path):
 
     with pytest.raises(BadInputError, match="frames"):
         publish_previews(paths, originals[:1], registered, deparallaxed, *args[3:])
+
+
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o027, 0o640), (0o077, 0o600)])
+def test_products_get_the_mode_the_process_umask_gives(tmp_path, umask, mode):
+    previous = os.umask(umask)
+    try:
+        result = write_bytes_atomic(tmp_path / "a" / "product.bin", b"data")
+        replaced = write_bytes_atomic(result.path, b"other", allow_replace=True)
+    finally:
+        os.umask(previous)
+    assert stat.S_IMODE(result.path.stat().st_mode) == mode
+    assert replaced.status == "replaced" and stat.S_IMODE(replaced.path.stat().st_mode) == mode
+    assert not list((tmp_path / "a").glob(".*.tmp"))

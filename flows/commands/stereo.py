@@ -24,6 +24,7 @@ from typing import Any
 
 from flows.commands._common import StageProgress
 from mitk_ops.errors import BadInputError
+from mitk_ops.imageio import process_umask
 
 DISPARITY_FILE = "disparity.tif"
 
@@ -106,12 +107,6 @@ def load_cameras(path: Path, left: Path, right: Path):
     return models
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 def write_outputs(out: Path, files: dict[str, bytes]) -> None:
     """Write every file into a temporary folder beside `out`, then move them in."""
     if out.exists() and not out.is_dir():
@@ -125,7 +120,7 @@ def write_outputs(out: Path, files: dict[str, bytes]) -> None:
                 fh.flush()
                 os.fsync(fh.fileno())
         if not out.exists():
-            staging.chmod(0o777 & ~_umask())  # mkdtemp makes it private
+            staging.chmod(0o777 & ~process_umask())  # mkdtemp makes it private
             os.replace(staging, out)
             return
         for name in files:
