@@ -311,3 +311,70 @@ def local_prefect_server(
     server.stop()
     tail = log_path.read_text(errors="replace")[-2000:]
     raise RuntimeError(f"prefect server did not become healthy on {host}:{port}:\n{tail}")
+
+
+def wait_for_recorded_task_runs(
+    flow_run_id: Any, *, quiet_s: float = 0.75, timeout_s: float = 30.0
+) -> bool:
+    """Wait until the Prefect server has recorded every task run state of `flow_run_id`.
+
+    Task run states reach the server as events, written one by one by its task-run recorder.
+    The embedded server is stopped when the process exits; stopped while that backlog is not
+    yet written (a burst of cached task runs on a rerun makes one), it prints "Error flushing
+    ... events" and ``CancelledError`` tracebacks after a run that succeeded. So before the
+    process exits: flush this process's event queue, then poll the flow run's task runs until
+    each is in a final state and nothing has changed for `quiet_s` seconds.
+
+    Parameters
+    ----------
+    flow_run_id : UUID
+        The flow run whose task runs to wait for.
+    quiet_s : float
+        Seconds without any change that count as settled.
+    timeout_s : float
+        Give up (return False) after this many seconds; the run's result is unaffected.
+
+    Returns
+    -------
+    bool
+        True when the records settled in time.
+    """
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
+    from prefect.events.worker import EventsWorker
+
+    EventsWorker.drain_all(timeout=timeout_s)
+    deadline = time.monotonic() + timeout_s
+    flow_runs = FlowRunFilter(id=FlowRunFilterId(any_=[flow_run_id]))
+    last: tuple | None = None
+    quiet_since = time.monotonic()
+    with get_client(sync_client=True) as client:
+        while time.monotonic() < deadline:
+            runs = _all_task_runs(client, flow_runs)
+            signature = tuple(sorted((str(r.id), str(r.state_type), str(r.updated)) for r in runs))
+            final = all(r.state is not None and r.state.is_final() for r in runs)
+            now = time.monotonic()
+            if signature != last:
+                last, quiet_since = signature, now
+            elif final and now - quiet_since >= quiet_s:
+                return True
+            time.sleep(0.25)
+    return False
+
+
+def _all_task_runs(client: Any, flow_runs: Any, page: int = 200) -> list[Any]:
+    """Every task run of the filtered flow runs (the API returns at most `page` per call)."""
+    runs: list[Any] = []
+    while True:
+        batch = client.read_task_runs(flow_run_filter=flow_runs, limit=page, offset=len(runs))
+        runs.extend(batch)
+        if len(batch) < page:
+            return runs
+
+
+def settle_embedded_run(state: Any) -> None:
+    """After a flow run in embedded mode, wait until its task runs are all recorded
+    (`wait_for_recorded_task_runs`), so that the temporary server stops cleanly at exit.
+    Nothing to do against a real server, which keeps running."""
+    if embedded_server_mode():
+        wait_for_recorded_task_runs(state.state_details.flow_run_id)

@@ -102,13 +102,19 @@ def run_flow(flow: Any, args: argparse.Namespace, **parameters: Any) -> tuple[An
     from prefect import tags
 
     from flows.automations import RUN_TAG
-    from flows.runners import check_runner, install_zombie_automation, make_task_runner
+    from flows.runners import (
+        check_runner,
+        install_zombie_automation,
+        make_task_runner,
+        settle_embedded_run,
+    )
 
     check_runner(args.runner)
     runner = make_task_runner(args.runner, args.workers)
     install_zombie_automation()
     with tags(RUN_TAG):
         state = flow.with_options(task_runner=runner)(**parameters, return_state=True)
+    settle_embedded_run(state)
     result = state.result(raise_on_failure=False)
     if isinstance(result, BadInputError):
         raise result

@@ -393,6 +393,7 @@ def _register_sol(plan_commands: argparse._SubParsersAction) -> None:
 
 def run_sol(args: argparse.Namespace) -> int:
     from flows.plan import compression_study_flow
+    from flows.runners import settle_embedded_run
     from store.catalog import Catalog
 
     # an unknown store is bad input: say so before a flow run is made
@@ -409,6 +410,7 @@ def run_sol(args: argparse.Namespace) -> int:
         catalog_url=args.catalog,
         return_state=True,
     )
+    settle_embedded_run(state)
     result = state.result(raise_on_failure=False)
     if isinstance(result, BadInputError):
         raise result
