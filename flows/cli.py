@@ -12,7 +12,7 @@ import importlib
 import os
 import sys
 
-from mitk_ops.errors import BadInputError
+from mitk_ops.errors import BadInputError, MitkError
 
 # Order is the order of `mitk --help`.
 COMMANDS = (
@@ -73,6 +73,9 @@ def main(argv: list[str] | None = None) -> int:
     except BadInputError as exc:
         print(f"mitk {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except MitkError as exc:  # an operational failure (e.g. no Prefect server): one line
+        print(f"mitk {args.command}: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"mitk {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -269,12 +269,13 @@ def run_demo(
         The flow run's final state; ``state.result(raise_on_failure=False)`` is the RunReport.
     """
     from flows.downlink import downlink_flow
-    from flows.runners import make_task_runner, settle_embedded_run
+    from flows.runners import make_task_runner, settle_embedded_run, start_embedded_server
 
     store = Path(store).resolve()
     inbox = Path(inbox) if inbox is not None else store / "demo-inbox"
     demo = write_demo_downlink(inbox, **sizes)
     flow = downlink_flow.with_options(task_runner=make_task_runner(runner, workers))
+    start_embedded_server()
     state = flow(inbox=str(inbox), store=str(store), return_state=True)
     settle_embedded_run(state)
     return demo, state

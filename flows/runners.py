@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mitk_ops.errors import BadInputError
+from mitk_ops.errors import BadInputError, MitkError
 
 __all__ = [
     "RUNNER_ENV",
@@ -378,3 +378,42 @@ def settle_embedded_run(state: Any) -> None:
     Nothing to do against a real server, which keeps running."""
     if embedded_server_mode():
         wait_for_recorded_task_runs(state.state_details.flow_run_id)
+
+
+class EmbeddedServerError(MitkError, RuntimeError):
+    """Prefect's temporary server did not start (twice): the run cannot be recorded."""
+
+
+def start_embedded_server(*, attempts: int = 2) -> None:
+    """Start Prefect's temporary server now, retrying once, so a slow start never fails a run.
+
+    In embedded mode Prefect starts the server on first use and gives it
+    ``PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS`` (``mitk`` raises the default 20 s to
+    120 s). A busy machine has been seen to need more than 20 s; should even the longer limit
+    pass, the half-started server is stopped and started once more. The flow run then uses
+    this server (Prefect keeps one instance per process). Nothing to do with a real server.
+
+    Raises
+    ------
+    EmbeddedServerError
+        When every attempt timed out; the message says how to run against a real server.
+    """
+    if not embedded_server_mode():
+        return
+    from prefect.server.api.server import SubprocessASGIServer
+
+    for attempt in range(1, attempts + 1):
+        server = SubprocessASGIServer()
+        try:
+            server.start()
+            return
+        except RuntimeError as exc:
+            server.stop()
+            if attempt == attempts:
+                raise EmbeddedServerError(
+                    f"Prefect's temporary server did not start ({attempts} attempts): {exc}. "
+                    "Start one with `prefect server start` and set PREFECT_API_URL "
+                    "(docs/operations.md)"
+                ) from exc
+            print(f"Prefect's temporary server did not start ({exc}); trying once more",
+                  file=sys.stderr)

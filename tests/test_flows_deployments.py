@@ -117,3 +117,38 @@ def test_sol_ranges(text, sols):
 def test_bad_sol_ranges(text):
     with pytest.raises(BadInputError):
         parse_sols(text)
+
+
+class FlakyServer:
+    """Stands in for Prefect's SubprocessASGIServer: its first `fail` starts time out."""
+
+    starts = stops = 0
+    fail = 1
+
+    def start(self):
+        FlakyServer.starts += 1
+        if FlakyServer.starts <= FlakyServer.fail:
+            raise RuntimeError("Timed out while attempting to connect to ephemeral server")
+
+    def stop(self):
+        FlakyServer.stops += 1
+
+
+@pytest.mark.parametrize("fail, ok", [(0, True), (1, True), (2, False)])
+def test_the_temporary_server_gets_one_more_start(monkeypatch, capsys, fail, ok):
+    import prefect.server.api.server
+
+    from flows.runners import EmbeddedServerError, start_embedded_server
+
+    monkeypatch.setattr(FlakyServer, "starts", 0)
+    monkeypatch.setattr(FlakyServer, "stops", 0)
+    monkeypatch.setattr(FlakyServer, "fail", fail)
+    monkeypatch.setattr(prefect.server.api.server, "SubprocessASGIServer", FlakyServer)
+    monkeypatch.setattr("flows.runners.embedded_server_mode", lambda: True)
+    if ok:
+        start_embedded_server()
+    else:
+        with pytest.raises(EmbeddedServerError, match="prefect server start"):
+            start_embedded_server()
+    assert FlakyServer.starts == min(fail + 1, 2) and FlakyServer.stops == fail
+    assert ("trying once more" in capsys.readouterr().err) == (fail >= 1)

@@ -107,10 +107,12 @@ def run_flow(flow: Any, args: argparse.Namespace, **parameters: Any) -> tuple[An
         install_zombie_automation,
         make_task_runner,
         settle_embedded_run,
+        start_embedded_server,
     )
 
     check_runner(args.runner)
     runner = make_task_runner(args.runner, args.workers)
+    start_embedded_server()
     install_zombie_automation()
     with tags(RUN_TAG):
         state = flow.with_options(task_runner=runner)(**parameters, return_state=True)

@@ -393,12 +393,13 @@ def _register_sol(plan_commands: argparse._SubParsersAction) -> None:
 
 def run_sol(args: argparse.Namespace) -> int:
     from flows.plan import compression_study_flow
-    from flows.runners import settle_embedded_run
+    from flows.runners import settle_embedded_run, start_embedded_server
     from store.catalog import Catalog
 
     # an unknown store is bad input: say so before a flow run is made
     with Catalog(args.catalog or args.store, create=False):
         pass
+    start_embedded_server()
     state = compression_study_flow(
         store=str(args.store),
         rover=args.rover,
