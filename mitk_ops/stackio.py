@@ -64,6 +64,11 @@ def load_stack(paths: list[str | Path], reference: int | None = None) -> LoadedS
         Unreadable file (named), fewer than 2 images, sizes that differ, bad reference index.
     """
     paths = [Path(p) for p in paths]
+    for path in paths:  # before counting: an unmatched shell pattern arrives as itself
+        if path.is_dir():
+            raise BadInputError("is a folder: name its image files (e.g. DIR/*.tif)", path)
+        if not path.exists():
+            raise BadInputError("no such file", path)
     if len(paths) < 2:
         raise BadInputError(
             f"a stack needs at least 2 images, got {len(paths)}", paths[0] if paths else None

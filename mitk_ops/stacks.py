@@ -36,6 +36,7 @@ from schemas.products import ProductRecord, QuarantineEntry, StackRecord
 log = logging.getLogger("mitk.stacks")
 
 MANIFEST_NAME = "stacks.json"
+SIMULATOR_TRUTH_NAME = "truth.json"  # marks `mitk simulate` ground-truth folders
 NOMINAL_RANGE_M = {"MI": 0.07}
 DEFAULT_RANGE_M = 2.0
 SAME_STATION_FIELDS = 0.1
@@ -351,8 +352,14 @@ def group_plain_images(
 
 
 # --- a downlink folder ------------------------------------------------------------------------
-def find_products(folder: str | Path) -> tuple[list[Path], list[Path], list[QuarantineEntry]]:
+def find_products(
+    folder: str | Path,
+) -> tuple[list[Path], list[Path], list[QuarantineEntry], list[QuarantineEntry]]:
     """List the files of a downlink folder (recursively; hidden files and folders skipped).
+
+    A sub-folder holding a ``truth.json`` is a simulator's ground truth (``mitk simulate``
+    writes depth maps and sharp references there): its files are not images of the target
+    and are ignored, as is every file that is neither an image nor a product.
 
     Returns
     -------
@@ -362,7 +369,11 @@ def find_products(folder: str | Path) -> tuple[list[Path], list[Path], list[Quar
     plain : list of Path
         PNG/TIFF/JPEG/PGM files.
     rejected : list of QuarantineEntry
-        Files of any other type.
+        Files that look like products but are not (a ``.IMG`` without a readable label is
+        found later, by reading it).
+    ignored : list of QuarantineEntry
+        Files that are neither images nor products (notes, ``.json``, ``.npy``) and the
+        simulator's ground-truth folders, with the reason: reported, not processed.
     """
     folder = Path(folder)
     if not folder.is_dir():
@@ -371,8 +382,15 @@ def find_products(folder: str | Path) -> tuple[list[Path], list[Path], list[Quar
     labels: list[Path] = []
     plain: list[Path] = []
     rejected: list[QuarantineEntry] = []
+    ignored: list[QuarantineEntry] = []
     for dirpath, dirnames, filenames in os.walk(folder):
         dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+        if Path(dirpath) != folder and SIMULATOR_TRUTH_NAME in filenames:
+            dirnames[:] = []
+            ignored.append(
+                QuarantineEntry(path=dirpath, reason="a simulator's ground truth (truth.json)")
+            )
+            continue
         for name in sorted(filenames):
             path = Path(dirpath) / name
             suffix = path.suffix.lower()
@@ -385,10 +403,10 @@ def find_products(folder: str | Path) -> tuple[list[Path], list[Path], list[Quar
             elif suffix in PLAIN_SUFFIXES:
                 plain.append(path)
             else:
-                rejected.append(
+                ignored.append(
                     QuarantineEntry(
                         path=str(path),
-                        reason=f"not an image product (file type {suffix or 'none'!r}; "
+                        reason=f"not an image or product (file type {suffix or 'none'!r}; "
                         "expected .IMG/.LBL, PNG, TIFF or JPEG)",
                     )
                 )
@@ -398,7 +416,7 @@ def find_products(folder: str | Path) -> tuple[list[Path], list[Path], list[Quar
         companion = data_file_for_label(label)
         if companion is None or companion.resolve() not in known:
             products.append(label)
-    return sorted(products, key=str), plain, rejected
+    return sorted(products, key=str), plain, rejected, ignored
 
 
 def scan_downlink(
@@ -427,7 +445,12 @@ def scan_downlink(
         Every file not in a stack, with the reason, sorted by path.
     """
     folder = Path(folder)
-    products, plain, quarantine = find_products(folder)
+    products, plain, quarantine, ignored = find_products(folder)
+    # in a downlink a stray file is an anomaly: put aside (nothing is lost), with the reason
+    quarantine += [entry for entry in ignored if Path(entry.path).is_file()]
+    for entry in ignored:
+        if not Path(entry.path).is_file():
+            log.info("%s: ignored: %s", entry.path, entry.reason)
     if manifest is None and (folder / MANIFEST_NAME).is_file():
         manifest = folder / MANIFEST_NAME
     records: list[ProductRecord] = []

@@ -228,3 +228,11 @@ def test_depth_mm_without_camera_models_exits_2_before_any_work(small_images, tm
     out = tmp_path / "out"
     result = run_cli("merge", a, b, "--out", str(out / "m.tif"), "--depth-mm", str(out / "d.tif"))
     assert_bad_input(result, "a.tif", out)
+
+
+def test_an_unmatched_pattern_or_a_folder_is_named_not_counted(tmp_path):
+    missing = run_cli("merge", str(tmp_path / "image_*.tif"), "--out", str(tmp_path / "m.tif"))
+    assert missing.returncode == 2
+    assert f"{tmp_path / 'image_*.tif'}: no such file" in missing.stderr
+    folder = run_cli("merge", str(tmp_path), "--out", str(tmp_path / "m.tif"))
+    assert folder.returncode == 2 and f"{tmp_path}: is a folder" in folder.stderr

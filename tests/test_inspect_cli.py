@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
+import tifffile
 
 from flows import cli
 from mitk_ops.pds_write import write_synthetic_downlink
@@ -97,3 +99,35 @@ def test_text_stacks_mark_the_reference(mitk, tmp_path):
 def test_nothing_to_inspect_is_bad_usage(mitk, tmp_path):
     status, _out, err = mitk("inspect", tmp_path)
     assert status == 2 and "no products found" in err
+
+
+def test_a_file_that_is_not_a_product_exits_2_naming_it(mitk, tmp_path):
+    garbage = tmp_path / "garbage.bin"
+    garbage.write_bytes(bytes(range(256)) * 4)
+    status, out, err = mitk("inspect", garbage)
+    assert status == 2 and out == ""
+    assert f"mitk inspect: error: {garbage}: no PDS3 label" in err
+    status, out, err = mitk("inspect", garbage, "--json")
+    assert status == 2 and json.loads(out) == []  # still a JSON document for scripts
+    assert f"{garbage}: no PDS3 label" in err
+
+
+def test_a_simulated_folder_is_one_stack_and_its_ground_truth_is_ignored(mitk, tmp_path):
+    from mitk_ops.simulate import simulate_stack
+
+    stack = simulate_stack(binning=8, n_images=3, seed=1)
+    for k, image in enumerate(stack.images):
+        tifffile.imwrite(tmp_path / f"image_{k}.tif", image)
+    truth = tmp_path / "truth"
+    truth.mkdir()
+    (truth / "truth.json").write_text("{}")
+    tifffile.imwrite(truth / "depth_mm.tif", stack.depth_mm.astype(np.float32))
+    tifffile.imwrite(truth / "sharp_reference.tif", stack.images[0])
+    (tmp_path / "notes.txt").write_text("operator notes\n")
+    status, out, err = mitk("inspect", tmp_path, "--stacks", "--json")
+    assert status == 0
+    payload = json.loads(out)
+    assert [len(s["members"]) for s in payload["stacks"]] == [3]
+    assert payload["quarantine"] == []
+    assert f"ignored {truth}: a simulator's ground truth" in err
+    assert f"ignored {tmp_path / 'notes.txt'}: not an image or product" in err

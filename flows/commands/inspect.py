@@ -62,25 +62,30 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
-def _expand(paths: list[Path]) -> tuple[list[Path], list[Path], list[tuple[Path, str]]]:
-    """Products and plain images named on the command line (folders expanded)."""
+def _expand(
+    paths: list[Path],
+) -> tuple[list[Path], list[Path], list[tuple[Path, str]], list[tuple[Path, str]]]:
+    """Products and plain images named on the command line (folders expanded), failures, and
+    the files of folders that are neither (ignored, with the reason)."""
     from mitk_ops.imageio import PLAIN_SUFFIXES
     from mitk_ops.stacks import find_products
 
     products: list[Path] = []
     plain: list[Path] = []
     failures: list[tuple[Path, str]] = []
+    ignored: list[tuple[Path, str]] = []
     for path in paths:
         if path.is_dir():
-            found, images, rejected = find_products(path)
+            found, images, rejected, skipped = find_products(path)
             products += found
             plain += images
             failures += [(Path(q.path), q.reason) for q in rejected]
+            ignored += [(Path(q.path), q.reason) for q in skipped]
         elif path.suffix.lower() in PLAIN_SUFFIXES:
             plain.append(path)
         else:
             products.append(path)
-    return products, plain, failures
+    return products, plain, failures, ignored
 
 
 def _json_record(record: Any, pixel_range: tuple[float, float] | None) -> dict[str, Any]:
@@ -159,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
     """Print the records (and stacks); returns 2 if any product could not be read."""
     from mitk_ops.pds import read_product
 
-    products, plain, failures = _expand(args.products)
+    products, plain, failures, ignored = _expand(args.products)
     records = []
     shown: list[Any] = []
     for path in products:
@@ -173,6 +178,8 @@ def run(args: argparse.Namespace) -> int:
         pixel_range = None if pixels is None else (float(pixels.min()), float(pixels.max()))
         records.append(record)
         shown.append((record, pixel_range))
+    for path, reason in ignored:
+        print(f"mitk inspect: ignored {path}: {reason}", file=sys.stderr)
     if not records and not plain and not failures:
         raise BadInputError("no products found in " + ", ".join(map(str, args.products)))
 
@@ -197,9 +204,10 @@ def run(args: argparse.Namespace) -> int:
             payload = products_json
         print(json.dumps(payload, indent=2))
     else:
-        print("\n\n".join(_text_record(r, rng) for r, rng in shown))
+        if shown:
+            print("\n\n".join(_text_record(r, rng) for r, rng in shown))
         if args.stacks:
-            print("\n" + _text_stacks(stacks, quarantine))
+            print(("\n" if shown else "") + _text_stacks(stacks, quarantine))
 
     for path, problem in failures:
         print(f"mitk inspect: error: {path}: {problem}", file=sys.stderr)
