@@ -28,7 +28,7 @@ from schemas.pipeline import PipelineParameters, RunReport, StackJob
 from schemas.store import STEPS
 from tasks.cache import algorithm_version
 from tasks.common import open_catalog
-from tasks.ingest import job_from_store, scan_inbox
+from tasks.ingest import hold_single, job_from_store, scan_inbox
 
 __all__ = ["parse_sols", "mark_stale_steps", "backfill_flow"]
 
@@ -124,13 +124,20 @@ def backfill_flow(
     logger.info("%s sols %s: %d need work, %d done", rover, _ranges(wanted), len(needed), len(done))
 
     jobs: dict[str, StackJob] = {}
-    if archive and needed:
-        downlink = scan_inbox(archive)
+    if archive:
+        # sorted against the store: images that reached the archive after their sol was
+        # processed join their stack (or make a new one) even in a sol that is done
+        downlink = scan_inbox(archive, store=settings)
         for job in downlink.jobs:
-            if job.rover == rover and job.sol in needed:
+            late = job.stack_id in downlink.grown or catalog.stack(job.stack_id) is None
+            if job.rover == rover and job.sol in wanted and (job.sol in needed or late):
                 jobs[job.stack_id] = job
         report.quarantine = [q for q in downlink.quarantine]
-        report.skipped = [s for s in downlink.skipped if s.rover == rover and s.sol in needed]
+        report.skipped = [s for s in downlink.skipped if s.rover == rover and s.sol in wanted]
+        report.notes += downlink.notes
+        for single in report.skipped:
+            if single.kind == "single" and single.sol is not None:
+                hold_single(single, settings)
     for sol in needed:
         for stack in catalog.stacks(rover, sol):
             if stack.stack_id in jobs:

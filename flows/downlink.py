@@ -38,7 +38,7 @@ from schemas.pipeline import (
 from schemas.products import QuarantineEntry
 from store.atomic import encode_json, sha256_file, write_bytes_atomic
 from tasks.common import open_catalog, short_error
-from tasks.ingest import scan_inbox
+from tasks.ingest import hold_single, scan_inbox
 from tasks.stack import StackFailedError, process_stack
 
 __all__ = [
@@ -369,9 +369,12 @@ def downlink_flow(
     report = RunReport(flow="downlink", started_at=datetime.now(UTC), store="", inbox=inbox)
     settings = store_settings(store, catalog_url, results_dir)
     report.store = settings.root
-    downlink: Downlink = scan_inbox(inbox, three_d)
+    downlink: Downlink = scan_inbox(inbox, three_d, settings)
     if downlink.quarantine:
         quarantine_files(downlink.quarantine, settings)
+    for single in downlink.skipped:
+        if single.kind == "single" and single.rover is not None and single.sol is not None:
+            hold_single(single, settings)
     report.stacks = run_stacks(downlink.jobs, settings,
                                PipelineParameters(shadow=shadow, three_d=three_d),
                                force=force, label="downlink")
@@ -379,6 +382,7 @@ def downlink_flow(
     for rover, sol in downlink.sols:
         catalog.record_sol(rover, sol)
     report.inbox = downlink.inbox
+    report.notes += downlink.notes
     report.skipped, report.quarantine, report.sols = (
         downlink.skipped,
         downlink.quarantine,

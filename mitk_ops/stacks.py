@@ -22,6 +22,7 @@ import os
 import re
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -223,6 +224,118 @@ def sort_downlink(
     stacks = [stack for group in groups.values() for stack in _sort_group(group)]
     stacks.sort(key=lambda s: (s.rover or "", s.sol or 0, min(r.sclk for r in s.records)))
     return stacks, quarantine
+
+
+@dataclass(frozen=True)
+class JoinedStacks:
+    """New stacks of a downlink after joining the stacks already stored (`join_stored_stacks`).
+
+    Attributes
+    ----------
+    stacks : list of StackRecord
+        Every stack holding at least one new product. One that grew from a stored stack keeps
+        that stack's id and holds all its members (old and new), sorted as if they had come in
+        one downlink.
+    grown : dict of str to int
+        Stack id -> number of images the stored version had, for the stacks that grew.
+    already_stored : list of QuarantineEntry
+        New files whose content is already a member of a stored stack: nothing to do.
+    quarantine : list of QuarantineEntry
+        New files with the PRODUCT_ID of a stored member but other content: set aside.
+    """
+
+    stacks: list[StackRecord]
+    grown: dict[str, int]
+    already_stored: list[QuarantineEntry]
+    quarantine: list[QuarantineEntry]
+
+
+def join_stored_stacks(
+    new: Sequence[StackRecord],
+    stored: Sequence[StackRecord],
+    held: Sequence[ProductRecord] = (),
+) -> JoinedStacks:
+    """Sort a downlink's stacks together with the stacks already in the store.
+
+    MER images of one stack may arrive in several downlinks, days or months apart. The new
+    products of a (rover, sol, camera, sequence, filter, frame) group that already has stored
+    stacks are sorted again with those stacks' members (`sort_downlink`'s station rules), so a
+    late image joins its stack instead of starting a second one. A resulting stack that
+    contains stored members keeps the id of the stored stack it grew from (the earliest, if
+    it joins several), so its products and history stay in one place.
+
+    Parameters
+    ----------
+    new : sequence of StackRecord
+        Stacks sorted from the new downlink (labelled products only are joined; plain-image
+        stacks pass through).
+    stored : sequence of StackRecord
+        Stacks already in the store, with their members' records (read from the raw copies).
+    held : sequence of ProductRecord
+        Products kept from earlier downlinks that made no stack yet (a lone image of a
+        sequence): they join like stored members, but give no stack its id.
+
+    Returns
+    -------
+    JoinedStacks
+
+    Examples
+    --------
+    >>> join_stored_stacks([], []).stacks
+    []
+    """
+    stored_by_hash = {r.sha256: s.stack_id for s in stored for r in s.records}
+    stored_by_hash.update({r.sha256: "(held, waiting for its stack)" for r in held
+                           if r.sha256 not in stored_by_hash})
+    stored_by_id = {
+        r.product_id.upper(): (s, r) for s in stored for r in s.records if r.product_id
+    }
+    already: list[QuarantineEntry] = []
+    quarantine: list[QuarantineEntry] = []
+    passthrough: list[StackRecord] = []
+    fresh: list[ProductRecord] = []
+    for stack in new:
+        if not stack.records:
+            passthrough.append(stack)
+            continue
+        for record in stack.records:
+            owner = stored_by_hash.get(record.sha256)
+            known = stored_by_id.get((record.product_id or "").upper())
+            if owner is not None:
+                already.append(QuarantineEntry(
+                    path=record.path, reason=f"already in stack {owner} (same content)"))
+            elif known is not None:
+                quarantine.append(QuarantineEntry(
+                    path=record.path,
+                    reason=f"PRODUCT_ID {record.product_id} is already in stack "
+                    f"{known[0].stack_id} with different content ({Path(known[1].path).name})",
+                ))
+            else:
+                fresh.append(record)
+    groups: dict[tuple, list[ProductRecord]] = defaultdict(list)
+    for record in fresh:
+        groups[_group_key(record)].append(record)
+    owner_of = {r.sha256: s.stack_id for s in stored for r in s.records}
+    size_of = {s.stack_id: len(s.records) for s in stored}
+    stored_groups: dict[tuple, list[ProductRecord]] = defaultdict(list)
+    # a held copy that has joined a stored stack since is that stack's member
+    pool = [r for s in stored for r in s.records] + [r for r in held if r.sha256 not in owner_of]
+    for record in pool:
+        stored_groups[_group_key(record)].append(record)
+    stacks: list[StackRecord] = []
+    grown: dict[str, int] = {}
+    new_hashes = {r.sha256 for r in fresh}
+    for key, records in groups.items():
+        for stack in _sort_group(records + stored_groups.get(key, [])):
+            if not any(r.sha256 in new_hashes for r in stack.records):
+                continue  # a stored stack this downlink did not touch
+            owners = sorted({owner_of[r.sha256] for r in stack.records if r.sha256 in owner_of})
+            if owners:
+                stack = stack.model_copy(update={"stack_id": owners[0]})
+                grown[owners[0]] = size_of[owners[0]]
+            stacks.append(stack)
+    stacks.sort(key=lambda s: (s.rover or "", s.sol or 0, min(r.sclk for r in s.records)))
+    return JoinedStacks(stacks + passthrough, grown, already, quarantine)
 
 
 # --- plain images -----------------------------------------------------------------------------

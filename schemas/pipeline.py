@@ -201,6 +201,15 @@ class Downlink(_Record):
     sols: list[tuple[str, int]] = Field(
         default_factory=list, description="every (rover, sol) the downlink touched"
     )
+    notes: list[str] = Field(
+        default_factory=list,
+        description="what sorting against the store did: late images joined, files already "
+        "stored",
+    )
+    grown: dict[str, int] = Field(
+        default_factory=dict,
+        description="stack id -> images its stored version had, for stacks late images joined",
+    )
 
 
 # --------------------------------------------------------------------------- step outputs

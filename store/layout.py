@@ -151,6 +151,11 @@ class StackPaths:
         return self.dir / "previews"
 
     @property
+    def versions(self) -> Path:
+        """Superseded versions ``v<k>/`` of the stack's products (`store.versions`)."""
+        return self.dir / "versions"
+
+    @property
     def manifest(self) -> Path:
         """``manifest.json``: every product of the stack with its provenance."""
         return self.dir / "manifest.json"

@@ -14,6 +14,7 @@ the inbox), writes ``stack.json`` (the job) and records the stack in the catalog
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from prefect import task
 
@@ -56,6 +57,9 @@ INGEST_VERSION = "ingest-1"
 STACK_RECORD = "stack.json"
 #: Steps after ingest, whose products depend on the raw inputs.
 _LATER_STEPS = ("shadow", "register", "parallax", "merge", "publish", "stereo", "mesh")
+#: Per sol folder: lone images of a sequence kept until the rest of their stack arrives (not a
+#: valid stack id, so it can never collide with a stack's folder).
+HELD_DIR = "_held"
 
 
 def _member_names(paths: list[str]) -> list[str]:
@@ -118,6 +122,9 @@ def jobs_from_stacks(
         reason = None
         if stack.kind == "stereo" and not three_d:
             reason = "stereo pairs are not processed: the 3-D branch is off (--no-3d)"
+        elif stack.kind == "single" and stack.rover is not None and stack.sol is not None:
+            reason = ("one image of its sequence so far: held in the store, it joins its "
+                      "stack when the other images arrive")
         elif stack.kind not in ("focus", "stereo"):
             reason = f"{stack.kind} stacks are not processed by the pipeline"
         elif len(stack.members) < 2:
@@ -149,24 +156,104 @@ def jobs_from_stacks(
     return jobs, skipped
 
 
+def stored_stacks(store: StoreSettings, sols: list[tuple[str, int]]) -> list[StackRecord]:
+    """The stacks the store holds for `sols`, with their members' records read from ``raw/``.
+
+    What late images are sorted against (`mitk_ops.stacks.join_stored_stacks`).
+    """
+    from mitk_ops.pds import read_product
+
+    catalog = open_catalog(store)
+    out: list[StackRecord] = []
+    for rover, sol in sols:
+        for summary in catalog.stacks(rover, sol):
+            try:
+                job = job_from_store(store, rover, sol, summary.stack_id)
+            except BadInputError:
+                continue  # never fully ingested: nothing to join
+            records = [read_product(m.path, labels_only=True)[1] for m in job.members]
+            out.append(StackRecord(
+                stack_id=job.stack_id, rover=rover, sol=sol, kind=job.kind,
+                camera=job.camera, sequence_id=job.sequence_id,
+                members=[m.path for m in job.members], records=records,
+                reference=job.reference, axis_distance_mm=job.axis_distance_mm,
+            ))
+    return out
+
+
+def held_dir(store: StoreSettings, rover: str, sol: int) -> Path:
+    """``<store>/<rover>/sol<NNNN>/_held/``: lone images kept for their stack (`hold_single`)."""
+    return stack_paths(store, rover, sol, HELD_DIR.lstrip("_")).dir.parent / HELD_DIR
+
+
+def held_products(store: StoreSettings, sols: list[tuple[str, int]]) -> list[Any]:
+    """Records of the products held for `sols` (`hold_single`): lone images of a sequence."""
+    from mitk_ops.pds import read_product
+
+    out = []
+    for rover, sol in sols:
+        folder = held_dir(store, rover, sol)
+        if folder.is_dir():
+            data = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".img")
+            out += [read_product(p, labels_only=True)[1] for p in data]
+    return out
+
+
+@task(name="hold-single", persist_result=False, retries=2, retry_delay_seconds=[2, 10],
+      retry_condition_fn=retry_if_transient)
+def hold_single(stack: SkippedStack, store: StoreSettings) -> list[str]:
+    """Keep the lone image of a sequence in ``<rover>/sol<NNNN>/_held/`` until its stack's
+    other images arrive (then it joins them: `scan_inbox`). Returns the held paths."""
+    from mitk_ops.imageio import atomic_write_bytes
+    from mitk_ops.pds import find_label
+
+    folder = held_dir(store, stack.rover, stack.sol)
+    written = []
+    for member in stack.members:
+        label, data, _attached = find_label(member)
+        for f in {label, data or label}:
+            target = folder / f.name
+            if not target.exists():
+                atomic_write_bytes(target, f.read_bytes())
+            written.append(str(target))
+    return written
+
+
 @task(name="scan-inbox", persist_result=False, retries=2, retry_delay_seconds=[2, 10],
       retry_condition_fn=retry_if_transient)
-def scan_inbox(inbox: str, three_d: bool = True) -> Downlink:
+def scan_inbox(inbox: str, three_d: bool = True, store: StoreSettings | None = None) -> Downlink:
     """Read and sort a downlink folder (labels and hashes of every file).
 
     Not cached: it is what notices new or changed files. With `three_d` stereo pairs are
-    jobs too (`jobs_from_stacks`).
+    jobs too (`jobs_from_stacks`). With `store`, the new products are sorted together with
+    the stacks (and held lone images) the store already has for the same sols
+    (`mitk_ops.stacks.join_stored_stacks`): a late image joins its stack, which keeps its id
+    and is processed again with all its members; a file already stored changes nothing; one
+    with a stored PRODUCT_ID but other content is quarantined.
 
     Raises
     ------
     BadInputError
         If `inbox` is not a folder.
     """
-    from mitk_ops.stacks import scan_downlink
+    from mitk_ops.stacks import join_stored_stacks, scan_downlink
 
     folder = Path(inbox).resolve()
     stacks, quarantine = scan_downlink(folder)
+    notes: list[str] = []
+    grown: dict[str, int] = {}
+    if store is not None:
+        sols = sorted({(s.rover, s.sol) for s in stacks if s.rover and s.sol is not None})
+        joined = join_stored_stacks(stacks, stored_stacks(store, sols), held_products(store, sols))
+        stacks, grown = joined.stacks, joined.grown
+        quarantine = sorted(quarantine + joined.quarantine, key=lambda q: q.path)
+        notes += [f"{q.path}: {q.reason}: nothing to do" for q in joined.already_stored]
     jobs, skipped = jobs_from_stacks(stacks, str(folder), three_d)
+    for job in jobs:
+        if job.stack_id in grown:
+            notes.append(f"{job.stack_id}: {len(job.members) - grown[job.stack_id]} late "
+                         f"image(s) joined the {grown[job.stack_id]} stored: now "
+                         f"{len(job.members)} images, reprocessed")
     sols = sorted({(s.rover, s.sol) for s in stacks if s.rover is not None and s.sol is not None})
     logger = task_logger()
     for entry in quarantine:
@@ -176,8 +263,10 @@ def scan_inbox(inbox: str, three_d: bool = True) -> Downlink:
         folder, len(jobs), sum(j.kind == "stereo" for j in jobs), len(skipped),
         len(quarantine),
     )
+    for note in notes:
+        logger.info("%s", note)
     return Downlink(inbox=str(folder), jobs=jobs, skipped=skipped, quarantine=quarantine,
-                    sols=sols)
+                    sols=sols, notes=notes, grown=grown)
 
 
 @task(name="ingest", cache_key_fn=cache_key_fn("ingest"), persist_result=True,
@@ -205,6 +294,7 @@ def ingest_stack(job: StackJob, store: StoreSettings) -> IngestedStack:
     digest = step_digest("ingest", {"job": job})
     catalog = open_catalog(store)
     paths = stack_paths(store, job.rover, job.sol, job.stack_id)
+    _supersede_if_grown(paths, job)
     catalog.upsert_stack(
         job.stack_id, rover=job.rover, sol=job.sol, n_images=len(job.members),
         members=[m.name for m in job.members], reference_index=job.reference, kind=job.kind,
@@ -254,6 +344,26 @@ def ingest_stack(job: StackJob, store: StoreSettings) -> IngestedStack:
         # minus the displacement toward the target is the distance up to a constant.
         camera_distances_mm=[-a for a in axis] if axis is not None else None,
         focus_distance_mm=MICamera().focus_distance_mm if axis is not None else None,
+    )
+
+
+def _supersede_if_grown(paths: Any, job: StackJob) -> None:
+    """Keep the products of the stack's earlier members as a superseded version
+    (`store.versions`) when the job's members are not the ones they were made from."""
+    from store.versions import supersede_current_version
+
+    record = paths.dir / STACK_RECORD
+    if not record.is_file():
+        return
+    previous = StackJob.model_validate_json(record.read_bytes())
+    before = [m.fingerprint() for m in previous.members]
+    if before == [m.fingerprint() for m in job.members]:
+        return
+    added = len({m.sha256 for m in job.members} - {m.sha256 for m in previous.members})
+    supersede_current_version(
+        paths, members=[m.name for m in previous.members],
+        new_members=[m.name for m in job.members],
+        reason=f"{added} late image(s) joined" if added else "its members changed",
     )
 
 
