@@ -32,13 +32,16 @@ from mitk_ops.errors import BadInputError
 from schemas.store import STEPS, Manifest, PreviewIndex, StackSummary
 from store.catalog import Catalog
 from store.layout import (
+    QUARANTINE_DIR,
     ROVERS,
     StackPaths,
+    held_dir,
     parse_sol_dirname,
     sol_dirname,
     validate_stack_id,
 )
 from store.previews import PREVIEWS_JSON
+from store.versions import list_versions, version_dir
 
 __all__ = ["create_app", "resolve_store_file"]
 
@@ -81,7 +84,8 @@ def resolve_store_file(store_root: Path, relpath: str) -> Path | None:
     store_root : Path
         The store root, already resolved.
     relpath : str
-        ``<rover>/sol<NNNN>/<stack_id>/<path inside the stack>`` with ``/`` separators.
+        ``<rover>/sol<NNNN>/<stack_id>/<path inside the stack>`` with ``/`` separators, or
+        ``quarantine/<file>`` (the copies of quarantined files, linked from their page).
 
     Returns
     -------
@@ -96,12 +100,14 @@ def resolve_store_file(store_root: Path, relpath: str) -> Path | None:
     # '' (a '//' or trailing '/'), '.', '..' and hidden names (lock and temp files) are refused.
     if any(part in ("", ".", "..") or part.startswith(".") for part in parts):
         return None
-    if len(parts) < 4 or parts[0] not in ROVERS or parse_sol_dirname(parts[1]) is None:
-        return None
-    try:
-        validate_stack_id(parts[2])
-    except BadInputError:
-        return None
+    quarantined = len(parts) == 2 and parts[0] == QUARANTINE_DIR
+    if not quarantined:
+        if len(parts) < 4 or parts[0] not in ROVERS or parse_sol_dirname(parts[1]) is None:
+            return None
+        try:
+            validate_stack_id(parts[2])
+        except BadInputError:
+            return None
     try:
         resolved = store_root.joinpath(*parts).resolve(strict=True)
     except (OSError, RuntimeError):  # missing, or a symlink loop
@@ -345,7 +351,13 @@ def create_app(store_root: str | Path, *, catalog: Catalog | None = None) -> Fas
             sols = cat.sols(rover)
             counts = {s: sum(1 for x in sols if x.status == s) for s in ("done", "failed", "stale")}
             rovers.append({"name": rover, "n_sols": len(sols), "counts": counts})
-        return templates.TemplateResponse(request, "index.html", {"rovers": rovers})
+        context = {"rovers": rovers, "n_quarantined": len(_quarantine_notes(root))}
+        return templates.TemplateResponse(request, "index.html", context)
+
+    @app.get("/quarantine", response_class=HTMLResponse)
+    def quarantine_page(request: Request):
+        context = {"notes": _quarantine_notes(root)}
+        return templates.TemplateResponse(request, "quarantine.html", context)
 
     @app.get("/rovers/{rover}", response_class=HTMLResponse)
     def sols_page(request: Request, rover: str):
@@ -369,7 +381,12 @@ def create_app(store_root: str | Path, *, catalog: Catalog | None = None) -> Fas
                 name = "thumbnail" if "thumbnail" in index.files else "merged"
                 thumb = preview_url(paths, index, name) if name in index.files else None
             cards.append({"stack": stack, "thumbnail": thumb})
-        context = {"rover": rover, "sol": summary, "cards": cards}
+        held = held_dir(root, rover, sol_n)
+        held_images = sorted(
+            p.name for p in held.iterdir() if p.suffix.lower() == ".img"
+        ) if held.is_dir() else []
+        context = {"rover": rover, "sol": summary, "cards": cards, "held": held_images,
+                   "n_quarantined": len(_quarantine_notes(root))}
         return templates.TemplateResponse(request, "sol.html", context)
 
     @app.get("/rovers/{rover}/sols/{sol}/stacks/{stack_id}", response_class=HTMLResponse)
@@ -414,7 +431,15 @@ def create_app(store_root: str | Path, *, catalog: Catalog | None = None) -> Fas
                         "provenance_url": f"{base}/provenance.json?product={quote(path)}",
                     }
                 )
+        versions = [
+            {"version": v.version, "n_images": v.n_images, "reason": v.reason,
+             "superseded_at": v.superseded_at,
+             "manifest_url": f"/files/{paths.relative(version_dir(paths, v.version))}"
+             "/manifest.json"}
+            for v in reversed(list_versions(paths))
+        ]
         context = {
+            "versions": versions,
             "mesh": _mesh_view(root, paths, manifest),
             "stack": stack,
             "note": _status_note(stack),
@@ -508,6 +533,26 @@ def create_app(store_root: str | Path, *, catalog: Catalog | None = None) -> Fas
         return FileResponse(file, media_type=media_type, filename=file.name)
 
     return app
+
+
+def _quarantine_notes(root: Path) -> list[dict[str, Any]]:
+    """The notes of ``<store>/quarantine/`` (what was set aside and why), newest first."""
+    folder = root / QUARANTINE_DIR
+    if not folder.is_dir():
+        return []
+    notes = []
+    for path in folder.glob("*.json"):
+        try:
+            note = json.loads(path.read_text())
+        except (OSError, ValueError):
+            continue
+        copy = note.get("copy")
+        notes.append({
+            "source": note.get("source", "?"), "reason": note.get("reason", "?"),
+            "sha256": note.get("sha256"), "copy_url": f"/files/{copy}" if copy else None,
+            "mtime": path.stat().st_mtime,
+        })
+    return sorted(notes, key=lambda n: (-n["mtime"], n["source"]))
 
 
 def _mesh_view(root: Path, paths: StackPaths, manifest: Manifest | None) -> dict | None:

@@ -15,6 +15,9 @@ from mitk_ops.errors import BadInputError
 __all__ = [
     "ROVERS",
     "CATALOG_FILENAME",
+    "QUARANTINE_DIR",
+    "HELD_DIR",
+    "held_dir",
     "StackPaths",
     "validate_rover",
     "validate_sol",
@@ -25,6 +28,11 @@ __all__ = [
 
 ROVERS: tuple[str, ...] = ("spirit", "opportunity", "sim")
 CATALOG_FILENAME = "catalog.sqlite"
+#: ``<store>/quarantine/``: copies of files set aside, each beside a ``.json`` note of why.
+QUARANTINE_DIR = "quarantine"
+#: ``<store>/<rover>/sol<NNNN>/_held/``: lone images kept until the rest of their stack
+#: arrives (not a valid stack id, so it never collides with a stack's folder).
+HELD_DIR = "_held"
 
 # Letters, digits, '.', '_', '-'; starting with a letter or digit so that no id is hidden
 # ('.x'), relative ('..') or taken for an option ('-x') by a shell tool.
@@ -58,6 +66,11 @@ def validate_stack_id(stack_id: str) -> str:
             "starting with a letter or digit)"
         )
     return stack_id
+
+
+def held_dir(root: str | Path, rover: str, sol: int) -> Path:
+    """Folder of the images held for `rover`'s `sol` (`HELD_DIR`)."""
+    return Path(root) / validate_rover(rover) / sol_dirname(validate_sol(sol)) / HELD_DIR
 
 
 def sol_dirname(sol: int) -> str:

@@ -31,6 +31,7 @@ from schemas.pipeline import (
 from schemas.products import StackRecord
 from schemas.provenance import InputRef, Provenance
 from store.atomic import encode_json, sha256_bytes, sha256_file
+from store.layout import held_dir
 from store.manifest import write_product
 from tasks.cache import cache_key_fn, step_digest
 from tasks.common import (
@@ -57,9 +58,6 @@ INGEST_VERSION = "ingest-1"
 STACK_RECORD = "stack.json"
 #: Steps after ingest, whose products depend on the raw inputs.
 _LATER_STEPS = ("shadow", "register", "parallax", "merge", "publish", "stereo", "mesh")
-#: Per sol folder: lone images of a sequence kept until the rest of their stack arrives (not a
-#: valid stack id, so it can never collide with a stack's folder).
-HELD_DIR = "_held"
 
 
 def _member_names(paths: list[str]) -> list[str]:
@@ -181,18 +179,13 @@ def stored_stacks(store: StoreSettings, sols: list[tuple[str, int]]) -> list[Sta
     return out
 
 
-def held_dir(store: StoreSettings, rover: str, sol: int) -> Path:
-    """``<store>/<rover>/sol<NNNN>/_held/``: lone images kept for their stack (`hold_single`)."""
-    return stack_paths(store, rover, sol, HELD_DIR.lstrip("_")).dir.parent / HELD_DIR
-
-
 def held_products(store: StoreSettings, sols: list[tuple[str, int]]) -> list[Any]:
     """Records of the products held for `sols` (`hold_single`): lone images of a sequence."""
     from mitk_ops.pds import read_product
 
     out = []
     for rover, sol in sols:
-        folder = held_dir(store, rover, sol)
+        folder = held_dir(store.root_path, rover, sol)
         if folder.is_dir():
             data = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".img")
             out += [read_product(p, labels_only=True)[1] for p in data]
@@ -207,7 +200,7 @@ def hold_single(stack: SkippedStack, store: StoreSettings) -> list[str]:
     from mitk_ops.imageio import atomic_write_bytes
     from mitk_ops.pds import find_label
 
-    folder = held_dir(store, stack.rover, stack.sol)
+    folder = held_dir(store.root_path, stack.rover, stack.sol)
     written = []
     for member in stack.members:
         label, data, _attached = find_label(member)

@@ -393,3 +393,49 @@ def test_images_left_out_of_the_products_are_listed_with_their_reasons(client, s
     assert "b.img" in items[0][1] and "0.12" in items[0][1] and "ncc 0.21" in items[0][1]
     # a stack whose images were all used shows no such block
     assert 'id="flagged-images"' not in client.get(DONE).text
+
+
+# -- late images, held images, quarantine --------------------------------------------------
+def test_a_grown_stack_lists_its_versions_and_a_sol_its_held_images(tmp_path):
+    from store.layout import held_dir
+    from store.versions import supersede_current_version
+
+    store = build_fixture_store(tmp_path / "store")
+    paths = StackPaths(store.root, "sim", 1, "sim-0001-a")
+    record = supersede_current_version(paths, members=["a.IMG", "b.IMG"],
+                                       new_members=["a.IMG", "b.IMG", "c.IMG"],
+                                       reason="1 late image(s) joined")
+    assert record.version == 1 and (paths.versions / "v1" / "manifest.json").is_file()
+    assert not paths.manifest.exists()  # the new version's products are made afresh
+    held = held_dir(store.root, "sim", 1)
+    held.mkdir()
+    (held / "1M000000001EFF0000P2999M2M1.IMG").write_bytes(b"x")
+    with TestClient(create_app(store.root)) as c:
+        html = c.get(DONE).text
+        versions = re.search(r'<p class="meta" id="versions">.*?</p>', html, re.S).group(0)
+        assert re.search(r"<strong>v2, \d+ images</strong> \(current\)", versions)
+        link = re.search(r'data-version="1" href="([^"]+)"[^>]*>v1, 2 images<', versions)
+        assert c.get(link.group(1)).status_code == 200  # v1's manifest is served
+        sol = c.get("/rovers/sim/sols/1").text
+        assert re.search(r'id="held-images">1 image\(s\) held.*1M000000001EFF0000P2999M2M1', sol)
+
+
+def test_quarantined_files_have_a_page_linked_from_the_sols(tmp_path):
+    store = build_fixture_store(tmp_path / "store")
+    with TestClient(create_app(store.root)) as c:
+        assert "quarantine-link" not in c.get("/rovers/sim/sols/1").text
+        assert "Nothing has been quarantined" in c.get("/quarantine").text
+    folder = store.root / "quarantine"
+    folder.mkdir()
+    (folder / "0123456789ab-bad.IMG").write_bytes(b"\x00" * 10)
+    note = {"source": "/inbox/bad.IMG", "reason": "label corrupt: binary byte 0x82 at offset 601",
+            "sha256": "0123456789ab" + "0" * 52, "copy": "quarantine/0123456789ab-bad.IMG"}
+    (folder / "0123456789ab-bad.IMG.json").write_text(json.dumps(note))
+    with TestClient(create_app(store.root)) as c:
+        sol = c.get("/rovers/sim/sols/1").text
+        assert re.search(r'<a id="quarantine-link" href="/quarantine">1 file\(s\) quarantined', sol)
+        page = c.get("/quarantine").text
+        row = re.search(r'<tr class="quarantined">.*?</tr>', page, re.S).group(0)
+        assert "/inbox/bad.IMG" in row and "label corrupt: binary byte 0x82" in row
+        copy = re.search(r'href="([^"]+)">download', row).group(1)
+        assert c.get(copy).content == b"\x00" * 10
