@@ -238,15 +238,15 @@ class JoinedStacks:
         one downlink.
     grown : dict of str to int
         Stack id -> number of images the stored version had, for the stacks that grew.
-    already_stored : list of QuarantineEntry
-        New files whose content is already a member of a stored stack: nothing to do.
     quarantine : list of QuarantineEntry
         New files with the PRODUCT_ID of a stored member but other content: set aside.
+
+    A file already stored (a rerun of the same downlink, a re-sent copy) is a member like
+    any other: its stack comes back with the members it had, and its steps are found done.
     """
 
     stacks: list[StackRecord]
     grown: dict[str, int]
-    already_stored: list[QuarantineEntry]
     quarantine: list[QuarantineEntry]
 
 
@@ -284,58 +284,49 @@ def join_stored_stacks(
     >>> join_stored_stacks([], []).stacks
     []
     """
-    stored_by_hash = {r.sha256: s.stack_id for s in stored for r in s.records}
-    stored_by_hash.update({r.sha256: "(held, waiting for its stack)" for r in held
-                           if r.sha256 not in stored_by_hash})
-    stored_by_id = {
-        r.product_id.upper(): (s, r) for s in stored for r in s.records if r.product_id
-    }
-    already: list[QuarantineEntry] = []
+    owner_of = {r.sha256: s.stack_id for s in stored for r in s.records}
+    size_of = {s.stack_id: len(s.records) for s in stored}
+    # a held copy that has joined a stored stack since is that stack's member
+    earlier = [r for s in stored for r in s.records] + [r for r in held if r.sha256 not in owner_of]
+    by_product_id = {r.product_id.upper(): r for r in earlier if r.product_id}
+    where = {r.sha256: owner_of.get(r.sha256, "held") for r in earlier}
     quarantine: list[QuarantineEntry] = []
     passthrough: list[StackRecord] = []
-    fresh: list[ProductRecord] = []
+    arrived: list[ProductRecord] = []
     for stack in new:
         if not stack.records:
             passthrough.append(stack)
             continue
         for record in stack.records:
-            owner = stored_by_hash.get(record.sha256)
-            known = stored_by_id.get((record.product_id or "").upper())
-            if owner is not None:
-                already.append(QuarantineEntry(
-                    path=record.path, reason=f"already in stack {owner} (same content)"))
-            elif known is not None:
+            known = by_product_id.get((record.product_id or "").upper())
+            if known is not None and known.sha256 != record.sha256:
                 quarantine.append(QuarantineEntry(
                     path=record.path,
                     reason=f"PRODUCT_ID {record.product_id} is already in stack "
-                    f"{known[0].stack_id} with different content ({Path(known[1].path).name})",
+                    f"{where[known.sha256]} with different content ({Path(known.path).name}): "
+                    "set aside, the stored products are kept",
                 ))
             else:
-                fresh.append(record)
+                arrived.append(record)
+    # a file that was stored before counts once, by its new path (a rerun, a re-send)
+    arrived_hashes = {r.sha256 for r in arrived}
     groups: dict[tuple, list[ProductRecord]] = defaultdict(list)
-    for record in fresh:
+    for record in arrived + [r for r in earlier if r.sha256 not in arrived_hashes]:
         groups[_group_key(record)].append(record)
-    owner_of = {r.sha256: s.stack_id for s in stored for r in s.records}
-    size_of = {s.stack_id: len(s.records) for s in stored}
-    stored_groups: dict[tuple, list[ProductRecord]] = defaultdict(list)
-    # a held copy that has joined a stored stack since is that stack's member
-    pool = [r for s in stored for r in s.records] + [r for r in held if r.sha256 not in owner_of]
-    for record in pool:
-        stored_groups[_group_key(record)].append(record)
     stacks: list[StackRecord] = []
     grown: dict[str, int] = {}
-    new_hashes = {r.sha256 for r in fresh}
-    for key, records in groups.items():
-        for stack in _sort_group(records + stored_groups.get(key, [])):
-            if not any(r.sha256 in new_hashes for r in stack.records):
+    for records in groups.values():
+        for stack in _sort_group(records):
+            if not any(r.sha256 in arrived_hashes for r in stack.records):
                 continue  # a stored stack this downlink did not touch
             owners = sorted({owner_of[r.sha256] for r in stack.records if r.sha256 in owner_of})
             if owners:
                 stack = stack.model_copy(update={"stack_id": owners[0]})
-                grown[owners[0]] = size_of[owners[0]]
+                if len(stack.records) != size_of[owners[0]] or len(owners) > 1:
+                    grown[owners[0]] = size_of[owners[0]]
             stacks.append(stack)
     stacks.sort(key=lambda s: (s.rover or "", s.sol or 0, min(r.sclk for r in s.records)))
-    return JoinedStacks(stacks + passthrough, grown, already, quarantine)
+    return JoinedStacks(stacks + passthrough, grown, quarantine)
 
 
 # --- plain images -----------------------------------------------------------------------------

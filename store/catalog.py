@@ -50,10 +50,19 @@ from schemas.store import (
 )
 from store.layout import CATALOG_FILENAME, validate_rover, validate_sol, validate_stack_id
 
-__all__ = ["Catalog", "CATALOG_URL_ENV", "BUSY_TIMEOUT_S", "catalog_url", "stack_overall_status"]
+__all__ = [
+    "Catalog",
+    "CATALOG_URL_ENV",
+    "BUSY_TIMEOUT_S",
+    "STACK_LOCK_STALE_S",
+    "catalog_url",
+    "stack_overall_status",
+]
 
 CATALOG_URL_ENV = "MITK_CATALOG_URL"
 BUSY_TIMEOUT_S = 60.0
+#: A stack lock not refreshed for this long is a dead run's (every step refreshes it).
+STACK_LOCK_STALE_S = 1800.0
 
 # Precedence of a stack's overall status, worst first (see StackSummary).
 _STATUS_ORDER = ("failed", "running", "stale", "pending", "done")
@@ -62,6 +71,11 @@ _T = TypeVar("_T")
 
 def _now() -> datetime:
     return datetime.now(UTC)
+
+
+def _aware(moment: datetime) -> datetime:
+    """SQLite gives stored times back without their zone; they were stored in UTC."""
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
 
 
 class _Base(DeclarativeBase):
@@ -105,6 +119,16 @@ class _StepRow(_Base):
     algorithm_version: Mapped[str | None] = mapped_column(String(64), nullable=True)
     input_hash: Mapped[str | None] = mapped_column(String(64), nullable=True)
     updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=_now)
+
+
+class _LockRow(_Base):
+    # One row per stack being processed: who holds it and when they last said so.
+    __tablename__ = "stack_locks"
+
+    stack_id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    owner: Mapped[str] = mapped_column(String(256))
+    acquired_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=_now)
+    refreshed_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=_now)
 
 
 class _ProductRow(_Base):
@@ -250,6 +274,53 @@ class Catalog:
                 if attempt == 2:
                     raise
         raise AssertionError("unreachable")
+
+    # -- locks --------------------------------------------------------------------------
+    def try_lock_stack(
+        self, stack_id: str, owner: str, *, stale_after_s: float = STACK_LOCK_STALE_S
+    ) -> tuple[bool, str | None]:
+        """Take the processing lock of `stack_id` for `owner` unless someone else holds it.
+
+        A lock not refreshed for `stale_after_s` seconds belongs to a run that died
+        (killed, crashed machine) and is taken over. Re-taking one's own lock refreshes it.
+
+        Returns
+        -------
+        acquired : bool
+        holder : str or None
+            Who holds it now (the other owner when not acquired; `owner` when taken over or
+            acquired; None never).
+        """
+        validate_stack_id(stack_id)
+
+        def work(session: Session) -> tuple[bool, str | None]:
+            row = session.get(_LockRow, stack_id)
+            now = _now()
+            if row is not None and row.owner != owner:
+                age = (now - _aware(row.refreshed_at)).total_seconds()
+                if age < stale_after_s:
+                    return False, row.owner
+                session.delete(row)
+                session.flush()
+                row = None
+            if row is None:
+                session.add(_LockRow(stack_id=stack_id, owner=owner, acquired_at=now,
+                                     refreshed_at=now))
+            else:
+                row.refreshed_at = now
+            return True, owner
+
+        return self._write_retrying(work)
+
+    def unlock_stack(self, stack_id: str, owner: str) -> None:
+        """Release `owner`'s lock of `stack_id` (nothing if another owner holds it)."""
+
+        def work(session: Session) -> None:
+            row = session.get(_LockRow, stack_id)
+            if row is not None and row.owner == owner:
+                session.delete(row)
+
+        self._write_retrying(work)
 
     # -- writing ------------------------------------------------------------------------
     def record_sol(self, rover: str, sol: int) -> None:

@@ -240,7 +240,6 @@ def scan_inbox(inbox: str, three_d: bool = True, store: StoreSettings | None = N
         joined = join_stored_stacks(stacks, stored_stacks(store, sols), held_products(store, sols))
         stacks, grown = joined.stacks, joined.grown
         quarantine = sorted(quarantine + joined.quarantine, key=lambda q: q.path)
-        notes += [f"{q.path}: {q.reason}: nothing to do" for q in joined.already_stored]
     jobs, skipped = jobs_from_stacks(stacks, str(folder), three_d)
     for job in jobs:
         if job.stack_id in grown:

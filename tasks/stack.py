@@ -131,8 +131,11 @@ class _Steps:
         self.catalog = open_catalog(store)
         self.outcome = StackOutcome(stack_id=job.stack_id, rover=job.rover, sol=job.sol,
                                     status="done", n_images=len(job.members))
+        self.lock_owner: str | None = None
 
     def run(self, step: str, step_task: Any, **arguments: Any) -> Any:
+        if self.lock_owner is not None:  # still alive: keep the stack's lock fresh
+            self.catalog.try_lock_stack(self.job.stack_id, self.lock_owner)
         digest = step_digest(step, arguments)
         intact = not self.force and outputs_intact(
             self.catalog, self.store, self.job.stack_id, step, digest
@@ -158,6 +161,65 @@ class _Steps:
         if not cached:
             self.outcome.compute_s += float(getattr(result, "elapsed_s", 0.0))
         return result
+
+
+#: Seconds between looks at a stack another run is processing.
+LOCK_POLL_S = 2.0
+
+
+def _lock_owner() -> str:
+    """``<flow run id>/<task run id>`` of the running task (who holds a stack lock)."""
+    from prefect.context import TaskRunContext
+
+    context = TaskRunContext.get()
+    if context is None:
+        return f"process-{time.time_ns()}"
+    return f"{context.task_run.flow_run_id}/{context.task_run.id}"
+
+
+def _owner_finished(owner: str) -> bool:
+    """True when the flow run holding a lock has ended (a crash that left the lock behind)."""
+    from uuid import UUID
+
+    from prefect.client.orchestration import get_client
+
+    try:
+        flow_run_id = UUID(owner.split("/", 1)[0])
+        with get_client(sync_client=True) as client:
+            state = client.read_flow_run(flow_run_id).state
+    except Exception:  # not a Prefect run, or not readable: only staleness frees it
+        return False
+    return state is not None and state.is_final()
+
+
+def hold_stack_lock(steps: _Steps, logger: Any) -> None:
+    """Take the stack's processing lock, waiting while another live run holds it.
+
+    Two runs of one downlink at once (a retry beside a slow run, two operators) must not
+    compute the same stack twice: the second waits, then finds the first's products intact
+    and reports its steps cached. A lock whose run has ended or that has not been refreshed
+    for `store.catalog.STACK_LOCK_STALE_S` is a dead run's and is taken over.
+    """
+    owner = _lock_owner()
+    stack_id = steps.job.stack_id
+    waited_for = None
+    while True:
+        acquired, holder = steps.catalog.try_lock_stack(stack_id, owner)
+        if acquired:
+            break
+        if holder is not None and _owner_finished(holder):
+            logger.warning("stack %s: taking over the lock of run %s, which has ended",
+                           stack_id, holder)
+            steps.catalog.try_lock_stack(stack_id, owner, stale_after_s=0.0)
+            continue
+        if holder != waited_for:
+            logger.warning("stack %s is being processed by another run (%s): waiting for it",
+                           stack_id, holder)
+            waited_for = holder
+        time.sleep(LOCK_POLL_S)
+    if waited_for is not None:
+        logger.info("stack %s: the other run is done with it; checking its products", stack_id)
+    steps.lock_owner = owner
 
 
 @task(name="process-stack", persist_result=False, retries=0,
@@ -186,6 +248,16 @@ def process_stack(
     steps = _Steps(job, store, force)
     logger = task_logger()
     stack_dir = StackPaths(store.root_path, job.rover, job.sol, job.stack_id).dir
+    hold_stack_lock(steps, logger)
+    try:
+        return _process_locked(steps, job, store, params, started, logger, stack_dir)
+    finally:
+        steps.catalog.unlock_stack(job.stack_id, steps.lock_owner)
+
+
+def _process_locked(steps: _Steps, job: StackJob, store: StoreSettings,
+                    params: PipelineParameters, started: float, logger: Any,
+                    stack_dir: Path) -> StackOutcome:
     for path in remove_stale_temp_files(stack_dir):
         logger.warning("removed %s, left by an interrupted write", path)
     try:

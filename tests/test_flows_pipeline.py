@@ -214,23 +214,27 @@ def test_ui_artifacts_show_stacks_failures_and_progress(downlink):
     assert "sharpness gain" in tables[0].description
 
 
-def test_changing_one_input_file_recomputes_only_its_stack(downlink, tmp_path):
+def test_a_stored_product_resent_with_other_content_is_quarantined_not_overwritten(
+        downlink, tmp_path):
+    """Same name and PRODUCT_ID, other pixels: which copy is right is for a human to say, so
+    the new one is set aside with the reason and the stack's products stay as they were."""
     inbox = tmp_path / "inbox"
     store = tmp_path / "store"
     shutil.copytree(downlink["demo"].folder, inbox)
     shutil.copytree(downlink["store"], store)
+    before = snapshot(store)
     victim = inbox / downlink["demo"].stacks[2].members[1]
     data = bytearray(victim.read_bytes())
     data[-4000:-2000] = bytes(len(data[-4000:-2000]))  # a band of pixels set to 0 DN
     victim.write_bytes(bytes(data))
     _state, report = run(downlink_flow, inbox=str(inbox), store=str(store))
-    changed = {s.stack_id for s in report.stacks if "computed" in s.steps.values()}
-    assert len(changed) == 1
-    [stack_id] = changed
-    assert set(modes(report)[stack_id].values()) == {"computed"}
-    assert all(set(m.values()) == {"cached"} for k, m in modes(report).items() if k != stack_id)
+    assert all(set(m.values()) <= {"cached", "skipped"} for m in modes(report).values())
+    (clash,) = [q for q in report.quarantine if q.path == str(victim)]
+    assert "is already in stack" in clash.reason and "with different content" in clash.reason
+    stack_id = downlink["report1"].stacks[2].stack_id
     raw = next(store.rglob(f"{stack_id}/raw/{victim.name}"))
-    assert sha256_file(raw) == sha256_file(victim)
+    assert sha256_file(raw) != sha256_file(victim)
+    assert {k: v for k, v in snapshot(store).items() if not k.startswith("quarantine/")} == before
 
 
 def test_missing_or_changed_product_is_recomputed_not_trusted(downlink, tmp_path):

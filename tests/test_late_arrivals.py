@@ -75,10 +75,10 @@ def test_a_late_duplicate_changes_nothing_and_a_clash_is_quarantined(full, tmp_p
     (stored,), _q = scan_downlink(first)
     late, _q = scan_downlink(second)
     joined = join_stored_stacks(late, [stored])
-    assert joined.stacks == [] and joined.quarantine == []
-    assert [q.reason for q in joined.already_stored] == [
-        f"already in stack {stored.stack_id} (same content)"
-    ]
+    # the stack comes back as it was stored (its steps are then found done): not grown
+    (again,) = joined.stacks
+    assert again.stack_id == stored.stack_id and joined.grown == {} and joined.quarantine == []
+    assert [Path(m).name for m in again.members] == [Path(m).name for m in stored.members]
     # the same product name and PRODUCT_ID, other pixels: which one is right is for a human
     (resent,) = [p for p in second.rglob("*.IMG")]
     blob = bytearray(resent.read_bytes())
@@ -86,7 +86,7 @@ def test_a_late_duplicate_changes_nothing_and_a_clash_is_quarantined(full, tmp_p
     resent.write_bytes(bytes(blob))
     late, _q = scan_downlink(second)
     joined = join_stored_stacks(late, [stored])
-    assert joined.stacks == [] and joined.already_stored == []
+    assert joined.stacks == [] and joined.grown == {}
     (clash,) = joined.quarantine
     assert f"is already in stack {stored.stack_id} with different content" in clash.reason
 
@@ -144,10 +144,13 @@ def test_two_downlinks_make_the_one_downlink_stack(full, one_downlink, tmp_path,
     else:  # a lone image was held, then joined: one version, the one-downlink id
         assert report1.stacks == [] and "held in the store" in report1.skipped[0].reason
         assert stack.stack_id == one_id and versions == []
-    # the same files again change nothing
+    # the same files again change nothing: the stack is found done, no new version
     report3 = run(downlink_flow, inbox=str(second), store=str(store), shadow=False)
-    assert report3.stacks == [] and len(list_versions(
-        StackPaths(store, "opportunity", 5104, stack.stack_id))) == len(versions)
+    (again,) = report3.stacks
+    assert again.stack_id == stack.stack_id and again.n_images == 4
+    assert set(again.steps.values()) <= {"cached", "skipped"}
+    assert len(list_versions(StackPaths(store, "opportunity", 5104, stack.stack_id))) == len(
+        versions)
 
 
 @pytest.mark.slow
