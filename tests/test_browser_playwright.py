@@ -91,34 +91,30 @@ VIEW_GEOMETRY_JS = """() => Array.from(document.querySelectorAll(".viewport")).m
 
 
 def _demo_flow_store(folder: Path) -> Path:
-    """A store made by `mitk demo`: the real downlink flow on a simulated downlink."""
+    """A store made by the real downlink flow (``mitk downlink``, its own process) on a
+    simulated downlink of three stacks, one of which fails: an image whose pixels are all
+    0 DN (a dropped readout), so the store also holds a real failed stack."""
     import subprocess
     import sys
 
+    from flows.demo import write_demo_downlink
+
+    demo = write_demo_downlink(folder / "inbox", n_rovers=1, n_sols=1, n_stacks=3, n_images=4,
+                               binning=4, shadow_stacks=0, seed=11)
+    victim = demo.folder / demo.stacks[2].members[1]
+    blob = bytearray(victim.read_bytes())
+    pixels = 256 * 256 * 2  # the image data closes the file (attached label first)
+    blob[-pixels:] = bytes(pixels)
+    victim.write_bytes(bytes(blob))
     store = folder / "store"
     env = dict(
         os.environ, PREFECT_HOME=str(folder / "prefect"), PREFECT_SERVER_ANALYTICS_ENABLED="false"
     )
-    argv = [
-        sys.executable,
-        "-m",
-        "flows.cli",
-        "demo",
-        "--store",
-        str(store),
-        "--rovers",
-        "1",
-        "--sols",
-        "1",
-        "--stacks",
-        "2",
-        "--images",
-        "4",
-        "--binning",
-        "4",
-    ]
+    env.pop("PREFECT_API_URL", None)
+    argv = [sys.executable, "-m", "flows.cli", "downlink", str(demo.folder), "--store", str(store)]
     result = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.returncode == 1, result.stderr[-2000:]  # one stack failed
+    assert "2 stack(s) done, 1 failed" in result.stdout, result.stdout
     return store
 
 
@@ -321,8 +317,7 @@ def test_walk_flip_zoom_and_pan_in_chromium(page, base_url, store_root, tmp_path
 
 def test_failed_stack_page_shows_the_failure(page, base_url, store_root):
     stack = _find_stack(store_root, "failed")
-    if stack is None:
-        pytest.skip("this store has no failed stack")
+    assert stack is not None, "both test stores hold a failed stack"
     page.goto(f"{base_url}/rovers/{stack.rover}/sols/{stack.sol}/stacks/{stack.stack_id}")
     failure = page.locator("#failure")
     assert failure.is_visible()
