@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
+import numpy as np
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
@@ -407,7 +408,8 @@ def create_app(store_root: str | Path, *, catalog: Catalog | None = None) -> Fas
             if "merged" in index.files:
                 merged = preview_url(paths, index, "merged")
             maps = [
-                {"name": name, "title": title, "url": preview_url(paths, index, name)}
+                {"name": name, "title": title, "url": preview_url(paths, index, name),
+                 "colorbar": colorbar(index.stretch.get(name, {}))}
                 for name, title in MAP_VIEWS
                 if name in index.files
             ]
@@ -533,6 +535,41 @@ def create_app(store_root: str | Path, *, catalog: Catalog | None = None) -> Fas
         return FileResponse(file, media_type=media_type, filename=file.name)
 
     return app
+
+
+_UNIT_NAMES = {"px": "px", "mm": "mm", "index": "image index"}
+
+
+def colorbar(stretch: dict[str, Any]) -> dict[str, Any] | None:
+    """What a map's colour bar shows: the value at black, in between and at white, and units.
+
+    Parameters
+    ----------
+    stretch : dict
+        The map's entry of ``previews.json`` (``low``/``high``/``units``, or a binary mask's
+        ``shadow_value``/``lit_value``).
+
+    Returns
+    -------
+    dict or None
+        ``{"ticks": [label, ...] (black to white), "units": str}``; None when the map has no
+        recorded stretch.
+    """
+    if stretch.get("method") == "binary":
+        return {"ticks": ["lit", "shadow"], "units": ""}
+    if "low" not in stretch or "high" not in stretch:
+        return None
+    low, high = float(stretch["low"]), float(stretch["high"])
+    units = str(stretch.get("units") or "")
+    if units == "index":  # one tick per image: the winner's index is exact
+        count = int(round(high - low)) + 1
+        ticks = [str(int(round(low)) + k) for k in range(count)] if count <= 12 else [
+            str(int(round(v))) for v in np.linspace(low, high, 5)]
+    else:
+        span = abs(high - low)
+        digits = 0 if span >= 50 else 1 if span >= 5 else 2 if span >= 0.5 else 3
+        ticks = [f"{v:.{digits}f}" for v in np.linspace(low, high, 5)]
+    return {"ticks": ticks, "units": _UNIT_NAMES.get(units, units)}
 
 
 def _quarantine_notes(root: Path) -> list[dict[str, Any]]:

@@ -107,6 +107,28 @@ def test_stack_page_has_the_four_views_and_the_maps(client, store):
     assert f"{frames['low']:.1f}" in html and f"{frames['high']:.1f}" in html
 
 
+def test_every_map_has_a_colour_bar_with_its_values_and_units(client, store):
+    html = client.get(DONE).text
+    stretch = read_previews(store.first("done").paths(store.root)).stretch
+
+    def bar(name):
+        block = re.search(rf'<div class="colorbar" data-map="{name}".*?</div>', html, re.S)
+        ticks = re.findall(r'<span class="tick">([^<]*)</span>', block.group(0))
+        units = re.search(r'<span class="units">([^<]*)</span>', block.group(0))
+        return ticks, units.group(1) if units else ""
+
+    ticks, units = bar("parallax_magnitude")
+    assert units == "px" and len(ticks) == 5
+    low, high = stretch["parallax_magnitude"]["low"], stretch["parallax_magnitude"]["high"]
+    assert float(ticks[0]) == pytest.approx(low, abs=0.01)
+    assert float(ticks[-1]) == pytest.approx(high, abs=0.01)
+    assert bar("depth_index") == (["0", "1", "2", "3", "4"], "image index")
+    ticks, units = bar("depth_mm")
+    assert units == "mm" and float(ticks[-1]) == pytest.approx(stretch["depth_mm"]["high"],
+                                                               abs=0.01)
+    assert bar("shadow_mask") == (["lit", "shadow"], "")
+
+
 def test_optional_maps_are_left_out_when_absent(client):
     html = client.get("/rovers/opportunity/sols/1234/stacks/opp-1234-a").text
     assert 'id="img-parallax_magnitude"' in html and 'id="img-depth_index"' in html

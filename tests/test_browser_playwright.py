@@ -325,3 +325,31 @@ def test_failed_stack_page_shows_the_failure(page, base_url, store_root):
     assert failure.locator(".error-text").inner_text().strip() == (stack.error or "").strip()
     assert page.locator("#viewer").count() == 0
     assert page.errors == []
+
+
+NARROW_JS = """() => ({scroll: document.documentElement.scrollWidth,
+  view: window.innerWidth,
+  widest: Math.max(...Array.from(document.querySelectorAll(".viewport, .colorbar, table"))
+    .map((e) => e.getBoundingClientRect().right))})"""
+
+
+def test_pages_fit_a_420_px_wide_screen(browser, base_url, store_root):
+    """A phone in the ops room: nothing wider than the screen, the views one above another."""
+    stack = _find_stack(store_root, "done", min_images=2)
+    context = browser.new_context(viewport={"width": 420, "height": 860})
+    page = context.new_page()
+    try:
+        pages = ["/", f"/rovers/{stack.rover}", f"/rovers/{stack.rover}/sols/{stack.sol}",
+                 f"/rovers/{stack.rover}/sols/{stack.sol}/stacks/{stack.stack_id}"]
+        for url in pages:
+            page.goto(base_url + url)
+            fit = page.evaluate(NARROW_JS)
+            assert fit["scroll"] <= fit["view"], (url, fit)
+            assert fit["widest"] <= fit["view"] + 0.5, (url, fit)
+        views = page.evaluate(
+            "() => Array.from(document.querySelectorAll('.view')).map("
+            "(v) => v.getBoundingClientRect().width)")
+        assert views and min(views) > 0.8 * (420 - 2 * 8 - 60)  # one column, near full width
+        assert page.locator(".colorbar").count() >= 2
+    finally:
+        context.close()
