@@ -35,6 +35,16 @@ deployments:
     work_pool:
       name: mitk
 
+  - name: on-demand
+    description: "Process an inbox now (what `mitk downlink INBOX` submits): -p inbox=DIR"
+    entrypoint: flows/downlink.py:downlink_flow
+    tags: [mitk, downlink]
+    parameters:
+      inbox: "{{ $MITK_INBOX }}"
+      store: "{{ $MITK_STORE }}"
+    work_pool:
+      name: mitk
+
   - name: backfill
     description: "Reprocess a rover's sols: -p rover=opportunity -p sols=5100-5110 [-p force=true]"
     entrypoint: flows/backfill.py:backfill_flow

@@ -20,6 +20,7 @@ from typing import Any
 __all__ = [
     "DAILY_CRON",
     "DOWNLINK_DEPLOYMENT",
+    "ON_DEMAND_DEPLOYMENT",
     "BACKFILL_DEPLOYMENT",
     "REPROCESS_DEPLOYMENT",
     "PREFECT_YAML",
@@ -30,6 +31,9 @@ __all__ = [
 #: Every day at 06:00 UTC: after the night's downlink, before the science team plans.
 DAILY_CRON = "0 6 * * *"
 DOWNLINK_DEPLOYMENT = "daily-downlink"
+#: Where ``mitk downlink`` submits its runs when ``mitk serve`` serves it: runs of a
+#: deployment can be retried from the dashboard.
+ON_DEMAND_DEPLOYMENT = "on-demand"
 BACKFILL_DEPLOYMENT = "backfill"
 REPROCESS_DEPLOYMENT = "reprocess-stack"
 #: The work-pool route's deployment file.
@@ -64,7 +68,7 @@ def build_deployments(
     Returns
     -------
     list of RunnerDeployment
-        ``downlink/daily-downlink`` (scheduled), ``backfill/backfill`` and
+        ``downlink/daily-downlink`` (scheduled), ``downlink/on-demand``, ``backfill/backfill`` and
         ``reprocess-stack/reprocess-stack`` (run on demand, e.g. ``prefect deployment run
         backfill/backfill -p rover=opportunity -p sols=5100-5110``).
     """
@@ -88,6 +92,13 @@ def build_deployments(
         # Two downlinks at once would only duplicate work (the products stay consistent).
         concurrency_limit=1,
     )
+    on_demand = downlink_flow.to_deployment(
+        name=ON_DEMAND_DEPLOYMENT,
+        parameters={**common, "inbox": str(Path(inbox).resolve())},
+        description="Process an inbox now (what `mitk downlink INBOX` submits while this is "
+        "served): -p inbox=/data/mer/resent",
+        tags=["mitk", "downlink"],
+    )
     backfill_params = dict(common)
     if archive:
         backfill_params["archive"] = str(Path(archive).resolve())
@@ -104,7 +115,7 @@ def build_deployments(
         description="Reprocess one stack from its raw copies: -p stack_id=...",
         tags=["mitk"],
     )
-    return [downlink, backfill, reprocess]
+    return [downlink, on_demand, backfill, reprocess]
 
 
 def serve_deployments(

@@ -309,8 +309,10 @@ def finish_run(report: RunReport, title: str, key: str) -> Any:
         gives the report back) whose message names every failed stack.
     """
     from prefect.artifacts import create_markdown_artifact
+    from prefect.runtime import flow_run
 
     logger = get_run_logger()
+    report.flow_run_id = str(flow_run.id) if flow_run.id else None
     stamp = report.started_at.astimezone(UTC).strftime("%Y%m%dT%H%M%S%fZ")
     path = Path(report.store) / REPORTS_DIR / f"{stamp}-{report.flow}.json"
     write_bytes_atomic(path, encode_json(report))

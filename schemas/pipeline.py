@@ -474,6 +474,7 @@ class RunReport(_Record):
     """The outcome of a downlink, backfill or reprocess run (also written to the store)."""
 
     flow: str
+    flow_run_id: str | None = Field(None, description="the Prefect flow run that made it")
     started_at: datetime = Field(default_factory=_now)
     wall_s: float = 0.0
     inbox: str | None = None

@@ -18,8 +18,10 @@ REPO = Path(__file__).resolve().parents[1]
 def test_served_deployments_are_a_daily_downlink_and_on_demand_backfill_and_reprocess(tmp_path):
     deployments = build_deployments(tmp_path / "store", tmp_path / "inbox", archive="/archive")
     by_name = {f"{d.flow_name}/{d.name}": d for d in deployments}
-    assert set(by_name) == {"downlink/daily-downlink", "backfill/backfill",
+    assert set(by_name) == {"downlink/daily-downlink", "downlink/on-demand", "backfill/backfill",
                             "reprocess-stack/reprocess-stack"}
+    # what `mitk downlink` submits to while served: no schedule, any inbox
+    assert not by_name["downlink/on-demand"].schedules
     daily = by_name["downlink/daily-downlink"]
     [schedule] = daily.schedules
     assert schedule.schedule.cron == DAILY_CRON == "0 6 * * *"
@@ -42,8 +44,8 @@ def test_prefect_yaml_entrypoints_load_the_flows():
         names[deployment["name"]] = flow.name
         assert deployment["work_pool"]["name"] == "mitk"
         assert set(deployment["parameters"]) <= set(flow.parameters.properties)
-    assert names == {"daily-downlink": "downlink", "backfill": "backfill",
-                     "reprocess-stack": "reprocess-stack"}
+    assert names == {"daily-downlink": "downlink", "on-demand": "downlink",
+                     "backfill": "backfill", "reprocess-stack": "reprocess-stack"}
     daily = next(d for d in document["deployments"] if d["name"] == "daily-downlink")
     assert daily["schedules"] == [{"cron": DAILY_CRON, "timezone": "UTC"}]
 

@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
         raise BadInputError("archive folder not found", args.archive)
     if args.concurrency < 1:
         raise BadInputError(f"--concurrency must be >= 1, got {args.concurrency}")
-    state, report = run_flow(
+    result = run_flow(
         backfill_flow,
         args,
         rover=args.rover,
@@ -75,4 +75,4 @@ def run(args: argparse.Namespace) -> int:
         concurrency=args.concurrency,
         **_store_parameters(args),
     )
-    return print_report(report, state, as_json=args.json)
+    return print_report(result, as_json=args.json)

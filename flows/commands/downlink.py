@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +24,9 @@ __all__ = [
     "add_runner_arguments",
     "run_flow",
     "print_report",
+    "retry_hint",
+    "served_deployment",
+    "FlowRunResult",
 ]
 
 
@@ -90,8 +94,49 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
-def run_flow(flow: Any, args: argparse.Namespace, **parameters: Any) -> tuple[Any, Any]:
-    """Run `flow` on the runner ``args`` ask for; return (final state, report or error).
+#: The served deployment a command's runs go to when one is up (`served_deployment`).
+DEPLOYMENT_OF_FLOW = {
+    "downlink": "downlink/on-demand",
+    "backfill": "backfill/backfill",
+    "reprocess-stack": "reprocess-stack/reprocess-stack",
+}
+
+
+@dataclass
+class FlowRunResult:
+    """What `run_flow` gives back: the final state, the report, and how the run was made."""
+
+    state: Any
+    report: Any
+    flow_run_id: str | None
+    #: "deployment" (retryable in the dashboard), "in-process" (a real server, no
+    #: deployment served) or "embedded" (no dashboard at all)
+    mode: str
+
+
+def served_deployment(flow_name: str) -> str | None:
+    """The deployment of `flow_name` that a serving process (``mitk serve``) or a work pool's
+    worker is polling right now, or None (embedded mode, not deployed, nobody serving it)."""
+    from flows.runners import embedded_server_mode
+
+    name = DEPLOYMENT_OF_FLOW.get(flow_name)
+    if name is None or embedded_server_mode():
+        return None
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.objects import DeploymentStatus
+    from prefect.exceptions import ObjectNotFound
+
+    with get_client(sync_client=True) as client:
+        try:
+            deployment = client.read_deployment_by_name(name)
+        except ObjectNotFound:
+            return None
+    return name if deployment.status == DeploymentStatus.READY else None
+
+
+def run_flow(flow: Any, args: argparse.Namespace, **parameters: Any) -> FlowRunResult:
+    """Run `flow`: as a run of its served deployment when one is up (so the dashboard can
+    Retry it), else in this process on the runner ``args`` ask for.
 
     Raises
     ------
@@ -104,6 +149,7 @@ def run_flow(flow: Any, args: argparse.Namespace, **parameters: Any) -> tuple[An
     from flows.automations import RUN_TAG
     from flows.runners import (
         check_runner,
+        embedded_server_mode,
         install_zombie_automation,
         make_task_runner,
         settle_embedded_run,
@@ -111,6 +157,9 @@ def run_flow(flow: Any, args: argparse.Namespace, **parameters: Any) -> tuple[An
     )
 
     check_runner(args.runner)
+    deployment = served_deployment(flow.name)
+    if deployment is not None:
+        return _run_deployment(deployment, parameters)
     runner = make_task_runner(args.runner, args.workers)
     start_embedded_server()
     install_zombie_automation()
@@ -120,23 +169,80 @@ def run_flow(flow: Any, args: argparse.Namespace, **parameters: Any) -> tuple[An
     result = state.result(raise_on_failure=False)
     if isinstance(result, BadInputError):
         raise result
-    return state, result
+    mode = "embedded" if embedded_server_mode() else "in-process"
+    return FlowRunResult(state, result, str(state.state_details.flow_run_id), mode)
+
+
+def _run_deployment(name: str, parameters: dict[str, Any]) -> FlowRunResult:
+    """Submit a run of deployment `name`, wait for it, and read its report from the store."""
+    from prefect.deployments import run_deployment
+
+    from flows.automations import RUN_TAG
+
+    submitted = run_deployment(name, parameters=parameters, timeout=0, tags=[RUN_TAG],
+                               as_subflow=False)
+    print(f"submitted flow run {submitted.name} ({submitted.id}) to the served deployment "
+          f"{name}; waiting for it (dashboard: {flow_run_url(submitted.id)})", file=sys.stderr)
+    finished = _wait_for_flow_run(submitted.id)
+    report = find_report(Path(parameters["store"]), str(submitted.id))
+    if report is None:  # it failed before writing one: its state's message says why
+        report = finished.state.message if finished.state else "no state"
+    return FlowRunResult(finished.state, report, str(submitted.id), "deployment")
+
+
+def _wait_for_flow_run(flow_run_id: Any, poll_s: float = 1.0) -> Any:
+    """Poll the API until the flow run is in a final state; return it."""
+    import time
+
+    from prefect.client.orchestration import get_client
+
+    with get_client(sync_client=True) as client:
+        while True:
+            flow_run = client.read_flow_run(flow_run_id)
+            if flow_run.state is not None and flow_run.state.is_final():
+                return flow_run
+            time.sleep(poll_s)
+
+
+def flow_run_url(flow_run_id: Any) -> str:
+    """The flow run's page in the Prefect dashboard (``PREFECT_UI_URL``)."""
+    from prefect.settings import get_current_settings
+
+    ui = get_current_settings().ui_url or ""
+    return f"{ui.rstrip('/')}/runs/flow-run/{flow_run_id}"
+
+
+def find_report(store: Path, flow_run_id: str) -> Any:
+    """The run report a flow run wrote to ``STORE/reports/`` (None if it wrote none)."""
+    from flows.downlink import REPORTS_DIR
+    from schemas.pipeline import RunReport
+
+    for path in sorted((store / REPORTS_DIR).glob("*.json"), reverse=True):
+        try:
+            report = RunReport.model_validate_json(path.read_bytes())
+        except ValueError:
+            continue
+        if report.flow_run_id == flow_run_id:
+            return report
+    return None
 
 
 def _store_parameters(args: argparse.Namespace) -> dict[str, Any]:
+    # absolute: a served deployment runs them in another process and folder
     return {
-        "store": str(args.store),
+        "store": str(args.store.resolve()),
         "catalog_url": args.catalog,
-        "results_dir": str(args.results) if args.results else None,
+        "results_dir": str(args.results.resolve()) if args.results else None,
         "shadow": args.shadow,
         "force": args.force,
     }
 
 
-def print_report(report: Any, state: Any, *, as_json: bool = False) -> int:
-    """Print a run report; return the exit status (0 done, 1 any failure)."""
+def print_report(run: FlowRunResult, *, as_json: bool = False) -> int:
+    """Print a run's report; return the exit status (0 done, 1 any failure)."""
     from schemas.pipeline import RunReport
 
+    report, state = run.report, run.state
     if not isinstance(report, RunReport):
         print(f"the flow run ended {state.type.value}: {state.message or report}", file=sys.stderr)
         return 1
@@ -168,12 +274,28 @@ def print_report(report: Any, state: Any, *, as_json: bool = False) -> int:
     for note in report.notes:
         print(f"  note: {note}")
     if report.failed:
-        print(
-            "Fix the cause, then Retry the flow run in the Prefect dashboard (or run this "
-            "command again): finished work is reused.",
-            file=sys.stderr,
-        )
+        print(retry_hint(run), file=sys.stderr)
     return 0 if state.is_completed() else 1
+
+
+def retry_hint(run: FlowRunResult) -> str:
+    """What to do about a failed run, for the way it was run."""
+    if run.mode == "deployment":
+        return (
+            f"Fix the cause, then open the flow run in the Prefect dashboard "
+            f"({flow_run_url(run.flow_run_id)}) and press Retry: only the failed steps run "
+            "again, finished work is reused."
+        )
+    if run.mode == "in-process":
+        return (
+            "Fix the cause, then run this command again (finished work is reused). This run "
+            "was made in this process, not by a served deployment, so the dashboard has no "
+            "Retry for it: run `mitk serve` to make later runs retryable there."
+        )
+    return (
+        "Fix the cause, then run this command again: finished work is reused. (No dashboard: "
+        "Prefect runs embedded in this command; see docs/operations.md for a real server.)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -182,6 +304,6 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.inbox.is_dir():
         raise BadInputError("inbox folder not found", args.inbox)
-    state, report = run_flow(downlink_flow, args, inbox=str(args.inbox.resolve()),
-                             three_d=args.three_d, **_store_parameters(args))
-    return print_report(report, state, as_json=args.json)
+    result = run_flow(downlink_flow, args, inbox=str(args.inbox.resolve()),
+                      three_d=args.three_d, **_store_parameters(args))
+    return print_report(result, as_json=args.json)

@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
             from mitk_ops.errors import BadInputError
 
             raise BadInputError(f"no stack {args.stack_id!r} in the catalog", args.store)
-    state, report = run_flow(
+    result = run_flow(
         reprocess_stack_flow, args, stack_id=args.stack_id, **_store_parameters(args)
     )
-    return print_report(report, state, as_json=args.json)
+    return print_report(result, as_json=args.json)
