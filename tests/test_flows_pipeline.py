@@ -231,8 +231,7 @@ def test_a_stored_product_resent_with_other_content_is_quarantined_not_overwritt
     assert all(set(m.values()) <= {"cached", "skipped"} for m in modes(report).values())
     (clash,) = [q for q in report.quarantine if q.path == str(victim)]
     assert "is already in stack" in clash.reason and "with different content" in clash.reason
-    stack_id = downlink["report1"].stacks[2].stack_id
-    raw = next(store.rglob(f"{stack_id}/raw/{victim.name}"))
+    raw = next(store.rglob(f"*/raw/{victim.name}"))
     assert sha256_file(raw) != sha256_file(victim)
     assert {k: v for k, v in snapshot(store).items() if not k.startswith("quarantine/")} == before
 
