@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mitk_ops.imageio import snap_correspondence_map
 from mitk_ops.merge import MergeResult, focal_section_merge, resample_to_reference
 from mitk_ops.parallax import ParallaxResult, estimate_stack_parallax
 from mitk_ops.pyramid import homography_grid, outside_image, sample_through_map
@@ -155,6 +156,9 @@ def parallax_of_trusted(
     Returns
     -------
     list of ParallaxResult or None, in stack order
+        Each map is snapped to the store's precision (`mitk_ops.imageio.snap_correspondence_map`,
+        1/256 px of parallax): the maps in memory are the stored ones, number for number, so
+        a product made from either is the same.
     """
     results = estimate_stack_parallax(
         [images[i] for i in used],
@@ -164,8 +168,55 @@ def parallax_of_trusted(
     )
     full: list[ParallaxResult | None] = [None] * len(images)
     for k, i in enumerate(used):
-        full[i] = results[k]
+        full[i] = _snapped(results[k], registrations[i].homography_ref_to_img)
     return full
+
+
+def _snapped(result: ParallaxResult, homography: np.ndarray) -> ParallaxResult:
+    cmap = snap_correspondence_map(result.correspondence_map, homography)
+    result.correspondence_map = cmap
+    result.parallax = cmap - homography_grid(homography, cmap.shape[:2])
+    return result
+
+
+def parallax_magnitude(
+    correspondence_maps: list[np.ndarray],
+    registrations: list[Registration],
+    reference_index: int,
+) -> np.ndarray:
+    """Largest parallax over a stack per reference pixel: ``|map - homography's prediction|``.
+
+    Parameters
+    ----------
+    correspondence_maps : list of (H, W, 2) float32
+        In stack order, NaN where unseen.
+    registrations : list of Registration
+        Their homographies (reference -> image).
+    reference_index : int
+        Left out (its parallax is zero by definition).
+
+    Returns
+    -------
+    (H, W) float32 ndarray
+        px; NaN where no other image sees the pixel.
+
+    Examples
+    --------
+    >>> from mitk_ops.register import Registration
+    >>> eye = Registration.identity()
+    >>> grid = homography_grid(np.eye(3), (16, 16))
+    >>> magnitude = parallax_magnitude([grid, grid + np.float32(0.5)], [eye, eye], 0)
+    >>> round(float(magnitude.max()), 4)
+    0.7071
+    """
+    shape = correspondence_maps[reference_index].shape[:2]
+    largest = np.full(shape, np.nan, np.float32)
+    for i, (cmap, reg) in enumerate(zip(correspondence_maps, registrations, strict=True)):
+        if i == reference_index:
+            continue
+        field = cmap - homography_grid(reg.homography_ref_to_img, shape)
+        largest = np.fmax(largest, np.hypot(field[..., 0], field[..., 1]))
+    return largest
 
 
 def merge_trusted(

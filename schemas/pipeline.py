@@ -336,11 +336,15 @@ class ImageRegistration(_Record):
 
 
 class RegistrationProducts(StepOutput):
-    """The register step's output: ``registered/registration.json`` and registered images."""
+    """The register step's output: ``registered/registration.json``.
+
+    The registered images themselves are made on demand (``mitk export --what registered``);
+    `registered` lists them only when a step stored them.
+    """
 
     reference_index: int
     record: ProductRef
-    registered: list[ProductRef]
+    registered: list[ProductRef] = Field(default_factory=list)
     images: list[ImageRegistration]
 
     @property
@@ -371,11 +375,19 @@ class ParallaxImage(_Record):
 
 
 class ParallaxProducts(StepOutput):
-    """The parallax step's output: correspondence maps, de-parallaxed images, magnitude."""
+    """The parallax step's output: the correspondence maps and per-image statistics.
 
-    maps: list[ProductRef] = Field(description="parallax/map_<i>.npy, (H, W, 2) float32")
-    deparallaxed: list[ProductRef]
-    magnitude: ProductRef = Field(description="parallax/parallax_magnitude.tif, px")
+    The de-parallaxed images and the parallax magnitude are made on demand from the raw
+    images, the registration and the maps (``mitk export --what parallax``); `deparallaxed`
+    and `magnitude` name them only when a step stored them.
+    """
+
+    maps: list[ProductRef] = Field(
+        description="parallax/map_<i>.tif: (H, W, 2) maps, stored as their parallax field, "
+        "int16 in 1/256 px (`mitk_ops.imageio.read_correspondence_map` reads them)"
+    )
+    deparallaxed: list[ProductRef] = Field(default_factory=list)
+    magnitude: ProductRef | None = Field(None, description="parallax_magnitude.tif, px")
     images: list[ParallaxImage]
     max_parallax_px: float = Field(
         description="largest 99th-percentile parallax of the images, px (robust to outliers)"

@@ -1,7 +1,9 @@
 """Cache keys of the pipeline's steps, in one place, and the check that cached products are real.
 
 A step's key is the sha256 of: the step name, its algorithm version (read at call time, so a
-bump makes every older result a miss), the mitk version, and its arguments as *content* —
+bump makes every older result a miss), the mitk version, the store's product format
+(`mitk_ops.imageio.PRODUCT_FORMAT`: the same work stored another way is other bytes), and its
+arguments as *content* —
 for a `schemas.pipeline` descriptor its `fingerprint()` (the sha256 of every product file and
 the result metadata), for plain parameters their JSON value. Where things are written
 (`StoreSettings`) is left out: the same inputs give the same key in any store.
@@ -26,6 +28,7 @@ from typing import Any
 
 from pydantic import BaseModel
 
+from mitk_ops.imageio import PRODUCT_FORMAT
 from schemas.pipeline import StoreSettings, canonical_hash
 from schemas.provenance import mitk_version
 from store.atomic import sha256_file
@@ -100,6 +103,7 @@ def step_digest(step: str, arguments: Mapping[str, Any]) -> str:
         "step": step,
         "algorithm_version": algorithm_version(step),
         "mitk_version": mitk_version(),
+        "product_format": PRODUCT_FORMAT,
         "arguments": {
             name: fingerprint(value)
             for name, value in sorted(arguments.items())

@@ -7,7 +7,6 @@ No algorithm here: tasks load inputs, call `mitk_ops`, write products through
 
 from __future__ import annotations
 
-import io
 import logging
 import os
 import sqlite3
@@ -41,7 +40,6 @@ __all__ = [
     "load_image",
     "load_product",
     "load_map",
-    "encode_npy",
     "provenance_for",
     "task_logger",
 ]
@@ -172,15 +170,11 @@ def load_product(store: StoreSettings, product: ProductRef) -> np.ndarray:
 
 
 def load_map(store: StoreSettings, product: ProductRef) -> np.ndarray:
-    """A correspondence map product ``(H, W, 2)`` float32 (``.npy``)."""
-    return np.load(store.root_path / product.path, allow_pickle=False)
+    """A correspondence map product ``(H, W, 2)`` float32, NaN where unseen
+    (`mitk_ops.imageio.read_correspondence_map`)."""
+    from mitk_ops.imageio import read_correspondence_map
 
-
-def encode_npy(array: np.ndarray) -> bytes:
-    """``.npy`` bytes of an array (deterministic: equal arrays give equal bytes)."""
-    buf = io.BytesIO()
-    np.save(buf, np.ascontiguousarray(array), allow_pickle=False)
-    return buf.getvalue()
+    return read_correspondence_map(store.root_path / product.path)
 
 
 def provenance_for(

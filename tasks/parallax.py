@@ -1,9 +1,16 @@
 """Parallax step: dense correspondence maps after the homographies (`mitk_ops.parallax`).
 
-Writes ``parallax/map_<i>.npy`` (float32 ``(H, W, 2)``, reference pixel -> ``(x, y)`` in image
-i, NaN where unseen), ``parallax/deparallaxed_<i>.tif`` (image i resampled through its map, in
-the reference photometry, float32 DN) and ``parallax/parallax_magnitude.tif`` (per reference
-pixel the largest parallax over the stack, px).
+Writes ``parallax/map_<i>.tif``: the ``(H, W, 2)`` map (reference pixel -> ``(x, y)`` in image
+i, NaN where unseen) stored as its parallax field relative to the homography, int16 in 1/256
+px, the encoding recorded in the file and in the map's provenance parameters
+(`mitk_ops.imageio.encode_correspondence_map`). The maps in memory are snapped to that
+precision where they are made (`mitk_ops.process.parallax_of_trusted`), so later steps read
+back exactly what was computed.
+
+The de-parallaxed images (image i resampled through its map, in the reference photometry) and
+the parallax magnitude (per reference pixel the largest parallax over the stack) are not
+stored: they are made on demand from the raw images, the registration and the maps
+(`tasks.derived`, ``mitk export --what parallax``), and the browser shows their previews.
 """
 
 from __future__ import annotations
@@ -23,7 +30,6 @@ from store.manifest import write_product
 from tasks.cache import cache_key_fn, step_digest
 from tasks.common import (
     Timer,
-    encode_npy,
     limit_threads,
     open_catalog,
     provenance_for,
@@ -51,6 +57,12 @@ def _stats(index: int, magnitude: np.ndarray, final_update_px: float) -> Paralla
     )
 
 
+def _encoding_summary(record: dict) -> dict:
+    """What a map's manifest entry says of its encoding (the homography is in the file)."""
+    keys = ("format", "encoding", "step_px", "precision_px", "unseen_code")
+    return {key: record[key] for key in keys}
+
+
 @task(name="parallax", cache_key_fn=cache_key_fn("parallax"), persist_result=True,
       cache_result_in_memory=False, retries=2, retry_delay_seconds=[2, 10],
       retry_condition_fn=retry_if_transient, task_run_name="parallax-{stack.stack_id}")
@@ -60,8 +72,8 @@ def estimate_parallax(
     registration: RegistrationProducts,
     store: StoreSettings,
 ) -> ParallaxProducts:
-    """Estimate every image's correspondence map; write maps and de-parallaxed images."""
-    from mitk_ops.merge import resample_to_reference
+    """Estimate every image's correspondence map and write the maps."""
+    from mitk_ops.imageio import encode_correspondence_map
     from mitk_ops.process import parallax_of_trusted
 
     threads = limit_threads()
@@ -77,42 +89,30 @@ def estimate_parallax(
         # images left out by the register step's gate get all-NaN maps (they see nothing)
         results = parallax_of_trusted(images, registrations, ref, registration.used,
                                       weights_ref=weights[ref], workers=threads)
-        provenance = provenance_for(
-            "parallax", [registration.record, *registration.registered], {"reference_index": ref}
-        )
-        maps, deparallaxed, stats = [], [], []
-        largest = np.full(images[ref].shape, np.nan, np.float32)
-        for i, (image, reg, result) in enumerate(
-            zip(images, registrations, results, strict=True)
-        ):
+        provenance = provenance_for("parallax", [registration.record], {"reference_index": ref})
+        maps, stats = [], []
+        for i, (reg, result) in enumerate(zip(registrations, results, strict=True)):
             if result is None:
                 cmap = np.full((*images[ref].shape, 2), np.nan, np.float32)
-                magnitude_i, final_update = np.full(images[ref].shape, np.nan), 0.0
+                magnitude, final_update = np.full(images[ref].shape, np.nan), 0.0
             else:
-                cmap = result.correspondence_map.astype(np.float32)
-                magnitude_i, final_update = result.magnitude, result.final_update_px
-            ref_map, _ = write_product(paths, f"parallax/map_{i}.npy", encode_npy(cmap),
-                                       kind="correspondence_map", provenance=provenance,
+                cmap = result.correspondence_map
+                magnitude, final_update = result.magnitude, result.final_update_px
+            data, encoding = encode_correspondence_map(cmap, reg.homography_ref_to_img)
+            # the map's precision goes into its manifest entry with the rest of its provenance
+            map_provenance = provenance.model_copy(update={"parameters": {
+                **provenance.parameters, "map_encoding": _encoding_summary(encoding)}})
+            ref_map, _ = write_product(paths, f"parallax/map_{i}.tif", data,
+                                       kind="correspondence_map", provenance=map_provenance,
                                        units="px", step="parallax", catalog=catalog)
             maps.append(ref_map)
-            warped = resample_to_reference(image, cmap, reg.gain, reg.offset)
-            ref_dep, _ = write_product(paths, f"parallax/deparallaxed_{i}.tif", warped,
-                                       kind="deparallaxed", provenance=provenance, units="DN",
-                                       step="parallax", catalog=catalog)
-            deparallaxed.append(ref_dep)
-            magnitude = np.where(np.isfinite(cmap[..., 0]), magnitude_i, np.nan)
-            if i != ref:
-                largest = np.fmax(largest, magnitude.astype(np.float32))
+            magnitude = np.where(np.isfinite(cmap[..., 0]), magnitude, np.nan)
             stats.append(_stats(i, magnitude, final_update).model_copy(update={
                 "residual_dn": 0.0 if result is None else float(result.residual_dn),
                 "flags": [] if result is None else list(result.flags)}))
-        ref_mag, _ = write_product(paths, "parallax/parallax_magnitude.tif",
-                                   largest.astype(np.float32), kind="parallax_magnitude",
-                                   provenance=provenance, units="px", step="parallax",
-                                   catalog=catalog)
     return ParallaxProducts(
         stack_id=stack.stack_id, rover=stack.rover, sol=stack.sol, step="parallax",
         cache_key=f"mitk-parallax-{digest}", provenance=provenance, elapsed_s=timer.elapsed,
-        maps=maps, deparallaxed=deparallaxed, magnitude=ref_mag, images=stats,
+        maps=maps, images=stats,
         max_parallax_px=max((s.p99_px for s in stats), default=0.0),
     )

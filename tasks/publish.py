@@ -1,8 +1,10 @@
 """Publish step: the browser previews of a stack (`store.previews.publish_previews`).
 
 Reads the full-precision products back from the store (so the previews show exactly what is
-stored), writes the 8-bit previews and ``previews/previews.json``, and records them in the
-catalog. Marking this step done is what makes the stack ``done`` in the catalog.
+stored), makes the registered and de-parallaxed frames and the parallax magnitude from the raw
+images, the registration and the stored maps (`tasks.derived`: they are not stored), writes the
+8-bit previews and ``previews/previews.json``, and records them in the catalog. Marking this
+step done is what makes the stack ``done`` in the catalog.
 """
 
 from __future__ import annotations
@@ -33,6 +35,12 @@ from tasks.common import (
     retry_if_transient,
     stack_paths,
     step_status,
+)
+from tasks.derived import (
+    deparallaxed_images_of,
+    parallax_magnitude_of,
+    registered_images_of,
+    sources_of_steps,
 )
 
 __all__ = ["PUBLISH_VERSION", "publish_stack", "reference_shadow_mask"]
@@ -78,17 +86,16 @@ def publish_stack(
     paths = stack_paths(store, stack.rover, stack.sol, stack.stack_id)
     with step_status(catalog, stack.stack_id, "publish", digest), Timer() as timer:
         originals = [load_image(store.root_path / raw.data.path) for raw in stack.raw]
-        registered = [load_product(store, p) for p in registration.registered]
-        deparallaxed = [load_product(store, p) for p in parallax.deparallaxed]
+        sources = sources_of_steps(stack, shadow, registration, store, parallax)
         provenance = provenance_for(
             "publish",
-            [*registration.registered, *parallax.deparallaxed, parallax.magnitude,
+            [*(raw.data for raw in stack.raw), registration.record, *parallax.maps,
              merge.merged, merge.depth_index] + ([merge.depth_mm] if merge.depth_mm else []),
             {"stretch_from": stretch_from},
         )
         index = publish_previews(
-            paths, originals, registered, deparallaxed,
-            load_product(store, merge.merged), load_product(store, parallax.magnitude),
+            paths, originals, registered_images_of(sources), deparallaxed_images_of(sources),
+            load_product(store, merge.merged), parallax_magnitude_of(sources),
             load_product(store, merge.depth_index),
             depth_mm=load_product(store, merge.depth_mm) if merge.depth_mm else None,
             shadow_mask=reference_shadow_mask(shadow, parallax, store),

@@ -1,9 +1,10 @@
 """Register step: every image of a stack to its reference (`mitk_ops.register.register_stack`).
 
 Writes ``registered/registration.json`` (docs/design.md's shape: ``{"reference", "images": [{"path",
-"homography_ref_to_img", "gain", "offset", "rms_dn", ...}]}``) and
-``registered/registered_<i>.tif``: image i resampled on the reference grid by its homography,
-in the reference's photometry (float32 DN, NaN where image i does not see the pixel).
+"homography_ref_to_img", "gain", "offset", "rms_dn", ...}]}``). The registered images (image i
+resampled on the reference grid by its homography, in the reference's photometry) are not
+stored: they are made on demand from the raw images and this record (`tasks.derived`,
+``mitk export --what registered``), and the browser shows their previews.
 """
 
 from __future__ import annotations
@@ -48,7 +49,6 @@ def register_images(
     RegistrationError, BadInputError
         From `mitk_ops.register` (no overlap, flat image, diverged...): bad data, no retry.
     """
-    from mitk_ops.process import homography_maps, registered_images
     from mitk_ops.register import register_stack, registration_document, trusted_indices
 
     threads = limit_threads()
@@ -69,13 +69,6 @@ def register_images(
             r for im in shadow.images for r in (im.corrected, im.weights) if r is not None
         ]
         provenance = provenance_for("register", inputs, {"reference_index": ref})
-        maps = homography_maps(registrations, images[ref].shape, used)
-        registered = []
-        for i, warped in enumerate(registered_images(images, registrations, maps)):
-            product, _ = write_product(paths, f"registered/registered_{i}.tif", warped,
-                                       kind="registered", provenance=provenance, units="DN",
-                                       step="register", catalog=catalog)
-            registered.append(product)
         records = [
             ImageRegistration(
                 index=i,
@@ -95,7 +88,7 @@ def register_images(
     return RegistrationProducts(
         stack_id=stack.stack_id, rover=stack.rover, sol=stack.sol, step="register",
         cache_key=f"mitk-register-{digest}", provenance=provenance, elapsed_s=timer.elapsed,
-        reference_index=ref, record=record, registered=registered, images=records,
+        reference_index=ref, record=record, images=records,
     )
 
 

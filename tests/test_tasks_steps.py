@@ -17,6 +17,7 @@ import tifffile
 from flows.demo import write_demo_downlink
 from flows.downlink import store_settings
 from mitk_ops.errors import BadInputError
+from mitk_ops.imageio import read_correspondence_map
 from mitk_ops.pds_write import write_synthetic_downlink
 from mitk_ops.simulate import MICamera
 from mitk_ops.stacks import scan_downlink
@@ -25,6 +26,12 @@ from store.catalog import Catalog
 from store.layout import StackPaths
 from store.manifest import read_manifest
 from tasks.cache import step_digest
+from tasks.derived import (
+    deparallaxed_images_of,
+    parallax_magnitude_of,
+    registered_images_of,
+    sources_in_store,
+)
 from tasks.ingest import ingest_stack, job_from_store, jobs_from_stacks, scan_inbox
 from tasks.merge import merge_stack
 from tasks.parallax import estimate_parallax
@@ -76,12 +83,17 @@ def test_products_have_the_names_dtypes_and_units_the_browser_expects(processed)
         n = 4
         assert sorted(p.name for p in paths.raw.iterdir()) == sorted(
             m.name for m in stack["job"].members)
+        # registered and de-parallaxed images are made on demand (tasks.derived), not stored
+        assert not list(paths.registered.glob("registered_*.tif"))
+        assert not list(paths.parallax.glob("deparallaxed_*.tif"))
+        sources = sources_in_store(paths)
+        registered = registered_images_of(sources)
+        deparallaxed = deparallaxed_images_of(sources)
         for i in range(n):
-            registered = tifffile.imread(paths.registered / f"registered_{i}.tif")
-            assert registered.dtype == np.float32 and registered.shape == (256, 256)
-            cmap = np.load(paths.parallax / f"map_{i}.npy")
+            assert registered[i].dtype == np.float32 and registered[i].shape == (256, 256)
+            cmap = read_correspondence_map(paths.parallax / f"map_{i}.tif")
             assert cmap.dtype == np.float32 and cmap.shape == (256, 256, 2)
-            assert tifffile.imread(paths.parallax / f"deparallaxed_{i}.tif").dtype == np.float32
+            assert deparallaxed[i].dtype == np.float32 and deparallaxed[i].shape == (256, 256)
         merged = tifffile.imread(paths.merge / "merged.tif")
         assert merged.dtype == np.uint16 and 100 < merged.mean() < 4095 and merged.max() <= 4095
         assert tifffile.imread(paths.merge / "depth_index.tif").dtype == np.uint8
@@ -90,7 +102,7 @@ def test_products_have_the_names_dtypes_and_units_the_browser_expects(processed)
         # depth from focus lies between the reference's and the nearest camera's focus planes
         focus = MICamera().focus_distance_mm
         assert focus - 0.5 <= np.nanmedian(depth) <= focus + stack["job"].axis_distance_mm[-1]
-        magnitude = tifffile.imread(paths.parallax / "parallax_magnitude.tif")
+        magnitude = parallax_magnitude_of(sources)
         assert magnitude.dtype == np.float32 and np.nanmax(magnitude) > 0.5
         registration = json.loads((paths.registered / "registration.json").read_text())
         assert registration["reference"] == 0

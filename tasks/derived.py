@@ -1,0 +1,224 @@
+"""Products the store does not keep, made on demand: registered and de-parallaxed images and
+the parallax magnitude.
+
+Each is a raw image (shadow-corrected where a cast shadow was found) resampled through what the
+store does keep: the registration (``registered/registration.json``) and the correspondence
+maps (``parallax/map_<i>.tif``). Making them takes a fraction of a second per stack, storing
+them took more than the raw images themselves.
+
+Two ways in, one computation (`mitk_ops.process.registered_images`, `parallax_magnitude`):
+
+- `sources_of_steps`: from the pipeline's step descriptors (the publish step's previews);
+- `sources_in_store`: from a stack folder alone, its manifest and records (``mitk export``).
+  The inputs are the ones the stored registration and maps were made from (their provenance
+  names them by content); a file changed since is refused, not silently used.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from mitk_ops.errors import BadInputError
+from schemas.pipeline import (
+    IngestedStack,
+    ParallaxProducts,
+    RegistrationProducts,
+    ShadowProducts,
+    StoreSettings,
+)
+from schemas.store import Manifest
+from store.atomic import sha256_file
+from store.layout import StackPaths
+from store.manifest import read_manifest
+
+__all__ = [
+    "DerivedKind",
+    "StackSources",
+    "sources_of_steps",
+    "sources_in_store",
+    "registered_images_of",
+    "deparallaxed_images_of",
+    "parallax_magnitude_of",
+]
+
+DerivedKind = Literal["registered", "parallax"]
+
+REGISTRATION_RECORD = "registered/registration.json"
+
+
+@dataclass
+class StackSources:
+    """What a stack's derived images are made of.
+
+    Attributes
+    ----------
+    images : list of (H, W) float32
+        Stack order, DN; shadow-corrected where a shadow was found (what registration saw).
+    registrations : list of `mitk_ops.register.Registration`
+    used : list of int
+        Images the products may use (trusted registrations, the reference among them); the
+        others' registered images are NaN.
+    reference_index : int
+    maps : list of (H, W, 2) float32 or None
+        The stored correspondence maps (None: the parallax step has not run).
+    """
+
+    images: list[np.ndarray]
+    registrations: list
+    used: list[int]
+    reference_index: int
+    maps: list[np.ndarray] | None = None
+
+
+def sources_of_steps(
+    stack: IngestedStack,
+    shadow: ShadowProducts,
+    registration: RegistrationProducts,
+    store: StoreSettings,
+    parallax: ParallaxProducts | None = None,
+) -> StackSources:
+    """`StackSources` from the pipeline's step descriptors (maps read from the store)."""
+    from tasks.common import load_map
+    from tasks.register import registrations_of
+    from tasks.shadow import stack_images
+
+    maps = None if parallax is None else [load_map(store, p) for p in parallax.maps]
+    return StackSources(stack_images(stack, shadow, store), registrations_of(registration),
+                        registration.used, stack.reference_index, maps)
+
+
+def registered_images_of(sources: StackSources) -> list[np.ndarray]:
+    """Every image on the reference grid by its homography, in the reference photometry.
+
+    Returns
+    -------
+    list of (H, W) float32
+        DN, NaN where the image does not see the pixel (all NaN for images not used).
+    """
+    from mitk_ops.process import homography_maps, registered_images
+
+    shape = sources.images[sources.reference_index].shape
+    maps = homography_maps(sources.registrations, shape, sources.used)
+    return registered_images(sources.images, sources.registrations, maps)
+
+
+def deparallaxed_images_of(sources: StackSources) -> list[np.ndarray]:
+    """Every image resampled through its correspondence map, in the reference photometry.
+
+    Returns
+    -------
+    list of (H, W) float32
+        DN, NaN where the image does not see the pixel.
+    """
+    from mitk_ops.process import registered_images
+
+    return registered_images(sources.images, sources.registrations, _maps(sources))
+
+
+def parallax_magnitude_of(sources: StackSources) -> np.ndarray:
+    """(H, W) float32: per reference pixel the largest parallax over the stack, px."""
+    from mitk_ops.process import parallax_magnitude
+
+    return parallax_magnitude(_maps(sources), sources.registrations, sources.reference_index)
+
+
+def _maps(sources: StackSources) -> list[np.ndarray]:
+    if sources.maps is None:
+        raise BadInputError("the stack has no correspondence maps yet (parallax step not done)")
+    return sources.maps
+
+
+# --------------------------------------------------------------------- from a stack folder
+def sources_in_store(paths: StackPaths, *, with_maps: bool = True) -> StackSources:
+    """`StackSources` of a stack from its folder: manifest, registration record, maps.
+
+    Parameters
+    ----------
+    paths : StackPaths
+        The stack.
+    with_maps : bool
+        Also read the correspondence maps (needed for the de-parallaxed images).
+
+    Returns
+    -------
+    StackSources
+
+    Raises
+    ------
+    BadInputError
+        The stack has no registration (or no maps when asked for), or an input of the
+        registration or a map has other content than when it was used.
+    """
+    from mitk_ops.imageio import read_correspondence_map, read_image
+
+    manifest = read_manifest(paths)
+    record_path = f"{paths.relative(paths.dir)}/{REGISTRATION_RECORD}"
+    entry = manifest.products.get(record_path)
+    if entry is None:
+        raise BadInputError("the stack has not been registered (no registration.json)", paths.dir)
+    document = _checked_json(paths, record_path, entry.product.sha256)
+    reference = int(document["reference"])
+    records = document["images"]
+    inputs = {ref.path: ref.sha256 for ref in entry.provenance.inputs}
+    images = []
+    for i, image_record in enumerate(records):
+        # registration saw the shadow-corrected image wherever one is among its inputs
+        corrected = f"{paths.relative(paths.shadow)}/corrected_{i}.tif"
+        source = corrected if corrected in inputs else str(image_record["path"])
+        _check_hash(paths, source, inputs.get(source))
+        images.append(read_image(paths.root / source))
+    registrations = [_registration(r) for r in records]
+    used = [i for i, r in enumerate(records) if i == reference or r.get("trusted", True)]
+    maps = None
+    if with_maps:
+        maps = []
+        for i in range(len(records)):
+            map_path = _map_path(manifest, paths, i)
+            map_entry = manifest.products[map_path]
+            map_inputs = {ref.path: ref.sha256 for ref in map_entry.provenance.inputs}
+            if map_inputs.get(record_path) != entry.product.sha256:
+                raise BadInputError("made from another registration than the stored one: "
+                                    "reprocess the stack", paths.root / map_path)
+            _check_hash(paths, map_path, map_entry.product.sha256)
+            maps.append(read_correspondence_map(paths.root / map_path))
+    return StackSources(images, registrations, used, reference, maps)
+
+
+def _map_path(manifest: Manifest, paths: StackPaths, index: int) -> str:
+    folder = paths.relative(paths.parallax)
+    for name in (f"map_{index}.tif", f"map_{index}.npy"):  # .npy: stores written before
+        if f"{folder}/{name}" in manifest.products:
+            return f"{folder}/{name}"
+    raise BadInputError(f"the stack has no correspondence map of image {index} "
+                        "(parallax step not done)", paths.parallax)
+
+
+def _check_hash(paths: StackPaths, relpath: str, sha256: str | None) -> None:
+    file = paths.root / relpath
+    if not file.is_file():
+        raise BadInputError("missing from the store: reprocess the stack", file)
+    if sha256 is not None and sha256_file(file) != sha256:
+        raise BadInputError("changed since the stack's products were made (sha256 differs): "
+                            "reprocess the stack", file)
+
+
+def _checked_json(paths: StackPaths, relpath: str, sha256: str) -> dict:
+    _check_hash(paths, relpath, sha256)
+    return json.loads((paths.root / relpath).read_text())
+
+
+def _registration(record: dict):
+    from mitk_ops.register import Registration
+
+    rms = record.get("rms_dn")
+    return Registration(
+        homography_ref_to_img=np.asarray(record["homography_ref_to_img"], np.float64),
+        gain=float(record["gain"]), offset=float(record["offset"]),
+        rms_dn=float("inf") if rms is None else float(rms),
+        overlap=float(record.get("overlap", 1.0)), converged=bool(record.get("converged", True)),
+        confidence=float(record.get("confidence", 1.0)), flags=list(record.get("flags", [])),
+    )
