@@ -24,6 +24,7 @@ COMMANDS = (
     "stereo",
     "browse",
     "inspect",
+    "export",
     "demo",
     "downlink",
     "backfill",

@@ -21,6 +21,7 @@ __all__ = [
     "validate_stack_id",
     "sol_dirname",
     "parse_sol_dirname",
+    "stored_bytes",
 ]
 
 ROVERS: tuple[str, ...] = ("spirit", "opportunity", "sim")
@@ -69,6 +70,24 @@ def parse_sol_dirname(name: str) -> int | None:
     """Inverse of `sol_dirname`: ``"sol0042" -> 42``; None for anything else."""
     match = _SOL_DIR.match(name)
     return int(match.group(1)) if match else None
+
+
+def stored_bytes(folder: str | Path) -> int:
+    """Bytes the files under `folder` take, each stored file once (hard links share one).
+
+    Examples
+    --------
+    >>> stored_bytes("/no/such/folder")
+    0
+    """
+    seen: set[tuple[int, int]] = set()
+    total = 0
+    for path in Path(folder).rglob("*"):
+        st = path.lstat()
+        if path.is_file() and not path.is_symlink() and (st.st_dev, st.st_ino) not in seen:
+            seen.add((st.st_dev, st.st_ino))
+            total += st.st_size
+    return total
 
 
 @dataclass(frozen=True)

@@ -11,11 +11,17 @@ Layout of ``<stack>/previews/``::
     merged.png, thumbnail.png, parallax_magnitude.png, depth_index.png
     depth_mm.png, shadow_mask.png                              (when given)
     previews.json   {"n_images", "stretch": {group: {...}}, "files": {name: {path, sha256, kind}}}
+
+Previews with the same bytes (the reference's original, registered and parallax-removed frames;
+a merge no larger than its thumbnail) are one file under several names (hard links).
 """
 
 from __future__ import annotations
 
+import os
+import uuid
 from collections.abc import Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 import cv2
@@ -24,7 +30,13 @@ import numpy as np
 from mitk_ops.errors import BadInputError
 from schemas.provenance import Provenance
 from schemas.store import PreviewFile, PreviewIndex
-from store.atomic import write_json_atomic, write_png_atomic
+from store.atomic import (
+    encode_png,
+    sha256_bytes,
+    sha256_file,
+    write_bytes_atomic,
+    write_json_atomic,
+)
 from store.layout import StackPaths
 
 if TYPE_CHECKING:
@@ -244,10 +256,15 @@ def publish_previews(
         images.append(("shadow_mask", "shadow_mask", mask8))
 
     files: dict[str, PreviewFile] = {}
+    first_with: dict[str, Path] = {}  # sha256 -> the first preview written with those bytes
     for name, kind, pixels in images:
         path = stack_paths.previews / f"{name}.png"
-        result = write_png_atomic(path, pixels, provenance=provenance, allow_replace=True)
-        files[name] = PreviewFile(path=stack_paths.relative(path), sha256=result.sha256, kind=kind)
+        data = encode_png(pixels)
+        sha256 = sha256_bytes(data)
+        first = first_with.setdefault(sha256, path)
+        if first == path or not _linked(first, path, sha256):
+            write_bytes_atomic(path, data, provenance=provenance, allow_replace=True)
+        files[name] = PreviewFile(path=stack_paths.relative(path), sha256=sha256, kind=kind)
     index = PreviewIndex(n_images=n, stretch=stretch, files=files)
     write_json_atomic(stack_paths.previews / PREVIEWS_JSON, index, allow_replace=True)
     if catalog is not None:
@@ -265,6 +282,28 @@ def publish_previews(
 
 #: The name the pipeline notes use for the same helper.
 write_stack_previews = publish_previews
+
+
+def _linked(source: Path, target: Path, sha256: str) -> bool:
+    """Make `target` a hard link of `source` (same bytes: the reference's registered and
+    parallax frames are its original, a small merge its own thumbnail), atomically.
+
+    Returns False where the file system has no hard links (the caller writes a copy). A
+    `target` already holding these bytes is left alone.
+    """
+    if target.exists() and sha256_file(target) == sha256:
+        return True
+    tmp = target.with_name(f".{target.name}.{uuid.uuid4().hex}.tmp")
+    try:
+        os.link(source, tmp)
+    except OSError:
+        return False
+    try:
+        os.replace(tmp, target)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return True
 
 
 def read_previews(stack_paths: StackPaths) -> PreviewIndex | None:

@@ -17,12 +17,14 @@ Two ways in, one computation (`mitk_ops.process.registered_images`, `parallax_ma
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
 from mitk_ops.errors import BadInputError
+from mitk_ops.imageio import atomic_write_bytes
 from schemas.pipeline import (
     IngestedStack,
     ParallaxProducts,
@@ -30,13 +32,16 @@ from schemas.pipeline import (
     ShadowProducts,
     StoreSettings,
 )
+from schemas.provenance import InputRef
 from schemas.store import Manifest
 from store.atomic import sha256_file
 from store.layout import StackPaths
 from store.manifest import read_manifest
 
 __all__ = [
+    "EXPORTS",
     "DerivedKind",
+    "export_stack",
     "StackSources",
     "sources_of_steps",
     "sources_in_store",
@@ -46,6 +51,8 @@ __all__ = [
 ]
 
 DerivedKind = Literal["registered", "parallax"]
+#: What ``mitk export --what`` can write.
+EXPORTS = ("registered", "parallax", "merged")
 
 REGISTRATION_RECORD = "registered/registration.json"
 
@@ -65,6 +72,9 @@ class StackSources:
     reference_index : int
     maps : list of (H, W, 2) float32 or None
         The stored correspondence maps (None: the parallax step has not run).
+    inputs, map_inputs : list of InputRef
+        By content, what the registered images (image sources and the registration record)
+        and the maps were read from (`sources_in_store` only: provenance of exports).
     """
 
     images: list[np.ndarray]
@@ -72,6 +82,8 @@ class StackSources:
     used: list[int]
     reference_index: int
     maps: list[np.ndarray] | None = None
+    inputs: list[InputRef] = field(default_factory=list)
+    map_inputs: list[InputRef] = field(default_factory=list)
 
 
 def sources_of_steps(
@@ -164,28 +176,31 @@ def sources_in_store(paths: StackPaths, *, with_maps: bool = True) -> StackSourc
     reference = int(document["reference"])
     records = document["images"]
     inputs = {ref.path: ref.sha256 for ref in entry.provenance.inputs}
-    images = []
+    images, used_inputs = [], [InputRef(path=record_path, sha256=entry.product.sha256)]
     for i, image_record in enumerate(records):
         # registration saw the shadow-corrected image wherever one is among its inputs
         corrected = f"{paths.relative(paths.shadow)}/corrected_{i}.tif"
         source = corrected if corrected in inputs else str(image_record["path"])
         _check_hash(paths, source, inputs.get(source))
         images.append(read_image(paths.root / source))
+        used_inputs.append(InputRef(path=source, sha256=inputs.get(source) or sha256_file(
+            paths.root / source)))
     registrations = [_registration(r) for r in records]
     used = [i for i, r in enumerate(records) if i == reference or r.get("trusted", True)]
-    maps = None
+    maps, map_inputs = None, []
     if with_maps:
         maps = []
         for i in range(len(records)):
             map_path = _map_path(manifest, paths, i)
             map_entry = manifest.products[map_path]
-            map_inputs = {ref.path: ref.sha256 for ref in map_entry.provenance.inputs}
-            if map_inputs.get(record_path) != entry.product.sha256:
+            made_from = {ref.path: ref.sha256 for ref in map_entry.provenance.inputs}
+            if made_from.get(record_path) != entry.product.sha256:
                 raise BadInputError("made from another registration than the stored one: "
                                     "reprocess the stack", paths.root / map_path)
             _check_hash(paths, map_path, map_entry.product.sha256)
             maps.append(read_correspondence_map(paths.root / map_path))
-    return StackSources(images, registrations, used, reference, maps)
+            map_inputs.append(InputRef(path=map_path, sha256=map_entry.product.sha256))
+    return StackSources(images, registrations, used, reference, maps, used_inputs, map_inputs)
 
 
 def _map_path(manifest: Manifest, paths: StackPaths, index: int) -> str:
@@ -222,3 +237,129 @@ def _registration(record: dict):
         overlap=float(record.get("overlap", 1.0)), converged=bool(record.get("converged", True)),
         confidence=float(record.get("confidence", 1.0)), flags=list(record.get("flags", [])),
     )
+
+
+# --------------------------------------------------------------------- export
+def export_stack(
+    paths: StackPaths,
+    what: str,
+    out: str | Path | None = None,
+    *,
+    catalog=None,
+    workers: int | None = None,
+) -> list[Path]:
+    """Write a stack's registered, de-parallaxed or merged images to a folder or the store.
+
+    Parameters
+    ----------
+    paths : StackPaths
+        The stack.
+    what : {'registered', 'parallax', 'merged'}
+        ``registered``: ``registered_<i>.tif`` (float32 DN, reference frame and photometry,
+        NaN where unseen), and ``registration.json``; ``parallax``: ``deparallaxed_<i>.tif``
+        (the same through the correspondence maps) and ``parallax_magnitude.tif`` (float32
+        px); ``merged``: the stored ``merged.tif``, ``depth_index.tif``, ``depth_mm.tif``.
+    out : str or Path, optional
+        Folder to write to. Default: cache them in the stack's own folder
+        (``registered/``, ``parallax/``), recorded in its manifest (and `catalog`) with their
+        provenance; merge products are stored already and only listed.
+    catalog : store.catalog.Catalog, optional
+        Records products cached in the store.
+    workers : int, optional
+        Threads encoding files at once (default: one per core).
+
+    Returns
+    -------
+    list of Path
+        The files written (or, for merge products in the store, where they are).
+
+    Raises
+    ------
+    BadInputError
+        Unknown `what`, or the stack lacks the products it needs (see `sources_in_store`).
+
+    Examples
+    --------
+    >>> paths = StackPaths("/data/store", "sim", 1, "sim-0001-a")
+    >>> files = export_stack(paths, "registered", "out")  # doctest: +SKIP
+    >>> [f.name for f in files]  # doctest: +SKIP
+    ['registered_0.tif', ..., 'registered_4.tif', 'registration.json']
+    """
+    if what not in EXPORTS:
+        raise BadInputError(f"--what must be one of {', '.join(EXPORTS)}, got {what!r}")
+    if what == "merged":
+        return _export_merged(paths, out)
+    sources = sources_in_store(paths, with_maps=what == "parallax")
+    n = len(sources.images)
+    if what == "registered":
+        folder, images = paths.registered, registered_images_of(sources)
+        files = [(f"registered_{i}.tif", image, "registered", "DN") for i, image in
+                 enumerate(images)]
+        inputs, step = sources.inputs, "register"
+    else:
+        folder = paths.parallax
+        files = [(f"deparallaxed_{i}.tif", image, "deparallaxed", "DN") for i, image in
+                 enumerate(deparallaxed_images_of(sources))]
+        files.append(("parallax_magnitude.tif", parallax_magnitude_of(sources),
+                      "parallax_magnitude", "px"))
+        inputs, step = sources.inputs + sources.map_inputs, "parallax"
+    if out is not None:
+        written = _write_files(Path(out), [(name, image) for name, image, _, _ in files],
+                               workers)
+        if what == "registered":
+            record = Path(out) / "registration.json"
+            atomic_write_bytes(record, (paths.registered / "registration.json").read_bytes())
+            written.append(record)
+        return written
+    from tasks.common import provenance_for
+
+    provenance = provenance_for(step, inputs, {"reference_index": sources.reference_index,
+                                                "derived": what, "n_images": n})
+    return [_cache_in_store(paths, folder, name, image, kind, units, provenance, catalog)
+            for name, image, kind, units in files]
+
+
+def _write_files(folder: Path, files: list[tuple[str, np.ndarray]],
+                 workers: int | None) -> list[Path]:
+    from mitk_ops.imageio import write_tiff
+    from mitk_ops.parallel import map_in_threads
+
+    folder.mkdir(parents=True, exist_ok=True)
+
+    def one(k: int) -> Path:
+        name, image = files[k]
+        write_tiff(folder / name, np.asarray(image, np.float32))
+        return folder / name
+
+    done = map_in_threads(one, list(range(len(files))), workers=workers)
+    return [done[k] for k in range(len(files))]
+
+
+def _cache_in_store(paths, folder, name, image, kind, units, provenance, catalog) -> Path:
+    from store.manifest import write_product
+
+    relpath = f"{folder.name}/{name}"
+    write_product(paths, relpath, np.asarray(image, np.float32), kind=kind,
+                  provenance=provenance, units=units, step="export", catalog=catalog)
+    return paths.dir / relpath
+
+
+def _export_merged(paths: StackPaths, out: str | Path | None) -> list[Path]:
+    manifest = read_manifest(paths)
+    folder = paths.relative(paths.merge)
+    names = [name for name in ("merged.tif", "depth_index.tif", "depth_mm.tif")
+             if f"{folder}/{name}" in manifest.products]
+    if "merged.tif" not in names:
+        raise BadInputError("the stack has no merge yet (merge step not done)", paths.merge)
+    files = []
+    for name in names:
+        relpath = f"{folder}/{name}"
+        _check_hash(paths, relpath, manifest.products[relpath].product.sha256)
+        source = paths.root / relpath
+        if out is None:
+            files.append(source)
+            continue
+        target = Path(out) / name
+        atomic_write_bytes(target, source.read_bytes())
+        files.append(target)
+    return files
