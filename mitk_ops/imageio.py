@@ -122,12 +122,15 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
         raise
 
 
-def encode_tiff(image: np.ndarray, *, description: str | None = None) -> bytes:
-    """Lossless, compressed TIFF bytes of a 2-D or 3-D uint8, uint16, int16 or float32 array.
+def encode_tiff(
+    image: np.ndarray, *, compress: bool = True, description: str | None = None
+) -> bytes:
+    """Lossless TIFF bytes of a 2-D or 3-D uint8, uint16, int16 or float32 array.
 
-    Deflate (zlib level `DEFLATE_LEVEL`) with the TIFF predictor suited to the pixels: the
-    horizontal difference predictor for integers, the floating-point predictor for float32
-    (NaN kept). Values are stored as they are, uint16 stays uint16. tifffile writes no
+    Compressed (the store's products): deflate (zlib level `DEFLATE_LEVEL`) with the TIFF
+    predictor suited to the pixels, the horizontal difference predictor for integers, the
+    floating-point predictor for float32 (NaN kept). Values are stored as they are, uint16
+    stays uint16. tifffile writes no
     timestamp, so equal arrays give equal bytes (and equal hashes). A 3-D array ``(H, W, C)``
     is C samples per pixel (e.g. xyz), not an RGB picture.
 
@@ -135,6 +138,9 @@ def encode_tiff(image: np.ndarray, *, description: str | None = None) -> bytes:
     ----------
     image : ndarray
         ``(H, W)`` or ``(H, W, C)`` pixels.
+    compress : bool
+        False: uncompressed, for files handed to other tools (the command line's outputs,
+        ``mitk export --out``), readable by any TIFF reader and written over 10x faster.
     description : str, optional
         Written as the TIFF ImageDescription (e.g. a JSON record); none by default.
 
@@ -159,13 +165,15 @@ def encode_tiff(image: np.ndarray, *, description: str | None = None) -> bytes:
     if image.dtype not in TIFF_DTYPES:
         names = ", ".join(np.dtype(d).name for d in TIFF_DTYPES)
         raise TypeError(f"TIFF products are {names}, got {image.dtype}")
-    options: dict = {
-        "compression": "zlib",
-        "compressionargs": {"level": DEFLATE_LEVEL},
-        "predictor": 3 if image.dtype.kind == "f" else 2,
-        # one strip per 64 rows: the predictor and zlib work on whole rows either way
-        "rowsperstrip": 64,
-    }
+    options: dict = {}
+    if compress:
+        options = {
+            "compression": "zlib",
+            "compressionargs": {"level": DEFLATE_LEVEL},
+            "predictor": 3 if image.dtype.kind == "f" else 2,
+            # strips of 64 rows: the predictor and zlib work on whole rows either way
+            "rowsperstrip": 64,
+        }
     if image.ndim == 3:
         options.update(photometric="minisblack", planarconfig="contig")
     if description is not None:
@@ -175,8 +183,8 @@ def encode_tiff(image: np.ndarray, *, description: str | None = None) -> bytes:
     return buf.getvalue()
 
 
-def write_tiff(path: str | Path, image: np.ndarray) -> None:
-    """Write a 2-D or 3-D array as a lossless compressed TIFF (`encode_tiff`), atomically.
+def write_tiff(path: str | Path, image: np.ndarray, *, compress: bool = False) -> None:
+    """Write a 2-D or 3-D array as TIFF (`encode_tiff`), atomically.
 
     Parameters
     ----------
@@ -184,8 +192,11 @@ def write_tiff(path: str | Path, image: np.ndarray) -> None:
         Destination; parent folders are created.
     image : ndarray
         uint8/uint16/float32 pixels, written as they are (DN units kept).
+    compress : bool
+        Deflate + predictor, as the store's products. Default uncompressed: the command
+        line's output files are read by every kind of tool.
     """
-    atomic_write_bytes(path, encode_tiff(image))
+    atomic_write_bytes(path, encode_tiff(image, compress=compress))
 
 
 def write_png(path: str | Path, image: np.ndarray) -> None:

@@ -17,9 +17,9 @@ Two ways in, one computation (`mitk_ops.process.registered_images`, `parallax_ma
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
@@ -40,7 +40,6 @@ from store.manifest import read_manifest
 
 __all__ = [
     "EXPORTS",
-    "DerivedKind",
     "export_stack",
     "StackSources",
     "sources_of_steps",
@@ -50,7 +49,6 @@ __all__ = [
     "parallax_magnitude_of",
 ]
 
-DerivedKind = Literal["registered", "parallax"]
 #: What ``mitk export --what`` can write.
 EXPORTS = ("registered", "parallax", "merged")
 
@@ -63,8 +61,10 @@ class StackSources:
 
     Attributes
     ----------
-    images : list of (H, W) float32
+    images : list of (H, W) float32 or None
         Stack order, DN; shadow-corrected where a shadow was found (what registration saw).
+        None: not read yet, `image` reads it with `loader` (so that reading one image and
+        resampling another overlap).
     registrations : list of `mitk_ops.register.Registration`
     used : list of int
         Images the products may use (trusted registrations, the reference among them); the
@@ -84,6 +84,18 @@ class StackSources:
     maps: list[np.ndarray] | None = None
     inputs: list[InputRef] = field(default_factory=list)
     map_inputs: list[InputRef] = field(default_factory=list)
+    loader: Callable[[int], np.ndarray] | None = None
+
+    def image(self, index: int) -> np.ndarray:
+        """Image `index`, read now if it was not yet (each index from one thread at a time)."""
+        if self.images[index] is None:
+            self.images[index] = self.loader(index)
+        return self.images[index]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """The reference grid's (rows, cols)."""
+        return self.image(self.reference_index).shape
 
 
 def sources_of_steps(
@@ -103,32 +115,64 @@ def sources_of_steps(
                         registration.used, stack.reference_index, maps)
 
 
-def registered_images_of(sources: StackSources) -> list[np.ndarray]:
+def registered_images_of(sources: StackSources, *, workers: int | None = None) -> list[np.ndarray]:
     """Every image on the reference grid by its homography, in the reference photometry.
+
+    Parameters
+    ----------
+    sources : StackSources
+    workers : int, optional
+        Images resampled at once (threads; default one per core).
 
     Returns
     -------
     list of (H, W) float32
         DN, NaN where the image does not see the pixel (all NaN for images not used).
     """
-    from mitk_ops.process import homography_maps, registered_images
+    from mitk_ops.process import homography_maps
 
-    shape = sources.images[sources.reference_index].shape
-    maps = homography_maps(sources.registrations, shape, sources.used)
-    return registered_images(sources.images, sources.registrations, maps)
+    shape = sources.shape
+
+    def one(i: int) -> np.ndarray:
+        reg = sources.registrations[i]
+        [grid] = homography_maps([reg], shape, [0] if i in sources.used else [])
+        return _resampled(sources, i, grid)
+
+    return _per_image(one, len(sources.images), workers)
 
 
-def deparallaxed_images_of(sources: StackSources) -> list[np.ndarray]:
+def deparallaxed_images_of(
+    sources: StackSources, *, workers: int | None = None
+) -> list[np.ndarray]:
     """Every image resampled through its correspondence map, in the reference photometry.
+
+    Parameters
+    ----------
+    sources : StackSources
+    workers : int, optional
+        Images resampled at once (threads; default one per core).
 
     Returns
     -------
     list of (H, W) float32
         DN, NaN where the image does not see the pixel.
     """
+    maps = _maps(sources)
+    return _per_image(lambda i: _resampled(sources, i, maps[i]), len(sources.images), workers)
+
+
+def _resampled(sources: StackSources, i: int, cmap: np.ndarray) -> np.ndarray:
     from mitk_ops.process import registered_images
 
-    return registered_images(sources.images, sources.registrations, _maps(sources))
+    [image] = registered_images([sources.image(i)], [sources.registrations[i]], [cmap])
+    return image
+
+
+def _per_image(function, n: int, workers: int | None) -> list:
+    from mitk_ops.parallel import map_in_threads
+
+    done = map_in_threads(function, list(range(n)), workers=workers)
+    return [done[i] for i in range(n)]
 
 
 def parallax_magnitude_of(sources: StackSources) -> np.ndarray:
@@ -176,15 +220,20 @@ def sources_in_store(paths: StackPaths, *, with_maps: bool = True) -> StackSourc
     reference = int(document["reference"])
     records = document["images"]
     inputs = {ref.path: ref.sha256 for ref in entry.provenance.inputs}
-    images, used_inputs = [], [InputRef(path=record_path, sha256=entry.product.sha256)]
+    used_inputs = [InputRef(path=record_path, sha256=entry.product.sha256)]
+    files = []
     for i, image_record in enumerate(records):
         # registration saw the shadow-corrected image wherever one is among its inputs
         corrected = f"{paths.relative(paths.shadow)}/corrected_{i}.tif"
-        source = corrected if corrected in inputs else str(image_record["path"])
-        _check_hash(paths, source, inputs.get(source))
-        images.append(read_image(paths.root / source))
-        used_inputs.append(InputRef(path=source, sha256=inputs.get(source) or sha256_file(
-            paths.root / source)))
+        files.append(corrected if corrected in inputs else str(image_record["path"]))
+
+    def load(i: int) -> np.ndarray:
+        _check_hash(paths, files[i], inputs.get(files[i]))
+        return read_image(paths.root / files[i])
+
+    images: list[np.ndarray | None] = [None] * len(records)
+    used_inputs += [InputRef(path=file, sha256=inputs.get(file) or sha256_file(paths.root / file))
+                    for file in files]
     registrations = [_registration(r) for r in records]
     used = [i for i, r in enumerate(records) if i == reference or r.get("trusted", True)]
     maps, map_inputs = None, []
@@ -200,7 +249,8 @@ def sources_in_store(paths: StackPaths, *, with_maps: bool = True) -> StackSourc
             _check_hash(paths, map_path, map_entry.product.sha256)
             maps.append(read_correspondence_map(paths.root / map_path))
             map_inputs.append(InputRef(path=map_path, sha256=map_entry.product.sha256))
-    return StackSources(images, registrations, used, reference, maps, used_inputs, map_inputs)
+    return StackSources(images, registrations, used, reference, maps, used_inputs, map_inputs,
+                        loader=load)
 
 
 def _map_path(manifest: Manifest, paths: StackPaths, index: int) -> str:
@@ -260,7 +310,8 @@ def export_stack(
         (the same through the correspondence maps) and ``parallax_magnitude.tif`` (float32
         px); ``merged``: the stored ``merged.tif``, ``depth_index.tif``, ``depth_mm.tif``.
     out : str or Path, optional
-        Folder to write to. Default: cache them in the stack's own folder
+        Folder to write to (uncompressed TIFF, as every command's output files). Default:
+        cache them, compressed, in the stack's own folder
         (``registered/``, ``parallax/``), recorded in its manifest (and `catalog`) with their
         provenance; merge products are stored already and only listed.
     catalog : store.catalog.Catalog, optional
@@ -328,6 +379,7 @@ def _write_files(folder: Path, files: list[tuple[str, np.ndarray]],
 
     def one(k: int) -> Path:
         name, image = files[k]
+        # uncompressed, as every command's output files (any tool reads them)
         write_tiff(folder / name, np.asarray(image, np.float32))
         return folder / name
 

@@ -148,9 +148,11 @@ def test_downlink_processes_every_stack_and_quarantines_the_corrupt_file(downlin
             assert summary.status == "done" and summary.n_done == summary.n_stacks >= 1
         for outcome in report.stacks:
             kinds = {p.kind for p in catalog.products(outcome.stack_id)}
-            assert {"raw", "registered", "registration", "correspondence_map", "deparallaxed",
-                    "parallax_magnitude", "merged", "depth_index", "depth_mm",
-                    "preview_merged", "previews_index"} <= kinds
+            assert {"raw", "registration", "correspondence_map", "merged", "depth_index",
+                    "depth_mm", "preview_merged", "preview_registered", "preview_deparallaxed",
+                    "preview_parallax_magnitude", "previews_index"} <= kinds
+            # made on demand (mitk export), not stored
+            assert not kinds & {"registered", "deparallaxed", "parallax_magnitude"}
 
 
 def test_merges_meet_the_core_accuracy(downlink):
