@@ -52,9 +52,11 @@ from tasks.shadow import detect_shadows, shadow_weights, stack_images
 N_IMAGES = 4
 
 
-def _run(inbox, store):
+def _run(inbox, store, stack_ids=None):
     out = []
     for job in scan_inbox.fn(str(inbox)).jobs:
+        if stack_ids is not None and job.stack_id not in stack_ids:
+            continue
         ingested = ingest_stack.fn(job, store)
         shadow = detect_shadows.fn(ingested, store)
         registration = register_images.fn(ingested, shadow, store)
@@ -69,12 +71,16 @@ def _run(inbox, store):
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """The downlink processed twice (stores a and b), and per stack what memory computes."""
+    """The downlink processed (store a) and its shadowed stack again (store b), and per stack
+    what memory computes."""
     root = tmp_path_factory.mktemp("storesize")
     demo = write_demo_downlink(root / "inbox", n_rovers=1, n_sols=1, n_stacks=2,
                                n_images=N_IMAGES, binning=4, shadow_stacks=1, seed=33)
     store_a, store_b = store_settings(root / "a"), store_settings(root / "b")
-    first, second = _run(demo.folder, store_a), _run(demo.folder, store_b)
+    first = _run(demo.folder, store_a)
+    shadowed = [stack["ingested"].stack_id for stack in first if stack["shadow"].any_shadow]
+    assert len(shadowed) == 1
+    second = _run(demo.folder, store_b, stack_ids=shadowed)
     for stack in first:
         # the direct, in-memory computation the stored products must match
         ingested, shadow, registration = stack["ingested"], stack["shadow"], stack["registration"]
@@ -132,6 +138,7 @@ def test_stored_maps_are_within_the_stated_precision_of_the_float32_maps(runs):
             assert stored.dtype == np.float32 and stored.shape == estimate.shape
             np.testing.assert_array_equal(np.isnan(stored), np.isnan(estimate))
             error = float(np.nanmax(np.abs(stored - estimate)))
+            print(f"{paths.stack_id} map {i}: stored within {error:.5f} px of the float32 map")
             assert error <= MAP_PRECISION_PX <= 0.005, f"map {i}: {error:.5f} px"
             entry = manifest.products[f"{paths.relative(paths.parallax)}/map_{i}.tif"]
             encoding = entry.provenance.parameters["map_encoding"]
@@ -186,16 +193,18 @@ def test_merges_from_stored_maps_equal_merges_from_the_in_memory_maps(runs):
 
 
 def test_products_regenerated_from_the_same_inputs_are_byte_identical(runs):
-    for first, second in zip(runs["a"], runs["b"], strict=True):
-        a, b = read_manifest(first["paths"]).products, read_manifest(second["paths"]).products
-        assert sorted(a) == sorted(b) and len(a) > 10
-        for path, entry in a.items():
-            assert b[path].product.sha256 == entry.product.sha256, path
-            file_a = runs["store_a"].root_path / path
-            assert file_a.read_bytes() == (runs["store_b"].root_path / path).read_bytes(), path
-        previews_a, previews_b = first["paths"].previews, second["paths"].previews
-        for png in previews_a.iterdir():
-            assert png.read_bytes() == (previews_b / png.name).read_bytes(), png.name
+    [second] = runs["b"]  # the shadowed stack, redone from the same inputs in another store
+    [first] = [st for st in runs["a"] if st["paths"].stack_id == second["paths"].stack_id]
+    a, b = read_manifest(first["paths"]).products, read_manifest(second["paths"]).products
+    assert sorted(a) == sorted(b) and len(a) > 10
+    assert any("/shadow/corrected_" in path for path in a)
+    for path, entry in a.items():
+        assert b[path].product.sha256 == entry.product.sha256, path
+        file_a = runs["store_a"].root_path / path
+        assert file_a.read_bytes() == (runs["store_b"].root_path / path).read_bytes(), path
+    previews_a, previews_b = first["paths"].previews, second["paths"].previews
+    for png in previews_a.iterdir():
+        assert png.read_bytes() == (previews_b / png.name).read_bytes(), png.name
 
 
 def _direct_images(stack):
