@@ -10,9 +10,9 @@ Runs the real downlink flow (threads, Prefect's embedded server) on
 
 and prints per stack its folder size / raw size (target <= 3x) with the breakdown by folder.
 Then the export of one full-size stack's registered images (``mitk export --what registered
---out DIR``, `tasks.derived.export_stack`), median of ``--repeats`` runs (target <= 1 s), next to
-a peer timed in the same run: writing the same five float32 images as uncompressed TIFFs
-(what the register step stored before: the floor of any export that writes them).
+--out DIR``, `tasks.derived.export_stack`), median of ``--repeats`` runs (target <= 1 s), wall
+and CPU time, next to a peer timed in the same runs: reading the five input images and writing
+them as float32 TIFF, the floor of any export made from the raw images.
 
     .venv/bin/python bench/bench_store.py [--demo-store DIR] [--stacks 2] [--repeats 5]
 """
@@ -20,7 +20,6 @@ a peer timed in the same run: writing the same five float32 images as uncompress
 from __future__ import annotations
 
 import argparse
-import io
 import os
 import statistics
 import sys
@@ -85,43 +84,44 @@ def run_downlink(inbox: Path, store: Path) -> None:
 
 
 def time_export(stack_dir: Path, repeats: int) -> None:
-    """Median export time of one stack's registered images, and the uncompressed-write peer."""
-    import numpy as np
-    import tifffile
-
+    """Median export time of one stack's registered images, and a peer timed alongside."""
+    from mitk_ops.imageio import read_image, write_tiff
     from store.layout import StackPaths
-    from tasks.derived import export_stack, registered_images_of, sources_in_store
+    from tasks.derived import export_stack, sources_in_store
 
     sol = int(stack_dir.parent.name.removeprefix("sol"))
     paths = StackPaths(stack_dir.parents[2], stack_dir.parents[1].name, sol, stack_dir.name)
-    export_s, parallax_s, peer_s = [], [], []
+    sources = sources_in_store(paths, with_maps=False)
+    inputs = [paths.root / ref.path for ref in sources.inputs[1:]]  # [0]: registration.json
+    walls: dict[str, list[float]] = {"registered": [], "parallax": [], "peer": []}
+    cpus: dict[str, list[float]] = {"registered": [], "parallax": [], "peer": []}
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(repeats):
-            t0 = time.perf_counter()
-            files = export_stack(paths, "registered", Path(tmp) / f"reg{k}")
-            export_s.append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            export_stack(paths, "parallax", Path(tmp) / f"par{k}")
-            parallax_s.append(time.perf_counter() - t0)
-        images = registered_images_of(sources_in_store(paths, with_maps=False))
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            for image in images:
-                buf = io.BytesIO()
-                tifffile.imwrite(buf, np.ascontiguousarray(image))
-                Path(tmp, "peer.tif").write_bytes(buf.getvalue())
-            peer_s.append(time.perf_counter() - t0)
-        size = sum(f.stat().st_size for f in files if f.suffix == ".tif")
-    n, shape = len(images), images[0].shape
-    export, peer = statistics.median(export_s), statistics.median(peer_s)
-    verdict = "met" if export <= TARGET_EXPORT_S else "MISSED"
-    print(f"\nexport of {stack_dir.name} ({n} x {shape[1]}x{shape[0]}), median of {repeats}:")
-    print(f"  --what registered: {export:.2f} s (target <= {TARGET_EXPORT_S:g} s: {verdict}), "
-          f"{size / 1e6:.1f} MB of float32 TIFF")
-    print(f"  --what parallax:   {statistics.median(parallax_s):.2f} s (maps read and applied, "
-          f"plus the magnitude)")
-    print(f"  peer, writing the same {n} images as uncompressed TIFF only: {peer:.2f} s "
-          f"(export / peer = {export / peer:.1f}x)")
+            for what in ("registered", "parallax", "peer"):
+                t0, c0 = time.perf_counter(), time.process_time()
+                if what == "peer":
+                    for i, path in enumerate(inputs):
+                        write_tiff(Path(tmp) / f"peer_{i}.tif", read_image(path))
+                else:
+                    files = export_stack(paths, what, Path(tmp) / f"{what}{k}")
+                walls[what].append(time.perf_counter() - t0)
+                cpus[what].append(time.process_time() - c0)
+                if what == "registered":
+                    size = sum(f.stat().st_size for f in files if f.suffix == ".tif")
+    n, shape = len(inputs), sources.shape
+    wall = {what: statistics.median(values) for what, values in walls.items()}
+    cpu = {what: statistics.median(values) for what, values in cpus.items()}
+    load = os.getloadavg()[0]
+    verdict = "met" if wall["registered"] <= TARGET_EXPORT_S else "MISSED"
+    print(f"\nexport of {stack_dir.name} ({n} x {shape[1]}x{shape[0]}), median of {repeats}, "
+          f"load average {load:.1f} on {os.cpu_count()} cores:")
+    print(f"  --what registered: {wall['registered']:.2f} s wall, {cpu['registered']:.2f} CPU-s "
+          f"(target <= {TARGET_EXPORT_S:g} s: {verdict}), {size / 1e6:.1f} MB of float32 TIFF")
+    print(f"  --what parallax:   {wall['parallax']:.2f} s wall, {cpu['parallax']:.2f} CPU-s "
+          "(maps read and applied, plus the magnitude)")
+    print(f"  peer, reading the {n} input images and writing them as float32 TIFF (the floor of "
+          f"any export): {wall['peer']:.2f} s wall, {cpu['peer']:.2f} CPU-s; registered export "
+          f"/ peer = {wall['registered'] / wall['peer']:.1f}x")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -130,11 +130,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stacks", type=int, default=2, help="full-size bench stacks")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--work", type=Path, help="keep the stores here (default: a temp dir)")
+    parser.add_argument("--export-only", type=Path, metavar="STACK_DIR",
+                        help="only time the export of this stack folder")
     args = parser.parse_args(argv)
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
     from flows.demo import write_demo_downlink
 
+    if args.export_only is not None:
+        time_export(args.export_only.resolve(), args.repeats)
+        return 0
     with tempfile.TemporaryDirectory() as tmp:
         work = args.work or Path(tmp)
         ratios = []
