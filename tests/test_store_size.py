@@ -1,6 +1,6 @@
 """Products at mission scale: a stack's folder at most 3x its raw images, with nothing lost.
 
-A small simulated downlink (2 stacks of 4 256x256 frames, one with a cast shadow) goes through
+A small simulated downlink (2 stacks of 5 256x256 frames, one with a cast shadow) goes through
 every step twice, into two stores. Checked against what is computed directly in memory from
 the same inputs: the stored maps (within their stated precision of the float32 estimate), the
 merge, the on-demand registered and de-parallaxed images (``mitk export``), the browser's
@@ -49,7 +49,7 @@ from tasks.publish import publish_stack
 from tasks.register import register_images, registrations_of
 from tasks.shadow import detect_shadows, shadow_weights, stack_images
 
-N_IMAGES = 4
+N_IMAGES = 5
 
 
 def _run(inbox, store, stack_ids=None):
