@@ -235,6 +235,9 @@ _MAP_LIMIT = 32767  # largest |count|; a field beyond it is stored exactly, as f
 
 
 def _map_prediction(homography: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    # The stored field is relative to exactly these float32 numbers: a change to
+    # `homography_grid`'s arithmetic moves decoded maps by float32 rounding (< 1e-4 px) and
+    # needs a new `PRODUCT_FORMAT`.
     from mitk_ops.pyramid import homography_grid
 
     return homography_grid(np.asarray(homography, np.float64), shape)
