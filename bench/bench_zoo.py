@@ -12,7 +12,9 @@ with more than 1 px error (must be zero), and the confidence ranges of registrat
 from __future__ import annotations
 
 import argparse
+import json
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -27,7 +29,9 @@ def main() -> None:
     parser.add_argument("--split", default="validation", choices=["tuning", "validation"])
     parser.add_argument("--n", type=int, default=30)
     parser.add_argument("--binning", type=int, default=2)
+    parser.add_argument("--json", type=Path, help="also write per-stack figures to this file")
     args = parser.parse_args()
+    rows: list[dict] = []
     within = flagged = silent = 0
     good_conf, bad_conf, times = [], [], []
     periodic = periodic_ok = 0
@@ -68,6 +72,16 @@ def main() -> None:
         if scene.periodic:
             periodic += 1
             periodic_ok += max(errors) <= 0.05
+        rows.append(
+            {
+                "scene": scene.name,
+                "flat": scene.flat,
+                "worst_px": float(max(errors)),
+                "psnr_db": float(ours),
+                "oracle_db": float(oracle),
+                "seconds": times[-1],
+            }
+        )
         print(
             f"{scene.name:26s} relief {scene.relief_mm:5.1f} n={scene.n_images} worst "
             f"{max(errors):6.3f} px  PSNR {ours:5.1f} (oracle {oracle:5.1f})  min conf "
@@ -90,7 +104,20 @@ def main() -> None:
         "  confidence of registrations > 1 px: "
         + (f"{min(bad_conf):.2f}..{max(bad_conf):.2f}" if bad_conf else "none occurred")
     )
+    rough = [r["worst_px"] for r in rows if not r["flat"]]
+    flat = [r["worst_px"] for r in rows if r["flat"]]
+    gaps = [r["psnr_db"] - r["oracle_db"] for r in rows]
+    if rough:
+        print(
+            f"  rough stacks: median of the worst image's map EPE median {np.median(rough):.4f} px"
+        )
+    if flat:
+        print(f"  flat stacks: median of the worst homography RMS {np.median(flat):.4f} px")
+    if gaps:
+        print(f"  PSNR - oracle PSNR: median {np.median(gaps):+.2f} dB, min {min(gaps):+.2f} dB")
     print(f"  process_stack time: median {np.median(times):.2f} s")
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":

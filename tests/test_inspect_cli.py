@@ -17,10 +17,11 @@ CROPPED = DATA / "1M189529263EFF64KCP2977M2F1_cropped.IMG"
 
 
 @pytest.fixture
-def mitk(monkeypatch, capsys):
-    """Run ``mitk ARGS`` through the real entry point; returns (status, stdout, stderr)."""
-    # only this command: the others' modules need not be importable for these tests
-    monkeypatch.setattr(cli, "COMMANDS", ("inspect",))
+def mitk(capsys):
+    """Run ``mitk ARGS`` through the real entry point; returns (status, stdout, stderr).
+
+    The CLI imports only the chosen command's module: the others' need not be importable.
+    """
 
     def run(*args: str):
         status = cli.main([str(a) for a in args])

@@ -26,7 +26,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``backfill`` sub-command."""
     parser = subparsers.add_parser(
         "backfill",
-        help="reprocess a rover's old sols (missing, failed or stale ones)",
         description="Run the backfill flow over a sol range: sols already done are skipped, "
         "failed and stale ones (older algorithm versions) redone from the store's raw copies "
         "or from --archive; --force redoes every sol.",

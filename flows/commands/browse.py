@@ -17,7 +17,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``browse`` sub-command."""
     parser = subparsers.add_parser(
         "browse",
-        help="serve the MI Browser over a product store",
         description="Serve the MI Browser (rover -> sol -> stack pages, frame flipping, "
         "downloads) over a product store. Read-only; binds 127.0.0.1 unless told otherwise.",
     )

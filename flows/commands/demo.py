@@ -23,7 +23,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``demo`` sub-command."""
     parser = subparsers.add_parser(
         "demo",
-        help="simulate a downlink, process it with the real flow, show where to look",
         description="Simulate an MI downlink (Opportunity and Spirit, several sols, focus "
         "stacks as PDS3 products with camera models, one corrupt file), run the downlink "
         "flow on it and print how to browse the result.",

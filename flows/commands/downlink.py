@@ -75,7 +75,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``downlink`` sub-command."""
     parser = subparsers.add_parser(
         "downlink",
-        help="process a downlink folder into the product store (Prefect flow)",
         description="Run the downlink flow: sort INBOX into stacks, quarantine bad files, and "
         "register, de-parallax, merge and publish every focus stack into STORE; stereo pairs "
         "go to textured meshes (unless --no-3d). Finished "

@@ -36,7 +36,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``inspect`` sub-command."""
     parser = subparsers.add_parser(
         "inspect",
-        help="print the parsed label record of MER products (and their stacks)",
         description="Print what mitk reads from MER PDS3 products: rover, sol, SCLK, camera, "
         "product type, sequence, filter, exposure, camera model and arm pose. Folders are "
         "searched like a downlink. Unreadable products are reported and skipped (exit 2).",

@@ -6,21 +6,13 @@ import argparse
 import json
 from pathlib import Path
 
-import numpy as np
-
 from flows.commands._common import StageProgress, add_stack_inputs, warn_untrusted
 from mitk_ops.errors import BadInputError
-from mitk_ops.imageio import atomic_write_bytes, write_npy, write_tiff
-from mitk_ops.process import process_stack
-from mitk_ops.register import registration_document
-from mitk_ops.simulate import MICamera
-from mitk_ops.stackio import load_stack
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "merge",
-        help="merge a focus stack into one all-in-focus image",
         description="Register the stack, remove parallax and merge it (focal section merge) "
         "into one all-in-focus image in the reference's frame and photometry (uint16 DN).",
     )
@@ -58,6 +50,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # the algorithms are imported here, not with the parser: `mitk merge --help` stays instant
+    import numpy as np
+
+    from mitk_ops.imageio import atomic_write_bytes, write_npy, write_tiff
+    from mitk_ops.process import process_stack
+    from mitk_ops.register import registration_document
+    from mitk_ops.simulate import MICamera
+    from mitk_ops.stackio import load_stack
+
     progress = StageProgress("merge", enabled=not args.quiet)
     stack = load_stack(args.images, args.reference)
     if args.depth_mm is not None and stack.camera_distances_mm is None:

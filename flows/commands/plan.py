@@ -26,7 +26,6 @@ from mitk_ops.errors import BadInputError
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "plan",
-        help="plan a stack: how many images, and how much compression the downlink can afford",
         description="Planning aid for MI stacks: `plan stack` advises the number of images and "
         "the step; `plan compression` measures what lossy compression does to the merge.",
     )
@@ -40,7 +39,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _register_stack(plan_commands: argparse._SubParsersAction) -> None:
     parser = plan_commands.add_parser(
         "stack",
-        help="number of images and step that keep a target in focus",
         description="From the target's relief, the MI's optics (f/15, 69.8 mm best focus, "
         "in focus = blur circle of at most --blur-px pixels) and the arm's error along the "
         "normal, the smallest stack (and its step) that keeps --coverage of the target in "
@@ -252,7 +250,6 @@ def _register_compression(plan_commands: argparse._SubParsersAction) -> None:
 
     parser = plan_commands.add_parser(
         "compression",
-        help="what lossy compression does to registration and the merge, rate by rate",
         description="Compress every image with JPEG 2000 (a wavelet codec like the rovers' "
         "ICER) and JPEG at each rate, run register -> parallax -> merge on the decompressed "
         "stack and compare with the uncompressed run: registration difference (px), map "
@@ -374,7 +371,6 @@ def run_compression(args: argparse.Namespace) -> int:
 def _register_sol(plan_commands: argparse._SubParsersAction) -> None:
     parser = plan_commands.add_parser(
         "sol",
-        help="run the compression study on every stack of a sol of the store (Prefect flow)",
         description="Run the compression-study flow: `plan compression` on each stack of the "
         "sol from its raw/ copies, written to the stack's plan/ folder for the MI Browser's "
         "plan page. A study made under the same inputs, parameters and algorithm versions "

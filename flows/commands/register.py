@@ -7,16 +7,11 @@ import json
 from pathlib import Path
 
 from flows.commands._common import StageProgress, add_stack_inputs, warn_untrusted
-from mitk_ops.imageio import atomic_write_bytes, write_tiff
-from mitk_ops.process import homography_maps, registered_images
-from mitk_ops.register import register_stack, registration_document, trusted_indices
-from mitk_ops.stackio import load_stack
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "register",
-        help="register a stack to its reference image (homography + gain/offset)",
         description="Register every image of a focus stack to the reference by a homography "
         "with gain and offset (I_ref(x) = gain * I_img(H x) + offset). Writes "
         "DIR/registration.json and DIR/registered_<i>.tif (float32 DN, reference frame, NaN "
@@ -29,6 +24,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # the algorithms are imported here, not with the parser: `mitk register --help` stays instant
+    from mitk_ops.imageio import atomic_write_bytes, write_tiff
+    from mitk_ops.process import homography_maps, registered_images
+    from mitk_ops.register import register_stack, registration_document, trusted_indices
+    from mitk_ops.stackio import load_stack
+
     progress = StageProgress("register", enabled=not args.quiet)
     stack = load_stack(args.images, args.reference)
     progress("read", len(stack.images), len(stack.images))

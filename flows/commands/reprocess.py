@@ -19,7 +19,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``reprocess`` sub-command."""
     parser = subparsers.add_parser(
         "reprocess",
-        help="reprocess one stack of the store (after a fix, or when stale)",
         description="Run the reprocess-stack flow: rebuild the stack from its stack.json and "
         "raw/ copies and run every step that is not current (--force: every step).",
     )

@@ -28,7 +28,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     parser = subparsers.add_parser(
         "serve",
-        help="serve the daily downlink, backfill and reprocess deployments",
         description="Serve the pipeline's deployments (prefect flow.serve): the daily "
         "downlink of INBOX on a cron schedule, and on-demand backfill and reprocess runs.",
     )

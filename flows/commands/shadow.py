@@ -31,7 +31,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``shadow`` sub-command."""
     parser = subparsers.add_parser(
         "shadow",
-        help="detect and remove the cast shadow in one image (mask, matte, corrected image)",
         description="Fit a shadow/lit mixture to the histogram, label the shadow by graph cut, "
         "estimate a soft matte across the penumbra and correct the shadowed pixels linearly. "
         "Writes DIR/shadow_mask.png (255 = shadow), DIR/shadow_matte.tif (float32, 0 lit .. 1 "

@@ -16,7 +16,6 @@ from mitk_ops.textures import TEXTURES
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "simulate",
-        help="simulate an MI focus stack with ground truth (to try the toolkit)",
         description="Simulate an MI focus stack of a textured rock (real MI camera model, f/15 "
         "thin lens, arm placement error, exposure changes, noise, 12-bit) and write "
         "DIR/image_<i>.tif (uint16, far to near; image_0 is the reference) and the ground truth "

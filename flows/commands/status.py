@@ -29,7 +29,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``status`` sub-command."""
     parser = subparsers.add_parser(
         "status",
-        help="show the catalog: sols and stacks with their status",
         description="Show what the store's catalog knows: per rover and sol the status "
         "(done / failed / stale / pending / running) and stack counts; with --sol the "
         "stacks, each step's status and the errors.",

@@ -32,7 +32,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``stereo`` sub-command."""
     parser = subparsers.add_parser(
         "stereo",
-        help="stereo pair to disparity, xyz and textured meshes (GLB, PLY, OBJ)",
         description="Refine the pair's relative pose from image matches (baseline length "
         "from the arm/camera models), rectify, match densely (semi-global matching with a "
         "subpixel refinement and a left-right check) and triangulate on the left image's "

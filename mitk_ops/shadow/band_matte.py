@@ -31,7 +31,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
 
 from mitk_ops.shadow.labelling import signed_distance
 from mitk_ops.shadow.model import apply_correction
@@ -214,6 +213,10 @@ def estimate_band_matte(
 
     n_d = int(np.ceil(2 * band_px / _D_BIN_PX)) + 1
     d_index = np.clip(np.rint((distance + band_px) / _D_BIN_PX), 0, n_d - 1).astype(np.int64)
+    # SciPy only when a shadow is being matted: the shadow check of a shadow-free stack
+    # (`mitk merge`) does without its import
+    from scipy.ndimage import gaussian_filter1d
+
     matte = base.copy()
     widths = []
     for k, length in enumerate(lengths):

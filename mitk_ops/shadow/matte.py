@@ -11,7 +11,6 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy.special import ndtr
 
 from mitk_ops.errors import BadInputError
 from mitk_ops.shadow.labelling import FULL_FRAME_PX, signed_distance
@@ -84,6 +83,9 @@ def _fit_step_grid(dc, vc, cnt, centres, sigmas):
 
     Returns ``(centre, sigma, A, G, B, rms)`` of the best grid point with ``B > 0``, or None.
     """
+    # SciPy only when a shadow is being matted (not for the shadow check of every stack)
+    from scipy.special import ndtr
+
     w = cnt / cnt.sum()
     m = ndtr((centres[:, None, None] - dc) / sigmas[None, :, None])  # (nc, ns, nb)
     # weighted normal equations of v = A + G d - B m, batched over the grid

@@ -27,11 +27,15 @@ needs one render.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-import scipy.sparse as sp
-from scipy.special import ndtr
+
+# SciPy is imported by the functions that fit an outline: the shadow check of a shadow-free
+# image (every `mitk merge`) does without it
+if TYPE_CHECKING:
+    import scipy.sparse as sp
 
 # Cauchy loss scale, in standard deviations of the misfit
 _CAUCHY_C = 2.0
@@ -468,6 +472,8 @@ class _Problem:
 
     def jacobian(self, state: _State, segments):
         """``(d matte / d params at the band's pixels, d residual / d params)``."""
+        import scipy.sparse as sp
+
         fx, fy = self.xs.astype(np.float64), self.ys.astype(np.float64)
         rows, cols, vals, vals_m = [], [], [], []
         for j, (_p, _i, line, u0, u1) in enumerate(segments):
@@ -495,6 +501,8 @@ class _Problem:
 
     def gauss_newton(self, state: _State, max_iterations: int):
         """Levenberg-Marquardt steps (IRLS weights of the Cauchy loss) from `state`."""
+        import scipy.sparse as sp
+
         damping = 1e-3
         iterations = 0
         for _ in range(max_iterations):
@@ -618,6 +626,8 @@ def _count_lines(polygons) -> int:
 def _difference_operator(ys, xs, shape, lag: int) -> sp.csr_matrix:
     """Sparse (pairs x pixels) matrix of right and down neighbour differences inside the
     pixel set ``(ys, xs)``."""
+    import scipy.sparse as sp
+
     lookup = np.full(shape, -1, np.int64)
     lookup[ys, xs] = np.arange(len(ys))
     first, second = [], []
@@ -638,6 +648,8 @@ def _difference_operator(ys, xs, shape, lag: int) -> sp.csr_matrix:
 def _line_jacobian(line, u0, u1, xs, ys, sigma):
     """d matte / d (shift, rotation) of one line at the pixels near it: the penumbra's
     Gaussian integrated along the segment (and weighted by the distance from its middle)."""
+    from scipy.special import ndtr
+
     rx, ry = xs - line.point[0], ys - line.point[1]
     v = rx * line.normal[0] + ry * line.normal[1]
     u = rx * line.direction[0] + ry * line.direction[1]
