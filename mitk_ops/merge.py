@@ -158,7 +158,7 @@ def focal_section_merge(
 
     map_in_threads(contest_entry, list(range(n)))
     # pixels the reference alone sees keep the reference
-    index = np.argmax(log_sharpness, axis=0).astype(np.uint8)
+    index = _argmax_over_images(log_sharpness)
     # A median over focus *ranks* drops isolated winners (noise) and keeps boundaries; ranks,
     # not input positions, so that an unsorted stack is cleaned the same way. A winner that
     # does not see the pixel is not accepted from the median.
@@ -181,6 +181,19 @@ def focal_section_merge(
         / max(float(np.mean(_variation_of(resampled[reference_index]))), 1e-12)
     )
     return MergeResult(merged=merged, index=index, depth_mm=depth, sharpness_gain=gain)
+
+
+def _argmax_over_images(values: np.ndarray) -> np.ndarray:
+    """``np.argmax(values, axis=0)`` as uint8 for an (N, H, W) stack without NaN (the first
+    maximum wins), one image plane at a time: numpy's reduction over the outer axis of a
+    C-ordered stack is several times slower."""
+    best = values[0].copy()
+    index = np.zeros(best.shape, np.uint8)
+    for i in range(1, values.shape[0]):
+        better = values[i] > best
+        index[better] = i
+        np.maximum(best, values[i], out=best)
+    return index
 
 
 def _variation_of(image: np.ndarray) -> np.ndarray:
@@ -246,7 +259,7 @@ def depth_from_focus(
     order = np.argsort(distances)[::-1]
     log_sharpness = log_sharpness[order]
     distances = distances[order]
-    k = np.argmax(log_sharpness, axis=0)
+    k = _argmax_over_images(log_sharpness).astype(np.intp)
     position = k.astype(np.float32)
     if n >= 3:
         kc = np.clip(k, 1, n - 2)

@@ -90,11 +90,15 @@ class ParallaxResult:
         return np.hypot(self.parallax[..., 0], self.parallax[..., 1])
 
 
-def _shifted(image: np.ndarray, dx: int, dy: int) -> np.ndarray:
-    """``out[y, x] = image[y + dy, x + dx]`` with edge replication."""
+def _shifted(
+    image: np.ndarray, dx: int, dy: int, padded: np.ndarray | None = None
+) -> np.ndarray:
+    """``out[y, x] = image[y + dy, x + dx]`` with edge replication (`padded`: `image` with a
+    replicated 1-pixel border, when the caller has it)."""
     if dx == 0 and dy == 0:
         return image
-    padded = cv2.copyMakeBorder(image, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+    if padded is None:
+        padded = cv2.copyMakeBorder(image, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
     rows, cols = image.shape
     return padded[1 + dy : 1 + dy + rows, 1 + dx : 1 + dx + cols]
 
@@ -130,10 +134,15 @@ def correlate_3x3(
     costs = np.empty((9,) + out_shape, np.float32)
     ksize = (window_px, window_px)
     valid_f = valid.astype(np.float32)
+    # padded once for all nine shifts (edge replication)
+    padded = cv2.copyMakeBorder(warped, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+    padded_valid = cv2.copyMakeBorder(valid_f, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
     for k, (dx, dy) in enumerate(_SHIFTS):
-        diff = reference - _shifted(warped, dx, dy)
-        mask = valid_f * _shifted(valid_f, dx, dy)
-        costs[k] = cv2.blur(diff * diff * mask, ksize)[::stride, ::stride]
+        diff = reference - _shifted(warped, dx, dy, padded)
+        diff *= diff
+        diff *= valid_f
+        diff *= _shifted(valid_f, dx, dy, padded_valid)
+        costs[k] = cv2.blur(diff, ksize)[::stride, ::stride]
     coeffs = np.tensordot(_FIT, costs, axes=1)  # (6, H, W)
     _, bx, by, axx, ayy, axy = coeffs
     # minimum of the quadratic: [[2axx, axy], [axy, 2ayy]] d = -[bx, by]
@@ -387,6 +396,11 @@ WORSE_THAN_HOMOGRAPHY = 1.15
 NEIGHBOUR_RESIDUAL_RATIO = 3.0
 
 
+def lowpass_for_residual(image: np.ndarray, sigma_px: float = 1.5) -> np.ndarray:
+    """The Gaussian low-pass `warp_residual` compares images through, as float32."""
+    return cv2.GaussianBlur(np.asarray(image, np.float32), (0, 0), sigma_px)
+
+
 def warp_residual(
     reference: np.ndarray,
     image: np.ndarray,
@@ -395,6 +409,7 @@ def warp_residual(
     offset: float,
     *,
     sigma_px: float = 1.5,
+    presmoothed: bool = False,
 ) -> float:
     """Robust RMS (DN) of ``I_ref - (gain I_img(map) + offset)`` over the pixels the map sees.
 
@@ -409,14 +424,21 @@ def warp_residual(
     gain, offset : float
         Photometry from registration.
     sigma_px : float
+    presmoothed : bool
+        The images are already low-passed by `sigma_px` (`lowpass_for_residual`; a stack
+        blurs its reference once for all maps).
 
     Returns
     -------
     residual : float
         DN; inf when the map sees nothing.
     """
-    ref = cv2.GaussianBlur(np.asarray(reference, np.float32), (0, 0), sigma_px)
-    img = cv2.GaussianBlur(np.asarray(image, np.float32), (0, 0), sigma_px)
+    if presmoothed:
+        ref = np.asarray(reference, np.float32)
+        img = np.asarray(image, np.float32)
+    else:
+        ref = lowpass_for_residual(reference, sigma_px)
+        img = lowpass_for_residual(image, sigma_px)
     seen = np.isfinite(correspondence_map[..., 0])
     if not seen.any():
         return float("inf")
@@ -492,6 +514,7 @@ def estimate_stack_parallax(
         (`check_stack_parallax`): their images must not be merged.
     """
     reference = np.asarray(images[reference_index], np.float32)
+    reference_lowpass = lowpass_for_residual(reference)
 
     def one(i: int) -> ParallaxResult:
         if i == reference_index:
@@ -506,15 +529,22 @@ def estimate_stack_parallax(
             weights_ref=weights_ref,
             **options,
         )
+        image_lowpass = lowpass_for_residual(images[i])
         result.residual_dn = warp_residual(
-            reference, images[i], result.correspondence_map, reg.gain, reg.offset
+            reference_lowpass,
+            image_lowpass,
+            result.correspondence_map,
+            reg.gain,
+            reg.offset,
+            presmoothed=True,
         )
         result.homography_residual_dn = warp_residual(
-            reference,
-            images[i],
+            reference_lowpass,
+            image_lowpass,
             result.correspondence_map - result.parallax,
             reg.gain,
             reg.offset,
+            presmoothed=True,
         )
         return result
 

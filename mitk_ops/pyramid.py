@@ -60,11 +60,15 @@ def homography_grid(homography: np.ndarray, shape: tuple[int, int]) -> np.ndarra
     xs = np.arange(cols, dtype=np.float64)
     ys = np.arange(rows, dtype=np.float64)
     h = homography
-    # separable evaluation: each numerator and the denominator are affine in x and y
-    num_x = h[0, 0] * xs[None, :] + (h[0, 1] * ys + h[0, 2])[:, None]
-    num_y = h[1, 0] * xs[None, :] + (h[1, 1] * ys + h[1, 2])[:, None]
+    # separable evaluation: each numerator and the denominator are affine in x and y; float64
+    # arithmetic, written straight into the float32 output (no stacked float64 copy)
+    points = np.empty((rows, cols, 2), np.float32)
     den = h[2, 0] * xs[None, :] + (h[2, 1] * ys + h[2, 2])[:, None]
-    return np.stack([num_x / den, num_y / den], axis=-1).astype(np.float32)
+    for c in range(2):
+        numerator = h[c, 0] * xs[None, :] + (h[c, 1] * ys + h[c, 2])[:, None]
+        np.divide(numerator, den, out=numerator)
+        points[..., c] = numerator
+    return points
 
 
 def outside_image(correspondence_map: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
