@@ -159,21 +159,28 @@ def phase_correlation_starts(
     ref = local_contrast_normalise(reference)
     ref_spectrum = np.fft.rfft2((ref - ref.mean()) * window)
     image_lcn = local_contrast_normalise(image)
-    surfaces: list[tuple[float, np.ndarray, np.ndarray]] = []
-    for scale in scales:
-        for angle in angles_deg:
-            similarity = similarity_about_centre(scale, np.deg2rad(angle), shape)
-            warped = cv2.warpPerspective(
-                image_lcn,
-                similarity,
-                (shape[1], shape[0]),
-                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                borderMode=cv2.BORDER_REFLECT,
-            )
-            spectrum = np.fft.rfft2((warped - warped.mean()) * window)
-            cross = spectrum * np.conj(ref_spectrum)
-            surface = np.fft.irfft2(cross / (np.abs(cross) + 1e-9), s=shape).astype(np.float32)
-            surfaces.append((float(surface.max()), similarity, surface))
+    poses = [
+        similarity_about_centre(scale, np.deg2rad(angle), shape)
+        for scale in scales
+        for angle in angles_deg
+    ]
+    # all poses' warps in one array, so that their FFTs run as one batch (the images are
+    # small: per-call overhead would dominate)
+    windowed = np.empty((len(poses),) + shape, np.float32)
+    for k, similarity in enumerate(poses):
+        warped = cv2.warpPerspective(
+            image_lcn,
+            similarity,
+            (shape[1], shape[0]),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REFLECT,
+        )
+        windowed[k] = (warped - warped.mean()) * window
+    cross = np.fft.rfft2(windowed) * np.conj(ref_spectrum)
+    stack = np.fft.irfft2(cross / (np.abs(cross) + 1e-9), s=shape).astype(np.float32)
+    surfaces = [
+        (float(stack[k].max()), similarity, stack[k]) for k, similarity in enumerate(poses)
+    ]
     # peaks of the strongest poses only: the rest would lose to them anyway
     surfaces.sort(key=lambda item: -item[0])
     candidates: list[tuple[float, np.ndarray]] = []
