@@ -13,6 +13,7 @@ import numpy as np
 
 from mitk_ops.merge import MergeResult, focal_section_merge, resample_to_reference
 from mitk_ops.parallax import ParallaxResult, estimate_stack_parallax
+from mitk_ops.parallel import map_in_threads
 from mitk_ops.pyramid import homography_grid, outside_image, sample_through_map
 from mitk_ops.register import Registration, check_stack, register_stack, trusted_indices
 
@@ -47,7 +48,9 @@ def compensate_shadows(images: list[np.ndarray]) -> ShadowCompensation:
     """Detect, label and correct cast shadows in every image (`mitk_ops.shadow`)."""
     from mitk_ops.shadow import boundary_weights, remove_shadow
 
-    results = [remove_shadow(image) for image in images]
+    # one image per core: the check is independent per image
+    found = map_in_threads(lambda i: remove_shadow(images[i]), list(range(len(images))))
+    results = [found[i] for i in range(len(images))]
     corrected = [
         np.asarray(r.corrected if r.has_shadow else image, np.float32)
         for r, image in zip(results, images, strict=True)

@@ -982,9 +982,8 @@ def register_image(
         homography_ref_to_img=homography,
         gain=gain_lp,
         offset=offset_lp,
-        rms_dn=residual_rms(
-            raw_reference, raw_image, homography, gain_lp, offset_lp, weights_ref, weights_img
-        ),
+        # the photometry's resampled image and trusted pixels are residual_rms's
+        rms_dn=_inlier_rms(raw_reference, warped0, valid0 > 0, gain_lp, offset_lp),
         overlap=final["overlap"],
         converged=converged,
         iterations=total_iterations,
@@ -1018,6 +1017,14 @@ def residual_rms(
         valid &= weights_ref > 0.9
     if weights_img is not None:
         valid &= _warp(np.asarray(weights_img, np.float32), homography, reference.shape)[0] > 0.9
+    return _inlier_rms(reference, warped, valid, gain, offset)
+
+
+def _inlier_rms(
+    reference: np.ndarray, warped: np.ndarray, valid: np.ndarray, gain: float, offset: float
+) -> float:
+    """`residual_rms` of an image already resampled on the reference grid (`valid`: the
+    trusted overlapping pixels)."""
     residual = reference - (gain * warped + offset)
     weights, _ = _robust_weights(residual, valid)
     inliers = weights > 0.5

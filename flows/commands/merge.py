@@ -49,6 +49,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
+def _mi_focus_distance_mm() -> float:
+    """The MI's best-focus object distance (only PDS3 stacks, with camera models, need it)."""
+    from mitk_ops.simulate import MICamera
+
+    return MICamera().focus_distance_mm
+
+
 def run(args: argparse.Namespace) -> int:
     # the algorithms are imported here, not with the parser: `mitk merge --help` stays instant
     import numpy as np
@@ -56,7 +63,6 @@ def run(args: argparse.Namespace) -> int:
     from mitk_ops.imageio import atomic_write_bytes, write_npy, write_tiff
     from mitk_ops.process import process_stack
     from mitk_ops.register import registration_document
-    from mitk_ops.simulate import MICamera
     from mitk_ops.stackio import load_stack
 
     progress = StageProgress("merge", enabled=not args.quiet)
@@ -73,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
         parallax=not args.no_parallax,
         shadow=not args.no_shadow,
         camera_distances_mm=stack.camera_distances_mm,
-        focus_distance_mm=MICamera().focus_distance_mm if stack.camera_distances_mm else None,
+        focus_distance_mm=_mi_focus_distance_mm() if stack.camera_distances_mm else None,
         names=stack.names,
         progress=progress,
     )
