@@ -346,7 +346,7 @@ def estimate_parallax(
                 break
         iterations.append(count)
 
-    prediction = homography_grid(homography, reference.shape)
+    # `prediction` is the finest level's: the homography's own grid
     correspondence = prediction + _resample_field(field, reference.shape, 1.0 / fine_stride)
     confidence = _resample_field(confidence_field[..., None], reference.shape, 1.0 / fine_stride)
     outside = outside_image(correspondence, image.shape)
