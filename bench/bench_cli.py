@@ -1,7 +1,7 @@
 """What a user waits for: ``mitk merge`` of 5 x 1024x1024 stacks in a fresh process, against
 Hugin's ``align_image_stack`` + ``enfuse`` on the same stacks in the same run.
 
-    .venv/bin/python bench/bench_cli.py [--repeats 5] [--seed 21]
+    .venv/bin/python bench/bench_cli.py [--repeats 5] [--seed 21] [--compare CHECKOUT]
 
 Simulates a rough rock and a flat target (5 x 1024x1024, 12-bit, written as TIFF to a
 temporary folder), then, per stack and repeat, runs ``mitk merge IMG... --out M.tif`` as a new
@@ -69,9 +69,10 @@ def timed_process(argv: list[str], cwd: Path) -> tuple[float, float, float]:
     return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024
 
 
-def run_mitk(images: list[Path], out: Path) -> tuple[float, float, float]:
+def run_mitk(images: list[Path], out: Path, root: Path = ROOT) -> tuple[float, float, float]:
+    """``mitk merge`` of the checkout at `root` (``python -m flows.cli`` run from there)."""
     argv = [sys.executable, "-m", "flows.cli", "merge", *map(str, images), "--out", str(out)]
-    return timed_process([*argv, "--quiet"], ROOT)
+    return timed_process([*argv, "--quiet"], root)
 
 
 def run_peer(images: list[Path], work: Path, out: Path) -> tuple[float, float, float]:
@@ -134,6 +135,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--seed", type=int, default=21)
+    parser.add_argument(
+        "--compare",
+        type=Path,
+        metavar="CHECKOUT",
+        help="also time the mitk merge of another checkout (e.g. an older commit's export), "
+        "interleaved with this one's",
+    )
     args = parser.parse_args()
     missing = [tool for tool in PEER_TOOLS if shutil.which(tool) is None]
     if missing:
@@ -146,14 +154,22 @@ def main() -> None:
         work = Path(tmp)
         for label, relief in (("rough", 10.0), ("flat", 0.0)):
             paths, stack = write_stack(work / label, relief, args.seed)
-            ours, peer = [], []
+            ours, peer, other = [], [], []
             for _ in range(args.repeats):
                 ours.append(run_mitk(paths, work / f"{label}_mitk.tif"))
                 if not missing:
                     peer.append(run_peer(paths, work, work / f"{label}_peer.tif"))
+                if args.compare is not None:
+                    other.append(run_mitk(paths, work / f"{label}_other.tif", args.compare))
             line = f"{label:5s} 5 x 1024x1024, {args.repeats} fresh runs each\n" + describe(
                 "mitk merge", ours, product_psnr(work / f"{label}_mitk.tif", stack)
             )
+            if other:
+                line += "\n" + describe(
+                    f"mitk merge of {args.compare.name}",
+                    other,
+                    product_psnr(work / f"{label}_other.tif", stack),
+                )
             if peer:
                 line += "\n" + describe(
                     "align_image_stack + enfuse",
