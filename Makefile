@@ -24,6 +24,7 @@ test-fast: install
 	$(BIN)/python -m pytest -q -m "not slow"
 
 bench: install
+	$(BIN)/python bench/bench_cli.py
 	$(BIN)/python bench/bench_stack.py
 	$(BIN)/python bench/bench_zoo.py --split validation --n 30
 	$(BIN)/python bench/bench_pds.py
