@@ -44,12 +44,17 @@ class ShadowCompensation:
         return any(r.has_shadow for r in self.results)
 
 
-def compensate_shadows(images: list[np.ndarray]) -> ShadowCompensation:
-    """Detect, label and correct cast shadows in every image (`mitk_ops.shadow`)."""
+def compensate_shadows(images: list[np.ndarray], *, workers: int | None = 1) -> ShadowCompensation:
+    """Detect, label and correct cast shadows in every image (`mitk_ops.shadow`).
+
+    `workers` threads check images at once: one by default (a caller with its own thread
+    budget, such as a pipeline task, keeps it); None for one per core (`process_stack`).
+    """
     from mitk_ops.shadow import boundary_weights, remove_shadow
 
-    # one image per core: the check is independent per image
-    found = map_in_threads(lambda i: remove_shadow(images[i]), list(range(len(images))))
+    found = map_in_threads(
+        lambda i: remove_shadow(images[i]), list(range(len(images))), workers=workers
+    )
     results = [found[i] for i in range(len(images))]
     corrected = [
         np.asarray(r.corrected if r.has_shadow else image, np.float32)
@@ -261,7 +266,8 @@ def process_stack(
     shadows = None
     weights: list[np.ndarray | None] = [None] * len(images)
     if shadow:
-        shadows = compensate_shadows(images)
+        # the check is independent per image: one per core
+        shadows = compensate_shadows(images, workers=None)
         if progress is not None:
             progress("shadows checked", len(images), len(images))
         if shadows.any:
