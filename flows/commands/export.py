@@ -23,7 +23,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``export`` sub-command."""
     parser = subparsers.add_parser(
         "export",
-        help="write a stack's registered, de-parallaxed or merged images",
         description="Make a stored stack's registered images (registered_<i>.tif and "
         "registration.json), parallax-removed images (deparallaxed_<i>.tif and "
         "parallax_magnitude.tif) or merge products (merged.tif, depth_index.tif, "
