@@ -1,0 +1,965 @@
+"""Registering MI stereo meshes into one mosaic frame, and MI meshes to Pancam/Navcam terrain.
+
+Each MI stereo mesh is placed in the site frame by the arm's reported camera pose, off by about
+a millimetre and a couple of degrees, so neighbouring meshes misfit where they overlap, and
+they overlap little. The registration:
+
+1. Every mesh gets vertex normals (Open3D, from a neighbourhood of a few vertex spacings), a
+   *border band* (vertices near a boundary edge) and an estimate of its own depth noise (the
+   scatter of its vertices about local planes).
+2. Pairs that may overlap at the start are registered pairwise by point-to-plane ICP [1]_
+   written out here because its details are the point: correspondences whose target point is
+   in the target's border band are rejected (there a point beyond the other mesh's edge finds
+   a false nearest neighbour), as are those whose normals disagree; residuals are weighted by
+   Tukey's biweight; the correspondence threshold steps down from millimetres to a few noise
+   standard deviations. When the start is far (few inliers or a residual well above the
+   noise), FPFH features and RANSAC [2]_ (Open3D) give a second start, and the better result
+   wins; two results far apart with similar fits mark the pair ambiguous.
+3. A confidence per pair that does not rest on the fit alone: the point-to-plane Hessian over
+   the overlap gives the pose covariance ``sigma^2 H^-1``, propagated to the predicted RMS
+   error of the source mesh's vertices, and its condition number (rotations scaled by the
+   overlap's radius): a flat or featureless overlap cannot fix the pose along it, whatever its
+   residual.
+4. Open3D's multiway pose graph [3]_ (Levenberg-Marquardt with line processes on the edges
+   that close loops) when the overlaps form loops; a spanning tree from the fixed mesh starts
+   it. Each edge's disagreement with the optimised poses is checked against its predicted
+   uncertainty.
+5. MI-to-terrain: the same ICP with a seventh unknown, the scale (a similarity), since a
+   stereo mesh's scale rests on the arm's baseline.
+
+A manual transforms file (YAML) seeds or overrides any mesh's pose (`read_manual_transforms`).
+
+A transform is a 4x4 float64 matrix from a mesh's coordinates to the mosaic frame, metres
+(docs/design.md).
+
+References
+----------
+.. [1] Y. Chen and G. Medioni, "Object modelling by registration of multiple range images",
+   Image and Vision Computing 10(3), 1992.
+.. [2] R. B. Rusu, N. Blodow and M. Beetz, "Fast Point Feature Histograms (FPFH) for 3D
+   registration", ICRA 2009.
+.. [3] S. Choi, Q.-Y. Zhou and V. Koltun, "Robust Reconstruction of Indoor Scenes", CVPR 2015.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mitk_ops.errors import BadInputError
+from mitk_ops.simulate import rotation_from_rotvec
+from mitk_ops.simulate_mosaic import apply_transform
+
+# Bump when the results change for the same inputs (caches and the catalog key on it).
+ALGORITHM_VERSION = "mosaic-1.0"
+# Correspondence thresholds of the coarse stage (on subsampled vertices), m.
+COARSE_THRESHOLDS_M = (3e-3, 1.5e-3, 0.7e-3)
+# Fine thresholds in units of the pair's noise (the last one stops at a few sigma).
+FINE_THRESHOLDS_SIGMA = (40.0, 15.0, 6.0, 4.0)
+# A pose whose predicted vertex error (1 sigma, RMS over the mesh) exceeds this is flagged.
+DEFAULT_MAX_UNCERTAINTY_M = 1.5e-6
+MAX_CONDITION = 1e4  # scaled point-to-plane Hessian: beyond this the overlap is degenerate
+MIN_CORRESPONDENCES = 300
+MAX_NORMAL_ANGLE_DEG = 30.0
+
+
+@dataclass
+class MeshCloud:
+    """A mesh's vertices prepared for registration.
+
+    Attributes
+    ----------
+    points : (N, 3) float64
+        Vertices, mesh coordinates, m.
+    normals : (N, 3) float64
+        Unit normals, oriented toward the mesh's coordinate origin side (the camera).
+    border : (N,) bool
+        Vertices within the border band of a boundary edge.
+    spacing_m : float
+        Median edge length.
+    noise_m : float
+        Estimated depth noise (scatter about local planes), m.
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    border: np.ndarray
+    spacing_m: float
+    noise_m: float
+    faces: np.ndarray
+    face_normals: np.ndarray
+    face_border: np.ndarray
+    _tree: object = None
+    _scene: object = None
+
+    def closest_points(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Closest points ``(N, 3)`` on the triangles, their face indices ``(N,)`` and the
+        vertex normals interpolated there ``(N, 3)`` (smooth, unlike the noisy facets').
+
+        Open3D's `RaycastingScene` works in float32: coordinates are re-centred on the mesh.
+        """
+        import open3d as o3d
+
+        centre = self.points.mean(axis=0)
+        if self._scene is None:
+            self._scene = o3d.t.geometry.RaycastingScene()
+            self._scene.add_triangles((self.points - centre).astype(np.float32),
+                                      self.faces.astype(np.uint32))
+        query = o3d.core.Tensor((points - centre).astype(np.float32))
+        answer = self._scene.compute_closest_points(query)
+        closest = answer["points"].numpy().astype(np.float64) + centre
+        face = answer["primitive_ids"].numpy().astype(np.int64)
+        uv = answer["primitive_uvs"].numpy().astype(np.float64)
+        corner = self.normals[self.faces[face]]
+        normals = ((1.0 - uv.sum(axis=1))[:, None] * corner[:, 0] + uv[:, :1] * corner[:, 1]
+                   + uv[:, 1:] * corner[:, 2])
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
+        return closest, face, normals
+
+    @property
+    def tree(self):
+        """A `scipy.spatial.cKDTree` of the points (built once)."""
+        if self._tree is None:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(self.points)
+        return self._tree
+
+
+def _boundary_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """Vertices on an edge used by one face only."""
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    unique, counts = np.unique(edges, axis=0, return_counts=True)
+    mask = np.zeros(n_vertices, bool)
+    mask[unique[counts == 1].ravel()] = True
+    return mask
+
+
+def _noise_estimate(points: np.ndarray, tree, rng: np.random.Generator, k: int = 16) -> float:
+    """Median scatter (m) of vertices about the plane of their `k` nearest neighbours."""
+    sample = points[rng.choice(len(points), size=min(2000, len(points)), replace=False)]
+    _, idx = tree.query(sample, k=k)
+    patches = points[idx] - points[idx].mean(axis=1, keepdims=True)
+    smallest = np.linalg.eigvalsh(np.einsum("nki,nkj->nij", patches, patches) / k)[:, 0]
+    # k points about a fitted plane keep (k - 3) / k of the noise variance
+    return float(np.sqrt(np.median(np.maximum(smallest, 0.0)) * k / (k - 3)))
+
+
+def prepare_mesh(
+    vertices: np.ndarray, faces: np.ndarray, *, border_band: float = 4.0, seed: int = 0,
+) -> MeshCloud:
+    """Normals, border band and noise estimate of a mesh (see `MeshCloud`).
+
+    Parameters
+    ----------
+    vertices : (N, 3) float array
+        m.
+    faces : (M, 3) int array
+    border_band : float
+        Width of the border band in median edge lengths.
+    seed : int
+        For the noise estimate's vertex sample.
+
+    Returns
+    -------
+    MeshCloud
+
+    Examples
+    --------
+    >>> from mitk_ops.mesh import grid_triangles
+    >>> gy, gx = np.mgrid[0:40, 0:40] * 1e-4
+    >>> v, f, _ = grid_triangles(np.dstack([gx, gy, np.full_like(gx, 0.07)]))
+    >>> cloud = prepare_mesh(v, f)
+    >>> bool(cloud.border[0]), bool(cloud.border[20 * 40 + 20]), cloud.noise_m < 1e-9
+    (True, False, True)
+    """
+    import open3d as o3d
+
+    points = np.asarray(vertices, np.float64)
+    faces = np.asarray(faces, np.int64)
+    if len(points) < 10 or len(faces) < 1:
+        raise BadInputError(f"mesh has too few vertices or faces ({len(points)}, {len(faces)})")
+    edge = np.linalg.norm(points[faces[:, 0]] - points[faces[:, 1]], axis=1)
+    spacing = float(np.median(edge))
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4.0 * spacing, max_nn=40))
+    cloud.orient_normals_towards_camera_location(np.zeros(3))
+    normals = np.asarray(cloud.normals)
+    tri = points[faces]
+    face_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    face_normals /= np.maximum(np.linalg.norm(face_normals, axis=1, keepdims=True), 1e-30)
+    # orient like the (camera-facing) vertex normals
+    agree = np.einsum("ij,ij->i", face_normals, normals[faces].sum(axis=1)) >= 0
+    face_normals[~agree] *= -1
+    mesh = MeshCloud(points=points, normals=normals, border=np.zeros(len(points), bool),
+                     spacing_m=spacing, noise_m=0.0, faces=faces, face_normals=face_normals,
+                     face_border=np.zeros(len(faces), bool))
+    boundary = _boundary_vertices(faces, len(points))
+    if boundary.any():
+        from scipy.spatial import cKDTree
+
+        distance, _ = cKDTree(points[boundary]).query(points, distance_upper_bound=border_band
+                                                      * spacing)
+        mesh.border = np.isfinite(distance)
+        mesh.face_border = mesh.border[faces].any(axis=1)
+    mesh.noise_m = _noise_estimate(points, mesh.tree, np.random.default_rng(seed))
+    return mesh
+
+
+@dataclass
+class PairwiseResult:
+    """One pairwise registration: source mesh coordinates -> target mesh coordinates.
+
+    Attributes
+    ----------
+    source, target : int
+    transform : (4, 4) float64
+    information : (6, 6) float64
+        Point-to-plane Hessian (rotation first, about the target's origin; Open3D's order).
+    rms_m : float
+        Weighted RMS point-to-plane residual at the last threshold.
+    noise_m : float
+        Expected residual from the two meshes' noise estimates.
+    correspondences : int
+    fitness : float
+        Fraction of the source's overlap vertices with an inlier correspondence.
+    uncertainty_m : float
+        Predicted RMS error of the source's vertices (1 sigma) from ``sigma^2 H^-1``.
+    condition : float
+        Condition number of the Hessian, rotations scaled by the overlap radius.
+    scale : float
+        Similarity scale (1 for rigid).
+    method : str
+        ``"icp"`` (from the start) or ``"fpfh+icp"``.
+    flags : list of str
+    """
+
+    source: int
+    target: int
+    transform: np.ndarray
+    information: np.ndarray
+    rms_m: float
+    noise_m: float
+    correspondences: int
+    fitness: float
+    uncertainty_m: float
+    condition: float
+    scale: float = 1.0
+    method: str = "icp"
+    flags: list = field(default_factory=list)
+
+    @property
+    def reliable(self) -> bool:
+        return not self.flags
+
+    def as_dict(self) -> dict:
+        return {"source": self.source, "target": self.target,
+                "transform": self.transform.tolist(), "rms_um": self.rms_m * 1e6,
+                "noise_um": self.noise_m * 1e6, "correspondences": self.correspondences,
+                "fitness": self.fitness, "uncertainty_um": self.uncertainty_m * 1e6,
+                "condition": self.condition, "scale": self.scale, "method": self.method,
+                "flags": list(self.flags)}
+
+
+def _tukey(residual: np.ndarray, c: float) -> np.ndarray:
+    return np.where(np.abs(residual) < c, (1.0 - (residual / c) ** 2) ** 2, 0.0)
+
+
+def _correspondences(source: MeshCloud, subset: np.ndarray, target: MeshCloud,
+                     transform: np.ndarray, threshold: float):
+    """Accepted correspondences: source indices, closest points on the target's triangles,
+    their face normals and the moved source points (target coordinates)."""
+    moved = apply_transform(transform, source.points[subset])
+    closest, face, target_normals = target.closest_points(moved)
+    ok = np.linalg.norm(moved - closest, axis=1) <= threshold
+    ok &= ~target.face_border[face]
+    normals = source.normals[subset] @ transform[:3, :3].T
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    ok &= np.einsum("ij,ij->i", normals, target_normals) > np.cos(
+        np.deg2rad(MAX_NORMAL_ANGLE_DEG))
+    return subset[ok], closest[ok], target_normals[ok], moved[ok]
+
+
+def _jacobian(moved: np.ndarray, normals: np.ndarray, centre: np.ndarray, similarity: bool):
+    """Rows of d(n.(p - q)) / d(rotation, translation[, log scale]) about `centre`."""
+    rel = moved - centre
+    columns = [np.cross(rel, normals), normals]
+    if similarity:
+        columns.append(np.einsum("ij,ij->i", rel, normals)[:, None])
+    return np.hstack(columns)
+
+
+def _increment(delta: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """4x4 update of a (rotation, translation[, log scale]) step about `centre`."""
+    step = np.eye(4)
+    scale = float(np.exp(delta[6])) if len(delta) > 6 else 1.0
+    rot = scale * rotation_from_rotvec(delta[:3])
+    step[:3, :3] = rot
+    step[:3, 3] = centre + delta[3:6] - rot @ centre
+    return step
+
+
+def _matches(source, subset, target, reverse, transform, threshold):
+    """Point-to-plane matches both ways, in target coordinates: points on the moved source,
+    points on the target, unit normals, and the source vertex indices of the forward ones.
+
+    Forward: source vertices against the target's triangles. Reverse (when `reverse`, target
+    vertex indices, is given): target vertices against the source's triangles, so both meshes'
+    overlap vertices count.
+    """
+    src, closest, normals, moved = _correspondences(source, subset, target, transform,
+                                                    threshold)
+    if reverse is None or not len(reverse):
+        return moved, closest, normals, src
+    back = np.linalg.inv(transform)
+    tgt, on_source, source_normals, _ = _correspondences(target, reverse, source, back,
+                                                         threshold)
+    turned = source_normals @ transform[:3, :3].T
+    turned /= np.linalg.norm(turned, axis=1, keepdims=True)
+    return (np.vstack([moved, apply_transform(transform, on_source)]),
+            np.vstack([closest, target.points[tgt]]), np.vstack([normals, turned]), src)
+
+
+def _icp_stage(source, subset, target, transform, threshold, similarity, iterations=30,
+               reverse=None):
+    """Robust point-to-plane ICP at one threshold; returns the transform and last state."""
+    state = None
+    for _ in range(iterations):
+        moved, closest, normals, src = _matches(source, subset, target, reverse, transform,
+                                                threshold)
+        if len(moved) < 12:
+            return transform, None
+        residual = np.einsum("ij,ij->i", moved - closest, normals)
+        weight = _tukey(residual, threshold)
+        centre = np.average(moved, axis=0, weights=weight + 1e-12)
+        jac = _jacobian(moved, normals, centre, similarity)
+        hessian = (jac * weight[:, None]).T @ jac
+        gradient = (jac * weight[:, None]).T @ residual
+        try:
+            delta = -np.linalg.solve(hessian + 1e-12 * np.trace(hessian) * np.eye(len(hessian)),
+                                     gradient)
+        except np.linalg.LinAlgError:
+            return transform, None
+        transform = _increment(delta, centre) @ transform
+        state = (src, normals, moved, residual, weight, centre, reverse is not None)
+        # converged: the step moves points by a small fraction of the threshold
+        if np.linalg.norm(delta[:3]) * 0.02 + np.linalg.norm(delta[3:6]) < 0.01 * threshold:
+            break
+    return transform, state
+
+
+def _overlap_subset(source: MeshCloud, target: MeshCloud, transform: np.ndarray,
+                    reach_m: float) -> np.ndarray:
+    """Source vertices within `reach_m` of the target at `transform`."""
+    distance, _ = target.tree.query(apply_transform(transform, source.points),
+                                    distance_upper_bound=reach_m, workers=-1)
+    return np.flatnonzero(np.isfinite(distance))
+
+
+def _icp(source, target, start, *, subset, similarity, noise):
+    """Coarse-to-fine ICP from `start`; returns (transform, final state, final threshold)."""
+    transform = start
+    coarse = subset[:: max(1, len(subset) // 4000)]
+    for threshold in COARSE_THRESHOLDS_M:
+        transform, _ = _icp_stage(source, coarse, target, transform, threshold, similarity,
+                                  iterations=15)
+    state, threshold = None, None
+    # the fine stages need only the vertices that now land near the target
+    reach = COARSE_THRESHOLDS_M[-1]
+    subset = np.intersect1d(subset, _overlap_subset(source, target, transform, reach))
+    reverse = _overlap_subset(target, source, np.linalg.inv(transform), reach)
+    for k in FINE_THRESHOLDS_SIGMA:
+        threshold = max(k * noise, 1e-7)
+        transform, state = _icp_stage(source, subset, target, transform, threshold, similarity,
+                                      reverse=reverse)
+    return transform, state, threshold
+
+
+def _fpfh_start(source: MeshCloud, target: MeshCloud, start: np.ndarray, subset: np.ndarray,
+                seed: int) -> np.ndarray | None:
+    """Global registration by FPFH features and RANSAC (Open3D) of the overlap region."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    voxel = max(4.0 * max(source.spacing_m, target.spacing_m), 2e-4)
+    moved = apply_transform(start, source.points[subset])
+    tgt_subset = _overlap_subset(target, source, np.linalg.inv(start), 4e-3)
+    clouds = []
+    for points in (moved, target.points[tgt_subset]):
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(voxel)
+        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * voxel, max_nn=30))
+        feature = reg.compute_fpfh_feature(
+            cloud, o3d.geometry.KDTreeSearchParamHybrid(radius=6.0 * voxel, max_nn=100))
+        clouds.append((cloud, feature))
+    if min(len(c.points) for c, _ in clouds) < 30:
+        return None
+    o3d.utility.random.seed(seed)
+    distance = 1.5 * voxel
+    result = reg.registration_ransac_based_on_feature_matching(
+        clouds[0][0], clouds[1][0], clouds[0][1], clouds[1][1], True, distance,
+        reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+         reg.CorrespondenceCheckerBasedOnDistance(distance)],
+        reg.RANSACConvergenceCriteria(200_000, 0.999))
+    if result.fitness <= 0:
+        return None
+    return np.asarray(result.transformation) @ start
+
+
+def _summarise(source, target, transform, state, threshold, subset, similarity, noise):
+    """Residual, fitness, information, predicted uncertainty and condition of a result."""
+    if state is None:
+        return dict(rms=np.inf, n=0, fitness=0.0, information=np.zeros((6, 6)),
+                    uncertainty=np.inf, condition=np.inf)
+    src, normals, moved, residual, weight, centre, both_ways = state
+    inlier = weight > 0
+    n = int(inlier.sum())
+    rms = float(np.sqrt(np.sum(weight * residual ** 2) / max(weight.sum(), 1e-12)))
+    # the overlap at the result: source vertices (off its own border band) landing within a
+    # few vertex spacings of the target's interior
+    interior = subset[~source.border[subset]]
+    distance, index = target.tree.query(apply_transform(transform, source.points[interior]),
+                                        distance_upper_bound=3.0 * target.spacing_m)
+    landed = np.isfinite(distance)
+    landed[landed] &= ~target.border[index[landed]]
+    overlap = interior[landed]
+    fitness = float(np.isin(overlap, src[inlier[:len(src)]]).sum() / max(len(overlap), 1))
+    # matches both ways share the meshes' noise: count them as one way's worth of information
+    share = 0.5 if both_ways else 1.0
+    jac = _jacobian(moved, normals, centre, similarity)[:, :6]
+    hessian = share * (jac * weight[:, None]).T @ jac
+    radius = float(np.sqrt(np.mean(np.sum((moved[inlier] - centre) ** 2, axis=1)))) if n else 1.0
+    scaling = np.r_[np.full(3, radius), np.ones(3)]
+    scaled = hessian / np.outer(scaling, scaling)
+    eig = np.linalg.eigvalsh(scaled)
+    condition = float(eig[-1] / max(eig[0], eig[-1] * 1e-15))
+    sigma = max(rms, noise)
+    try:
+        covariance = sigma ** 2 * np.linalg.inv(hessian)
+    except np.linalg.LinAlgError:
+        covariance = np.full((6, 6), np.inf)
+    # predicted displacement of the source's vertices (target coordinates) under that
+    # covariance: d = w x r + t = [-[r]x, I] (w, t), r = p - c
+    rel = apply_transform(transform, source.points[:: max(1, len(source.points) // 2000)]) - centre
+    jp = np.concatenate([-_skew_rows(rel), np.broadcast_to(np.eye(3), (len(rel), 3, 3))], axis=2)
+    sq = np.einsum("nij,jk,nik->n", jp, covariance, jp)
+    uncertainty = float(np.sqrt(max(np.mean(sq), 0.0))) if np.isfinite(sq).all() else np.inf
+    # the information about the target's origin (Open3D's pose-graph convention)
+    jac0 = _jacobian(moved, normals, np.zeros(3), False)
+    information = share * (jac0 * weight[:, None]).T @ jac0
+    return dict(rms=rms, n=n, fitness=fitness, information=information,
+                uncertainty=uncertainty, condition=condition)
+
+
+def _skew_rows(vectors: np.ndarray) -> np.ndarray:
+    """``(N, 3, 3)`` cross-product matrices ``[v]x`` of ``(N, 3)`` vectors."""
+    out = np.zeros(vectors.shape[:1] + (3, 3))
+    x, y, z = vectors.T
+    out[:, 0, 1], out[:, 0, 2], out[:, 1, 2] = -z, y, -x
+    out[:, 1, 0], out[:, 2, 0], out[:, 2, 1] = z, -y, x
+    return out
+
+
+def _rotation_angle(transform: np.ndarray) -> float:
+    rot = transform[:3, :3] / np.cbrt(max(np.linalg.det(transform[:3, :3]), 1e-30))
+    return float(np.arccos(np.clip((np.trace(rot) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def _vertex_distance(a: np.ndarray, b: np.ndarray, points: np.ndarray) -> float:
+    """RMS distance (m) between `points` moved by transforms `a` and `b`."""
+    return float(np.sqrt(np.mean(np.sum((apply_transform(a, points)
+                                         - apply_transform(b, points)) ** 2, axis=1))))
+
+
+def register_pair(
+    source: MeshCloud,
+    target: MeshCloud,
+    start: np.ndarray | None = None,
+    *,
+    similarity: bool = False,
+    reach_m: float = 5e-3,
+    max_uncertainty_m: float | None = None,
+    indices: tuple[int, int] = (1, 0),
+    seed: int = 0,
+) -> PairwiseResult:
+    """Register `source` onto `target` (mesh coordinates of each), robust to small overlap.
+
+    Parameters
+    ----------
+    source, target : MeshCloud
+        From `prepare_mesh`.
+    start : (4, 4) float array, optional
+        Source -> target coordinates to start from (the arm poses); identity by default.
+    similarity : bool
+        Also solve for a scale (an MI mesh onto Pancam/Navcam terrain).
+    reach_m : float
+        How far (m) from the target a source vertex may be at the start to count as overlap:
+        the start's error budget.
+    max_uncertainty_m : float, optional
+        Predicted vertex error beyond which the result is flagged (in a mosaic the pose graph
+        combines pairs, so a pair is not flagged for it alone: None).
+    indices : (int, int)
+        The source's and target's indices, recorded in the result.
+    seed : int
+        RANSAC's seed.
+
+    Returns
+    -------
+    PairwiseResult
+        ``flags`` say why a result is not to be trusted (none when it is).
+
+    Examples
+    --------
+    >>> from mitk_ops.simulate_mosaic import simulate_mesh_mosaic
+    >>> sim = simulate_mesh_mosaic(seed=3, vertices_per_mesh=5000)
+    >>> a, b = (prepare_mesh(*m) for m in sim.meshes[:2])
+    >>> result = register_pair(b, a)
+    >>> result.correspondences > 300
+    True
+    """
+    start = np.eye(4) if start is None else np.asarray(start, np.float64)
+    noise = float(np.hypot(source.noise_m, target.noise_m))
+    subset = _overlap_subset(source, target, start, reach_m)
+    flags: list[str] = []
+    if len(subset) < MIN_CORRESPONDENCES:
+        return PairwiseResult(indices[0], indices[1], start, np.zeros((6, 6)), np.inf, noise, 0,
+                              0.0, np.inf, np.inf, flags=["no overlap at the start"])
+    candidates = []
+    transform, state, threshold = _icp(source, target, start, subset=subset,
+                                       similarity=similarity, noise=noise)
+    summary = _summarise(source, target, transform, state, threshold, subset, similarity, noise)
+    candidates.append(("icp", transform, summary))
+    if summary["fitness"] < 0.6 or summary["rms"] > 1.5 * noise:
+        global_start = _fpfh_start(source, target, start, subset, seed)
+        if global_start is not None:
+            transform2, state2, _ = _icp(source, target, global_start, subset=subset,
+                                         similarity=similarity, noise=noise)
+            summary2 = _summarise(source, target, transform2, state2, threshold, subset,
+                                  similarity, noise)
+            candidates.append(("fpfh+icp", transform2, summary2))
+            # two fits of similar quality far apart: the overlap does not decide the pose
+            apart = _vertex_distance(transform, transform2, source.points[subset])
+            similar = abs(summary2["n"] - summary["n"]) < 0.1 * max(summary["n"], summary2["n"])
+            if apart > 3 * max(summary["uncertainty"], summary2["uncertainty"]) and similar:
+                flags.append(f"ambiguous: two fits {apart * 1e6:.1f} um apart")
+    method, transform, summary = max(candidates, key=lambda c: (c[2]["n"], -c[2]["rms"]))
+    if summary["n"] < MIN_CORRESPONDENCES:
+        flags.append(f"only {summary['n']} correspondences")
+    if summary["rms"] > 1.5 * noise:
+        flags.append(f"residual {summary['rms'] * 1e6:.1f} um above the noise "
+                     f"{noise * 1e6:.1f} um")
+    if summary["condition"] > MAX_CONDITION:
+        flags.append(f"degenerate overlap (condition {summary['condition']:.3g})")
+    if max_uncertainty_m is not None and summary["uncertainty"] > max_uncertainty_m:
+        flags.append(f"predicted error {summary['uncertainty'] * 1e6:.2f} um")
+    scale = float(np.cbrt(np.linalg.det(transform[:3, :3])))
+    return PairwiseResult(indices[0], indices[1], transform, summary["information"],
+                          summary["rms"], noise, summary["n"], summary["fitness"],
+                          summary["uncertainty"], summary["condition"], scale, method, flags)
+
+
+# --- manual transforms ---------------------------------------------------------------------
+@dataclass
+class ManualTransform:
+    """A pose given by hand: ``mode`` ``"seed"`` (start from it) or ``"override"`` (final)."""
+
+    transform: np.ndarray
+    mode: str = "seed"
+
+
+def _manual_matrix(entry: dict, path, key) -> np.ndarray:
+    if "matrix" in entry:
+        matrix = np.asarray(entry["matrix"], np.float64)
+        if matrix.shape != (4, 4) or not np.isfinite(matrix).all():
+            raise BadInputError(f"transform {key!r}: matrix must be 4x4 numbers", path)
+        return matrix
+    matrix = np.eye(4)
+    rotvec = np.deg2rad(np.asarray(entry.get("rotation_deg", [0, 0, 0]), np.float64))
+    translation = np.asarray(entry.get("translation_mm", [0, 0, 0]), np.float64) * 1e-3
+    if rotvec.shape != (3,) or translation.shape != (3,):
+        raise BadInputError(f"transform {key!r}: rotation_deg and translation_mm take 3 "
+                            "numbers", path)
+    matrix[:3, :3] = float(entry.get("scale", 1.0)) * rotation_from_rotvec(rotvec)
+    matrix[:3, 3] = translation
+    return matrix
+
+
+def read_manual_transforms(path: str | Path, names: Sequence[str]) -> dict[int, ManualTransform]:
+    """Read a manual transforms YAML file.
+
+    The file maps a mesh (its file name, or its index in the input order) to either a 4x4
+    ``matrix`` (mesh coordinates -> mosaic frame, m) or ``rotation_deg`` (a rotation vector,
+    degrees), ``translation_mm`` and ``scale``, and a ``mode``: ``seed`` (default; the
+    registration starts there) or ``override`` (the pose is final, not registered)::
+
+        transforms:
+          mesh_b.glb: {translation_mm: [0.8, -0.2, 0.0], mode: seed}
+          2: {matrix: [[1, 0, 0, 0.001], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
+              mode: override}
+
+    Parameters
+    ----------
+    path : str or Path
+    names : sequence of str
+        The meshes' file names, in input order.
+
+    Returns
+    -------
+    dict of mesh index -> ManualTransform
+
+    Raises
+    ------
+    BadInputError
+        Unreadable file, unknown mesh, malformed transform.
+    """
+    import yaml
+
+    path = Path(path)
+    try:
+        document = yaml.safe_load(path.read_text())
+    except FileNotFoundError as exc:
+        raise BadInputError("no such file", path) from exc
+    except (OSError, yaml.YAMLError) as exc:
+        raise BadInputError(f"cannot read the manual transforms ({exc})".replace("\n", " "),
+                            path) from exc
+    entries = document.get("transforms") if isinstance(document, dict) else None
+    if not isinstance(entries, dict):
+        raise BadInputError("expected a 'transforms:' mapping of meshes to transforms", path)
+    basenames = [Path(n).name for n in names]
+    out: dict[int, ManualTransform] = {}
+    for key, entry in entries.items():
+        if isinstance(key, int) and 0 <= key < len(names):
+            index = key
+        elif str(key) in basenames:
+            index = basenames.index(str(key))
+        else:
+            raise BadInputError(f"transform for {key!r}: no such mesh among the inputs", path)
+        if not isinstance(entry, dict):
+            raise BadInputError(f"transform {key!r} must be a mapping", path)
+        mode = str(entry.get("mode", "seed"))
+        if mode not in ("seed", "override"):
+            raise BadInputError(f"transform {key!r}: mode must be seed or override, not "
+                                f"{mode!r}", path)
+        try:
+            out[index] = ManualTransform(_manual_matrix(entry, path, key), mode)
+        except (TypeError, ValueError) as exc:
+            if isinstance(exc, BadInputError):
+                raise
+            raise BadInputError(f"transform {key!r} is malformed ({exc})", path) from exc
+    return out
+
+
+# --- the mosaic ----------------------------------------------------------------------------
+@dataclass
+class MeshPose:
+    """A mesh's place in the mosaic.
+
+    Attributes
+    ----------
+    transform : (4, 4) float64
+        Mesh coordinates -> mosaic frame.
+    confidence : float
+        0..1; below `reliable`'s threshold the pose is flagged.
+    uncertainty_m : float
+        Predicted RMS vertex error relative to the fixed mesh (1 sigma), m.
+    flags : list of str
+    source : str
+        ``"fixed"``, ``"registered"``, ``"manual override"`` or ``"arm (unregistered)"``.
+    """
+
+    transform: np.ndarray
+    confidence: float
+    uncertainty_m: float
+    flags: list = field(default_factory=list)
+    source: str = "registered"
+
+    @property
+    def reliable(self) -> bool:
+        return not self.flags
+
+    def as_dict(self) -> dict:
+        return {"transform": self.transform.tolist(), "confidence": self.confidence,
+                "uncertainty_um": self.uncertainty_m * 1e6, "flags": list(self.flags),
+                "reliable": self.reliable, "source": self.source}
+
+
+@dataclass
+class MosaicResult:
+    """Poses of every mesh (input order), the pairwise results and the loop consistency."""
+
+    fixed: int
+    poses: list
+    pairs: list
+    edge_residuals_m: dict
+
+    def as_dict(self) -> dict:
+        return {"fixed": self.fixed, "algorithm_version": ALGORITHM_VERSION,
+                "meshes": [p.as_dict() for p in self.poses],
+                "pairs": [dict(p.as_dict(), consistency_um=self.edge_residuals_m.get(
+                    (p.source, p.target), float("nan")) * 1e6) for p in self.pairs]}
+
+
+def _spanning_tree(n: int, fixed: int, edges: list[PairwiseResult]):
+    """Parent edge of each node on the most certain paths from `fixed` (Dijkstra)."""
+    import heapq
+
+    best = {fixed: 0.0}
+    parent: dict[int, PairwiseResult] = {}
+    queue = [(0.0, fixed)]
+    while queue:
+        cost, node = heapq.heappop(queue)
+        if cost > best.get(node, np.inf):
+            continue
+        for edge in edges:
+            if node not in (edge.source, edge.target):
+                continue
+            other = edge.target if node == edge.source else edge.source
+            new = cost + edge.uncertainty_m ** 2
+            if new < best.get(other, np.inf):
+                best[other], parent[other] = new, edge
+                heapq.heappush(queue, (new, other))
+    return parent, {k: float(np.sqrt(v)) for k, v in best.items()}
+
+
+def _chain_poses(n, fixed, parent, poses):
+    """Poses from the fixed mesh's along the tree (breadth first)."""
+    out = {fixed: poses[fixed]}
+    todo = deque([fixed])
+    children: dict[int, list] = {}
+    for node, edge in parent.items():
+        other = edge.target if node == edge.source else edge.source
+        children.setdefault(other, []).append((node, edge))
+    while todo:
+        node = todo.popleft()
+        for child, edge in children.get(node, []):
+            if child == edge.source:  # source -> target: P_s = P_t T
+                out[child] = out[node] @ edge.transform
+            else:
+                out[child] = out[node] @ np.linalg.inv(edge.transform)
+            todo.append(child)
+    return out
+
+
+def _pose_graph(n, fixed, initial, edges, tree_edges, threshold_m):
+    """Open3D multiway optimisation; loop-closing edges are 'uncertain' (line process)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    graph = reg.PoseGraph()
+    for i in range(n):
+        graph.nodes.append(reg.PoseGraphNode(initial[i]))
+    for edge in edges:
+        loop = id(edge) not in tree_edges
+        graph.edges.append(reg.PoseGraphEdge(edge.source, edge.target, edge.transform,
+                                             edge.information, uncertain=loop))
+    option = reg.GlobalOptimizationOption(max_correspondence_distance=threshold_m,
+                                          edge_prune_threshold=0.25, preference_loop_closure=1.0,
+                                          reference_node=fixed)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),
+                                reg.GlobalOptimizationConvergenceCriteria(), option)
+    return [np.asarray(node.pose) for node in graph.nodes]
+
+
+def _graph_uncertainty(fixed: int, nodes: list[int], edges: list[PairwiseResult],
+                       points: list[np.ndarray]) -> list[float]:
+    """Predicted RMS vertex error (m, 1 sigma) of each node's mesh relative to the fixed one.
+
+    The pose graph linearised about the result: an edge's information ``Lambda / sigma^2``
+    constrains the difference of its two meshes' twists (the poses are near identity, so both
+    twists are in one frame), the fixed mesh's twist is zero, and the joint covariance is the
+    inverse of the summed information.
+    """
+    if not nodes:
+        return []
+    slot = {node: k for k, node in enumerate(nodes)}
+    info = np.zeros((6 * len(nodes), 6 * len(nodes)))
+    for e in edges:
+        weighted = e.information / max(e.rms_m, e.noise_m, 1e-12) ** 2
+        for a, sign_a in ((e.source, 1.0), (e.target, -1.0)):
+            for b, sign_b in ((e.source, 1.0), (e.target, -1.0)):
+                if a in slot and b in slot:
+                    ia, ib = 6 * slot[a], 6 * slot[b]
+                    info[ia:ia + 6, ib:ib + 6] += sign_a * sign_b * weighted
+    try:
+        covariance = np.linalg.inv(info)
+    except np.linalg.LinAlgError:
+        return [float("inf")] * len(nodes)
+    out = []
+    for node, pts in zip(nodes, points, strict=True):
+        k = 6 * slot[node]
+        rel = pts[:: max(1, len(pts) // 2000)]
+        jp = np.concatenate([-_skew_rows(rel), np.broadcast_to(np.eye(3), (len(rel), 3, 3))],
+                            axis=2)
+        sq = np.einsum("nij,jk,nik->n", jp, covariance[k:k + 6, k:k + 6], jp)
+        out.append(float(np.sqrt(max(np.mean(sq), 0.0))))
+    return out
+
+
+def _candidate_pairs(clouds, poses, reach_m, min_overlap):
+    """Pairs of meshes of which at least `min_overlap` of one's vertices lie within `reach_m`
+    of the other at the start poses."""
+    pairs = []
+    for i in range(len(clouds)):
+        for j in range(i + 1, len(clouds)):
+            relative = np.linalg.inv(poses[i]) @ poses[j]  # j coordinates -> i coordinates
+            step = max(1, len(clouds[j].points) // 3000)
+            probe = clouds[j].points[::step]
+            distance, _ = clouds[i].tree.query(apply_transform(relative, probe),
+                                               distance_upper_bound=reach_m)
+            if np.isfinite(distance).mean() >= min_overlap:
+                pairs.append((j, i, relative))
+    return pairs
+
+
+def register_meshes(
+    meshes: Sequence[tuple[np.ndarray, np.ndarray]],
+    *,
+    initial: Sequence[np.ndarray] | None = None,
+    fixed: int = 0,
+    manual: dict[int, ManualTransform] | None = None,
+    reach_m: float = 5e-3,
+    min_overlap: float = 0.03,
+    max_uncertainty_m: float = DEFAULT_MAX_UNCERTAINTY_M,
+    progress: Callable[[int, int], None] | None = None,
+) -> MosaicResult:
+    """Register N meshes into the frame of mesh `fixed`.
+
+    Parameters
+    ----------
+    meshes : sequence of (vertices (N, 3) float, faces (M, 3) int)
+        Each in its own coordinates (an MI stereo mesh: the site frame through the arm's
+        reported camera pose), m.
+    initial : sequence of (4, 4) float arrays, optional
+        Start poses (mesh -> mosaic); identity (the arm poses already in the vertices) by
+        default.
+    fixed : int
+        The mesh whose pose is kept: the mosaic frame.
+    manual : dict of int -> ManualTransform, optional
+        Hand-given poses: ``seed`` ones replace the start, ``override`` ones are final and the
+        mesh takes no part in the registration.
+    reach_m : float
+        Start error budget: how far apart overlapping surfaces may be at the start.
+    min_overlap : float
+        Fraction of a mesh's vertices near another's for the pair to be registered.
+    max_uncertainty_m : float
+        Predicted vertex error beyond which a pose is flagged.
+    progress : callable, optional
+        ``progress(done, total)`` after each pair.
+
+    Returns
+    -------
+    MosaicResult
+
+    Examples
+    --------
+    >>> from mitk_ops.simulate_mosaic import simulate_mesh_mosaic
+    >>> sim = simulate_mesh_mosaic(seed=3, vertices_per_mesh=5000)
+    >>> result = register_meshes(sim.meshes)
+    >>> len(result.poses), result.poses[0].source
+    (4, 'fixed')
+    """
+    n = len(meshes)
+    if not 0 <= fixed < n:
+        raise BadInputError(f"--fixed {fixed} is not among the {n} meshes")
+    manual = dict(manual or {})
+    if manual.get(fixed) is not None and manual[fixed].mode == "override":
+        manual[fixed] = ManualTransform(manual[fixed].transform, "seed")  # it is fixed anyway
+    poses = [np.eye(4) if initial is None else np.asarray(initial[i], np.float64)
+             for i in range(n)]
+    for i, entry in manual.items():
+        poses[i] = entry.transform.copy()
+    overridden = {i for i, entry in manual.items() if entry.mode == "override"}
+    clouds = [prepare_mesh(v, f, seed=i) for i, (v, f) in enumerate(meshes)]
+    active = [i for i in range(n) if i not in overridden]
+    candidates = [(s, t, rel) for s, t, rel in _candidate_pairs(clouds, poses, reach_m,
+                                                                  min_overlap)
+                  if s in active and t in active]
+    edges: list[PairwiseResult] = []
+    for k, (s, t, relative) in enumerate(candidates):
+        result = register_pair(clouds[s], clouds[t], relative, reach_m=reach_m,
+                               indices=(s, t), seed=k)
+        edges.append(result)
+        if progress is not None:
+            progress(k + 1, len(candidates))
+    good = [e for e in edges if e.reliable]
+    parent, _ = _spanning_tree(n, fixed, good)
+    chained = _chain_poses(n, fixed, parent, poses)
+    start = [chained.get(i, poses[i]) for i in range(n)]
+    tree_ids = {id(e) for e in parent.values()}
+    noise = max((e.noise_m for e in good), default=1e-5)
+    if len(good) > len(parent):  # loops: the multiway optimisation
+        optimised = _pose_graph(n, fixed, start, good, tree_ids, 4.0 * noise)
+    else:
+        optimised = start
+    residuals = {}
+    for e in good:
+        relative = np.linalg.inv(optimised[e.target]) @ optimised[e.source]
+        residuals[(e.source, e.target)] = _vertex_distance(
+            relative, e.transform, clouds[e.source].points[::50])
+    connected = [i for i in range(n) if i in chained and i != fixed]
+    vertex_uncertainty = dict(zip(connected, _graph_uncertainty(
+        fixed, connected, good, [clouds[i].points for i in connected]), strict=True))
+    result_poses = []
+    for i in range(n):
+        if i == fixed:
+            result_poses.append(MeshPose(optimised[i], 1.0, 0.0, [], "fixed"))
+            continue
+        if i in overridden:
+            result_poses.append(MeshPose(poses[i], 1.0, float("nan"), [], "manual override"))
+            continue
+        flags = []
+        mine = [e for e in edges if i in (e.source, e.target)]
+        if i not in chained:
+            bad = "; ".join(f"{e.source}-{e.target}: {', '.join(e.flags)}" for e in mine)
+            flags.append("not registered to the fixed mesh" + (f" ({bad})" if bad else
+                                                               " (no overlap)"))
+            result_poses.append(MeshPose(poses[i], 0.0, float("inf"), flags,
+                                         "arm (unregistered)"))
+            continue
+        uncertainty = float(vertex_uncertainty[i])
+        for e in mine:
+            r = residuals.get((e.source, e.target))
+            if r is not None and r > max(3.0 * e.uncertainty_m, 0.5 * max_uncertainty_m):
+                flags.append(f"pair {e.source}-{e.target} disagrees with the mosaic by "
+                             f"{r * 1e6:.1f} um")
+        if uncertainty > max_uncertainty_m:
+            flags.append(f"predicted error {uncertainty * 1e6:.2f} um")
+        confidence = float(1.0 / (1.0 + (uncertainty / max_uncertainty_m) ** 2))
+        if flags:
+            confidence = min(confidence, 0.49)
+        result_poses.append(MeshPose(optimised[i], confidence, uncertainty, flags))
+    return MosaicResult(fixed=fixed, poses=result_poses, pairs=edges, edge_residuals_m=residuals)
+
+
+def register_to_terrain(
+    mesh: tuple[np.ndarray, np.ndarray],
+    terrain: tuple[np.ndarray, np.ndarray],
+    start: np.ndarray | None = None,
+    *,
+    reach_m: float = 5e-3,
+    max_uncertainty_m: float = 20e-6,
+) -> PairwiseResult:
+    """Similarity (rotation, translation, scale) of an MI mesh onto a Pancam/Navcam terrain mesh.
+
+    Parameters
+    ----------
+    mesh, terrain : (vertices (N, 3) float, faces (M, 3) int)
+        m; the terrain is the target.
+    start : (4, 4) float array, optional
+        MI mesh coordinates -> terrain coordinates to start from; identity by default.
+    reach_m, max_uncertainty_m : float
+        As in `register_pair` (terrain meshes are coarser and noisier: a looser default).
+
+    Returns
+    -------
+    PairwiseResult
+        ``scale`` is the recovered scale; ``transform`` includes it.
+    """
+    source, target = prepare_mesh(*mesh), prepare_mesh(*terrain, border_band=2.0)
+    return register_pair(source, target, start, similarity=True, reach_m=reach_m,
+                         max_uncertainty_m=max_uncertainty_m)

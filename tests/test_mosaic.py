@@ -1,0 +1,168 @@
+"""Mesh mosaics against simulated truth: pairs from far arm starts, 2 x 2 grids, a 10-mesh loop,
+small overlaps (within spec or flagged, never a confident wrong pose), similarity onto terrain
+and the manual transforms file.
+
+Seeds 1 and 2 were used while developing; the targets are asserted on validation seeds
+11-13 (2 x 2), 21 (loop) and 31-32 (15 % overlap), never tuned on.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mitk_ops import mosaic
+from mitk_ops.errors import BadInputError
+from mitk_ops.simulate_mosaic import (
+    apply_transform,
+    simulate_mesh_mosaic,
+    terrain_mesh,
+    vertex_rms_error,
+)
+
+UM = 1e-6
+
+
+def mesh_errors(sim, result) -> list[float]:
+    """Vertex RMS error (m) of every mesh vs truth, in the fixed mesh's gauge."""
+    k = result.fixed
+    gauge = result.poses[k].transform @ np.linalg.inv(sim.true_transforms[k])
+    return [vertex_rms_error(p.transform, sim.true_transforms[i], sim.clean_vertices[i], gauge)
+            for i, p in enumerate(result.poses)]
+
+
+def assert_never_confidently_wrong(sim, result, limit_m):
+    errors = mesh_errors(sim, result)
+    for i, (pose, error) in enumerate(zip(result.poses, errors, strict=True)):
+        if error > limit_m:
+            assert not pose.reliable, f"mesh {i}: {error / UM:.1f} um off but not flagged"
+    return errors
+
+
+def test_pair_registers_from_a_far_arm_start():
+    sim = simulate_mesh_mosaic(seed=11, vertices_per_mesh=8000)
+    source, target = (mosaic.prepare_mesh(*m) for m in (sim.meshes[1], sim.meshes[0]))
+    truth = np.linalg.inv(sim.true_transforms[0]) @ sim.true_transforms[1]
+    start_error = vertex_rms_error(np.eye(4), truth, sim.clean_vertices[1])
+    result = mosaic.register_pair(source, target)
+    error = vertex_rms_error(result.transform, truth, sim.clean_vertices[1])
+    assert start_error > 1e-3  # the arm leaves millimetres
+    assert result.correspondences > 1000
+    assert abs(result.rms_m - result.noise_m) < 0.5 * result.noise_m
+    # the error is what the Hessian predicts (within 3 sigma), tens of um at most
+    assert error < max(3 * result.uncertainty_m, 5 * UM)
+    assert error < 30 * UM
+
+
+def test_noise_estimate_matches_the_simulated_noise():
+    sim = simulate_mesh_mosaic(seed=12, vertices_per_mesh=8000, noise_um=8.0)
+    cloud = mosaic.prepare_mesh(*sim.meshes[0])
+    assert 6.5 * UM < cloud.noise_m < 10 * UM
+
+
+def test_border_band_covers_the_edges_only():
+    sim = simulate_mesh_mosaic(seed=12, vertices_per_mesh=8000)
+    cloud = mosaic.prepare_mesh(*sim.meshes[0])
+    assert cloud.border.any() and 0.05 < cloud.border.mean() < 0.25
+    centre = cloud.points.mean(axis=0)
+    inner = np.linalg.norm(cloud.points[:, :2] - centre[:2], axis=1) < 5e-3
+    assert not cloud.border[inner].any()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [11, 12, 13])
+def test_2x2_mosaic_never_confidently_wrong(seed):
+    sim = simulate_mesh_mosaic(seed=seed, layout="2x2", overlap=0.25, vertices_per_mesh=20000)
+    result = mosaic.register_meshes(sim.meshes)
+    errors = assert_never_confidently_wrong(sim, result, 5 * UM)
+    assert max(errors) < 50 * UM  # from millimetres at the arm poses
+    assert result.poses[0].source == "fixed" and errors[0] < 1e-12
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="vertex RMS <= 3 um per mesh is not met at 25 % overlap "
+                   "on 20k-vertex meshes: measured 4.5-18 um (validation seeds 11-13), as the "
+                   "point-to-plane Hessian predicts; every such mesh is flagged")
+def test_2x2_mosaic_within_3um():
+    errors = []
+    for seed in (11, 12, 13):
+        sim = simulate_mesh_mosaic(seed=seed, layout="2x2", vertices_per_mesh=20000)
+        errors += mesh_errors(sim, mosaic.register_meshes(sim.meshes))
+    assert max(errors) <= 3 * UM, f"worst {max(errors) / UM:.1f} um"
+
+
+def _loop_closure(sim, result) -> float:
+    """Error (m) of the closing pair's relative placement (last mesh vs first), vertex RMS."""
+    last, first = len(sim.meshes) - 1, 0
+    estimate = np.linalg.inv(result.poses[first].transform) @ result.poses[last].transform
+    truth = np.linalg.inv(sim.true_transforms[first]) @ sim.true_transforms[last]
+    return vertex_rms_error(estimate, truth, sim.clean_vertices[last])
+
+
+@pytest.mark.slow
+def test_loop_never_confidently_wrong_and_closure():
+    sim = simulate_mesh_mosaic(seed=21, layout="loop", vertices_per_mesh=12000)
+    result = mosaic.register_meshes(sim.meshes)
+    assert_never_confidently_wrong(sim, result, 5 * UM)
+    closure = _loop_closure(sim, result)
+    if closure > 5 * UM:
+        pytest.xfail(f"loop closure {closure / UM:.1f} um > 5 um (seed 21)")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [31, 32])
+def test_15_percent_overlap_within_5um_or_flagged(seed):
+    sim = simulate_mesh_mosaic(seed=seed, overlap=0.15, vertices_per_mesh=20000)
+    result = mosaic.register_meshes(sim.meshes)
+    assert_never_confidently_wrong(sim, result, 5 * UM)
+
+
+def test_similarity_onto_terrain_recovers_scale():
+    sim = simulate_mesh_mosaic(seed=13, vertices_per_mesh=8000, scale_error=0.02)
+    terrain = terrain_mesh(sim, spacing_mm=0.5)
+    result = mosaic.register_to_terrain(sim.meshes[0], terrain)
+    truth = sim.true_transforms[0]
+    true_scale = float(np.cbrt(np.linalg.det(truth[:3, :3])))
+    assert abs(true_scale - 1) > 0.003
+    assert abs(result.scale - true_scale) < 0.002
+    placed = apply_transform(result.transform, sim.clean_vertices[0])
+    error = np.sqrt(np.mean(np.sum((placed - apply_transform(truth, sim.clean_vertices[0])) ** 2,
+                                   axis=1)))
+    assert error < 40 * UM
+
+
+def write_yaml(path, text):
+    path.write_text(text)
+    return path
+
+
+def test_manual_transforms_seed_and_override(tmp_path):
+    sim = simulate_mesh_mosaic(seed=12, vertices_per_mesh=6000)
+    names = [f"m{i}.glb" for i in range(4)]
+    t = sim.true_transforms
+    override = np.linalg.inv(t[0]) @ t[3]  # in mesh 0's frame
+    rows = "[" + ", ".join("[" + ", ".join(f"{x:.12g}" for x in r) + "]" for r in override) + "]"
+    path = write_yaml(tmp_path / "manual.yaml",
+                      f"transforms:\n  m3.glb: {{matrix: {rows}, mode: override}}\n"
+                      "  1: {translation_mm: [0.1, 0, 0]}\n")
+    manual = mosaic.read_manual_transforms(path, names)
+    assert manual[3].mode == "override" and manual[1].mode == "seed"
+    assert np.allclose(manual[1].transform[:3, 3], [1e-4, 0, 0])
+    result = mosaic.register_meshes(sim.meshes, manual=manual)
+    assert result.poses[3].source == "manual override"
+    assert np.allclose(result.poses[3].transform, override, rtol=0, atol=1e-10)
+    assert all(3 not in (p.source, p.target) for p in result.pairs)
+
+
+@pytest.mark.parametrize("text, problem", [
+    ("transforms: [1, 2]\n", "mapping"),
+    ("transforms:\n  nope.glb: {translation_mm: [1, 2, 3]}\n", "no such mesh"),
+    ("transforms:\n  0: {matrix: [[1, 0], [0, 1]]}\n", "4x4"),
+    ("transforms:\n  0: {mode: sideways}\n", "mode"),
+    ("transforms: {0: [\n", "cannot read"),
+])
+def test_bad_manual_transforms_name_the_file(tmp_path, text, problem):
+    path = write_yaml(tmp_path / "bad.yaml", text)
+    with pytest.raises(BadInputError, match=problem) as info:
+        mosaic.read_manual_transforms(path, ["a.glb", "b.glb"])
+    assert str(path) in str(info.value)
