@@ -22,6 +22,8 @@ COMMANDS = (
     "shadow",
     "plan",
     "stereo",
+    "mesh_register",
+    "drape",
     "browse",
     "inspect",
     "demo",

@@ -19,7 +19,6 @@ terrain's frame (metres, no axis swap).
 
 from __future__ import annotations
 
-import io
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -485,16 +484,3 @@ def export_glb(result: DrapeResult, limits: tuple[float, float]) -> bytes:
     mesh = trimesh.Trimesh(vertices=result.uv_vertices, faces=result.uv_faces, visual=visual,
                            process=False)
     return mesh.export(file_type="glb")
-
-
-def load_terrain(data: bytes, file_type: str) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices and faces of a terrain mesh file's bytes (GLB, PLY, OBJ; one geometry)."""
-    import trimesh
-
-    loaded = trimesh.load(io.BytesIO(data), file_type=file_type, process=False)
-    if hasattr(loaded, "geometry"):
-        geometries = list(loaded.geometry.values())
-        if not geometries:
-            raise ValueError("no geometry")
-        loaded = trimesh.util.concatenate(geometries)
-    return np.asarray(loaded.vertices, np.float64), np.asarray(loaded.faces, np.int64)

@@ -233,3 +233,55 @@ def load_glb(data: bytes):
     scene = trimesh.load(io.BytesIO(data), file_type="glb")
     geometries = list(scene.geometry.values()) if hasattr(scene, "geometry") else [scene]
     return geometries[0]
+
+
+MESH_SUFFIXES = (".glb", ".gltf", ".ply", ".obj", ".stl", ".off")
+
+
+def read_mesh_file(path):
+    """A triangle mesh file (GLB, glTF, PLY, OBJ, STL, OFF) as one `trimesh.Trimesh`.
+
+    Scene node transforms are applied; a single geometry keeps its texture.
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    trimesh.Trimesh
+
+    Raises
+    ------
+    BadInputError
+        Missing, unreadable or without triangles, naming the file.
+    """
+    from pathlib import Path
+
+    import trimesh
+
+    from mitk_ops.errors import BadInputError
+
+    path = Path(path)
+    if not path.is_file():
+        raise BadInputError("no such file", path)
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise BadInputError(f"not a mesh file (expected one of {', '.join(MESH_SUFFIXES)})",
+                            path)
+    try:
+        loaded = trimesh.load(path, process=False)
+    except Exception as exc:  # trimesh raises many kinds on corrupt files
+        raise BadInputError(f"cannot read the mesh ({type(exc).__name__}: {exc})"
+                            .replace("\n", " "), path) from exc
+    if isinstance(loaded, trimesh.Scene):
+        geometries = [g for g in loaded.geometry.values() if isinstance(g, trimesh.Trimesh)]
+        if len(geometries) == 1 and len(loaded.graph.nodes_geometry) == 1:
+            node = loaded.graph.nodes_geometry[0]
+            matrix, _ = loaded.graph[node]
+            loaded = geometries[0].copy()
+            loaded.apply_transform(matrix)
+        else:
+            loaded = loaded.to_geometry() if geometries else None
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise BadInputError("the file holds no triangle mesh", path)
+    return loaded
