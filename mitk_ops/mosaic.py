@@ -59,7 +59,7 @@ ALGORITHM_VERSION = "mosaic-1.0"
 # Correspondence thresholds of the coarse stage (on subsampled vertices), m.
 COARSE_THRESHOLDS_M = (3e-3, 1.5e-3, 0.7e-3)
 # Fine thresholds in units of the pair's noise (the last one stops at a few sigma).
-FINE_THRESHOLDS_SIGMA = (40.0, 15.0, 6.0, 4.0)
+FINE_THRESHOLDS_SIGMA = (40.0, 12.0, 4.0)
 # A pose whose predicted vertex error (1 sigma, RMS over the mesh) exceeds this is flagged.
 DEFAULT_MAX_UNCERTAINTY_M = 1.5e-6
 MAX_CONDITION = 1e4  # scaled point-to-plane Hessian: beyond this the overlap is degenerate
@@ -76,7 +76,7 @@ class MeshCloud:
     points : (N, 3) float64
         Vertices, mesh coordinates, m.
     normals : (N, 3) float64
-        Unit normals, oriented toward the mesh's coordinate origin side (the camera).
+        Unit normals (`smooth_vertex_normals`).
     border : (N,) bool
         Vertices within the border band of a boundary edge.
     spacing_m : float
@@ -133,9 +133,12 @@ class MeshCloud:
 def _boundary_vertices(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     """Vertices on an edge used by one face only."""
     edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    unique, counts = np.unique(edges, axis=0, return_counts=True)
+    keys = edges[:, 0] * np.int64(n_vertices) + edges[:, 1]  # one integer per edge: fast unique
+    unique, counts = np.unique(keys, return_counts=True)
+    single = unique[counts == 1]
     mask = np.zeros(n_vertices, bool)
-    mask[unique[counts == 1].ravel()] = True
+    mask[single // n_vertices] = True
+    mask[single % n_vertices] = True
     return mask
 
 
@@ -149,8 +152,42 @@ def _noise_estimate(points: np.ndarray, tree, rng: np.random.Generator, k: int =
     return float(np.sqrt(np.median(np.maximum(smallest, 0.0)) * k / (k - 3)))
 
 
+def smooth_vertex_normals(vertices: np.ndarray, faces: np.ndarray, passes: int = 3) -> np.ndarray:
+    """Area-weighted vertex normals averaged `passes` times over each vertex's 1-ring.
+
+    The averaging keeps a vertex's normal from following its own depth noise (a normal that
+    does would bias point-to-plane residuals). Oriented toward the coordinate origin's side
+    (the camera, for a mesh in its camera's frame).
+
+    Returns
+    -------
+    normals : (N, 3) float64
+        Unit vectors.
+    """
+    from scipy.sparse import coo_matrix
+
+    n = len(vertices)
+    tri = vertices[faces]
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normals = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(normals, faces[:, k], cross)
+    rows = np.concatenate([faces[:, [0, 1, 2, 0, 1, 2]].ravel(), np.arange(n)])
+    cols = np.concatenate([faces[:, [1, 2, 0, 2, 0, 1]].ravel(), np.arange(n)])
+    ring = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n)).tocsr()
+    for _ in range(passes):
+        normals = ring @ (normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True),
+                                               1e-30))
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
+    flip = np.einsum("ij,ij->i", normals, vertices) > 0  # facing away from the origin
+    if flip.mean() > 0.5:
+        normals = -normals
+    return normals
+
+
 def prepare_mesh(
     vertices: np.ndarray, faces: np.ndarray, *, border_band: float = 4.0, seed: int = 0,
+    normal_passes: int = 3,
 ) -> MeshCloud:
     """Normals, border band and noise estimate of a mesh (see `MeshCloud`).
 
@@ -161,6 +198,8 @@ def prepare_mesh(
     faces : (M, 3) int array
     border_band : float
         Width of the border band in median edge lengths.
+    normal_passes : int
+        1-ring averaging passes of the vertex normals (`smooth_vertex_normals`).
     seed : int
         For the noise estimate's vertex sample.
 
@@ -177,18 +216,13 @@ def prepare_mesh(
     >>> bool(cloud.border[0]), bool(cloud.border[20 * 40 + 20]), cloud.noise_m < 1e-9
     (True, False, True)
     """
-    import open3d as o3d
-
     points = np.asarray(vertices, np.float64)
     faces = np.asarray(faces, np.int64)
     if len(points) < 10 or len(faces) < 1:
         raise BadInputError(f"mesh has too few vertices or faces ({len(points)}, {len(faces)})")
     edge = np.linalg.norm(points[faces[:, 0]] - points[faces[:, 1]], axis=1)
     spacing = float(np.median(edge))
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4.0 * spacing, max_nn=40))
-    cloud.orient_normals_towards_camera_location(np.zeros(3))
-    normals = np.asarray(cloud.normals)
+    normals = smooth_vertex_normals(points, faces, passes=normal_passes)
     tri = points[faces]
     face_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     face_normals /= np.maximum(np.linalg.norm(face_normals, axis=1, keepdims=True), 1e-30)
@@ -279,7 +313,8 @@ def _correspondences(source: MeshCloud, subset: np.ndarray, target: MeshCloud,
     ok &= ~target.face_border[face]
     normals = source.normals[subset] @ transform[:3, :3].T
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    ok &= np.einsum("ij,ij->i", normals, target_normals) > np.cos(
+    # |cos|: meshes from different sources may wind their faces differently
+    ok &= np.abs(np.einsum("ij,ij->i", normals, target_normals)) > np.cos(
         np.deg2rad(MAX_NORMAL_ANGLE_DEG))
     return subset[ok], closest[ok], target_normals[ok], moved[ok]
 
@@ -374,8 +409,10 @@ def _icp(source, target, start, *, subset, similarity, noise):
     reverse = _overlap_subset(target, source, np.linalg.inv(transform), reach)
     for k in FINE_THRESHOLDS_SIGMA:
         threshold = max(k * noise, 1e-7)
-        transform, state = _icp_stage(source, subset, target, transform, threshold, similarity,
-                                      reverse=reverse)
+        # the wide thresholds only bring the pose near: a subsample of the vertices will do
+        step = 4 if k > 20 else 2 if k > 6 else 1
+        transform, state = _icp_stage(source, subset[::step], target, transform, threshold,
+                                      similarity, reverse=reverse[::step])
     return transform, state, threshold
 
 

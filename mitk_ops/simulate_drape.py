@@ -69,14 +69,17 @@ class SimulatedDrape:
 
     def occluded_by_boulder(self, camera: CAHV, margin_m: float) -> np.ndarray:
         """Vertices whose line of sight to `camera` passes through the boulder deeper than
-        `margin_m` (analytic; for vertices at least `margin_m` outside the sphere)."""
+        `margin_m` (analytic; for vertices horizontally clear of its foot by 2 margins)."""
         direction = camera.C - self.vertices
         length = np.linalg.norm(direction, axis=1)
         direction /= length[:, None]
         to_centre = self.boulder_centre - self.vertices
         along = np.einsum("ij,ij->i", to_centre, direction)
         closest = np.linalg.norm(to_centre - along[:, None] * direction, axis=1)
-        outside = np.linalg.norm(to_centre, axis=1) > self.boulder_radius_m + margin_m
+        # off the boulder's foot by 2 margins: there the mesh's cliff (a grid) and the sphere
+        # part by up to a vertex spacing
+        flat = to_centre - np.outer(to_centre @ self.up, self.up)
+        outside = np.linalg.norm(flat, axis=1) > self.boulder_radius_m + 2 * margin_m
         return outside & (along > 0) & (closest < self.boulder_radius_m - margin_m)
 
     def clear_of_boulder(self, camera: CAHV, margin_m: float) -> np.ndarray:
