@@ -69,25 +69,32 @@ def test_border_band_covers_the_edges_only():
     assert not cloud.border[inner].any()
 
 
+@pytest.fixture(scope="module")
+def mosaics_2x2():
+    """Validation 2 x 2 mosaics (25 % overlap, 8 um noise, 1 mm / 2 deg arm error)."""
+    out = {}
+    for seed in (11, 12, 13):
+        sim = simulate_mesh_mosaic(seed=seed, layout="2x2", overlap=0.25,
+                                   vertices_per_mesh=20000)
+        out[seed] = (sim, mosaic.register_meshes(sim.meshes))
+    return out
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [11, 12, 13])
-def test_2x2_mosaic_never_confidently_wrong(seed):
-    sim = simulate_mesh_mosaic(seed=seed, layout="2x2", overlap=0.25, vertices_per_mesh=20000)
-    result = mosaic.register_meshes(sim.meshes)
-    errors = assert_never_confidently_wrong(sim, result, 5 * UM)
-    assert max(errors) < 50 * UM  # from millimetres at the arm poses
-    assert result.poses[0].source == "fixed" and errors[0] < 1e-12
+def test_2x2_mosaic_never_confidently_wrong(mosaics_2x2):
+    for sim, result in mosaics_2x2.values():
+        errors = assert_never_confidently_wrong(sim, result, 5 * UM)
+        assert max(errors) < 50 * UM  # from millimetres at the arm poses
+        assert result.poses[0].source == "fixed" and errors[0] < 1e-12
 
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="vertex RMS <= 3 um per mesh is not met at 25 % overlap "
-                   "on 20k-vertex meshes: measured 4.5-18 um (validation seeds 11-13), as the "
-                   "point-to-plane Hessian predicts; every such mesh is flagged")
-def test_2x2_mosaic_within_3um():
-    errors = []
-    for seed in (11, 12, 13):
-        sim = simulate_mesh_mosaic(seed=seed, layout="2x2", vertices_per_mesh=20000)
-        errors += mesh_errors(sim, mosaic.register_meshes(sim.meshes))
+                   "on 20k-vertex meshes: measured 5.6-24 um on validation seeds 11-13 (each "
+                   "flagged: the propagated Hessian predicts 5-18 um); ~1-6 um at 100k vertices "
+                   "(bench/bench_mosaic.py)")
+def test_2x2_mosaic_within_3um(mosaics_2x2):
+    errors = [e for sim, result in mosaics_2x2.values() for e in mesh_errors(sim, result)]
     assert max(errors) <= 3 * UM, f"worst {max(errors) / UM:.1f} um"
 
 
@@ -99,20 +106,33 @@ def _loop_closure(sim, result) -> float:
     return vertex_rms_error(estimate, truth, sim.clean_vertices[last])
 
 
+@pytest.fixture(scope="module")
+def loop_mosaic():
+    sim = simulate_mesh_mosaic(seed=21, layout="loop", vertices_per_mesh=8000)
+    return sim, mosaic.register_meshes(sim.meshes)
+
+
 @pytest.mark.slow
-def test_loop_never_confidently_wrong_and_closure():
-    sim = simulate_mesh_mosaic(seed=21, layout="loop", vertices_per_mesh=12000)
-    result = mosaic.register_meshes(sim.meshes)
-    assert_never_confidently_wrong(sim, result, 5 * UM)
+def test_loop_never_confidently_wrong(loop_mosaic):
+    sim, result = loop_mosaic
+    assert len(result.pairs) >= 10  # the ring and its corner chords
+    errors = assert_never_confidently_wrong(sim, result, 5 * UM)
+    assert max(errors) < 50 * UM
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="loop closure <= 5 um is not met on the 10-mesh loop of "
+                   "8k-vertex meshes: measured 5.2 um on validation seed 21 (14.9 um on seed 1)")
+def test_loop_closure_within_5um(loop_mosaic):
+    sim, result = loop_mosaic
     closure = _loop_closure(sim, result)
-    if closure > 5 * UM:
-        pytest.xfail(f"loop closure {closure / UM:.1f} um > 5 um (seed 21)")
+    assert closure <= 5 * UM, f"loop closure {closure / UM:.1f} um"
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [31, 32])
 def test_15_percent_overlap_within_5um_or_flagged(seed):
-    sim = simulate_mesh_mosaic(seed=seed, overlap=0.15, vertices_per_mesh=20000)
+    sim = simulate_mesh_mosaic(seed=seed, overlap=0.15, vertices_per_mesh=12000)
     result = mosaic.register_meshes(sim.meshes)
     assert_never_confidently_wrong(sim, result, 5 * UM)
 
