@@ -33,6 +33,9 @@ BLEND_BAND = 0.15  # views within 15 % of the finest footprint are blended in
 BORDER_PX = 2.0  # vertices closer than this to an image edge are not textured by it
 FEATHER_PX = 24.0  # a non-best view's weight tapers to zero over this many pixels at its edge
 ATLAS_WIDTH = 4096
+# views more grazing than ~78 deg from the normal are not used: there a pixel smears a ground
+# strip several times its width
+MIN_COSINE = 0.2
 
 
 @dataclass
@@ -183,11 +186,12 @@ def sample_views(
 ) -> ViewSamples:
     """Project surface points into every view, test visibility, sample the images.
 
-    A point is visible in a view when it is inside the frame (`BORDER_PX`), faces the camera,
-    its pixel's ray comes back through it (a distortion polynomial can fold points far outside
-    the field of view into the frame), and the view's ray-cast depth at the four pixels around
-    it agrees with its distance: nearer at the nearest pixel means occluded, a spread means a
-    depth edge, where bilinear samples would mix two surfaces.
+    A point is visible in a view when it is inside the frame (`BORDER_PX`), faces the camera
+    (incidence cosine above `MIN_COSINE`), its pixel's ray comes back through it (a distortion
+    polynomial can fold points far outside the field of view into the frame), and the view's
+    ray-cast depth at the four pixels around it agrees with its distance: nearer at the
+    nearest pixel means occluded, a spread means a depth edge, where bilinear samples would mix
+    two surfaces.
 
     Parameters
     ----------
@@ -222,7 +226,7 @@ def sample_views(
         distance = np.linalg.norm(ray, axis=1)
         ray /= np.maximum(distance[:, None], 1e-30)
         cosine = -np.einsum("ij,ij->i", ray, normals)
-        cand = np.flatnonzero((edge[:, k] >= BORDER_PX) & (cosine > 0.05))
+        cand = np.flatnonzero((edge[:, k] >= BORDER_PX) & (cosine > MIN_COSINE))
         xi = np.rint(pix[cand, 0]).astype(int)
         yi = np.rint(pix[cand, 1]).astype(int)
         back = depth.rays[yi, xi].astype(np.float64)

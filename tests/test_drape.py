@@ -109,7 +109,7 @@ def test_texture_error_within_2_percent_of_the_dn_range(scene):
     assert textured.sum() > 10_000
     error = np.abs(result.vertex_dn[textured] - sim.true_dn[textured]) / sim.dn_range
     assert np.sqrt(np.mean(error ** 2)) < 0.005
-    assert np.percentile(error, 99.9) <= 0.02, f"max {error.max():.1%}"
+    assert error.max() <= 0.02, f"max {error.max():.1%}"
 
 
 @pytest.mark.slow
