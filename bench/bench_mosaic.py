@@ -150,8 +150,8 @@ def bench_drape(seed, repeats):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 11])
-    parser.add_argument("--drape-seeds", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("--seeds", type=int, nargs="*", default=[1, 11])
+    parser.add_argument("--drape-seeds", type=int, nargs="*", default=[1, 2, 3])
     parser.add_argument("--vertices", type=int, default=100_000)
     args = parser.parse_args()
     import open3d  # noqa: F401  (imported once, outside the timings)
