@@ -186,7 +186,7 @@ def smooth_vertex_normals(vertices: np.ndarray, faces: np.ndarray, passes: int =
 
 
 def prepare_mesh(
-    vertices: np.ndarray, faces: np.ndarray, *, border_band: float = 4.0, seed: int = 0,
+    vertices: np.ndarray, faces: np.ndarray, *, border_band: float = 1.5, seed: int = 0,
     normal_passes: int = 3,
 ) -> MeshCloud:
     """Normals, border band and noise estimate of a mesh (see `MeshCloud`).
