@@ -91,7 +91,7 @@ def test_2x2_mosaic_never_confidently_wrong(mosaics_2x2):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="vertex RMS <= 3 um per mesh is not met at 25 % overlap "
                    "on 20k-vertex meshes: measured 6.1-24.3 um on validation seeds 11-13 (each "
-                   "flagged: the propagated Hessian predicts 4.3-16.2 um); 1.5-8.8 um at 100k "
+                   "flagged: the propagated Hessian predicts 4.3-16.2 um); 1.6-8.6 um at 100k "
                    "vertices (bench/bench_mosaic.py)")
 def test_2x2_mosaic_within_3um(mosaics_2x2):
     errors = [e for sim, result in mosaics_2x2.values() for e in mesh_errors(sim, result)]
