@@ -436,12 +436,15 @@ def _fpfh_start(source: MeshCloud, target: MeshCloud, start: np.ndarray, subset:
         return None
     o3d.utility.random.seed(seed)
     distance = 1.5 * voxel
-    result = reg.registration_ransac_based_on_feature_matching(
-        clouds[0][0], clouds[1][0], clouds[0][1], clouds[1][1], True, distance,
-        reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-         reg.CorrespondenceCheckerBasedOnDistance(distance)],
-        reg.RANSACConvergenceCriteria(200_000, 0.999))
+    # quiet: Open3D warns on stdout when the mutual filter leaves few matches (it then falls
+    # back to all matches, which is what is wanted here)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        result = reg.registration_ransac_based_on_feature_matching(
+            clouds[0][0], clouds[1][0], clouds[0][1], clouds[1][1], True, distance,
+            reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+             reg.CorrespondenceCheckerBasedOnDistance(distance)],
+            reg.RANSACConvergenceCriteria(200_000, 0.999))
     if result.fitness <= 0:
         return None
     return np.asarray(result.transformation) @ start
