@@ -586,7 +586,17 @@ def register_pair(
             similar = abs(summary2["n"] - summary["n"]) < 0.1 * max(summary["n"], summary2["n"])
             if apart > 3 * max(summary["uncertainty"], summary2["uncertainty"]) and similar:
                 flags.append(f"ambiguous: two fits {apart * 1e6:.1f} um apart")
-    method, transform, summary = max(candidates, key=lambda c: (c[2]["n"], -c[2]["rms"]))
+    # the arm bounds how far a mesh can be from its start (both meshes' errors add up to
+    # twice the reach): farther fits are false matches
+    budget = 2.0 * reach_m
+    plausible = [c for c in candidates
+                 if _vertex_distance(c[1], start, source.points[subset]) <= budget]
+    if not plausible:
+        moved = min(_vertex_distance(c[1], start, source.points[subset]) for c in candidates)
+        flags.append(f"every fit moves the mesh {moved * 1e3:.1f} mm from its start, beyond "
+                     f"the start's {budget * 1e3:.0f} mm error budget")
+    method, transform, summary = max(plausible or candidates,
+                                     key=lambda c: (c[2]["n"], -c[2]["rms"]))
     if summary["n"] < MIN_CORRESPONDENCES:
         flags.append(f"only {summary['n']} correspondences")
     if summary["rms"] > 1.5 * noise:

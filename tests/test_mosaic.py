@@ -126,7 +126,7 @@ def test_loop_never_confidently_wrong(loop_mosaics):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="loop closure <= 5 um is not met on 10-mesh loops of "
                    "8k-vertex meshes: measured 3.5, 12.3 and 18.8 um on validation seeds 21-23 "
-                   "(10.9 um on tuning seed 1)")
+                   "(11.7 um on tuning seed 1)")
 def test_loop_closure_within_5um(loop_mosaics):
     closures = [_loop_closure(sim, result) for sim, result in loop_mosaics]
     assert max(closures) <= 5 * UM, f"loop closures {[round(c / UM, 1) for c in closures]} um"
