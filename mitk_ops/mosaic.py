@@ -52,7 +52,6 @@ import numpy as np
 
 from mitk_ops.errors import BadInputError
 from mitk_ops.simulate import rotation_from_rotvec
-from mitk_ops.simulate_mosaic import apply_transform
 
 # Bump when the results change for the same inputs (caches and the catalog key on it).
 ALGORITHM_VERSION = "mosaic-1.0"
@@ -65,6 +64,18 @@ DEFAULT_MAX_UNCERTAINTY_M = 1.5e-6
 MAX_CONDITION = 1e4  # scaled point-to-plane Hessian: beyond this the overlap is degenerate
 MIN_CORRESPONDENCES = 300
 MAX_NORMAL_ANGLE_DEG = 30.0
+
+
+def apply_transform(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` points through a 4x4 (similarity) transform.
+
+    Examples
+    --------
+    >>> t = np.eye(4); t[:3, 3] = [1.0, 0.0, 0.0]
+    >>> apply_transform(t, np.zeros((1, 3))).tolist()
+    [[1.0, 0.0, 0.0]]
+    """
+    return points @ transform[:3, :3].T + transform[:3, 3]
 
 
 @dataclass
@@ -163,6 +174,14 @@ def smooth_vertex_normals(vertices: np.ndarray, faces: np.ndarray, passes: int =
     -------
     normals : (N, 3) float64
         Unit vectors.
+
+    Examples
+    --------
+    >>> from mitk_ops.mesh import grid_triangles
+    >>> gy, gx = np.mgrid[0:5, 0:5] * 1e-4
+    >>> v, f, _ = grid_triangles(np.dstack([gx, gy, np.full_like(gx, 0.07)]))
+    >>> smooth_vertex_normals(v, f)[12].round(6).tolist()  # toward the origin's side
+    [0.0, 0.0, -1.0]
     """
     from scipy.sparse import coo_matrix
 

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mitk_ops.mesh import grid_triangles
+from mitk_ops.mosaic import apply_transform
 from mitk_ops.simulate import MICamera, _sample, make_height_field, rotation_from_rotvec
 from mitk_ops.simulate_stereo import MM
 from mitk_ops.textures import smooth_noise
@@ -110,11 +111,6 @@ def arm_error_transform(
     transform[:3, :3] = (1.0 + scale_error) * rotation
     transform[:3, 3] = centre_m - transform[:3, :3] @ centre_m + shift
     return transform
-
-
-def apply_transform(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """``(N, 3)`` points through a 4x4 (similarity) transform."""
-    return points @ transform[:3, :3].T + transform[:3, 3]
 
 
 def simulate_mesh_mosaic(

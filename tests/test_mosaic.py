@@ -13,12 +13,8 @@ import pytest
 
 from mitk_ops import mosaic
 from mitk_ops.errors import BadInputError
-from mitk_ops.simulate_mosaic import (
-    apply_transform,
-    simulate_mesh_mosaic,
-    terrain_mesh,
-    vertex_rms_error,
-)
+from mitk_ops.mosaic import apply_transform
+from mitk_ops.simulate_mosaic import simulate_mesh_mosaic, terrain_mesh, vertex_rms_error
 
 UM = 1e-6
 
