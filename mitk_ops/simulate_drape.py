@@ -163,7 +163,9 @@ def simulate_drape(
     size_mm : float
         Side of the square terrain patch.
     spacing_mm : float
-        Terrain vertex spacing (Pancam/Navcam stereo: about 0.5-1.5 mm at 1-2 m).
+        Terrain vertex spacing. The real Pancam and Navcam models of tests/data/mer/ are
+        1.56 and 1.50 m from this MI target: 0.43 and 1.22 mm per pixel (their frames in
+        those files point elsewhere, so only the MI model is used to place the terrain).
     boulder_radius_mm : float
         Radius of the boulder, placed in the tilted camera's view.
     image_shape : (int, int)
