@@ -27,6 +27,8 @@ COMMANDS: dict[str, str] = {
     "shadow": "detect and remove the cast shadow in one image (mask, matte, corrected image)",
     "plan": "plan a stack: how many images, and how much compression the downlink can afford",
     "stereo": "stereo pair to disparity, xyz and textured meshes (GLB, PLY, OBJ)",
+    "mesh-register": "register MI stereo meshes into one mosaic (poses.json, mosaic.glb)",
+    "drape": "drape MI images onto a Pancam/Navcam terrain mesh (draped.glb, drape.json)",
     "browse": "serve the MI Browser over a product store",
     "inspect": "print the parsed label record of MER products (and their stacks)",
     "export": "write a stack's registered, de-parallaxed or merged images (made on demand)",
