@@ -417,3 +417,33 @@ def start_embedded_server(*, attempts: int = 2) -> None:
                 ) from exc
             print(f"Prefect's temporary server did not start ({exc}); trying once more",
                   file=sys.stderr)
+
+
+class EmbeddedServerStart:
+    """Prefect's temporary server, started in a thread while the command imports its flows.
+
+    Both take seconds (Prefect alone takes ~2 s to import; the server a few more to boot), so
+    a command that will run a flow in embedded mode starts the server first and waits for it
+    only when the flow is about to run. `wait` gives `start_embedded_server`'s result: the
+    server is up, or its `EmbeddedServerError` is raised.
+    """
+
+    def __init__(self) -> None:
+        import threading
+
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._start, name="mitk-embedded-server",
+                                        daemon=True)
+        self._thread.start()
+
+    def _start(self) -> None:
+        try:
+            start_embedded_server()
+        except BaseException as exc:  # handed to the caller by wait()
+            self._error = exc
+
+    def wait(self) -> None:
+        """Block until the server is up; raise what the start raised."""
+        self._thread.join()
+        if self._error is not None:
+            raise self._error

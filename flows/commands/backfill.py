@@ -14,6 +14,7 @@ from flows.commands.downlink import (
     _store_parameters,
     add_runner_arguments,
     add_store_arguments,
+    begin_server_start,
     print_report,
     run_flow,
 )
@@ -65,9 +66,11 @@ def run(args: argparse.Namespace) -> int:
         raise BadInputError("archive folder not found", args.archive)
     if args.concurrency < 1:
         raise BadInputError(f"--concurrency must be >= 1, got {args.concurrency}")
+    server_start = begin_server_start(args)
     result = run_flow(
         backfill_flow,
         args,
+        server_start=server_start,
         rover=args.rover,
         sols=args.sols,
         archive=str(args.archive.resolve()) if args.archive else None,

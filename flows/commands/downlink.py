@@ -23,6 +23,7 @@ __all__ = [
     "add_store_arguments",
     "add_runner_arguments",
     "run_flow",
+    "begin_server_start",
     "print_report",
     "retry_hint",
     "served_deployment",
@@ -133,9 +134,22 @@ def served_deployment(flow_name: str) -> str | None:
     return name if deployment.status == DeploymentStatus.READY else None
 
 
-def run_flow(flow: Any, args: argparse.Namespace, **parameters: Any) -> FlowRunResult:
+def begin_server_start(args: argparse.Namespace) -> Any:
+    """In embedded mode, start Prefect's temporary server in the background now
+    (`flows.runners.EmbeddedServerStart`); None with a real server. Give it to `run_flow`.
+
+    The runner is checked first: a usage error must not leave a server starting."""
+    from flows.runners import EmbeddedServerStart, check_runner, embedded_server_mode
+
+    check_runner(args.runner)
+    return EmbeddedServerStart() if embedded_server_mode() else None
+
+
+def run_flow(flow: Any, args: argparse.Namespace, *, server_start: Any = None,
+             **parameters: Any) -> FlowRunResult:
     """Run `flow`: as a run of its served deployment when one is up (so the dashboard can
-    Retry it), else in this process on the runner ``args`` ask for.
+    Retry it), else in this process on the runner ``args`` ask for (on the embedded server
+    `server_start` began, if given).
 
     Raises
     ------
@@ -160,7 +174,10 @@ def run_flow(flow: Any, args: argparse.Namespace, **parameters: Any) -> FlowRunR
     if deployment is not None:
         return _run_deployment(deployment, parameters)
     runner = make_task_runner(args.runner, args.workers)
-    start_embedded_server()
+    if server_start is not None:
+        server_start.wait()
+    else:
+        start_embedded_server()
     install_zombie_automation()
     with tags(RUN_TAG):
         state = flow.with_options(task_runner=runner)(**parameters, return_state=True)
@@ -299,10 +316,12 @@ def retry_hint(run: FlowRunResult) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run the downlink flow; returns the exit status."""
-    from flows.downlink import downlink_flow
-
     if not args.inbox.is_dir():
         raise BadInputError("inbox folder not found", args.inbox)
-    result = run_flow(downlink_flow, args, inbox=str(args.inbox.resolve()),
+    server_start = begin_server_start(args)  # boots while the flow's modules import
+    from flows.downlink import downlink_flow
+
+    result = run_flow(downlink_flow, args, server_start=server_start,
+                      inbox=str(args.inbox.resolve()),
                       three_d=args.three_d, **_store_parameters(args))
     return print_report(result, as_json=args.json)

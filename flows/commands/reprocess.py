@@ -8,6 +8,7 @@ from flows.commands.downlink import (
     _store_parameters,
     add_runner_arguments,
     add_store_arguments,
+    begin_server_start,
     print_report,
     run_flow,
 )
@@ -31,7 +32,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the reprocess flow; returns the exit status."""
-    from flows.reprocess import reprocess_stack_flow
     from store.catalog import Catalog
 
     # Unknown stacks and stores are bad input: say so before a flow run is made.
@@ -40,7 +40,11 @@ def run(args: argparse.Namespace) -> int:
             from mitk_ops.errors import BadInputError
 
             raise BadInputError(f"no stack {args.stack_id!r} in the catalog", args.store)
+    server_start = begin_server_start(args)  # boots while the flow's modules import
+    from flows.reprocess import reprocess_stack_flow
+
     result = run_flow(
-        reprocess_stack_flow, args, stack_id=args.stack_id, **_store_parameters(args)
+        reprocess_stack_flow, args, server_start=server_start, stack_id=args.stack_id,
+        **_store_parameters(args),
     )
     return print_report(result, as_json=args.json)
