@@ -40,16 +40,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def load_cameras(path: Path, images: list[Path]) -> dict[str, object]:
     """Camera models from a CAMS.json, by image basename (only those present)."""
-    from flows.commands.stereo import _model_from_json
+    from flows.commands.stereo import _model_from_json, read_cameras_document
 
-    try:
-        document = json.loads(path.read_text())
-    except FileNotFoundError as exc:
-        raise BadInputError("no such file", path) from exc
-    except (OSError, ValueError) as exc:
-        raise BadInputError(f"cannot read camera models ({exc})", path) from exc
-    if not isinstance(document, dict):
-        raise BadInputError("expected a JSON object mapping images to camera models", path)
+    document = read_cameras_document(path)
     return {image.name: _model_from_json(document[image.name], path, image.name)
             for image in images if image.name in document}
 

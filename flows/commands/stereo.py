@@ -87,8 +87,14 @@ def _model_from_json(entry: Any, source: Path, key: str):
         raise BadInputError(f"camera model {key!r} is invalid ({exc})", source) from exc
 
 
-def load_cameras(path: Path, left: Path, right: Path):
-    """The two models from a CAMS.json (by file basename, else ``"left"`` / ``"right"``)."""
+def read_cameras_document(path: Path) -> dict[str, Any]:
+    """A CAMS.json: a JSON object mapping image names (or roles) to camera models.
+
+    Raises
+    ------
+    BadInputError
+        Missing, unreadable, not JSON, or not an object (the message names `path`).
+    """
     try:
         document = json.loads(path.read_text())
     except FileNotFoundError as exc:
@@ -97,6 +103,12 @@ def load_cameras(path: Path, left: Path, right: Path):
         raise BadInputError(f"cannot read camera models ({exc})", path) from exc
     if not isinstance(document, dict):
         raise BadInputError("expected a JSON object mapping images to camera models", path)
+    return document
+
+
+def load_cameras(path: Path, left: Path, right: Path):
+    """The two models from a CAMS.json (by file basename, else ``"left"`` / ``"right"``)."""
+    document = read_cameras_document(path)
     models = []
     for image, side in ((left, "left"), (right, "right")):
         key = image.name if image.name in document else side
