@@ -235,7 +235,10 @@ def test_a_stored_product_resent_with_other_content_is_quarantined_not_overwritt
     assert "is already in stack" in clash.reason and "with different content" in clash.reason
     raw = next(store.rglob(f"*/raw/{victim.name}"))
     assert sha256_file(raw) != sha256_file(victim)
-    assert {k: v for k, v in snapshot(store).items() if not k.startswith("quarantine/")} == before
+    def products(snap):  # the quarantine's own notes are rewritten on every run
+        return {k: v for k, v in snap.items() if not k.startswith("quarantine/")}
+
+    assert products(snapshot(store)) == products(before)
 
 
 def test_missing_or_changed_product_is_recomputed_not_trusted(downlink, tmp_path):
