@@ -37,7 +37,7 @@ COMMANDS: dict[str, str] = {
     "backfill": "reprocess a rover's old sols (missing, failed or stale ones)",
     "reprocess": "reprocess one stack of the store (after a fix, or when stale)",
     "status": "show the catalog: sols and stacks with their status",
-    "serve": "serve the daily downlink, backfill and reprocess deployments",
+    "serve": "serve the daily and on-demand downlink, backfill and reprocess deployments",
 }
 
 

@@ -4,6 +4,7 @@ The store and inbox default to ``$MITK_STORE`` and ``$MITK_INBOX`` (as in
 ``deployments/prefect.yaml``), so a service runs plain ``mitk serve``.
 
 Registers ``downlink/daily-downlink`` (cron, default every day at 06:00 UTC),
+``downlink/on-demand`` (where ``mitk downlink INBOX`` submits its runs while this serves),
 ``backfill/backfill`` and ``reprocess-stack/reprocess-stack`` with the Prefect API and runs
 their flow runs in this process until interrupted. With a real server (``prefect server
 start``, ``PREFECT_API_URL``) they show in the dashboard, where Run and Retry work;
