@@ -46,14 +46,14 @@ def detect_shadows(stack: IngestedStack, store: StoreSettings) -> ShadowProducts
     """
     from mitk_ops.process import compensate_shadows
 
-    limit_threads()
+    threads = limit_threads()  # images are checked at once, like register's and parallax's
     digest = step_digest("shadow", {"stack": stack})
     catalog = open_catalog(store)
     paths = stack_paths(store, stack.rover, stack.sol, stack.stack_id)
     images: list[ShadowImage] = []
     with step_status(catalog, stack.stack_id, "shadow", digest), Timer() as timer:
         found = compensate_shadows(
-            [load_image(store.root_path / raw.data.path) for raw in stack.raw]
+            [load_image(store.root_path / raw.data.path) for raw in stack.raw], workers=threads
         )
         for raw, result, corrected, weights in zip(
             stack.raw, found.results, found.images, found.weights, strict=True
