@@ -20,7 +20,6 @@ import mitk_ops.merge
 import mitk_ops.parallax
 import mitk_ops.process
 import mitk_ops.register
-import mitk_ops.shadow
 import tasks.merge
 import tasks.publish
 from flows.backfill import backfill_flow
@@ -120,7 +119,7 @@ def counters(monkeypatch):
 
         monkeypatch.setattr(module, attribute, wrapper)
 
-    counted("shadow", mitk_ops.shadow, "remove_shadow")
+    counted("shadow", mitk_ops.process, "compensate_shadows")  # once per stack
     counted("register", mitk_ops.register, "register_stack")
     counted("parallax", mitk_ops.process, "estimate_stack_parallax")
     counted("merge", mitk_ops.process, "focal_section_merge")
