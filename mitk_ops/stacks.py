@@ -172,6 +172,11 @@ def _group_key(record: ProductRecord) -> tuple:
     return (record.rover, record.sol, record.camera, record.sequence_id, record.filter, frame)
 
 
+def _stack_order(stack: StackRecord) -> tuple:
+    """Sort key of sorted stacks: rover, sol, then the clock of the first image."""
+    return (stack.rover or "", stack.sol or 0, min(r.sclk for r in stack.records))
+
+
 def sort_downlink(
     records: Iterable[ProductRecord],
 ) -> tuple[list[StackRecord], list[QuarantineEntry]]:
@@ -222,7 +227,7 @@ def sort_downlink(
     for record in usable:
         groups[_group_key(record)].append(record)
     stacks = [stack for group in groups.values() for stack in _sort_group(group)]
-    stacks.sort(key=lambda s: (s.rover or "", s.sol or 0, min(r.sclk for r in s.records)))
+    stacks.sort(key=_stack_order)
     return stacks, quarantine
 
 
@@ -308,11 +313,16 @@ def join_stored_stacks(
                 ))
             else:
                 arrived.append(record)
-    # a file that was stored before counts once, by its new path (a rerun, a re-send)
+    # a file that was stored before counts once, by its new path (a rerun, a re-send); only
+    # the groups this downlink touches are sorted again
     arrived_hashes = {r.sha256 for r in arrived}
     groups: dict[tuple, list[ProductRecord]] = defaultdict(list)
-    for record in arrived + [r for r in earlier if r.sha256 not in arrived_hashes]:
+    for record in arrived:
         groups[_group_key(record)].append(record)
+    for record in earlier:
+        key = _group_key(record)
+        if key in groups and record.sha256 not in arrived_hashes:
+            groups[key].append(record)
     stacks: list[StackRecord] = []
     grown: dict[str, int] = {}
     for records in groups.values():
@@ -325,7 +335,7 @@ def join_stored_stacks(
                 if len(stack.records) != size_of[owners[0]] or len(owners) > 1:
                     grown[owners[0]] = size_of[owners[0]]
             stacks.append(stack)
-    stacks.sort(key=lambda s: (s.rover or "", s.sol or 0, min(r.sclk for r in s.records)))
+    stacks.sort(key=_stack_order)
     return JoinedStacks(stacks + passthrough, grown, quarantine)
 
 
