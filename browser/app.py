@@ -36,7 +36,7 @@ from store.layout import (
     QUARANTINE_DIR,
     ROVERS,
     StackPaths,
-    held_dir,
+    held_images,
     parse_sol_dirname,
     sol_dirname,
     validate_stack_id,
@@ -382,11 +382,8 @@ def create_app(store_root: str | Path, *, catalog: Catalog | None = None) -> Fas
                 name = "thumbnail" if "thumbnail" in index.files else "merged"
                 thumb = preview_url(paths, index, name) if name in index.files else None
             cards.append({"stack": stack, "thumbnail": thumb})
-        held = held_dir(root, rover, sol_n)
-        held_images = sorted(
-            p.name for p in held.iterdir() if p.suffix.lower() == ".img"
-        ) if held.is_dir() else []
-        context = {"rover": rover, "sol": summary, "cards": cards, "held": held_images,
+        held = [p.name for p in held_images(root, rover, sol_n)]
+        context = {"rover": rover, "sol": summary, "cards": cards, "held": held,
                    "n_quarantined": len(_quarantine_notes(root))}
         return templates.TemplateResponse(request, "sol.html", context)
 

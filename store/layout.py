@@ -18,6 +18,7 @@ __all__ = [
     "QUARANTINE_DIR",
     "HELD_DIR",
     "held_dir",
+    "held_images",
     "StackPaths",
     "validate_rover",
     "validate_sol",
@@ -72,6 +73,14 @@ def validate_stack_id(stack_id: str) -> str:
 def held_dir(root: str | Path, rover: str, sol: int) -> Path:
     """Folder of the images held for `rover`'s `sol` (`HELD_DIR`)."""
     return Path(root) / validate_rover(rover) / sol_dirname(validate_sol(sol)) / HELD_DIR
+
+
+def held_images(root: str | Path, rover: str, sol: int) -> list[Path]:
+    """The data files (``.IMG``) held for `rover`'s `sol` (`HELD_DIR`), by name."""
+    folder = held_dir(root, rover, sol)
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() == ".img")
 
 
 def sol_dirname(sol: int) -> str:

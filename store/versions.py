@@ -89,7 +89,7 @@ def supersede_current_version(
     if not current:
         return None
     number = len(list_versions(paths)) + 1
-    target = paths.versions / f"v{number}"
+    target = version_dir(paths, number)
     target.mkdir(parents=True, exist_ok=True)
     for entry in current:
         os.replace(entry, target / entry.name)

@@ -31,7 +31,7 @@ from schemas.pipeline import (
 from schemas.products import StackRecord
 from schemas.provenance import InputRef, Provenance
 from store.atomic import encode_json, sha256_bytes, sha256_file
-from store.layout import held_dir
+from store.layout import StackPaths, held_dir, held_images
 from store.manifest import write_product
 from tasks.cache import cache_key_fn, step_digest
 from tasks.common import (
@@ -166,14 +166,18 @@ def stored_stacks(store: StoreSettings, sols: list[tuple[str, int]]) -> list[Sta
     for rover, sol in sols:
         for summary in catalog.stacks(rover, sol):
             try:
-                job = job_from_store(store, rover, sol, summary.stack_id)
+                job, paths = stored_job(store, rover, sol, summary.stack_id)
             except BadInputError:
-                continue  # never fully ingested: nothing to join
-            records = [read_product(m.path, labels_only=True)[1] for m in job.members]
+                continue  # never ingested: nothing to join
+            raw = [paths.raw / m.name for m in job.members]
+            if not all(p.is_file() for p in raw):
+                continue  # an interrupted ingest: its stack is redone from its inbox
+            # read_product hashes each file: the records carry what the store holds now
+            records = [read_product(p, labels_only=True)[1] for p in raw]
             out.append(StackRecord(
                 stack_id=job.stack_id, rover=rover, sol=sol, kind=job.kind,
                 camera=job.camera, sequence_id=job.sequence_id,
-                members=[m.path for m in job.members], records=records,
+                members=[str(p) for p in raw], records=records,
                 reference=job.reference, axis_distance_mm=job.axis_distance_mm,
             ))
     return out
@@ -183,13 +187,8 @@ def held_products(store: StoreSettings, sols: list[tuple[str, int]]) -> list[Any
     """Records of the products held for `sols` (`hold_single`): lone images of a sequence."""
     from mitk_ops.pds import read_product
 
-    out = []
-    for rover, sol in sols:
-        folder = held_dir(store.root_path, rover, sol)
-        if folder.is_dir():
-            data = sorted(p for p in folder.iterdir() if p.suffix.lower() == ".img")
-            out += [read_product(p, labels_only=True)[1] for p in data]
-    return out
+    return [read_product(p, labels_only=True)[1]
+            for rover, sol in sols for p in held_images(store.root_path, rover, sol)]
 
 
 @task(name="hold-single", persist_result=False, retries=2, retry_delay_seconds=[2, 10],
@@ -235,8 +234,8 @@ def scan_inbox(inbox: str, three_d: bool = True, store: StoreSettings | None = N
     stacks, quarantine = scan_downlink(folder)
     notes: list[str] = []
     grown: dict[str, int] = {}
-    if store is not None:
-        sols = sorted({(s.rover, s.sol) for s in stacks if s.rover and s.sol is not None})
+    sols = sorted({(s.rover, s.sol) for s in stacks if s.rover is not None and s.sol is not None})
+    if store is not None:  # joining regroups within a sol: the sols stay the same
         joined = join_stored_stacks(stacks, stored_stacks(store, sols), held_products(store, sols))
         stacks, grown = joined.stacks, joined.grown
         quarantine = sorted(quarantine + joined.quarantine, key=lambda q: q.path)
@@ -246,7 +245,6 @@ def scan_inbox(inbox: str, three_d: bool = True, store: StoreSettings | None = N
             notes.append(f"{job.stack_id}: {len(job.members) - grown[job.stack_id]} late "
                          f"image(s) joined the {grown[job.stack_id]} stored: now "
                          f"{len(job.members)} images, reprocessed")
-    sols = sorted({(s.rover, s.sol) for s in stacks if s.rover is not None and s.sol is not None})
     logger = task_logger()
     for entry in quarantine:
         logger.warning("quarantined %s: %s", entry.path, entry.reason)
@@ -339,7 +337,7 @@ def ingest_stack(job: StackJob, store: StoreSettings) -> IngestedStack:
     )
 
 
-def _supersede_if_grown(paths: Any, job: StackJob) -> None:
+def _supersede_if_grown(paths: StackPaths, job: StackJob) -> None:
     """Keep the products of the stack's earlier members as a superseded version
     (`store.versions`) when the job's members are not the ones they were made from."""
     from store.versions import supersede_current_version
@@ -366,6 +364,24 @@ def _read_checked(path: str, sha256: str | None) -> bytes:
     return data
 
 
+def stored_job(
+    store: StoreSettings, rover: str, sol: int, stack_id: str
+) -> tuple[StackJob, StackPaths]:
+    """The job a stack was ingested with (its ``stack.json``, member paths as ingested) and
+    the stack's `StackPaths`.
+
+    Raises
+    ------
+    BadInputError
+        If the stack has no ``stack.json``.
+    """
+    paths = stack_paths(store, rover, sol, stack_id)
+    record = paths.dir / STACK_RECORD
+    if not record.is_file():
+        raise BadInputError("no stack.json: the stack was never ingested here", paths.dir)
+    return StackJob.model_validate_json(record.read_bytes()), paths
+
+
 def job_from_store(store: StoreSettings, rover: str, sol: int, stack_id: str) -> StackJob:
     """Rebuild a stack's job from the store: its ``stack.json`` and the ``raw/`` copies.
 
@@ -377,11 +393,7 @@ def job_from_store(store: StoreSettings, rover: str, sol: int, stack_id: str) ->
     BadInputError
         If the stack has no ``stack.json`` or a raw copy is missing.
     """
-    paths = stack_paths(store, rover, sol, stack_id)
-    record = paths.dir / STACK_RECORD
-    if not record.is_file():
-        raise BadInputError("no stack.json: the stack was never ingested here", paths.dir)
-    job = StackJob.model_validate_json(record.read_bytes())
+    job, paths = stored_job(store, rover, sol, stack_id)
     members = []
     for member in job.members:
         data = paths.raw / member.name
