@@ -278,7 +278,7 @@ class Catalog:
     # -- locks --------------------------------------------------------------------------
     def try_lock_stack(
         self, stack_id: str, owner: str, *, stale_after_s: float = STACK_LOCK_STALE_S
-    ) -> tuple[bool, str | None]:
+    ) -> tuple[bool, str]:
         """Take the processing lock of `stack_id` for `owner` unless someone else holds it.
 
         A lock not refreshed for `stale_after_s` seconds belongs to a run that died
@@ -287,13 +287,12 @@ class Catalog:
         Returns
         -------
         acquired : bool
-        holder : str or None
-            Who holds it now (the other owner when not acquired; `owner` when taken over or
-            acquired; None never).
+        holder : str
+            Who holds it now: `owner` when acquired (or taken over), else the other owner.
         """
         validate_stack_id(stack_id)
 
-        def work(session: Session) -> tuple[bool, str | None]:
+        def work(session: Session) -> tuple[bool, str]:
             row = session.get(_LockRow, stack_id)
             now = _now()
             if row is not None and row.owner != owner:

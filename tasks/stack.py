@@ -207,7 +207,7 @@ def hold_stack_lock(steps: _Steps, logger: Any) -> None:
         acquired, holder = steps.catalog.try_lock_stack(stack_id, owner)
         if acquired:
             break
-        if holder is not None and _owner_finished(holder):
+        if _owner_finished(holder):
             logger.warning("stack %s: taking over the lock of run %s, which has ended",
                            stack_id, holder)
             steps.catalog.try_lock_stack(stack_id, owner, stale_after_s=0.0)
@@ -247,17 +247,16 @@ def process_stack(
     started = time.perf_counter()
     steps = _Steps(job, store, force)
     logger = task_logger()
-    stack_dir = StackPaths(store.root_path, job.rover, job.sol, job.stack_id).dir
     hold_stack_lock(steps, logger)
     try:
-        return _process_locked(steps, job, store, params, started, logger, stack_dir)
+        return _process_locked(steps, job, store, params, started, logger)
     finally:
         steps.catalog.unlock_stack(job.stack_id, steps.lock_owner)
 
 
 def _process_locked(steps: _Steps, job: StackJob, store: StoreSettings,
-                    params: PipelineParameters, started: float, logger: Any,
-                    stack_dir: Path) -> StackOutcome:
+                    params: PipelineParameters, started: float, logger: Any) -> StackOutcome:
+    stack_dir = StackPaths(store.root_path, job.rover, job.sol, job.stack_id).dir
     for path in remove_stale_temp_files(stack_dir):
         logger.warning("removed %s, left by an interrupted write", path)
     try:

@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
     """Simulate, process, report; returns the exit status."""
     from flows.commands.downlink import FlowRunResult, print_report
     from flows.demo import run_demo
-    from flows.runners import check_runner, embedded_server_mode
+    from flows.runners import check_runner
     from store.catalog import Catalog
 
     if args.sols < 1 or args.stacks < 1 or args.images < 2:
@@ -102,10 +102,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
     )
     report = state.result(raise_on_failure=False)
-    mode = "embedded" if embedded_server_mode() else "in-process"
-    status = print_report(
-        FlowRunResult(state, report, str(state.state_details.flow_run_id), mode)
-    )
+    status = print_report(FlowRunResult.of_local_run(state, report))
     print()
     with Catalog(store, create=False) as catalog:
         for rover in catalog.rovers():

@@ -113,6 +113,14 @@ class FlowRunResult:
     #: deployment served) or "embedded" (no dashboard at all)
     mode: str
 
+    @classmethod
+    def of_local_run(cls, state: Any, report: Any) -> FlowRunResult:
+        """A flow run made in this process: "embedded" or "in-process" by the server."""
+        from flows.runners import embedded_server_mode
+
+        mode = "embedded" if embedded_server_mode() else "in-process"
+        return cls(state, report, str(state.state_details.flow_run_id), mode)
+
 
 def served_deployment(flow_name: str) -> str | None:
     """The deployment of `flow_name` that a serving process (``mitk serve``) or a work pool's
@@ -162,7 +170,6 @@ def run_flow(flow: Any, args: argparse.Namespace, *, server_start: Any = None,
     from flows.automations import RUN_TAG
     from flows.runners import (
         check_runner,
-        embedded_server_mode,
         install_zombie_automation,
         make_task_runner,
         settle_embedded_run,
@@ -185,8 +192,7 @@ def run_flow(flow: Any, args: argparse.Namespace, *, server_start: Any = None,
     result = state.result(raise_on_failure=False)
     if isinstance(result, BadInputError):
         raise result
-    mode = "embedded" if embedded_server_mode() else "in-process"
-    return FlowRunResult(state, result, str(state.state_details.flow_run_id), mode)
+    return FlowRunResult.of_local_run(state, result)
 
 
 def _run_deployment(name: str, parameters: dict[str, Any]) -> FlowRunResult:
