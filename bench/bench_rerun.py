@@ -2,9 +2,10 @@
 
 Writes the demo's downlink (default 5 stacks of 4 images at 512x512, one shadowed, plus the
 corrupt file), then runs ``mitk downlink INBOX --store STORE`` in its own process on Prefect's
-temporary (embedded) server three times: the first run computes everything, the next two find
-every step cached. Prints each wall time, the rerun/first ratio (target <= 25 %), and whether
-any run printed a traceback (target: none).
+temporary (embedded) server: the first run computes everything; an unchanged rerun is then
+recognised before Prefect starts (`flows.unchanged`); and, with that record removed, a rerun
+through the flow finds every step cached. Prints each wall time, the rerun/first ratios
+(target <= 25 %), and whether any run printed a traceback (target: none).
 
     .venv/bin/python bench/bench_rerun.py [--stacks 5] [--images 4] [--binning 2]
 """
@@ -33,6 +34,7 @@ def main() -> None:
     args = parser.parse_args()
 
     from flows.demo import write_demo_downlink
+    from flows.unchanged import UNCHANGED_RECORD
 
     with tempfile.TemporaryDirectory(prefix="mitk-bench-rerun-") as tmp:
         root = Path(tmp)
@@ -45,19 +47,27 @@ def main() -> None:
         # a first start of Prefect on a fresh home migrates its database: not what ops wait for
         warm = "from prefect import flow\n@flow\ndef warm():\n    return 1\nwarm()\n"
         subprocess.run([sys.executable, "-c", warm], env=env, capture_output=True)
-        times, tracebacks = [], 0
-        for k in range(1 + args.reruns):
+        record = root / "store" / UNCHANGED_RECORD
+        times: dict[str, list[float]] = {"first": [], "unchanged": [], "flow": []}
+        tracebacks = 0
+        kinds = ["first"] + ["unchanged", "flow"] * args.reruns
+        for kind in kinds:
+            if kind == "flow":
+                record.unlink()  # the caches stay: a rerun through the flow, every step cached
             t0 = time.perf_counter()
             run = subprocess.run(argv, env=env, capture_output=True, text=True)
-            times.append(time.perf_counter() - t0)
+            times[kind].append(time.perf_counter() - t0)
             tracebacks += run.stderr.count("Traceback")
             assert run.returncode == 0, run.stderr[-2000:]
-            what = "first run" if k == 0 else f"rerun {k}"
-            cached = run.stdout.count("all cached")
-            print(f"{what:10s} {times[-1]:6.1f} s  ({cached} of {args.stacks} stacks all cached)")
-        rerun = statistics.median(times[1:])
-        print(f"rerun / first run: {rerun / times[0]:.0%} (target <= 25 %); "
-              f"tracebacks printed: {tracebacks} (target 0)")
+            done = run.stdout.count("all cached") + run.stdout.count("images; up to date")
+            print(f"{kind:10s} {times[kind][-1]:6.1f} s  ({done} of {args.stacks} stacks "
+                  "cached or up to date)")
+        first = times["first"][0]
+        for kind, what in (("unchanged", "unchanged rerun (no flow run)"),
+                           ("flow", "rerun through the flow, all cached")):
+            print(f"{what} / first run: {statistics.median(times[kind]) / first:.0%} "
+                  "(target <= 25 %)")
+        print(f"tracebacks printed: {tracebacks} (target 0)")
 
 
 if __name__ == "__main__":

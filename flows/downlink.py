@@ -37,7 +37,7 @@ from schemas.pipeline import (
 )
 from schemas.products import QuarantineEntry
 from store.atomic import encode_json, sha256_file, write_bytes_atomic
-from store.layout import QUARANTINE_DIR
+from store.layout import QUARANTINE_DIR, REPORTS_DIR
 from tasks.common import open_catalog, short_error
 from tasks.ingest import hold_single, scan_inbox
 from tasks.stack import StackFailedError, process_stack
@@ -57,7 +57,6 @@ __all__ = [
 #: Back-off before each retry of a step after a transient error, s (comma-separated):
 #: the number of values is the number of retries. Default "2,10".
 RETRY_DELAYS_ENV = "MITK_RETRY_DELAYS"
-REPORTS_DIR = "reports"
 _MESSAGE_LIMIT = 2000
 
 

@@ -17,6 +17,7 @@ __all__ = [
     "CATALOG_FILENAME",
     "QUARANTINE_DIR",
     "HELD_DIR",
+    "REPORTS_DIR",
     "held_dir",
     "held_images",
     "StackPaths",
@@ -35,6 +36,8 @@ QUARANTINE_DIR = "quarantine"
 #: ``<store>/<rover>/sol<NNNN>/_held/``: lone images kept until the rest of their stack
 #: arrives (not a valid stack id, so it never collides with a stack's folder).
 HELD_DIR = "_held"
+#: ``<store>/reports/``: the report of every pipeline run, ``<UTC stamp>-<flow>.json``.
+REPORTS_DIR = "reports"
 
 # Letters, digits, '.', '_', '-'; starting with a letter or digit so that no id is hidden
 # ('.x'), relative ('..') or taken for an option ('-x') by a shell tool.

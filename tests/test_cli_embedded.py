@@ -2,6 +2,7 @@
 
 A successful run must look successful: exit 0 and not one traceback on the console, first run
 and cached rerun alike (the temporary server is stopped at exit, after it has recorded the run).
+A rerun with nothing changed since a clean run prints that run's report and starts no server.
 """
 
 from __future__ import annotations
@@ -31,6 +32,14 @@ def test_successful_runs_print_no_traceback(tmp_path):
     rerun = mitk("downlink", str(store / "demo-inbox"), "--store", str(store), env=env)
     assert rerun.returncode == 0, rerun.stderr
     assert rerun.stdout.count("all cached") == 4
-    for run in (first, rerun):
+    # nothing changed since that clean run: its report again, without a flow run
+    reports = sorted((store / "reports").glob("*-downlink.json"))
+    unchanged = mitk("downlink", str(store / "demo-inbox"), "--store", str(store), env=env)
+    assert unchanged.returncode == 0, unchanged.stderr
+    assert unchanged.stdout.startswith("nothing changed since flow run")
+    assert unchanged.stdout.count("images; up to date") == 4
+    assert "temporary server" not in unchanged.stderr
+    assert sorted((store / "reports").glob("*-downlink.json")) == reports
+    for run in (first, rerun, unchanged):
         assert "Traceback" not in run.stderr, run.stderr
         assert "Error flushing" not in run.stderr, run.stderr

@@ -236,8 +236,8 @@ def flow_run_url(flow_run_id: Any) -> str:
 
 def find_report(store: Path, flow_run_id: str) -> Any:
     """The run report a flow run wrote to ``STORE/reports/`` (None if it wrote none)."""
-    from flows.downlink import REPORTS_DIR
     from schemas.pipeline import RunReport
+    from store.layout import REPORTS_DIR
 
     for path in sorted((store / REPORTS_DIR).glob("*.json"), reverse=True):
         try:
@@ -271,12 +271,22 @@ def print_report(run: FlowRunResult, *, as_json: bool = False) -> int:
     if as_json:
         print(report.model_dump_json(indent=2))
         return 0 if state.is_completed() else 1
+    _print_report_body(report)
+    if report.failed:
+        print(retry_hint(run), file=sys.stderr)
+    return 0 if state.is_completed() else 1
+
+
+def _print_report_body(report: Any, *, unchanged: bool = False) -> None:
+    """The report's lines; `unchanged`: for a rerun that made no flow run (no time, no work)."""
     where = f"{report.inbox} -> " if report.inbox else ""
-    print(f"{report.flow} {where}{report.store}: {report.summary_line()} in {report.wall_s:.1f} s")
+    took = "" if unchanged else f" in {report.wall_s:.1f} s"
+    print(f"{report.flow} {where}{report.store}: {report.summary_line()}{took}")
     for s in report.stacks:
         if s.status == "done":
             computed = [k for k, v in s.steps.items() if v == "computed"]
             work = "computed " + ", ".join(computed) if computed else "all cached"
+            work = "up to date" if unchanged else work
             gain = f", sharpness gain {s.sharpness_gain:.2f}" if s.sharpness_gain else ""
             print(
                 f"  done    {s.rover} sol {s.sol}  {s.stack_id}  ({s.n_images} images; "
@@ -295,9 +305,6 @@ def print_report(run: FlowRunResult, *, as_json: bool = False) -> int:
         print(f"  not processed {s.stack_id} ({s.kind}): {s.reason}")
     for note in report.notes:
         print(f"  note: {note}")
-    if report.failed:
-        print(retry_hint(run), file=sys.stderr)
-    return 0 if state.is_completed() else 1
 
 
 def retry_hint(run: FlowRunResult) -> str:
@@ -321,13 +328,42 @@ def retry_hint(run: FlowRunResult) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run the downlink flow; returns the exit status."""
+    """Run the downlink flow; returns the exit status.
+
+    In embedded mode an unchanged rerun (`flows.unchanged`) prints the last clean run's
+    report without starting Prefect."""
+    from flows.runners import check_runner, embedded_server_mode
+    from flows.unchanged import record_unchanged_state, unchanged_report
+    from schemas.pipeline import RunReport
+
     if not args.inbox.is_dir():
         raise BadInputError("inbox folder not found", args.inbox)
+    inbox, store = args.inbox.resolve(), args.store.resolve()
+    parameters = dict(inbox=str(inbox), three_d=args.three_d, **_store_parameters(args))
+    check_runner(args.runner)
+    if embedded_server_mode() and not args.force:
+        last = unchanged_report(store, inbox, parameters)
+        if last is not None:
+            return print_unchanged(last, as_json=args.json)
     server_start = begin_server_start(args)  # boots while the flow's modules import
     from flows.downlink import downlink_flow
 
-    result = run_flow(downlink_flow, args, server_start=server_start,
-                      inbox=str(args.inbox.resolve()),
-                      three_d=args.three_d, **_store_parameters(args))
-    return print_report(result, as_json=args.json)
+    result = run_flow(downlink_flow, args, server_start=server_start, **parameters)
+    status = print_report(result, as_json=args.json)
+    if status == 0 and isinstance(result.report, RunReport) and not result.report.failed:
+        record_unchanged_state(store, inbox, parameters, result.report)
+    return status
+
+
+def print_unchanged(report: Any, *, as_json: bool = False) -> int:
+    """Print the report of the last clean run, which an unchanged rerun would repeat."""
+    when = report.started_at.strftime("%Y-%m-%d %H:%M:%S UTC")
+    line = (f"nothing changed since flow run {report.flow_run_id} ({when}): every product is "
+            "up to date, no flow run made (--force runs the flow)")
+    if as_json:
+        unchanged = report.model_copy(update={"notes": [*report.notes, line]})
+        print(unchanged.model_dump_json(indent=2))
+        return 0
+    print(line)
+    _print_report_body(report, unchanged=True)
+    return 0
