@@ -570,8 +570,6 @@ class CAHVORE(CAHVOR):
         return {**super()._vectors(), "E": self.E.tolist(), "T": self.T, "P": self.P}
 
 
-CameraModel = CAHV  # the common base class of the three models
-
 _CLASSES: dict[str, type[CAHV]] = {"CAHV": CAHV, "CAHVOR": CAHVOR, "CAHVORE": CAHVORE}
 
 

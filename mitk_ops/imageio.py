@@ -18,6 +18,7 @@ import numpy as np
 import tifffile
 
 from mitk_ops.errors import BadInputError
+from mitk_ops.mi import MI_MAX_DN
 
 PDS_SUFFIXES = (".img", ".lbl")  # a detached label stands for its product
 TIFF_SUFFIXES = (".tif", ".tiff")
@@ -230,7 +231,7 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
     atomic_write_bytes(path, encoded.tobytes())
 
 
-def to_uint16_dn(image: np.ndarray, max_dn: int = 4095) -> np.ndarray:
+def to_uint16_dn(image: np.ndarray, max_dn: int = MI_MAX_DN) -> np.ndarray:
     """Round a float DN image to uint16, clipped to ``0..max_dn`` (12-bit MI data by default)."""
     return np.clip(np.rint(image), 0, max_dn).astype(np.uint16)
 

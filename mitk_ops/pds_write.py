@@ -23,6 +23,7 @@ from pvl.collections import PVLGroup, PVLModule, PVLObject, Quantity
 from mitk_ops import names
 from mitk_ops.camera import CAHV, CAHVOR
 from mitk_ops.imageio import atomic_write_bytes, write_png
+from mitk_ops.mi import MI_MAX_DN
 from schemas.products import MODEL_VECTORS, CameraModelRecord
 
 _HOST_OF = {"opportunity": "MER1", "spirit": "MER2", "sim": "SIM"}
@@ -52,7 +53,6 @@ _IDD_JOINTS = ["AZIMUTH", "ELEVATION", "ELBOW", "WRIST", "TURRET"]
 # The real MI's radial distortion (Opportunity sol 5104 label) for MI-like synthetic models.
 MI_RADIAL = (0.001715, 0.070042, -0.724357)
 MI_FOCAL_PX = 2370.0
-MI_WORKING_DISTANCE_M = 0.07
 
 
 def _family(instrument: str) -> tuple[str, str]:
@@ -113,7 +113,7 @@ def write_product(
     idd_joint_angles: Any = None,
     solar_elevation_deg: float | None = None,
     sample_type: str = "MSB_INTEGER",
-    sample_bit_mask: int | None = 4095,
+    sample_bit_mask: int | None = MI_MAX_DN,
     detached: bool = False,
     label_path: str | Path | None = None,
     product_id: str | None = None,

@@ -36,9 +36,9 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from mitk_ops.errors import BadInputError
-from mitk_ops.simulate import MI_SHAPE, MICamera
+from mitk_ops.mi import MI_BITS_PER_PIXEL, MI_SHAPE
+from mitk_ops.simulate import MICamera
 
-MI_BITS_PER_PIXEL = 12  # uncompressed MI frames
 DEFAULT_BLUR_DIAMETER_PX = 1.0
 DEFAULT_PLACEMENT_ERROR_MM = 1.0
 DEFAULT_STEP_ERROR_MM = 0.2

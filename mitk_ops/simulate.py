@@ -19,22 +19,19 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from mitk_ops.mi import (
+    MI_CENTER_X_PX,
+    MI_CENTER_Y_PX,
+    MI_F_NUMBER,
+    MI_FOCAL_X_PX,
+    MI_FOCAL_Y_PX,
+    MI_LENS_FOCAL_MM,
+    MI_MAX_DN,
+    MI_PIXEL_PITCH_MM,
+    MI_SHAPE,
+)
 from mitk_ops.pyramid import outside_image
 from mitk_ops.textures import TEXTURES, add_specular_spots, make_named_texture, smooth_noise
-
-# Linear part of the real MI CAHVOR model (tests/data/mer/1m581290805ilfd2fcp2907m2m1.img.lbl):
-# hs = |A x H|, vs = |A x V|, hc = A.H, vc = A.V. Checked against the label in the tests.
-MI_FOCAL_X_PX = 2369.77
-MI_FOCAL_Y_PX = 2367.21
-MI_CENTER_X_PX = 528.69
-MI_CENTER_Y_PX = 521.69
-MI_SHAPE = (1024, 1024)
-# MI optics (Herkenhoff et al. 2003): 20.2 mm focal length, f/15, 12 um CCD pixels. With the
-# CAHVOR image distance of 2370 px = 28.4 mm the thin lens focuses at ~69.8 mm.
-MI_LENS_FOCAL_MM = 20.2
-MI_F_NUMBER = 15.0
-MI_PIXEL_PITCH_MM = 0.012
-MI_MAX_DN = 4095
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,6 @@ import os
 import sqlite3
 import threading
 import time
-import traceback
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -207,8 +206,3 @@ class Timer:
 
     def __exit__(self, *exc: object) -> None:
         self.elapsed = time.perf_counter() - self._start
-
-
-def format_traceback(exc: BaseException) -> str:
-    """The last frames of `exc`'s traceback (for logs, not for the catalog)."""
-    return "".join(traceback.format_exception(exc, limit=-3))

@@ -61,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from mitk_ops.imageio import atomic_write_bytes, write_npy, write_tiff
+    from mitk_ops.mi import MI_MAX_DN
     from mitk_ops.process import process_stack
     from mitk_ops.register import registration_document
     from mitk_ops.stackio import load_stack
@@ -85,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
     )
     warn_untrusted(progress, stack.names, result.reasons(), "left out of the merge")
     # 12-bit data stay 12-bit; deeper inputs keep their range
-    top = max(4095.0, max(float(im.max()) for im in stack.images))
+    top = max(float(MI_MAX_DN), max(float(im.max()) for im in stack.images))
     merged = np.clip(np.rint(result.merge.merged), 0, top).astype(np.uint16)
     # nothing is written until everything is computed
     write_tiff(args.out, merged)

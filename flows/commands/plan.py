@@ -140,6 +140,7 @@ def _target(args: argparse.Namespace):
 
 def _stack_options(args: argparse.Namespace) -> dict:
     from mitk_ops import planning
+    from mitk_ops.mi import MI_BITS_PER_PIXEL
 
     return {
         "probability": args.probability,
@@ -153,7 +154,7 @@ def _stack_options(args: argparse.Namespace) -> dict:
         "step_error_mm": planning.DEFAULT_STEP_ERROR_MM
         if args.step_error_mm is None
         else args.step_error_mm,
-        "bits_per_pixel": planning.MI_BITS_PER_PIXEL
+        "bits_per_pixel": MI_BITS_PER_PIXEL
         if args.bits_per_pixel is None
         else args.bits_per_pixel,
         "max_images": args.max_images,
