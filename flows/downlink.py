@@ -38,7 +38,7 @@ from schemas.pipeline import (
 from schemas.products import QuarantineEntry
 from store.atomic import encode_json, sha256_file, write_bytes_atomic
 from store.layout import QUARANTINE_DIR, REPORTS_DIR
-from tasks.common import open_catalog, short_error
+from tasks.common import open_catalog, short_error, state_error
 from tasks.ingest import hold_single, scan_inbox
 from tasks.stack import StackFailedError, process_stack
 
@@ -137,10 +137,7 @@ def _check_task_runner() -> None:
 
 
 def _failed_outcome(job: StackJob, state: Any, store: StoreSettings) -> StackOutcome:
-    try:
-        exc = state.result(raise_on_failure=False)
-    except Exception as unreadable:
-        exc = unreadable
+    exc = state_error(state)
     if isinstance(exc, StackFailedError):
         return exc.outcome
     error = short_error(exc) if isinstance(exc, BaseException) else str(state.message)
@@ -149,8 +146,9 @@ def _failed_outcome(job: StackJob, state: Any, store: StoreSettings) -> StackOut
         summary = open_catalog(store).stack(job.stack_id)
         if summary is not None and summary.failed_step:
             failed_step, error = summary.failed_step, summary.error or error
-    except Exception:
-        pass
+    except Exception as unreadable:  # the report still names the stack and its error
+        get_run_logger().warning("catalog not readable for %s: %s", job.stack_id,
+                                 short_error(unreadable))
     return StackOutcome(
         stack_id=job.stack_id,
         rover=job.rover,

@@ -24,7 +24,7 @@ from schemas.pipeline import StoreSettings
 from schemas.provenance import InputRef, ProductRef, Provenance
 from store.catalog import Catalog
 from store.layout import StackPaths
-from tasks.cache import algorithm_version
+from tasks.cache import algorithm_version, cache_key_fn
 
 __all__ = [
     "TASK_THREADS_ENV",
@@ -34,6 +34,9 @@ __all__ = [
     "short_error",
     "is_transient",
     "retry_if_transient",
+    "state_error",
+    "STEP_RETRY_DELAYS_S",
+    "step_task",
     "task_threads",
     "limit_threads",
     "load_image",
@@ -121,13 +124,45 @@ def is_transient(exc: BaseException) -> bool:
         return False
 
 
+def state_error(state: Any) -> Any:
+    """What a failed Prefect state holds: its exception (or other result), or the exception
+    raised while loading it back (a failure whose result cannot be read is still a failure)."""
+    try:
+        return state.result(raise_on_failure=False)
+    except Exception as unreadable:
+        return unreadable
+
+
 def retry_if_transient(_task: Any, _task_run: Any, state: Any) -> bool:
     """Prefect ``retry_condition_fn``: retry only after a transient error (see `is_transient`)."""
-    try:
-        exc = state.result(raise_on_failure=False)
-    except Exception as unreadable:  # the failure itself could not be loaded: be careful
-        exc = unreadable
+    exc = state_error(state)
     return isinstance(exc, BaseException) and is_transient(exc)
+
+
+#: Back-off before each Prefect retry of a pipeline step after a transient error, s.
+STEP_RETRY_DELAYS_S: tuple[float, ...] = (2, 10)
+
+
+def step_task(step: str, *, run_name: str) -> Any:
+    """The Prefect ``@task`` of a pipeline step, cached and retried like every other step.
+
+    Its cache key is `tasks.cache.cache_key_fn` of `step`; the result is persisted (a retry or
+    rerun reuses it) and not kept in memory; a transient error (`retry_if_transient`) is
+    retried after each of `STEP_RETRY_DELAYS_S`.
+
+    Parameters
+    ----------
+    step : str
+        The step's name: the task's name and its cache key's step.
+    run_name : str
+        Template of each task run's name, e.g. ``"merge-{stack.stack_id}"``.
+    """
+    from prefect import task
+
+    return task(name=step, cache_key_fn=cache_key_fn(step), persist_result=True,
+                cache_result_in_memory=False, retries=len(STEP_RETRY_DELAYS_S),
+                retry_delay_seconds=list(STEP_RETRY_DELAYS_S),
+                retry_condition_fn=retry_if_transient, task_run_name=run_name)
 
 
 def task_threads() -> int | None:

@@ -33,13 +33,15 @@ from schemas.provenance import InputRef, Provenance
 from store.atomic import encode_json, sha256_bytes, sha256_file
 from store.layout import StackPaths, held_dir, held_images
 from store.manifest import write_product
-from tasks.cache import cache_key_fn, step_digest
+from tasks.cache import step_digest
 from tasks.common import (
+    STEP_RETRY_DELAYS_S,
     Timer,
     open_catalog,
     retry_if_transient,
     stack_paths,
     step_status,
+    step_task,
     task_logger,
 )
 
@@ -191,8 +193,8 @@ def held_products(store: StoreSettings, sols: list[tuple[str, int]]) -> list[Any
             for rover, sol in sols for p in held_images(store.root_path, rover, sol)]
 
 
-@task(name="hold-single", persist_result=False, retries=2, retry_delay_seconds=[2, 10],
-      retry_condition_fn=retry_if_transient)
+@task(name="hold-single", persist_result=False, retries=len(STEP_RETRY_DELAYS_S),
+      retry_delay_seconds=list(STEP_RETRY_DELAYS_S), retry_condition_fn=retry_if_transient)
 def hold_single(stack: SkippedStack, store: StoreSettings) -> list[str]:
     """Keep the lone image of a sequence in ``<rover>/sol<NNNN>/_held/`` until its stack's
     other images arrive (then it joins them: `scan_inbox`). Returns the held paths."""
@@ -211,8 +213,8 @@ def hold_single(stack: SkippedStack, store: StoreSettings) -> list[str]:
     return written
 
 
-@task(name="scan-inbox", persist_result=False, retries=2, retry_delay_seconds=[2, 10],
-      retry_condition_fn=retry_if_transient)
+@task(name="scan-inbox", persist_result=False, retries=len(STEP_RETRY_DELAYS_S),
+      retry_delay_seconds=list(STEP_RETRY_DELAYS_S), retry_condition_fn=retry_if_transient)
 def scan_inbox(inbox: str, three_d: bool = True, store: StoreSettings | None = None) -> Downlink:
     """Read and sort a downlink folder (labels and hashes of every file).
 
@@ -259,9 +261,7 @@ def scan_inbox(inbox: str, three_d: bool = True, store: StoreSettings | None = N
                     sols=sols, notes=notes, grown=grown)
 
 
-@task(name="ingest", cache_key_fn=cache_key_fn("ingest"), persist_result=True,
-      cache_result_in_memory=False, retries=2, retry_delay_seconds=[2, 10],
-      retry_condition_fn=retry_if_transient, task_run_name="ingest-{job.stack_id}")
+@step_task("ingest", run_name="ingest-{job.stack_id}")
 def ingest_stack(job: StackJob, store: StoreSettings) -> IngestedStack:
     """Copy a stack's inputs into ``raw/``, write ``stack.json``, record it in the catalog.
 

@@ -9,7 +9,6 @@ the reference camera along its axis).
 from __future__ import annotations
 
 import numpy as np
-from prefect import task
 
 from schemas.pipeline import (
     IngestedStack,
@@ -20,25 +19,23 @@ from schemas.pipeline import (
     StoreSettings,
 )
 from store.manifest import write_product
-from tasks.cache import cache_key_fn, step_digest
+from tasks.cache import step_digest
 from tasks.common import (
     Timer,
     limit_threads,
     load_map,
     open_catalog,
     provenance_for,
-    retry_if_transient,
     stack_paths,
     step_status,
+    step_task,
 )
 from tasks.shadow import shadow_weights, stack_images
 
 __all__ = ["merge_stack"]
 
 
-@task(name="merge", cache_key_fn=cache_key_fn("merge"), persist_result=True,
-      cache_result_in_memory=False, retries=2, retry_delay_seconds=[2, 10],
-      retry_condition_fn=retry_if_transient, task_run_name="merge-{stack.stack_id}")
+@step_task("merge", run_name="merge-{stack.stack_id}")
 def merge_stack(
     stack: IngestedStack,
     shadow: ShadowProducts,

@@ -16,7 +16,6 @@ stored: they are made on demand from the raw images, the registration and the ma
 from __future__ import annotations
 
 import numpy as np
-from prefect import task
 
 from schemas.pipeline import (
     IngestedStack,
@@ -27,15 +26,15 @@ from schemas.pipeline import (
     StoreSettings,
 )
 from store.manifest import write_product
-from tasks.cache import cache_key_fn, step_digest
+from tasks.cache import step_digest
 from tasks.common import (
     Timer,
     limit_threads,
     open_catalog,
     provenance_for,
-    retry_if_transient,
     stack_paths,
     step_status,
+    step_task,
 )
 from tasks.register import registrations_of
 from tasks.shadow import shadow_weights, stack_images
@@ -63,9 +62,7 @@ def _encoding_summary(record: dict) -> dict:
     return {key: record[key] for key in keys}
 
 
-@task(name="parallax", cache_key_fn=cache_key_fn("parallax"), persist_result=True,
-      cache_result_in_memory=False, retries=2, retry_delay_seconds=[2, 10],
-      retry_condition_fn=retry_if_transient, task_run_name="parallax-{stack.stack_id}")
+@step_task("parallax", run_name="parallax-{stack.stack_id}")
 def estimate_parallax(
     stack: IngestedStack,
     shadow: ShadowProducts,

@@ -10,7 +10,6 @@ step done is what makes the stack ``done`` in the catalog.
 from __future__ import annotations
 
 import numpy as np
-from prefect import task
 
 from schemas.pipeline import (
     IngestedStack,
@@ -24,7 +23,7 @@ from schemas.pipeline import (
 from schemas.provenance import ProductRef
 from store.atomic import sha256_file
 from store.previews import PREVIEWS_JSON, publish_previews
-from tasks.cache import cache_key_fn, step_digest
+from tasks.cache import step_digest
 from tasks.common import (
     Timer,
     load_image,
@@ -32,9 +31,9 @@ from tasks.common import (
     load_product,
     open_catalog,
     provenance_for,
-    retry_if_transient,
     stack_paths,
     step_status,
+    step_task,
 )
 from tasks.derived import (
     deparallaxed_images_of,
@@ -66,9 +65,7 @@ def reference_shadow_mask(
     return union
 
 
-@task(name="publish", cache_key_fn=cache_key_fn("publish"), persist_result=True,
-      cache_result_in_memory=False, retries=2, retry_delay_seconds=[2, 10],
-      retry_condition_fn=retry_if_transient, task_run_name="publish-{stack.stack_id}")
+@step_task("publish", run_name="publish-{stack.stack_id}")
 def publish_stack(
     stack: IngestedStack,
     shadow: ShadowProducts,

@@ -10,7 +10,6 @@ stored: they are made on demand from the raw images and this record (`tasks.deri
 from __future__ import annotations
 
 import numpy as np
-from prefect import task
 
 from schemas.pipeline import (
     ImageRegistration,
@@ -21,24 +20,22 @@ from schemas.pipeline import (
 )
 from store.atomic import encode_json
 from store.manifest import write_product
-from tasks.cache import cache_key_fn, step_digest
+from tasks.cache import step_digest
 from tasks.common import (
     Timer,
     limit_threads,
     open_catalog,
     provenance_for,
-    retry_if_transient,
     stack_paths,
     step_status,
+    step_task,
 )
 from tasks.shadow import shadow_weights, stack_images
 
 __all__ = ["register_images", "registrations_of"]
 
 
-@task(name="register", cache_key_fn=cache_key_fn("register"), persist_result=True,
-      cache_result_in_memory=False, retries=2, retry_delay_seconds=[2, 10],
-      retry_condition_fn=retry_if_transient, task_run_name="register-{stack.stack_id}")
+@step_task("register", run_name="register-{stack.stack_id}")
 def register_images(
     stack: IngestedStack, shadow: ShadowProducts, store: StoreSettings
 ) -> RegistrationProducts:

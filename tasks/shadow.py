@@ -11,12 +11,11 @@ summarises the stack. Later steps use the corrected images and the weights (`sta
 from __future__ import annotations
 
 import numpy as np
-from prefect import task
 
 from schemas.pipeline import IngestedStack, ShadowImage, ShadowProducts, StoreSettings
 from store.atomic import encode_json, encode_png
 from store.manifest import write_product
-from tasks.cache import cache_key_fn, step_digest
+from tasks.cache import step_digest
 from tasks.common import (
     Timer,
     limit_threads,
@@ -24,17 +23,15 @@ from tasks.common import (
     load_product,
     open_catalog,
     provenance_for,
-    retry_if_transient,
     stack_paths,
     step_status,
+    step_task,
 )
 
 __all__ = ["detect_shadows", "disabled_shadow", "stack_images", "shadow_weights"]
 
 
-@task(name="shadow", cache_key_fn=cache_key_fn("shadow"), persist_result=True,
-      cache_result_in_memory=False, retries=2, retry_delay_seconds=[2, 10],
-      retry_condition_fn=retry_if_transient, task_run_name="shadow-{stack.stack_id}")
+@step_task("shadow", run_name="shadow-{stack.stack_id}")
 def detect_shadows(stack: IngestedStack, store: StoreSettings) -> ShadowProducts:
     """Detect and correct cast shadows in every image (`mitk_ops.process.compensate_shadows`).
 

@@ -43,7 +43,7 @@ from schemas.pipeline import (
 )
 from store.layout import StackPaths
 from tasks.cache import outputs_intact, step_digest
-from tasks.common import open_catalog, short_error, task_logger
+from tasks.common import open_catalog, short_error, state_error, task_logger
 from tasks.ingest import ingest_stack
 from tasks.merge import merge_stack
 from tasks.mesh import mesh_stereo
@@ -149,10 +149,7 @@ class _Steps:
         with transaction(commit_mode=CommitMode.EAGER):
             state = configured(**arguments, return_state=True)
         if not state.is_completed():
-            try:
-                exc = state.result(raise_on_failure=False)
-            except Exception as unreadable:  # the failure could not be loaded back
-                exc = unreadable
+            exc = state_error(state)
             error = short_error(exc) if isinstance(exc, BaseException) else str(state.message)
             raise StepFailedError(step, error)
         result = state.result()
