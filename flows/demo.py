@@ -69,15 +69,11 @@ class DemoDownlink:
         return sorted({(s.rover, s.sol) for s in self.stacks})
 
 
-def _sclk(rover: str, sol: int, seconds: float) -> float:
-    return names.SOL_EPOCH_SCLK[rover] + (sol - 1) * names.SOL_LENGTH_S[rover] + seconds
-
-
 def _file_name(rover: str, sol: int, seconds: float, sequence_id: str) -> str:
     stem = names.format_filename(
         rover=rover,
         camera="MI",
-        sclk=_sclk(rover, sol, seconds),
+        sclk=names.sclk_in_sol(rover, sol, seconds),
         site=_SITE,
         position=_POSITION,
         sequence_id=sequence_id,
@@ -167,7 +163,7 @@ def write_demo_downlink(
                 np.asarray(image),
                 rover=rover,
                 sol=sol,
-                sclk=_sclk(rover, sol, seconds),
+                sclk=names.sclk_in_sol(rover, sol, seconds),
                 sequence_id=sequence_id,
                 site=_SITE,
                 position=_POSITION,
@@ -225,8 +221,8 @@ def write_stereo_pair(
         record = moved.to_record(reference_frame="ROVER_FRAME",
                                  reference_index=[_SITE, _POSITION, k, 0, 0])
         write_product(folder / rel, np.asarray(image), rover=rover, sol=sol,
-                      sclk=_sclk(rover, sol, seconds), sequence_id=sequence_id, site=_SITE,
-                      position=_POSITION, idd_counter=k, camera_model=record)
+                      sclk=names.sclk_in_sol(rover, sol, seconds), sequence_id=sequence_id,
+                      site=_SITE, position=_POSITION, idd_counter=k, camera_model=record)
         members.append(rel)
     return members, pair
 

@@ -94,6 +94,19 @@ def sol_from_sclk(sclk: float, rover: str) -> int:
     return math.floor((sclk - SOL_EPOCH_SCLK[rover]) / SOL_LENGTH_S[rover]) + 1
 
 
+def sclk_in_sol(rover: str, sol: int, seconds: float) -> float:
+    """The spacecraft clock time `seconds` into mission sol `sol` (inverse of `sol_from_sclk`).
+
+    Examples
+    --------
+    >>> sol_from_sclk(sclk_in_sol("opportunity", 5104, 3600.0), "opportunity")
+    5104
+    """
+    if rover not in SOL_EPOCH_SCLK:
+        raise ValueError(f"no sol clock for rover {rover!r}")
+    return SOL_EPOCH_SCLK[rover] + (sol - 1) * SOL_LENGTH_S[rover] + seconds
+
+
 def looks_like_mer_name(name: str | Path) -> bool:
     """True if the file name starts with 27 letters/digits followed by the end, ``_`` or ``.``.
 

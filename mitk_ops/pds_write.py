@@ -380,11 +380,6 @@ def _texture(rng: np.random.Generator, size: int) -> np.ndarray:
     return rng.integers(200, 4000, size=(size, size)).astype(np.uint16)
 
 
-def _sclk(rover: str, sol: int, seconds: float) -> float:
-    """A clock time `seconds` into `sol`."""
-    return names.SOL_EPOCH_SCLK[rover] + (sol - 1) * names.SOL_LENGTH_S[rover] + seconds
-
-
 def write_synthetic_downlink(
     folder: str | Path, seed: int = 0, size: int = 64
 ) -> SyntheticDownlink:
@@ -427,7 +422,7 @@ def write_synthetic_downlink(
             _texture(rng, size),
             rover=rover,
             sol=sol,
-            sclk=_sclk(rover, sol, seconds),
+            sclk=names.sclk_in_sol(rover, sol, seconds),
             site=site,
             position=position,
             idd_counter=rmc[2],
@@ -441,7 +436,7 @@ def write_synthetic_downlink(
         stem = names.format_filename(
             rover=rover,
             camera="MI",
-            sclk=_sclk(rover, sol, seconds),
+            sclk=names.sclk_in_sol(rover, sol, seconds),
             site=12,
             position=34,
             sequence_id=seq,
@@ -528,7 +523,7 @@ def write_synthetic_downlink(
     stem = names.format_filename(
         rover=opp,
         camera="PANCAM",
-        sclk=_sclk(opp, 5104, t),
+        sclk=names.sclk_in_sol(opp, 5104, t),
         product_type="RSD",
         site=12,
         position=34,
@@ -541,7 +536,7 @@ def write_synthetic_downlink(
         folder / rel,
         _texture(rng, size),
         rover=opp,
-        sclk=_sclk(opp, 5104, t),
+        sclk=names.sclk_in_sol(opp, 5104, t),
         instrument="PANCAM_LEFT",
         sequence_id="p2398",
         product_type="RSD",

@@ -208,9 +208,13 @@ class Catalog:
 
     Examples
     --------
-    >>> cat = Catalog(store_root)                                   # doctest: +SKIP
-    >>> cat.upsert_stack("s1", rover="sim", sol=1, n_images=3, members=["a", "b", "c"])
-    >>> cat.set_step("s1", "register", "done", algorithm_version="1")
+    An in-memory catalog (a store's is ``Catalog(store_root)``):
+
+    >>> cat = Catalog("sqlite://")
+    >>> summary = cat.upsert_stack("s1", rover="sim", sol=1, n_images=3, members=["a", "b", "c"])
+    >>> step = cat.set_step("s1", "register", "done", algorithm_version="1")
+    >>> cat.stack("s1").steps["register"].status
+    'done'
     """
 
     def __init__(
