@@ -2,7 +2,7 @@
 
 ``downlink_flow(inbox, store)`` reads and sorts the inbox (`tasks.ingest.scan_inbox`), sets
 bad files aside under ``<store>/quarantine/`` with their reasons, and runs every focus stack
-through `tasks.stack.process_stack` on the flow's task runner (threads by default, Dask with
+through `tasks.stack.run_stack` on the flow's task runner (threads by default, Dask with
 ``--runner``). One failing stack never stops the others; the run ends **Failed** when any
 stack failed, with every failure in its message, in the logs, in the ``downlink-summary``
 markdown artifact and in the catalog (step ``failed`` with the error).
@@ -40,7 +40,7 @@ from store.atomic import encode_json, sha256_file, write_bytes_atomic
 from store.layout import QUARANTINE_DIR, REPORTS_DIR
 from tasks.common import open_catalog, short_error, state_error
 from tasks.ingest import hold_single, scan_inbox
-from tasks.stack import StackFailedError, process_stack
+from tasks.stack import StackFailedError, run_stack
 
 __all__ = [
     "QUARANTINE_DIR",
@@ -208,7 +208,7 @@ def run_stacks(
     while pending or running:
         while pending and (max_in_flight is None or len(running) < max_in_flight):
             position, job = pending.popleft()
-            future = process_stack.submit(job, store, params, force)
+            future = run_stack.submit(job, store, params, force)
             running[id(future)] = (position, job, future)
         finished = next(as_completed([entry[2] for entry in running.values()]))
         position, job, future = running.pop(id(finished))

@@ -2,7 +2,7 @@
 
 Stereo pairs (the 3-D branch) go ingest -> stereo -> mesh instead.
 
-`process_stack` is one Prefect task per stack that calls the step tasks in order. The task
+`run_stack` is one Prefect task per stack that calls the step tasks in order. The task
 runner spreads stacks over threads or Dask workers, and each stack's steps then run where its
 data already is. For every step it
 
@@ -57,7 +57,7 @@ __all__ = [
     "STALE_TEMP_S",
     "StackFailedError",
     "StepFailedError",
-    "process_stack",
+    "run_stack",
     "remove_stale_temp_files",
     "artifact_key",
     "stack_table",
@@ -221,7 +221,7 @@ def hold_stack_lock(steps: _Steps, logger: Any) -> None:
 
 @task(name="process-stack", persist_result=False, retries=0,
       task_run_name="stack-{job.stack_id}")
-def process_stack(
+def run_stack(
     job: StackJob,
     store: StoreSettings,
     params: PipelineParameters,
