@@ -19,6 +19,7 @@ from flows.commands.downlink import (
     run_flow,
 )
 from mitk_ops.errors import BadInputError
+from store.layout import ROVERS
 
 __all__ = ["register", "run"]
 
@@ -32,7 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "or from --archive; --force redoes every sol.",
     )
     add_store_arguments(parser)
-    parser.add_argument("--rover", required=True, choices=("spirit", "opportunity", "sim"))
+    parser.add_argument("--rover", required=True, choices=ROVERS)
     parser.add_argument(
         "--sols",
         required=True,

@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 
 from mitk_ops.errors import BadInputError
+from store.layout import ROVERS
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -379,7 +380,7 @@ def _register_sol(plan_commands: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--store", required=True, type=Path, help="the product store folder")
     parser.add_argument("--catalog", metavar="URL", help="SQLAlchemy URL of the catalog")
-    parser.add_argument("--rover", required=True, choices=("spirit", "opportunity", "sim"))
+    parser.add_argument("--rover", required=True, choices=ROVERS)
     parser.add_argument("--sol", required=True, type=int)
     parser.add_argument("--stack", action="append", metavar="ID", help="only these stacks")
     parser.add_argument("--rates", type=_rates, default=None, metavar="R1,R2,...")

@@ -13,6 +13,7 @@ import os
 from pathlib import Path
 
 from mitk_ops.errors import BadInputError
+from store.layout import ROVERS
 
 __all__ = ["register", "run"]
 
@@ -40,7 +41,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="the product store folder (default $MITK_STORE)",
     )
     parser.add_argument("--catalog", metavar="URL", help="SQLAlchemy URL of the catalog")
-    parser.add_argument("--rover", choices=("spirit", "opportunity", "sim"))
+    parser.add_argument("--rover", choices=ROVERS)
     parser.add_argument("--sol", type=int, metavar="N", help="show this sol's stacks")
     parser.add_argument("--json", action="store_true", help="print JSON")
     parser.set_defaults(func=run)
