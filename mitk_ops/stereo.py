@@ -18,7 +18,8 @@ range is millimetres of depth error), so the relative pose is refined from the i
    the residual shift is measured by Gaussian-windowed least squares on the image gradient
    (Lucas-Kanade; exact at the solution, unlike a quadratic fitted to integer-shift costs)
    and the disparity field is re-smoothed by confidence (`mitk_ops.parallax`'s normalised
-   convolution), repeatedly.
+   convolution), repeatedly. Pixels at the start of a row whose match would leave the right
+   image (nothing can measure them) take the row's first valid disparity, and are counted.
 5. Triangulation on the LEFT input image's grid in the camera models' frame, metres.
 
 Conventions (docs/design.md): disparity is ``d = x_left - x_right`` of the rectified pair,
@@ -46,11 +47,12 @@ from mitk_ops.errors import BadInputError
 from mitk_ops.parallax import correlate_3x3, smooth_by_confidence
 
 # Bump when the results change for the same inputs (caches and the catalog key on it).
-ALGORITHM_VERSION = "stereo-1.0"
+ALGORITHM_VERSION = "stereo-1.1"
 
 MIN_INLIERS = 30  # fewer essential-matrix inliers than this: the pair does not overlap
 _STRETCH_PERCENTILES = (0.5, 99.5)  # 8-bit stretch for features, SGBM and textures
 _MAP_STEP_PX = 8  # rectification maps are computed on this lattice and interpolated
+_HIGHPASS_PX = 2.5  # sigma of the local mean the subpixel refinement removes, px
 
 
 # --- small helpers --------------------------------------------------------------------------
@@ -540,11 +542,14 @@ class DisparityResult:
         parabola), NaN where invalid: the baseline the refinement improves on.
     confidence : (H, W) float32
         0..1 texture confidence of the refinement's windows.
+    filled : (H, W) bool
+        Pixels whose disparity is extrapolated, not measured (`fill_unseen_border`).
     """
 
     disparity: np.ndarray
     sgbm: np.ndarray
     confidence: np.ndarray
+    filled: np.ndarray
 
 
 def _sgbm(left8: np.ndarray, right8: np.ndarray, num: int, block_px: int,
@@ -666,7 +671,7 @@ def refine_disparity(
     presmooth_px: float = 0.0,
     method: str = "gradient",
     outlier_px: float = 1.0,
-    highpass_px: float = 2.5,
+    highpass_px: float = _HIGHPASS_PX,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Subpixel refinement by iterative warping and windowed matching (no pixel locking).
 
@@ -798,8 +803,10 @@ def dense_disparity(
     block_px: int = 3,
     refine: bool = True,
     lr_tolerance_px: float = 1.0,
-    speckle_fraction: float = 1e-3,
-    uniqueness: int = 5,
+    speckle_fraction: float = 3e-4,
+    uniqueness: int = 15,
+    max_change_px: float = 0.75,
+    fill_border: bool = False,
 ) -> DisparityResult:
     """Semi-global matching, left-right check and subpixel refinement of a rectified pair.
 
@@ -821,6 +828,12 @@ def dense_disparity(
         (at least 100 px) are invalid: mismatches, not surfaces.
     uniqueness : int
         SGBM's uniqueness margin, percent: the best cost must beat the second best by it.
+    max_change_px : float
+        Largest subpixel correction `refine_disparity` may make (beyond it SGBM's value
+        stands).
+    fill_border : bool
+        Extrapolate the disparity into the pixels at the start of each row that the right
+        image cannot see (`fill_unseen_border`; flagged in `DisparityResult.filled`).
 
     Returns
     -------
@@ -849,11 +862,63 @@ def dense_disparity(
     outside = ~(np.isfinite(left))
     disp_l[outside] = np.nan
     checked = left_right_check(disp_l, np.ascontiguousarray(disp_r), lr_tolerance_px)
-    if not refine:
-        return DisparityResult(checked, checked, np.isfinite(checked).astype(np.float32))
-    refined, confidence = refine_disparity(np.asarray(left, np.float32),
-                                           np.asarray(right, np.float32), checked)
-    return DisparityResult(refined, checked, confidence)
+    if refine:
+        final, confidence = refine_disparity(np.asarray(left, np.float32),
+                                             np.asarray(right, np.float32), checked,
+                                             max_change_px=max_change_px)
+    else:
+        final, confidence = checked.copy(), np.isfinite(checked).astype(np.float32)
+    filled = np.zeros(final.shape, bool)
+    if fill_border:
+        # the refinement leaves matches within 2 sigma of an image edge invalid
+        margin = int(np.ceil(2 * _HIGHPASS_PX)) + block_px
+        filled = fill_unseen_border(final, np.isfinite(left), np.isfinite(right),
+                                    margin_px=margin)
+    return DisparityResult(final, checked, confidence, filled)
+
+
+def fill_unseen_border(
+    disparity: np.ndarray, left_valid: np.ndarray, right_valid: np.ndarray, *, margin_px: int
+) -> np.ndarray:
+    """Pixels at the start of a row that the right image cannot see take the row's first
+    valid disparity (constant extrapolation).
+
+    Left of the first valid pixel of a row, a left pixel ``x`` whose match ``x - d`` would fall
+    left of the right image's first pixel on that row (plus `margin_px`, the band in which
+    the matcher's windows are cut off) has no match at all: nothing measures its disparity,
+    and the surface next to it on its row is the best estimate. Other invalid pixels
+    (occlusions inside the image, untextured or inconsistent areas) stay NaN.
+
+    Parameters
+    ----------
+    disparity : (H, W) float32
+        Array-column disparity, NaN invalid.
+    left_valid, right_valid : (H, W) bool
+        Pixels inside the rectified left and right images.
+    margin_px : int
+
+    Returns
+    -------
+    filled : (H, W) bool
+        The pixels given a value (`disparity` is changed in place).
+
+    Examples
+    --------
+    >>> d = np.array([[np.nan, np.nan, 3.0, 3.5], [np.nan, np.nan, np.nan, np.nan]], np.float32)
+    >>> inside = np.ones_like(d, bool)
+    >>> fill_unseen_border(d, inside, inside, margin_px=0).sum(), d[0].tolist()
+    (np.int64(2), [3.0, 3.0, 3.0, 3.5])
+    """
+    finite = np.isfinite(disparity)
+    rows, cols = disparity.shape
+    first = np.argmax(finite, axis=1)
+    value = disparity[np.arange(rows), first]
+    right_start = np.argmax(right_valid, axis=1)
+    xs = np.arange(cols)[None, :]
+    filled = ((xs < first[:, None]) & left_valid & finite.any(axis=1)[:, None]
+              & (xs - value[:, None] < right_start[:, None] + margin_px))
+    disparity[filled] = np.broadcast_to(value[:, None], disparity.shape)[filled]
+    return filled
 
 
 # --- triangulation and the whole pair -------------------------------------------------------
@@ -917,6 +982,9 @@ class StereoResult:
         0..1 overall: coverage times the share of the pose residual budget left (1 px).
     reliable : bool
         ``confidence >= 0.5``; below it the products are flagged.
+    filled_fraction : float
+        Share of the valid disparities extrapolated where the right image sees nothing
+        (`fill_unseen_border`), not measured.
     """
 
     xyz: np.ndarray
@@ -926,6 +994,7 @@ class StereoResult:
     coverage: float
     confidence: float
     reliable: bool
+    filled_fraction: float = 0.0
 
     def as_dict(self) -> dict:
         return {
@@ -935,6 +1004,7 @@ class StereoResult:
             "coverage": self.coverage,
             "confidence": self.confidence,
             "reliable": self.reliable,
+            "filled_fraction": self.filled_fraction,
         }
 
 
@@ -1035,9 +1105,11 @@ def reconstruct_pair(
     reconstructed = np.isfinite(xyz[..., 2])
     coverage = float(reconstructed[expected].mean()) if expected.any() else 0.0
     confidence = float(coverage * np.clip(1.0 - pose.residual_rms_px, 0.0, 1.0) ** 0.5)
+    n_valid = int(np.isfinite(result.disparity).sum())
     return StereoResult(xyz=xyz, disparity=result.disparity + np.float32(rect.disparity_offset),
                         rectification=rect, pose=pose, coverage=coverage,
-                        confidence=confidence, reliable=confidence >= 0.5)
+                        confidence=confidence, reliable=confidence >= 0.5,
+                        filled_fraction=float(result.filled.sum() / max(n_valid, 1)))
 
 
 def _fixed_pose(left_model, right_model, points_l, points_r) -> RelativePose:
@@ -1079,6 +1151,7 @@ def rectified_disparity(
     disparity_range: tuple[float | None, float | None] = (None, None),
     *,
     refine: bool = True,
+    fill_border: bool = True,
 ) -> np.ndarray:
     """Disparity of an already rectified pair (rows are epipolar lines).
 
@@ -1088,6 +1161,13 @@ def rectified_disparity(
         DN images of equal shape.
     disparity_range : (float or None, float or None)
         Smallest / largest ``x_left - x_right`` to search (default: from feature matches).
+    refine : bool
+        Subpixel refinement (False: SGBM only).
+    fill_border : bool
+        Extrapolate into the row starts the right image cannot see (`fill_unseen_border`):
+        uncropped rectified pairs have such a band as wide as the disparity, and a dense map
+        is what stereo benchmarks score. The camera-model path (`reconstruct_pair`) crops
+        its rectification to the overlap instead and does not extrapolate.
 
     Returns
     -------
@@ -1124,5 +1204,5 @@ def rectified_disparity(
         shifted[:, offset:] = right[:, : right.shape[1] - offset]
     else:
         shifted[:, : right.shape[1] + offset] = right[:, -offset:]
-    result = dense_disparity(left, shifted, num, refine=refine)
+    result = dense_disparity(left, shifted, num, refine=refine, fill_border=fill_border)
     return (result.disparity + np.float32(offset)).astype(np.float32)

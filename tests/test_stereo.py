@@ -65,12 +65,25 @@ def test_motorcycle_beats_opencv_sgbm(motorcycle_result):
     assert epe < peer_epe
 
 
-@pytest.mark.xfail(strict=True, reason="measured bad-2px 15.0 % (target 12 %), EPE 0.78 px "
-                   "(target 0.7): 8.8 % of the ground truth is occluded in the right image "
-                   "and stays NaN")
 def test_motorcycle_targets(motorcycle_result):
     (bad, epe), _ = motorcycle_result
     assert bad <= 0.12 and epe <= 0.7
+
+
+def test_only_unseen_border_pixels_are_filled(motorcycle):
+    """The filled pixels are the rows' starts the right image cannot see (by the ground
+    truth: ``x - d < 0``, give or take the matcher's edge margin), and they are right."""
+    left, right, truth = motorcycle
+    result = st.dense_disparity(left, right, 80, fill_border=True)
+    filled = result.filled & np.isfinite(truth)
+    xs = np.arange(left.shape[1])[None, :]
+    unseen = xs - truth < 12  # the margin: 2 band-pass sigmas plus the block
+    error = np.abs(result.disparity - truth)[filled]
+    print(f"\nfilled {filled.sum()} px, {unseen[filled].mean():.1%} unseen by the truth, "
+          f"{(error > 2).mean():.1%} wrong by > 2 px")
+    assert filled.sum() > 0.02 * np.isfinite(truth).sum()
+    assert unseen[filled].mean() > 0.98
+    assert (error > 2).mean() < 0.02
 
 
 # --- the subpixel refinement does not pixel-lock --------------------------------------------
