@@ -135,6 +135,78 @@ def texture_coordinates(
     return np.clip(np.nan_to_num(uv, nan=0.0), 0.0, 1.0)
 
 
+def merged_on_image_grid(
+    merged: np.ndarray,
+    homography_ref_to_img: np.ndarray,
+    image: np.ndarray,
+    *,
+    correspondence_map: np.ndarray | None = None,
+    gain: float = 1.0,
+    offset: float = 0.0,
+    iterations: int = 6,
+) -> np.ndarray:
+    """A focus stack's merged image resampled onto one member's pixel grid.
+
+    The merge lives on the stack's reference grid; the registration maps reference pixels to
+    the member's (docs/design.md: ``I_ref(x) = gain * I_img(H x) + offset``), and the
+    parallax step refines that map per pixel (``correspondence_map``: the member's ``(x, y)``
+    of every reference pixel). Member pixel ``p`` shows the merge at the reference pixel that
+    maps to ``p``: ``H^-1 p`` for the homography, for a correspondence map found by
+    fixed-point iterations from there (Newton steps with the homography's Jacobian).
+    Where the merge does not reach, the member's own pixels are used, brought to the
+    reference photometry by the same gain and offset.
+
+    Parameters
+    ----------
+    merged : (Hr, Wr) array
+        The merge, DN, reference grid and photometry.
+    homography_ref_to_img : (3, 3) array
+        The member's registration.
+    image : (H, W) array
+        The member, DN (the fallback, and the output grid).
+    correspondence_map : (Hr, Wr, 2) float array, optional
+        The member's correspondence map (homography + parallax), NaN where unseen.
+    gain, offset : float
+        The member's photometric registration.
+    iterations : int
+        Fixed-point iterations of the map's inversion.
+
+    Returns
+    -------
+    (H, W) float32
+        DN in the reference photometry.
+
+    Examples
+    --------
+    >>> merged = np.arange(16, dtype=np.float32).reshape(4, 4)
+    >>> shift = np.array([[1, 0, 1], [0, 1, 0], [0, 0, 1]], float)  # image x = ref x + 1
+    >>> merged_on_image_grid(merged, shift, np.full((4, 4), 100.0))[0].tolist()
+    [100.0, 0.0, 1.0, 2.0]
+    """
+    import cv2
+
+    rows, cols = np.shape(image)
+    homography = np.asarray(homography_ref_to_img, np.float64)
+    ys, xs = np.mgrid[0:rows, 0:cols].astype(np.float64)
+    target = np.stack([xs, ys], axis=-1)
+    flat = np.column_stack([xs.ravel(), ys.ravel(), np.ones(xs.size)]) @ np.linalg.inv(homography).T
+    ref = (flat[:, :2] / flat[:, 2:3]).reshape(rows, cols, 2).astype(np.float32)
+    if correspondence_map is not None:
+        inverse_jacobian = np.linalg.inv(homography[:2, :2] - np.outer(homography[:2, 2],
+                                                                       homography[2, :2]))
+        cmap = np.asarray(correspondence_map, np.float32)
+        for _ in range(iterations):
+            seen = cv2.remap(cmap, ref[..., 0], ref[..., 1], cv2.INTER_LINEAR,
+                             borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+            step = (seen - target) @ inverse_jacobian.T
+            ref = (ref - np.nan_to_num(step)).astype(np.float32)
+        ref[~np.isfinite(seen).all(axis=-1)] = -1e6  # not seen: the member's own pixels
+    warped = cv2.remap(np.asarray(merged, np.float32), ref[..., 0], ref[..., 1],
+                       cv2.INTER_CUBIC, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+    fallback = gain * np.asarray(image, np.float32) + offset
+    return np.where(np.isfinite(warped), warped, fallback).astype(np.float32)
+
+
 def mesh_from_xyz(
     xyz: np.ndarray,
     texture: np.ndarray,

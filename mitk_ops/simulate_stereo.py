@@ -78,15 +78,41 @@ def _model(camera: MICamera, rotation: np.ndarray, centre_mm: np.ndarray) -> CAH
 
 
 def _render(scene: _Scene, camera: MICamera, rotation: np.ndarray, centre_mm: np.ndarray,
-            rng: np.random.Generator, illumination_dn: float, offset_dn: float, noise: bool):
+            rng: np.random.Generator, illumination_dn: float, offset_dn: float, noise: bool,
+            defocus: bool = True):
     """Image of the scene from one camera, and the world points its pixels see (mm)."""
     x_mm, y_mm, depth = _cast_rays(scene, camera, rotation, centre_mm)
     u, v = _texel_coords(scene, x_mm, y_mm)
     radiance = illumination_dn * _sample(scene.albedo, u, v)
-    dn = apply_defocus(radiance, camera.blur_sigma_px(depth)) + offset_dn
+    dn = (apply_defocus(radiance, camera.blur_sigma_px(depth)) if defocus else radiance)
+    dn = dn + offset_dn
     image = add_sensor_noise(dn, rng) if noise else np.clip(dn, 0, MI_MAX_DN).astype(np.float32)
     z_mm = scene.base_distance_mm - _sample(scene.height, u, v).astype(np.float64)
     return image, np.stack([x_mm, y_mm, z_mm], axis=-1)
+
+
+def _make_scene(camera: MICamera, rng: np.random.Generator, relief_mm: float,
+                baseline_mm: float, binning: int) -> _Scene:
+    """A rock (texture and relief) wide enough for both cameras, base plane half the relief
+    beyond the focus distance."""
+    base_distance_mm = camera.focus_distance_mm + 0.5 * relief_mm
+    texel_mm = 0.012 * binning
+    half_field_mm = 0.5 * base_distance_mm * (max(camera.shape) / camera.fx)
+    margin_mm = 3.0
+    x0, x1 = -half_field_mm - margin_mm, baseline_mm + half_field_mm + margin_mm
+    y0, y1 = -half_field_mm - margin_mm, half_field_mm + margin_mm
+    shape = (int(np.ceil((y1 - y0) / texel_mm)), int(np.ceil((x1 - x0) / texel_mm)))
+    scene = _Scene(
+        albedo=make_named_texture("rock", shape, rng, texel_mm=texel_mm, pixel_mm=texel_mm),
+        height=make_height_field(shape, rng, texel_mm, relief_mm),
+        origin_mm=(x0, y0),
+        texel_mm=texel_mm,
+        base_distance_mm=base_distance_mm,
+    )
+    # the in-focus PSF on the rock, as in simulate_stack (band-limited like real images)
+    footprint_mm = base_distance_mm / camera.fx
+    scene.albedo = cv2.GaussianBlur(scene.albedo, (0, 0), 0.6 * footprint_mm / texel_mm)
+    return scene
 
 
 def simulate_stereo_pair(
@@ -131,27 +157,19 @@ def simulate_stereo_pair(
     >>> pair.left.shape, round(float(np.linalg.norm(pair.right_model.C - pair.left_model.C)), 3)
     ((256, 256), 0.015)
     """
+    return _pair_and_scene(seed, relief_mm, baseline_mm, arm_error_mm, arm_rotation_error_deg,
+                           binning, illumination_dn, offset_dn, noise)[0]
+
+
+def _pair_and_scene(seed, relief_mm, baseline_mm, arm_error_mm, arm_rotation_error_deg,
+                    binning, illumination_dn, offset_dn, noise):
+    """`simulate_stereo_pair`, and the scene it rendered."""
     rng = np.random.default_rng(seed)
     if relief_mm is None:
         relief_mm = float(rng.uniform(2.0, 5.0))
     camera = MICamera().binned(binning)
-    base_distance_mm = camera.focus_distance_mm + 0.5 * relief_mm
-    texel_mm = 0.012 * binning
-    half_field_mm = 0.5 * base_distance_mm * (max(camera.shape) / camera.fx)
-    margin_mm = 3.0
-    x0, x1 = -half_field_mm - margin_mm, baseline_mm + half_field_mm + margin_mm
-    y0, y1 = -half_field_mm - margin_mm, half_field_mm + margin_mm
-    shape = (int(np.ceil((y1 - y0) / texel_mm)), int(np.ceil((x1 - x0) / texel_mm)))
-    scene = _Scene(
-        albedo=make_named_texture("rock", shape, rng, texel_mm=texel_mm, pixel_mm=texel_mm),
-        height=make_height_field(shape, rng, texel_mm, relief_mm),
-        origin_mm=(x0, y0),
-        texel_mm=texel_mm,
-        base_distance_mm=base_distance_mm,
-    )
-    # the in-focus PSF on the rock, as in simulate_stack (band-limited like real images)
-    footprint_mm = base_distance_mm / camera.fx
-    scene.albedo = cv2.GaussianBlur(scene.albedo, (0, 0), 0.6 * footprint_mm / texel_mm)
+    scene = _make_scene(camera, rng, relief_mm, baseline_mm, binning)
+    base_distance_mm = scene.base_distance_mm
 
     identity = np.eye(3)
     left_centre = np.zeros(3)
@@ -180,7 +198,7 @@ def simulate_stereo_pair(
     parameters = dict(seed=seed, relief_mm=relief_mm, baseline_mm=baseline_mm,
                       arm_error_mm=arm_error_mm, arm_rotation_error_deg=arm_rotation_error_deg,
                       binning=binning, noise=noise)
-    return SimulatedStereoPair(
+    pair = SimulatedStereoPair(
         left=left,
         right=right,
         left_model=left_model,
@@ -192,3 +210,94 @@ def simulate_stereo_pair(
         base_distance_mm=base_distance_mm,
         parameters=parameters,
     )
+    return pair, scene
+
+
+@dataclass
+class SimulatedStereoStack:
+    """A focus stack at the left station of an MI stereo pair, with ground truth.
+
+    Attributes
+    ----------
+    pair : SimulatedStereoPair
+        The stereo pair; its left image is member `left_index` of `stack`.
+    stack : list of (H, W) uint16
+        The left station's focus stack, far to near (member 0 the reference).
+    stack_models : list of CAHV
+        Their camera models (the camera moved along its axis).
+    left_index : int
+        The member of `stack` that is the pair's left image.
+    all_in_focus : (H, W) float32
+        The left image without defocus and noise: the truth of a texture on its grid, DN.
+    """
+
+    pair: SimulatedStereoPair
+    stack: list
+    stack_models: list
+    left_index: int
+    all_in_focus: np.ndarray
+
+
+def simulate_stereo_stack(
+    seed: int = 0,
+    n_images: int = 5,
+    relief_mm: float | None = None,
+    baseline_mm: float = 15.0,
+    binning: int = 2,
+    noise: bool = True,
+) -> SimulatedStereoStack:
+    """A stereo pair whose left image is the middle member of a focus stack.
+
+    The left station's camera steps along its axis over the relief (far to near; the middle
+    member is the pair's left image, at the pair's left camera), the right camera is
+    `baseline_mm` to the side with a 1 mm arm error as in `simulate_stereo_pair`. With
+    several millimetres of relief and the MI's sub-millimetre depth of field, any single
+    image is partly out of focus; the stack's merge is not.
+
+    Parameters
+    ----------
+    seed : int
+    n_images : int
+        Stack size, odd (so that the middle member is at the pair's left camera).
+    relief_mm : float, optional
+        Default drawn in 2..5 mm from the seed.
+    baseline_mm : float
+    binning : int
+    noise : bool
+
+    Returns
+    -------
+    SimulatedStereoStack
+
+    Examples
+    --------
+    >>> sim = simulate_stereo_stack(seed=3, n_images=3, binning=4)
+    >>> len(sim.stack), sim.left_index, sim.all_in_focus.shape
+    (3, 1, (256, 256))
+    """
+    if n_images < 1 or n_images % 2 == 0:
+        raise ValueError(f"n_images must be odd, not {n_images}")
+    illumination_dn, offset_dn = 3400.0, 120.0
+    pair, scene = _pair_and_scene(seed, relief_mm, baseline_mm, 1.0, 0.0, binning,
+                                  illumination_dn, offset_dn, noise)
+    rng = np.random.default_rng([seed, 1])
+    camera = MICamera().binned(binning)
+    relief = pair.parameters["relief_mm"]
+    middle = n_images // 2
+    # camera positions along +Z (toward the rock) from far to near, the middle one at 0
+    offsets = np.linspace(-0.5 * relief, 0.5 * relief, n_images) if n_images > 1 else [0.0]
+    identity = np.eye(3)
+    stack, models = [], []
+    for k, dz in enumerate(offsets):
+        centre = np.array([0.0, 0.0, float(dz)])
+        if k == middle:
+            image = pair.left
+        else:
+            image, _ = _render(scene, camera, identity, centre, rng, illumination_dn,
+                               offset_dn, noise)
+        stack.append(image)
+        models.append(_model(camera, identity, centre))
+    sharp, _ = _render(scene, camera, identity, np.zeros(3), rng, illumination_dn, offset_dn,
+                       False, defocus=False)
+    return SimulatedStereoStack(pair=pair, stack=stack, stack_models=models, left_index=middle,
+                                all_in_focus=sharp.astype(np.float32))

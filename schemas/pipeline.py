@@ -445,6 +445,18 @@ class StereoProducts(StepOutput):
     residual_rms_px: float
 
 
+class MergedTexture(_Record):
+    """The merge of a focus stack that a stereo pair's member also belongs to (same file): the
+    texture of the pair's mesh when that member is the left image."""
+
+    member: int = Field(description="index of the member in the stereo pair")
+    stack_id: str = Field(description="the focus stack")
+    index: int = Field(description="index of the member in the focus stack")
+    merged: ProductRef = Field(description="its merge/merged.tif")
+    registration: ProductRef = Field(description="its registered/registration.json")
+    correspondence_map: ProductRef | None = Field(None, description="its parallax/map_<i>.tif")
+
+
 class MeshProducts(StepOutput):
     """The mesh step's output: the textured mesh of a stereo pair in three formats."""
 

@@ -46,7 +46,7 @@ from tasks.cache import outputs_intact, step_digest
 from tasks.common import open_catalog, short_error, task_logger
 from tasks.ingest import ingest_stack
 from tasks.merge import merge_stack
-from tasks.mesh import mesh_stereo
+from tasks.mesh import find_merged_textures, mesh_stereo
 from tasks.parallax import estimate_parallax
 from tasks.publish import publish_stack
 from tasks.register import register_images
@@ -263,7 +263,8 @@ def _process_locked(steps: _Steps, job: StackJob, store: StoreSettings,
         ingested: IngestedStack = steps.run("ingest", ingest_stack, job=job, store=store)
         if job.kind == "stereo":
             stereo = steps.run("stereo", reconstruct_stereo, stack=ingested, store=store)
-            steps.run("mesh", mesh_stereo, stack=ingested, stereo=stereo, store=store)
+            steps.run("mesh", mesh_stereo, stack=ingested, stereo=stereo, store=store,
+                      textures=find_merged_textures(ingested, store))
             return _finish(steps, job, started, logger)
         if params.shadow:
             shadow: ShadowProducts = steps.run("shadow", detect_shadows, stack=ingested,

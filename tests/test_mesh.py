@@ -85,3 +85,57 @@ def test_exports_carry_the_texture(camera):
     assert "map_Kd mesh.png" in mtl and b"mtllib mesh.mtl" in files["mesh.obj"]
     ply = trimesh.load(io.BytesIO(files["mesh.ply"]), file_type="ply")
     assert len(ply.faces) == len(mesh.faces)
+
+
+@pytest.mark.slow
+def test_merged_texture_is_sharper_than_the_left_image():
+    """A stereo pair whose left image is the middle of a 5-image focus stack over 14 mm of
+    relief (validation seed; seed 1 was used while developing): the stack's merge, put on the
+    left image's grid through the member's registration and parallax map, is closer to the
+    all-in-focus truth than the left image, by far where the left image is out of focus
+    (defocus blur sigma > 0.6 px, a third of it), and no worse where it is in focus; through
+    the homography alone it is not (the parallax of 14 mm of relief matters)."""
+    from mitk_ops.mesh import merged_on_image_grid
+    from mitk_ops.process import process_stack
+    from mitk_ops.sharpness import local_variation
+    from mitk_ops.simulate import MICamera, psnr
+    from mitk_ops.simulate_stereo import simulate_stereo_stack
+
+    sim = simulate_stereo_stack(seed=101, n_images=5, relief_mm=14.0, binning=1)
+    result = process_stack(sim.stack, 0, shadow=False)
+    k = sim.left_index
+    reg = result.registrations[k]
+    left = sim.stack[k].astype(np.float32)
+    through_map = merged_on_image_grid(result.merge.merged, reg.homography_ref_to_img, left,
+                                       correspondence_map=result.correspondence_maps[k],
+                                       gain=reg.gain, offset=reg.offset)
+    homography_only = merged_on_image_grid(result.merge.merged, reg.homography_ref_to_img,
+                                           left, gain=reg.gain, offset=reg.offset)
+    truth = sim.all_in_focus
+    blur = MICamera().blur_sigma_px(sim.pair.xyz[..., 2] * 1e3)  # the left image's defocus
+    inner = np.zeros(truth.shape, bool)
+    inner[32:-32, 32:-32] = True
+    regions = {"all": inner, "defocused": inner & (blur > 0.6), "in focus": inner & (blur < 0.3)}
+
+    def scores(image):
+        design = np.column_stack([image[inner], np.ones(int(inner.sum()))])
+        coef, *_ = np.linalg.lstsq(design, truth[inner], rcond=None)  # photometry aside
+        fitted = image * coef[0] + coef[1]
+        sharp = local_variation(fitted)
+        return {name: (psnr(fitted, truth, m), float(np.mean(sharp[m])))
+                for name, m in regions.items()}
+
+    ours, own, homography = scores(through_map), scores(left), scores(homography_only)
+    sharp_truth = float(np.mean(local_variation(truth)[regions["defocused"]]))
+    print(f"\ndefocused {regions['defocused'][inner].mean():.0%} of the image; PSNR vs "
+          "all-in-focus (dB) and sharpness, merge through the map / left image / merge "
+          "through the homography:")
+    for name in regions:
+        print(f"  {name}: {ours[name][0]:.2f} / {own[name][0]:.2f} / {homography[name][0]:.2f}"
+              f" dB; sharpness {ours[name][1]:.0f} / {own[name][1]:.0f} (truth defocused "
+              f"{sharp_truth:.0f})")
+    assert ours["all"][0] > own["all"][0] + 2.0
+    assert ours["defocused"][0] > own["defocused"][0] + 5.0
+    assert ours["in focus"][0] > own["in focus"][0] - 1.0
+    assert abs(ours["defocused"][1] - sharp_truth) < abs(own["defocused"][1] - sharp_truth)
+    assert homography["all"][0] < ours["all"][0] - 3.0
