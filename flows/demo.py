@@ -24,7 +24,7 @@ from mitk_ops.pds_write import mi_like_camera_model, write_product
 from mitk_ops.simulate import SimulatedStack, simulate_stack
 
 __all__ = ["DEMO_SOLS", "DemoStack", "DemoDownlink", "write_demo_downlink",
-           "write_stereo_pair", "run_demo"]
+           "write_stereo_pair", "write_stereo_stack", "run_demo"]
 
 #: First sol of each rover in the demo (real mission sols, so names and clocks are real).
 DEMO_SOLS = {"opportunity": 5104, "spirit": 710}
@@ -209,17 +209,58 @@ def write_stereo_pair(
         The pair with its ground truth (world frame = the rover frame shifted by the pair's
         spot, see below).
     """
-    from mitk_ops.camera import CAHV
     from mitk_ops.simulate_stereo import simulate_stereo_pair
 
     folder = Path(folder)
     sol = DEMO_SOLS[rover] if sol is None else sol
     pair = simulate_stereo_pair(seed=seed, binning=binning)
-    spot_m = np.array([0.9, 0.4, 0.2])  # the pair's place in the rover frame
+    frames = [(pair.left, pair.left_model, 50000), (pair.right, pair.right_model_arm, 50060)]
+    return _write_mi_frames(folder, frames, rover, sol, sequence_id), pair
+
+
+def write_stereo_stack(
+    folder: str | Path,
+    *,
+    rover: str = "opportunity",
+    sol: int | None = None,
+    seed: int = 0,
+    binning: int = 2,
+    n_images: int = 5,
+    relief_mm: float = 14.0,
+    sequence_id: str = "p2951",
+):
+    """Simulate a focus stack with a stereo partner (`mitk_ops.simulate_stereo.
+    simulate_stereo_stack`) and write it as PDS3 products of one sequence: the stack at the
+    left station (near to far in clock order), then the right image (arm's model, 1 mm off).
+
+    Returns
+    -------
+    members : list of str
+        The files, relative to `folder`: the stack far to near, then the right image.
+    sim : SimulatedStereoStack
+        With its ground truth (world frame = the rover frame shifted as `write_stereo_pair`).
+    """
+    from mitk_ops.simulate_stereo import simulate_stereo_stack
+
+    folder = Path(folder)
+    sol = DEMO_SOLS[rover] if sol is None else sol
+    sim = simulate_stereo_stack(seed=seed, n_images=n_images, relief_mm=relief_mm,
+                                binning=binning)
+    n = len(sim.stack)
+    frames = [(image, model, 50000 + 60 * (n - 1 - k))
+              for k, (image, model) in enumerate(zip(sim.stack, sim.stack_models, strict=True))]
+    frames.append((sim.pair.right, sim.pair.right_model_arm, 50000 + 60 * n))
+    return _write_mi_frames(folder, frames, rover, sol, sequence_id), sim
+
+
+def _write_mi_frames(folder: Path, frames, rover: str, sol: int, sequence_id: str) -> list[str]:
+    """Write (image, CAHV model in the simulator's frame, clock seconds) as PDS3 products with
+    the models moved to the pairs' spot of the rover frame; their paths, relative."""
+    from mitk_ops.camera import CAHV
+
+    spot_m = np.array([0.9, 0.4, 0.2])  # the pairs' place in the rover frame
     members = []
-    for k, (image, model) in enumerate(((pair.left, pair.left_model),
-                                        (pair.right, pair.right_model_arm))):
-        seconds = 50000 + 60 * k
+    for k, (image, model, seconds) in enumerate(frames):
         rel = f"{rover}/sol{sol:04d}/{_file_name(rover, sol, seconds, sequence_id)}"
         moved = CAHV(model.C + spot_m, model.A, model.H, model.V)
         record = moved.to_record(reference_frame="ROVER_FRAME",
@@ -228,7 +269,7 @@ def write_stereo_pair(
                       sclk=_sclk(rover, sol, seconds), sequence_id=sequence_id, site=_SITE,
                       position=_POSITION, idd_counter=k, camera_model=record)
         members.append(rel)
-    return members, pair
+    return members
 
 
 def _write_corrupt(folder: Path, stack: DemoStack, seed: int) -> str:

@@ -163,6 +163,17 @@ def _failed_outcome(job: StackJob, state: Any, store: StoreSettings) -> StackOut
     )
 
 
+def _ready(pending: deque, running: dict) -> list[tuple[int, StackJob]]:
+    """Pending jobs that may start: all but stereo pairs sharing an image with a focus stack
+    still pending or running (the pair's mesh is textured with that stack's merge)."""
+    focus = [set(m.sha256 for m in job.members) for _, job in pending if job.kind == "focus"]
+    focus += [set(m.sha256 for m in job.members) for _, job, _ in running.values()
+              if job.kind == "focus"]
+    return [(position, job) for position, job in pending
+            if job.kind != "stereo" or not any({m.sha256 for m in job.members} & members
+                                                for members in focus)]
+
+
 def run_stacks(
     jobs: list[StackJob],
     store: StoreSettings,
@@ -209,8 +220,10 @@ def run_stacks(
     running: dict[int, tuple[int, StackJob, Any]] = {}
     outcomes: dict[int, StackOutcome] = {}
     while pending or running:
-        while pending and (max_in_flight is None or len(running) < max_in_flight):
-            position, job = pending.popleft()
+        for position, job in _ready(pending, running):
+            if max_in_flight is not None and len(running) >= max_in_flight:
+                break
+            pending.remove((position, job))
             future = process_stack.submit(job, store, params, force)
             running[id(future)] = (position, job, future)
         finished = next(as_completed([entry[2] for entry in running.values()]))

@@ -7,7 +7,10 @@ falls in another image's field, in fractions of the image width. Images whose fi
 centre (to 10 % of the field) are at one *station*: the camera moved along its axis, and two
 or more of them form a focus stack, ordered far to near (docs/design.md: reference = farthest).
 Single images whose fields overlap or touch (closer than 1.5 fields) form a stereo pair (two,
-less than 0.6 field apart) or a mosaic; anything else is a single.
+less than 0.6 field apart) or a mosaic. A single image less than 0.6 field beside a focus stack
+forms a stereo pair with the stack's member nearest to it along its axis (the same range: the
+same scale and focus); that member is then in both stacks, and the pair's mesh is textured
+with the stack's merge. Anything else is a single.
 
 Nothing is dropped silently: unreadable files, duplicates, name/label conflicts and images
 without a camera model are returned as `QuarantineEntry` objects with the reason.
@@ -142,6 +145,27 @@ def _lateral_stack(members: list[ProductRecord], fields_apart: float) -> StackRe
     return _make_stack(kind, members, baseline_mm=baseline * 1000.0)
 
 
+def _pair_with_focus_station(
+    records: list[ProductRecord], lone: int, stations: list[list[int]], apart: np.ndarray
+) -> StackRecord | None:
+    """The stereo pair of a lone image and the nearest focus station beside it, or None.
+
+    The station's member is the one nearest to the lone image along the lone image's axis.
+    The pair's id is the lone image's (its stack's would be the focus stack's when that
+    member is the station's first image).
+    """
+    beside = [(float(apart[lone, station].min()), station) for station in stations]
+    beside = [(d, st) for d, st in beside if SAME_STATION_FIELDS <= d < STEREO_MAX_FIELDS]
+    if not beside:
+        return None
+    fields_apart, station = min(beside, key=lambda item: item[0])
+    model = cmod.from_record(records[lone])
+    along = [abs(float((cmod.from_record(records[j]).C - model.C) @ model.A)) for j in station]
+    member = station[int(np.argmin(along))]
+    pair = _lateral_stack([records[member], records[lone]], fields_apart)
+    return pair.model_copy(update={"stack_id": _stack_id([records[lone]])})
+
+
 def _sort_group(records: list[ProductRecord]) -> list[StackRecord]:
     records = sorted(records, key=lambda r: r.sclk)
     if len(records) == 1:
@@ -155,7 +179,9 @@ def _sort_group(records: list[ProductRecord]) -> list[StackRecord]:
         for cluster in _clusters(sub < NEIGHBOUR_FIELDS):
             members = [records[lone[k]] for k in cluster]
             if len(members) == 1:
-                stacks.append(_make_stack("single", members))
+                focus = [st for st in stations if len(st) > 1]
+                pair = _pair_with_focus_station(records, lone[cluster[0]], focus, apart)
+                stacks.append(pair or _make_stack("single", members))
             else:
                 widest = float(sub[np.ix_(cluster, cluster)].max())
                 stacks.append(_lateral_stack(members, widest))
@@ -289,12 +315,17 @@ def join_stored_stacks(
     >>> join_stored_stacks([], []).stacks
     []
     """
-    owner_of = {r.sha256: s.stack_id for s in stored for r in s.records}
+    # a focus stack's member may also be in a stereo pair: a stack grows from stored stacks
+    # of its own kind
+    owner_of = {(r.sha256, s.kind): s.stack_id for s in stored for r in s.records}
     size_of = {s.stack_id: len(s.records) for s in stored}
+    stored_hashes = {sha for sha, _kind in owner_of}
     # a held copy that has joined a stored stack since is that stack's member
-    earlier = [r for s in stored for r in s.records] + [r for r in held if r.sha256 not in owner_of]
+    earlier = list({r.sha256: r for s in stored for r in s.records}.values())
+    earlier += [r for r in held if r.sha256 not in stored_hashes]
     by_product_id = {r.product_id.upper(): r for r in earlier if r.product_id}
-    where = {r.sha256: owner_of.get(r.sha256, "held") for r in earlier}
+    where = {sha: stack_id for (sha, _kind), stack_id in owner_of.items()}
+    where.update({r.sha256: "held" for r in earlier if r.sha256 not in where})
     quarantine: list[QuarantineEntry] = []
     passthrough: list[StackRecord] = []
     arrived: list[ProductRecord] = []
@@ -329,7 +360,8 @@ def join_stored_stacks(
         for stack in _sort_group(records):
             if not any(r.sha256 in arrived_hashes for r in stack.records):
                 continue  # a stored stack this downlink did not touch
-            owners = sorted({owner_of[r.sha256] for r in stack.records if r.sha256 in owner_of})
+            owners = sorted({owner_of[r.sha256, stack.kind] for r in stack.records
+                             if (r.sha256, stack.kind) in owner_of})
             if owners:
                 stack = stack.model_copy(update={"stack_id": owners[0]})
                 if len(stack.records) != size_of[owners[0]] or len(owners) > 1:

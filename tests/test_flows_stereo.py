@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 import tifffile
 
-from flows.demo import write_stereo_pair
+from flows.demo import write_stereo_pair, write_stereo_stack
 from flows.downlink import downlink_flow
 from schemas.pipeline import RunReport
 from store.catalog import Catalog
@@ -95,3 +96,63 @@ def test_no_3d_skips_the_pair(stereo_run, tmp_path):
     (skipped,) = report.skipped
     assert skipped.kind == "stereo" and "--no-3d" in skipped.reason
     assert not list((tmp_path / "s").glob("*/sol*/*/stereo/*"))
+
+
+@pytest.fixture(scope="module")
+def stack_pair_run(tmp_path_factory):
+    """A focus stack over 14 mm of relief and a stereo partner of its middle image, one
+    sequence, full frames (validation seed)."""
+    root = tmp_path_factory.mktemp("stereo-stack-downlink")
+    members, sim = write_stereo_stack(root / "inbox", seed=101, binning=1)
+    store = root / "store"
+    return dict(root=root, store=store, sim=sim, members=members,
+                first=run(inbox=str(root / "inbox"), store=str(store)))
+
+
+def test_pair_beside_a_focus_stack_is_textured_with_its_merge(stack_pair_run):
+    """The sorter pairs the lone image with the stack's member at its range; the flow runs
+    the stack first and the pair's mesh is textured with the stack's merge on the left
+    image's grid: against the all-in-focus truth it beats the left image, most where the
+    left image is out of focus."""
+    from mitk_ops.sharpness import local_variation
+    from mitk_ops.simulate import MICamera
+    from mitk_ops.stereo import stretch_to_uint8
+
+    state, report = stack_pair_run["first"]
+    assert state.is_completed(), report.summary_line()
+    kinds = {o.stack_id: report_kind for o, report_kind in zip(
+        report.stacks, [Catalog(stack_pair_run["store"]).stack(o.stack_id).kind
+                        for o in report.stacks], strict=True)}
+    assert sorted(kinds.values()) == ["focus", "stereo"]
+    pair = next(o for o in report.stacks if kinds[o.stack_id] == "stereo")
+    focus = next(o for o in report.stacks if kinds[o.stack_id] == "focus")
+    assert pair.status == focus.status == "done"
+    paths = StackPaths(stack_pair_run["store"], pair.rover, pair.sol, pair.stack_id)
+    entries = {path.split("/", 3)[-1]: e for path, e in read_manifest(paths).products.items()}
+    provenance = entries["stereo/mesh.png"].provenance
+    assert provenance.parameters["texture"].startswith(f"merge of focus stack {focus.stack_id}")
+    assert any(i.path.endswith("merge/merged.tif") for i in provenance.inputs)
+
+    sim = stack_pair_run["sim"]
+    texture = cv2.imread(str(paths.dir / "stereo" / "mesh.png"), cv2.IMREAD_GRAYSCALE)
+    left = stretch_to_uint8(sim.pair.left)
+    truth = sim.all_in_focus
+    blur = MICamera().blur_sigma_px(sim.pair.xyz[..., 2] * 1e3)
+    inner = np.zeros(truth.shape, bool)
+    inner[32:-32, 32:-32] = True
+
+    def rms_error(image, mask):  # DN of the truth, after a linear fit (the 8-bit stretch)
+        image = image.astype(np.float64)
+        design = np.column_stack([image[inner], np.ones(int(inner.sum()))])
+        coef, *_ = np.linalg.lstsq(design, truth[inner], rcond=None)
+        return float(np.sqrt(np.mean((image[mask] * coef[0] + coef[1] - truth[mask]) ** 2)))
+
+    defocused = inner & (blur > 0.6)
+    ours, own = rms_error(texture, defocused), rms_error(left, defocused)
+    sharp = [float(local_variation(x.astype(np.float32))[defocused].mean())
+             for x in (texture, left)]
+    print(f"\nmesh texture vs all-in-focus where the left image is defocused: merge "
+          f"{ours:.1f} DN RMS, left image {own:.1f} DN; all: {rms_error(texture, inner):.1f}, "
+          f"{rms_error(left, inner):.1f}; 8-bit sharpness {sharp[0]:.0f} vs {sharp[1]:.0f}")
+    assert ours < 0.75 * own
+    assert rms_error(texture, inner) < rms_error(left, inner)

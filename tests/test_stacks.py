@@ -184,3 +184,37 @@ def test_a_label_without_its_data_file_is_reported(tmp_path):
     stacks, quarantine = scan_downlink(tmp_path)
     assert stacks == [] and quarantine[0].path.endswith("D.LBL")
     assert "not found" in quarantine[0].reason
+
+
+def test_lone_image_beside_a_focus_stack_pairs_with_the_member_at_its_range(tmp_path):
+    """A focus stack and one image 15 mm to its side (one sequence): the stack, and a stereo
+    pair of that image with the stack member at its range, under the lone image's own id;
+    the image arriving after the stack was stored gives the same pair, the stack untouched."""
+    from flows.demo import write_stereo_stack
+    from mitk_ops.stacks import join_stored_stacks
+
+    members, sim = write_stereo_stack(tmp_path / "all", seed=3, binning=4)
+    stacks, quarantine = scan_downlink(tmp_path / "all")
+    assert not quarantine
+    focus = next(s for s in stacks if s.kind == "focus")
+    pair = next(s for s in stacks if s.kind == "stereo")
+    assert len(stacks) == 2 and len(focus.members) == len(sim.stack)
+    names = [Path(m).name for m in members]
+    assert [Path(m).name for m in pair.members] == [names[sim.left_index], names[-1]]
+    assert pair.stack_id != focus.stack_id
+    assert pair.baseline_mm == pytest.approx(15.0, abs=1.5)  # the arm's 1 mm error
+
+    stored, _ = scan_downlink(_copy(tmp_path / "all", tmp_path / "first", members[:-1]))
+    late, _ = scan_downlink(_copy(tmp_path / "all", tmp_path / "late", members[-1:]))
+    assert [s.kind for s in stored] == ["focus"] and [s.kind for s in late] == ["single"]
+    joined = join_stored_stacks(late, stored)
+    assert [(s.kind, s.stack_id) for s in joined.stacks] == [("stereo", pair.stack_id)]
+    assert not joined.grown
+
+
+def _copy(source: Path, target: Path, members) -> Path:
+    for member in members:
+        for path in (source / member).parent.glob(Path(member).stem + ".*"):
+            (target / Path(member).parent).mkdir(parents=True, exist_ok=True)
+            shutil.copy2(path, target / Path(member).parent / path.name)
+    return target
