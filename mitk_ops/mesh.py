@@ -5,8 +5,9 @@ reconstructed pixels gives two triangles, except across depth jumps (an edge muc
 the grid's typical edge) so occluding edges are not bridged, and holes stay open. Open3D's
 quadric decimation (Garland & Heckbert) reduces it to a stated triangle count; texture
 coordinates come from projecting the final vertices into the left camera model, so they are
-exact after decimation too. Coordinates stay in the camera models' frame, metres (no axis
-swap, also in the GLB).
+exact after decimation too. The texture is the left image or, where the left image belongs to a
+focus stack, the stack's merge put onto its grid (`merged_on_image_grid`). Coordinates stay in
+the camera models' frame, metres (no axis swap, also in the GLB).
 
 References
 ----------

@@ -149,6 +149,7 @@ def match_features(
     points_left, points_right : (N, 2) float64
         Matched ``(x, y)`` pixel coordinates.
     """
+    cv2.setRNGSeed(0)  # FLANN's randomised trees: the same matches whatever ran before
     sift = cv2.SIFT.create(nfeatures=max_features)
     kp_l, desc_l = sift.detectAndCompute(stretch_to_uint8(left), None)
     kp_r, desc_r = sift.detectAndCompute(stretch_to_uint8(right), None)
@@ -284,6 +285,7 @@ def refine_relative_pose(
         )
     n_l = _normalised(left_model, points_left)
     n_r = _normalised(right_model, points_right)
+    cv2.setRNGSeed(0)  # MAGSAC's samples: the same inliers whatever ran before
     _e, mask = cv2.findEssentialMat(
         n_l, n_r, np.eye(3), method=cv2.USAC_MAGSAC, prob=0.9999, threshold=inlier_px / focal
     )
@@ -315,6 +317,12 @@ def refine_relative_pose(
         params = fit.x
         data = np.abs(fit.fun[: len(fit_l)]) * noise
         noise = max(1.4826 * float(np.median(data)), 0.01)
+        # the inliers again, under the fitted pose: MAGSAC's set can hold matches that
+        # only its essential matrix (not the arm-constrained pose) explains
+        _rot, _c, essential = _pose_from_params(params, rot_l, c_l, rot_r0, c_r0, baseline)
+        keep = focal * np.abs(_sampson(essential, n_l, n_r)) < max(3 * noise, 0.1)
+        if keep.sum() >= MIN_INLIERS:
+            fit_l, fit_r = n_l[keep], n_r[keep]
     rot_r, c_r, essential = _pose_from_params(fit.x, rot_l, c_l, rot_r0, c_r0, baseline)
     distances = focal * np.abs(_sampson(essential, n_l, n_r))
     final = distances < 3 * inlier_px
