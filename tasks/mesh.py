@@ -37,6 +37,7 @@ from tasks.common import (
     stack_paths,
     step_status,
 )
+from tasks.derived import REGISTRATION_RECORD
 from tasks.stereo import load_pair, pair_order
 
 __all__ = ["mesh_stereo", "find_merged_textures"]
@@ -65,8 +66,8 @@ def find_merged_textures(stack: IngestedStack, store: StoreSettings) -> list[Mer
         products = {p.path: p for p in catalog.products(summary.stack_id)}
         raws = [p for p in products.values() if p.kind == "raw" and p.sha256 in wanted]
         merged = next((p for p in products.values() if p.path.endswith("merge/merged.tif")), None)
-        record = next((p for p in products.values()
-                       if p.path.endswith("registered/registration.json")), None)
+        record = next((p for p in products.values() if p.path.endswith(REGISTRATION_RECORD)),
+                      None)
         if not raws or merged is None or record is None:
             continue
         paths = [im["path"] for im in json.loads((store.root_path / record.path).read_text())
@@ -75,8 +76,8 @@ def find_merged_textures(stack: IngestedStack, store: StoreSettings) -> list[Mer
             if raw.path not in paths or wanted[raw.sha256] in found:
                 continue
             index = paths.index(raw.path)
-            cmap = next((p for p in products.values()
-                         if p.path.endswith(f"parallax/map_{index}.tif")), None)
+            cmap = next((p for p in products.values() if p.path.endswith(
+                (f"parallax/map_{index}.tif", f"parallax/map_{index}.npy"))), None)
             found[wanted[raw.sha256]] = MergedTexture(
                 member=wanted[raw.sha256], stack_id=summary.stack_id, index=index,
                 merged=_ref(merged), registration=_ref(record),
