@@ -179,10 +179,10 @@ def merged_on_image_grid(
 
     Examples
     --------
-    >>> merged = np.arange(16, dtype=np.float32).reshape(4, 4)
-    >>> shift = np.array([[1, 0, 1], [0, 1, 0], [0, 0, 1]], float)  # image x = ref x + 1
-    >>> merged_on_image_grid(merged, shift, np.full((4, 4), 100.0))[0].tolist()
-    [100.0, 0.0, 1.0, 2.0]
+    >>> merged = np.arange(64, dtype=np.float32).reshape(8, 8)
+    >>> shift = np.array([[1, 0, 2], [0, 1, 0], [0, 0, 1]], float)  # image x = ref x + 2
+    >>> merged_on_image_grid(merged, shift, np.full((8, 8), 100.0))[3].tolist()
+    [100.0, 100.0, 100.0, 25.0, 26.0, 27.0, 28.0, 29.0]
     """
     import cv2
 
@@ -202,10 +202,15 @@ def merged_on_image_grid(
             step = (seen - target) @ inverse_jacobian.T
             ref = (ref - np.nan_to_num(step)).astype(np.float32)
         ref[~np.isfinite(seen).all(axis=-1)] = -1e6  # not seen: the member's own pixels
-    warped = cv2.remap(np.asarray(merged, np.float32), ref[..., 0], ref[..., 1],
-                       cv2.INTER_CUBIC, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+    merged = np.asarray(merged, np.float32)
+    warped = cv2.remap(merged, ref[..., 0], ref[..., 1], cv2.INTER_CUBIC,
+                       borderMode=cv2.BORDER_REPLICATE)
+    # the merge is used where the bicubic kernel (4 x 4 pixels) lies inside it
+    m_rows, m_cols = merged.shape
+    inside = ((ref[..., 0] >= 1) & (ref[..., 0] <= m_cols - 3) & (ref[..., 1] >= 1)
+              & (ref[..., 1] <= m_rows - 3) & np.isfinite(warped))
     fallback = gain * np.asarray(image, np.float32) + offset
-    return np.where(np.isfinite(warped), warped, fallback).astype(np.float32)
+    return np.where(inside, warped, fallback).astype(np.float32)
 
 
 def mesh_from_xyz(
