@@ -4,7 +4,8 @@ For a change meant to leave behaviour alone (a refactoring): checks out each rev
 temporary git worktree, runs ``mitk demo`` there into its own store (own Prefect home, so no
 cache is shared), and compares every file under the stores' rover folders. Images, maps and
 other binary products are compared by SHA-256; JSON records too, after dropping the fields
-that say when, where and how fast they were made (``created_at``, ``host``, timings, run ids).
+that say when, where and how fast they were made (``created_at``, ``host``, timings, run ids)
+and writing the store's own path as ``<store>``.
 
     .venv/bin/python bench/demo_identical.py BEFORE [AFTER]   # AFTER: the working tree
 
@@ -39,16 +40,32 @@ def _strip(value: Any) -> Any:
     return value
 
 
-def product_hashes(store: Path) -> dict[str, str]:
-    """Relative path -> SHA-256 of every product file in `store` (JSON without timings)."""
+def _leaves(value: Any, prefix: str = "") -> dict[str, Any]:
+    """Dotted path -> value of every leaf of a JSON document."""
+    if isinstance(value, dict):
+        items = [(f"{prefix}.{key}", item) for key, item in value.items()]
+    elif isinstance(value, list):
+        items = [(f"{prefix}[{i}]", item) for i, item in enumerate(value)]
+    else:
+        return {prefix: value}
+    return {k: v for path, item in items for k, v in _leaves(item, path).items()}
+
+
+def product_hashes(store: Path, json_docs: dict[str, Any] | None = None) -> dict[str, str]:
+    """Relative path -> SHA-256 of every product file in `store` (JSON without timings);
+    the JSON documents as compared go into `json_docs` if given."""
     out: dict[str, str] = {}
     for path in sorted(store.rglob("*")):
         rel = path.relative_to(store)
         if not path.is_file() or rel.parts[0] in _NOT_PRODUCTS or len(rel.parts) < 2:
             continue
         data = path.read_bytes()
-        if path.suffix == ".json":
-            data = json.dumps(_strip(json.loads(data)), sort_keys=True).encode()
+        if path.suffix == ".json":  # where the store is is not what it holds
+            text = data.decode().replace(str(store.resolve()), "<store>")
+            doc = _strip(json.loads(text))
+            if json_docs is not None:
+                json_docs[rel.as_posix()] = doc
+            data = json.dumps(doc, sort_keys=True).encode()
         out[rel.as_posix()] = hashlib.sha256(data).hexdigest()
     return out
 
@@ -79,10 +96,11 @@ def main() -> int:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q",
                             str(trees[name]), rev], check=True)
         try:
-            hashes = {}
+            hashes, docs = {}, {}
             for name, tree in trees.items():
                 run_demo(tree, root / f"store-{name}")
-                hashes[name] = product_hashes(root / f"store-{name}")
+                docs[name] = {}
+                hashes[name] = product_hashes(root / f"store-{name}", docs[name])
                 print(f"{name}: {len(hashes[name])} product files ({tree})")
         finally:
             for tree in trees.values():
@@ -94,6 +112,12 @@ def main() -> int:
     only = sorted(before.keys() ^ after.keys())
     for path in differ:
         print(f"  differs: {path}")
+        if path in docs["before"]:
+            a, b = _leaves(docs["before"][path]), _leaves(docs["after"][path])
+            for key in sorted(a.keys() | b.keys()):
+                if a.get(key) != b.get(key):
+                    print(f"    {key}: {a.get(key)!r} -> {b.get(key)!r}")
+                    break
     for path in only:
         print(f"  only in {'before' if path in before else 'after'}: {path}")
     same = len(before.keys() & after.keys()) - len(differ)
