@@ -232,7 +232,9 @@ def _parse_sol(text: str) -> int:
 STALLED_AFTER = timedelta(minutes=30)
 
 
-def _status_note(stack: StackSummary, now: datetime | None = None) -> str | None:
+def status_note(stack: StackSummary, now: datetime | None = None) -> str | None:
+    """A line on a stack's status for the browser: what is running (or seems stalled: its
+    run was probably killed), what a pending stack has done; None when there is nothing."""
     if stack.status == "running":
         record = stack.steps.get(stack.running_step or "")
         now = now or datetime.now(UTC)
@@ -441,7 +443,7 @@ def create_app(store_root: str | Path, *, catalog: Catalog | None = None) -> Fas
             "versions": versions,
             "mesh": _mesh_view(root, paths, manifest),
             "stack": stack,
-            "note": _status_note(stack),
+            "note": status_note(stack),
             "views": [
                 {"name": prefix, "title": title}
                 for prefix, title in FRAME_VIEWS

@@ -30,7 +30,7 @@ from tasks.cache import algorithm_version
 from tasks.common import open_catalog
 from tasks.ingest import hold_single, job_from_store, scan_inbox
 
-__all__ = ["parse_sols", "mark_stale_steps", "backfill_flow"]
+__all__ = ["parse_sols", "format_sols", "mark_stale_steps", "backfill_flow"]
 
 
 def parse_sols(text: str | int | list[int]) -> list[int]:
@@ -120,8 +120,9 @@ def backfill_flow(
     needed = catalog.sols_needing_work(rover, wanted, force=force)
     done = sorted(set(wanted) - set(needed))
     if done:
-        report.notes.append(f"{len(done)} sol(s) already done, skipped: {_ranges(done)}")
-    logger.info("%s sols %s: %d need work, %d done", rover, _ranges(wanted), len(needed), len(done))
+        report.notes.append(f"{len(done)} sol(s) already done, skipped: {format_sols(done)}")
+    logger.info("%s sols %s: %d need work, %d done", rover, format_sols(wanted), len(needed),
+                len(done))
 
     jobs: dict[str, StackJob] = {}
     if archive:
@@ -150,7 +151,7 @@ def backfill_flow(
     missing = [sol for sol in needed if sol not in with_data and catalog.sol(rover, sol) is None]
     if missing:
         report.notes.append(
-            f"no data for sol(s) {_ranges(missing)} in the store"
+            f"no data for sol(s) {format_sols(missing)} in the store"
             + (" or the archive" if archive else " (give an archive)")
         )
     ordered = sorted(jobs.values(), key=lambda j: (j.sol, j.stack_id))
@@ -166,10 +167,11 @@ def backfill_flow(
         catalog.record_sol(rover, sol)
     report.sols = [(rover, sol) for sol in sorted(with_data)]
     report.wall_s = time.perf_counter() - started
-    return finish_run(report, f"Backfill {rover} sols {_ranges(wanted)}", key="backfill-summary")
+    return finish_run(report, f"Backfill {rover} sols {format_sols(wanted)}",
+                      key="backfill-summary")
 
 
-def _ranges(sols: list[int]) -> str:
+def format_sols(sols: list[int]) -> str:
     """``[1, 2, 3, 7]`` -> ``"1-3, 7"``."""
     out: list[str] = []
     for sol in sorted(sols):

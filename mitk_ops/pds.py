@@ -40,6 +40,7 @@ __all__ = [
     "find_label",
     "parse_label",
     "read_label",
+    "read_label_text",
     "read_product",
 ]
 
@@ -339,6 +340,23 @@ def _read_head(path: Path) -> bytes:
     return data
 
 
+def read_label_text(path: str | Path) -> str:
+    """The PDS3 label text of a product, up to its END statement.
+
+    Parameters
+    ----------
+    path : str or Path
+        Data file or label file, as for `read_product`.
+
+    Raises
+    ------
+    BadInputError
+        No END statement near the start, or control bytes in the label (corrupt).
+    """
+    label_path, _data, _attached = find_label(path)
+    return _label_text(_read_head(label_path), label_path)
+
+
 def read_label(path: str | Path) -> pvl.PVLModule:
     """The complete label of a product (every key), parsed by pvl.
 
@@ -348,7 +366,7 @@ def read_label(path: str | Path) -> pvl.PVLModule:
         Data file or label file, as for `read_product`.
     """
     label_path, _data, _attached = find_label(path)
-    return parse_label(_label_text(_read_head(label_path), label_path), path=label_path)
+    return parse_label(read_label_text(label_path), path=label_path)
 
 
 # --- label values -----------------------------------------------------------------------------

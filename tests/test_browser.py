@@ -190,14 +190,14 @@ def test_processing_and_stale_stacks_say_so(client):
 def test_a_step_running_for_hours_is_shown_stalled_with_what_to_do(store):
     """A run killed mid-step leaves the step `running` in the catalog: after half an hour
     the page stops saying "processing" and says how to finish the stack."""
-    from browser.app import STALLED_AFTER, _status_note
+    from browser.app import STALLED_AFTER, status_note
 
     with Catalog(store.root) as catalog:
         stack = catalog.stack("sim-0002-a")
     started = stack.steps["register"].updated_at
-    assert _status_note(stack, now=started + STALLED_AFTER / 2) == (
+    assert status_note(stack, now=started + STALLED_AFTER / 2) == (
         "processing: step register is running")
-    note = _status_note(stack, now=started + 4 * STALLED_AFTER)
+    note = status_note(stack, now=started + 4 * STALLED_AFTER)
     assert note.startswith(f"stalled: step register started {started:%Y-%m-%d %H:%M} UTC")
     assert "mitk reprocess sim-0002-a" in note
 

@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from deployments.serve import DAILY_CRON, PREFECT_YAML, build_deployments
-from flows.backfill import _ranges, parse_sols
+from flows.backfill import format_sols, parse_sols
 from flows.runners import check_runner, make_task_runner, parse_runner
 from mitk_ops.errors import BadInputError
 
@@ -110,13 +110,13 @@ def test_local_dask_workers_run_one_task_thread_each():
     [("5100-5103", [5100, 5101, 5102, 5103]), ("710", [710]),
      ("1-2,7, 9-10", [1, 2, 7, 9, 10]), (5, [5])],
 )
-def test_sol_ranges(text, sols):
+def test_solformat_sols(text, sols):
     assert parse_sols(text) == sols
-    assert parse_sols(_ranges(sols)) == sols
+    assert parse_sols(format_sols(sols)) == sols
 
 
 @pytest.mark.parametrize("text", ["9-3", "a-b", "", "1-", "-4"])
-def test_bad_sol_ranges(text):
+def test_bad_solformat_sols(text):
     with pytest.raises(BadInputError):
         parse_sols(text)
 
@@ -137,6 +137,7 @@ class FlakyServer:
 
 
 @pytest.mark.parametrize("fail, ok", [(0, True), (1, True), (2, False)])
+@pytest.mark.slow
 def test_the_temporary_server_gets_one_more_start(monkeypatch, capsys, fail, ok):
     import prefect.server.api.server
 

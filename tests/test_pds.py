@@ -131,8 +131,7 @@ def test_pancam_navcam_and_hazcam_labels_and_models_parse(
 
 @pytest.mark.parametrize("path", REAL_FRAMES + [CROPPED_OPPORTUNITY, CROPPED_SPIRIT])
 def test_the_label_subset_parses_exactly_like_the_full_label(path):
-    label_path, _data, _attached = find_label(path)
-    text = pds._label_text(pds._read_head(label_path), label_path)
+    text = pds.read_label_text(path)
     full = parse_label(text)
     subset = parse_label(text, full=False)
     assert set(subset.keys()) <= set(full.keys())
