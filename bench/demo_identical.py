@@ -72,7 +72,7 @@ def product_hashes(store: Path, json_docs: dict[str, Any] | None = None) -> dict
 
 def run_demo(tree: Path, store: Path) -> None:
     env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
-    env.update(PYTHONPATH=str(tree), PREFECT_HOME=str(store.parent / f"{store.name}-prefect"),
+    env.update(PYTHONPATH=str(tree), PREFECT_HOME=str(store.parent / f"prefect-{tree.name}"),
                PREFECT_SERVER_ANALYTICS_ENABLED="false")
     run = subprocess.run([sys.executable, "-m", "flows.cli", "demo", "--store", str(store)],
                          cwd=tree, env=env, capture_output=True, text=True)
@@ -98,9 +98,13 @@ def main() -> int:
         try:
             hashes, docs = {}, {}
             for name, tree in trees.items():
-                run_demo(tree, root / f"store-{name}")
+                # both runs at the same path: records that name their inputs by absolute path
+                # (the stack's stack.json) must not differ for that
+                store = root / "store"
+                run_demo(tree, store)
                 docs[name] = {}
-                hashes[name] = product_hashes(root / f"store-{name}", docs[name])
+                hashes[name] = product_hashes(store, docs[name])
+                store.rename(root / f"store-{name}")
                 print(f"{name}: {len(hashes[name])} product files ({tree})")
         finally:
             for tree in trees.values():
