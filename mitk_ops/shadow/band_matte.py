@@ -3,26 +3,39 @@
 `mitk_ops.shadow.matte` renders the matte from a polygonal outline blurred by one Gaussian
 penumbra; a shadow whose outline is curved, whose penumbra is not a Gaussian or whose width
 changes along the edge (the arm's distance to the ground changes) is not that. Here the
-matte is measured instead, pixel by pixel in a band around a smooth contour of the
-labelling, from the photometric model itself: with the light map ``lit`` and the correction
-``lit = gain * observed + offset`` of fully shadowed pixels (transmission ``a = 1 / gain``,
-skylight ``b = -offset / gain``)::
+matte is measured instead, in a band around a smooth contour of the labelling, as
 
-    observed = lit * (1 - (1 - a) m) + b m   =>   m = (lit - observed) / ((1 - a) lit - b)
+    m(x) = P((delta(s) - d) / w(s))
 
-``lit`` inside the band is not known; its smooth part is interpolated from the corrected
-image beyond the band (normalised convolution), and what it leaves out (the texture) is
-averaged away along the edge: each pixel gets coordinates ``(s, d)``, its nearest contour
-point's arc length and its signed distance, and the single-pixel estimates are averaged in
-``(s, d)`` bins, smoothed along ``s`` over `along_px` (so the width and position of the edge
-are free to change along it, on that scale) and made monotone across it. The matte of a
-pixel is its bin's value, interpolated.
+with ``(s, d)`` a pixel's coordinates along the contour (arc length of its nearest contour
+point) and across it (signed distance, positive towards the light), ``delta(s)`` and
+``w(s)`` the edge's position and 10-90 % width, free to change along the edge (smooth on
+the scale `along_px`), and ``P`` the penumbra's profile: a non-decreasing function from 0
+to 1, not a parametric one, estimated from the whole edge (all of its pixels at the same
+``(delta - d) / w``). The photometric model gives each pixel's evidence: with the light map
+``lit`` and the correction ``lit = gain * observed + offset`` of fully shadowed pixels
+(transmission ``a = 1 / gain``, skylight ``b = -offset / gain``)::
+
+    observed = lit - depth * m,   depth = (1 - a) lit - b
+
+so ``(lit - observed) / depth`` estimates ``m`` and ``-d(observed)/dd / depth`` estimates
+``dm/dd``. ``lit`` inside the band is only known smooth (interpolated from beyond it): the
+first rounds fit the matte itself against that, the later ones its derivative across the
+edge, where a 1/f^2 texture's error is about white instead of a random walk (the same
+reason `mitk_ops.shadow.outline` fits neighbour differences). Each pixel's evidence is
+averaged in ``(s, d)`` bins, weighted by its expected spread (the texture is dimmed in the
+shadow, so shadowed pixels say more), and ``delta``, ``w`` are fitted per bin of ``s`` by
+Gauss-Newton, ``P`` by binning all of it in ``(delta - d) / w`` (alternately). The
+labelling's contour wanders with the texture by more than the matte may, so ``delta`` is
+refitted on the shorter scale `delta_along_px` and the whole estimate is repeated around
+the first estimate's own 0.5 level.
 
 References
 ----------
 .. [1] Levin, A., Lischinski, D., Weiss, Y. "A closed-form solution to natural image
    matting", IEEE TPAMI 30(2), 2008 (the matte as an unknown per pixel; here the shadow's
-   photometric model stands in for the local colour-line model).
+   photometric model stands in for the local colour-line model, and the edge's own
+   length for the local windows).
 """
 
 from __future__ import annotations
@@ -39,6 +52,13 @@ __all__ = ["BandMatte", "estimate_band_matte"]
 
 _D_BIN_PX = 0.5
 _S_BIN_PX = 8.0
+#: the profile's table: ``u = (delta - d) / w`` in 10-90 % widths, positive into the shadow
+_U = np.linspace(-3.0, 3.0, 301)
+#: the profile's derivative is taken as zero beyond this many widths (its tails are noise)
+_DENSITY_REACH = 1.6
+_ROUNDS = 6  # profile/geometry alternations; the first half on the matte, then its derivative
+_GN_STEPS = 8
+_PENUMBRA_PER_SIGMA = 2.0 * 1.2815516
 
 
 @dataclass(frozen=True)
@@ -52,11 +72,13 @@ class BandMatte:
     band_px : float
         Half-width of the band in which the matte was estimated.
     along_px : float
-        Smoothing scale along the edge (px).
+        Smoothing scale of the penumbra's width along the edge (px).
     contours : int
         Contours of the labelling the band follows.
     width_px : tuple of float
         10th, 50th and 90th percentile along the edge of the estimated 10-90 % width.
+    profile : (N,) float ndarray
+        The estimated profile ``P`` at ``u = -3 .. 3`` widths (N = 301).
     """
 
     matte: np.ndarray
@@ -64,6 +86,7 @@ class BandMatte:
     along_px: float
     contours: int
     width_px: tuple[float, float, float]
+    profile: np.ndarray
 
     def to_dict(self) -> dict:
         return {
@@ -116,29 +139,192 @@ def _smooth_light(corrected: np.ndarray, known: np.ndarray, sigma_px: float) -> 
     return num / np.maximum(den, 1e-6)
 
 
-def _filled_profile(total: np.ndarray, count: np.ndarray, d_centres: np.ndarray) -> np.ndarray:
-    """Bin means (rows: along the edge, columns: across it), bins with (almost) no pixels
-    filled from their neighbours across the edge (distances come in discrete values), the
-    labelling's 1 / 0 beyond the outermost filled bins; then made monotone."""
-    profile = np.empty_like(total)
-    prior = (d_centres < 0).astype(np.float64)
-    for row in range(total.shape[0]):
-        filled = count[row] > 0.05 * max(float(count[row].max()), 1e-12)
-        if filled.sum() < 2:
-            profile[row] = prior
-            continue
-        means = total[row, filled] / count[row, filled]
-        profile[row] = np.interp(d_centres, d_centres[filled], means, left=1.0, right=0.0)
-    return _monotone(profile)
-
-
 def _monotone(profile: np.ndarray) -> np.ndarray:
-    """Non-increasing along axis 1 (from shadow, d < 0, to lit), in 0..1: the mean of the
-    running upper and lower envelopes."""
+    """Non-decreasing in 0..1: the mean of the running upper and lower envelopes."""
     p = np.clip(profile, 0.0, 1.0)
-    upper = np.maximum.accumulate(p[:, ::-1], axis=1)[:, ::-1]
-    lower = np.minimum.accumulate(p, axis=1)
+    upper = np.minimum.accumulate(p[::-1])[::-1]
+    lower = np.maximum.accumulate(p)
     return 0.5 * (upper + lower)
+
+
+def _normalised(table: np.ndarray, delta, width):
+    """`table` re-expressed so that P(0) = 0.5 and its 10-90 % width is 1, and the edge's
+    positions and widths that keep the same matte."""
+    ramp = table + np.arange(len(_U)) * 1e-9  # strictly increasing for the inversion
+    u10, u50, u90 = (float(np.interp(q, ramp, _U)) for q in (0.1, 0.5, 0.9))
+    k = max(u90 - u10, 1e-3)
+    renorm = np.interp(u50 + _U * k, _U, table, left=0.0, right=1.0)
+    return renorm, delta - width * u50, width * k
+
+
+def _gauss_newton(evidence, weight, d_centres, table, delta, width, band_px, *, derivative,
+                  delta_only=False):
+    """Per row (a bin along the edge): ``delta``, ``w`` of ``P((delta - d) / w)`` (or of its
+    derivative across the edge, ``P'(u) / w``) fitted to the binned evidence."""
+    value = np.gradient(table, _U) if derivative else table
+    slope = np.gradient(value, _U)
+    for _ in range(_GN_STEPS):
+        w = width[:, None]
+        u = (delta[:, None] - d_centres[None, :]) / w
+        f = np.interp(u, _U, value)
+        df = np.interp(u, _U, slope)
+        if derivative:
+            residual = evidence - f / w
+            j_delta = df / (w * w)
+            j_width = -(f + df * u) / (w * w)
+        else:
+            residual = evidence - f
+            j_delta = df / w
+            j_width = -df * u / w
+        a11 = (weight * j_delta * j_delta).sum(1)
+        a12 = (weight * j_delta * j_width).sum(1)
+        a22 = (weight * j_width * j_width).sum(1)
+        b1 = (weight * j_delta * residual).sum(1)
+        b2 = (weight * j_width * residual).sum(1)
+        damping = 1e-2 * (a11 + a22) + 1e-12
+        a11, a22 = a11 + damping, a22 + damping
+        if delta_only:
+            step_d, step_w = b1 / a11, 0.0
+        else:
+            det = a11 * a22 - a12 * a12
+            step_d = (a22 * b1 - a12 * b2) / det
+            step_w = (a11 * b2 - a12 * b1) / det
+        delta = np.clip(delta + np.clip(step_d, -2.0, 2.0), -0.75 * band_px, 0.75 * band_px)
+        width = np.clip(width + np.clip(step_w, -0.3 * width, 0.3 * width), 1.0, band_px)
+    return delta, width
+
+
+def _profile_table(evidence, weight, d_centres, delta, width, *, derivative):
+    """``P`` from every bin at its ``u = (delta - d) / w``, normalised (`_normalised`)."""
+    u = (delta[:, None] - d_centres[None, :]) / width[:, None]
+    inside = (u > _U[0]) & (u < _U[-1])
+    idx = np.clip(np.rint((u - _U[0]) / (_U[1] - _U[0])).astype(np.int64), 0, len(_U) - 1)
+    if derivative:
+        # the evidence is P'(u) / w: P'(u) is w times it, with w^2 times its variance
+        weight = weight / width[:, None] ** 2
+        evidence = evidence * width[:, None]
+    total_w = np.bincount(idx[inside], weight[inside], len(_U))
+    total = np.bincount(idx[inside], (weight * evidence)[inside], len(_U))
+    ok = total_w > 1e-3 * total_w.max()
+    mean = np.interp(_U, _U[ok], total[ok] / total_w[ok])
+    if derivative:
+        density = np.where(np.abs(_U) < _DENSITY_REACH, np.clip(mean, 0.0, None), 0.0)
+        cumulative = np.cumsum(density)
+        table = cumulative / max(float(cumulative[-1]), 1e-12)
+    else:
+        table = _monotone(mean)
+    return _normalised(table, delta, width)
+
+
+def _binned(values, flat, n_rows, n_d, sigma_rows, count=None):
+    """Sums of `values` per (row, d) bin smoothed along the rows (the contour is closed:
+    wrapping), divided by the smoothed counts; and those counts."""
+    from scipy.ndimage import gaussian_filter1d
+
+    if count is None:
+        count = np.bincount(flat, None, n_rows * n_d).reshape(n_rows, n_d).astype(np.float64)
+        count = gaussian_filter1d(count, sigma_rows, axis=0, mode="wrap")
+    total = np.bincount(flat, values, n_rows * n_d).reshape(n_rows, n_d)
+    total = gaussian_filter1d(total, sigma_rows, axis=0, mode="wrap")
+    return total / np.maximum(count, 1e-12), count
+
+
+def _one_pass(image, core, usable, gain, offset, band_px, along_px, delta_along_px, table):
+    """One estimate around the contour of `core`: ``(matte, table, widths, contours)``, or
+    None when `core` has no contour long enough."""
+    coords = _contour_coordinates(core, 4 * along_px)
+    if coords is None:
+        return None
+    contour_id, arc, lengths = coords
+    distance = signed_distance(core)  # > 0 lit, < 0 shadow
+    band = (np.abs(distance) <= band_px) & (contour_id >= 0)
+    base = core.astype(np.float32)
+    corrected = apply_correction(image, base, gain, offset)
+    light = _smooth_light(corrected, usable & ~band, band_px)
+    transmission = 1.0 / gain
+    depth = (1.0 - transmission) * light + offset / gain
+    ok = band & usable & (depth > 1.0)
+    ys, xs = np.nonzero(ok)
+    if len(ys) == 0:
+        return None
+    depth_ok = depth[ys, xs]
+    matte_evidence = (light[ys, xs] - image[ys, xs]) / depth_ok
+    # the derivative across the edge (towards the light) of the observed image
+    gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=1)
+    gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=1)
+    nx = cv2.Sobel(distance, cv2.CV_32F, 1, 0, ksize=1)
+    ny = cv2.Sobel(distance, cv2.CV_32F, 0, 1, ksize=1)
+    norm = np.maximum(np.hypot(nx[ys, xs], ny[ys, xs]), 1e-6)
+    slope_evidence = (
+        0.5 * (gx[ys, xs] * nx[ys, xs] + gy[ys, xs] * ny[ys, xs]) / norm / depth_ok
+    )
+
+    n_d = int(np.ceil(2 * band_px / _D_BIN_PX)) + 1
+    d_centres = np.arange(n_d) * _D_BIN_PX - band_px
+    d_index = np.clip(np.rint((distance[ys, xs] + band_px) / _D_BIN_PX), 0, n_d - 1)
+    ids, arcs = contour_id[ys, xs], arc[ys, xs]
+    # one row per S bin of every contour, stacked (the smoothing wraps within a contour)
+    pieces = []
+    for k, length in enumerate(lengths):
+        n_s = max(1, int(np.ceil(length / _S_BIN_PX)))
+        on = ids == k
+        s_index = np.minimum((arcs[on] / _S_BIN_PX).astype(np.int64), n_s - 1)
+        flat = s_index * n_d + d_index[on].astype(np.int64)
+        pieces.append((on, flat, n_s))
+    a_typical = float(np.median(transmission[ys, xs]))
+
+    def evidence(sigma_px):
+        m_rows, g_rows, c_rows = [], [], []
+        for on, flat, n_s in pieces:
+            m, c = _binned(matte_evidence[on], flat, n_s, n_d, sigma_px / _S_BIN_PX)
+            g, _ = _binned(slope_evidence[on], flat, n_s, n_d, sigma_px / _S_BIN_PX, c)
+            m_rows.append(m)
+            g_rows.append(g)
+            c_rows.append(c)
+        return np.vstack(m_rows), np.vstack(g_rows), np.vstack(c_rows)
+
+    def weights(count, delta, width):
+        # the texture's error is dimmed by the shadow: shadowed pixels weigh more
+        m = np.interp((delta[:, None] - d_centres[None, :]) / width[:, None], _U, table)
+        return count / (1.0 - (1.0 - a_typical) * m) ** 2
+
+    m_ev, g_ev, count = evidence(along_px)
+    n_rows = m_ev.shape[0]
+    delta = np.zeros(n_rows)
+    width = np.full(n_rows, 8.0)
+    for r in range(_ROUNDS):
+        derivative = r >= _ROUNDS // 2
+        ev = g_ev if derivative else m_ev
+        w8 = weights(count, delta, width)
+        delta, width = _gauss_newton(ev, w8, d_centres, table, delta, width, band_px,
+                                     derivative=derivative)
+        if not derivative or r > _ROUNDS // 2:
+            table, delta, width = _profile_table(ev, w8, d_centres, delta, width,
+                                                 derivative=derivative)
+    if delta_along_px:
+        _, g_short, c_short = evidence(delta_along_px)
+        delta, _ = _gauss_newton(g_short, weights(c_short, delta, width), d_centres, table,
+                                 delta, width, band_px, derivative=True, delta_only=True)
+
+    # render: delta and w interpolated along each contour, the profile at each pixel
+    by, bx = np.nonzero(band)
+    ids_b, arcs_b, d_b = contour_id[by, bx], arc[by, bx], distance[by, bx]
+    values = np.empty(len(by), np.float64)
+    start = 0
+    for k, (_, _, n_s) in enumerate(pieces):
+        on = ids_b == k
+        s_pos = arcs_b[on] / _S_BIN_PX - 0.5
+        s0 = np.floor(s_pos).astype(np.int64)
+        fs = s_pos - s0
+        sa, sb = s0 % n_s, (s0 + 1) % n_s
+        dk, wk = delta[start:start + n_s], width[start:start + n_s]
+        edge = (1 - fs) * dk[sa] + fs * dk[sb]
+        w_px = (1 - fs) * wk[sa] + fs * wk[sb]
+        values[on] = np.interp((edge - d_b[on]) / w_px, _U, table)
+        start += n_s
+    matte = base.copy()
+    matte[by, bx] = values
+    return matte, table, width, len(lengths)
 
 
 def estimate_band_matte(
@@ -148,9 +334,11 @@ def estimate_band_matte(
     offset,
     *,
     valid: np.ndarray | None = None,
-    band_px: float = 24.0,
-    along_px: float = 40.0,
-    contour_smoothing_px: float = 4.0,
+    band_px: float = 32.0,
+    along_px: float = 128.0,
+    delta_along_px: float = 16.0,
+    contour_smoothing_px: float = 2.0,
+    passes: int = 2,
 ) -> BandMatte:
     """Estimate the shadow's matte in a band around the labelled boundary (module docstring).
 
@@ -166,12 +354,15 @@ def estimate_band_matte(
         Pixels usable as evidence.
     band_px : float
         Half-width of the band (px): the widest penumbra's half-width plus the labelling's
-        error.
+        error (its edge may be fitted up to 0.75 of this away from the labelling's).
     along_px : float
-        Gaussian smoothing along the edge (px): the shortest scale on which the penumbra's
-        width or position may change.
+        Gaussian smoothing along the edge (px) of the penumbra's width and position.
+    delta_along_px : float
+        The shorter smoothing of the position refitted last (0: none).
     contour_smoothing_px : float
         The labelling is smoothed this much (Gaussian sigma) before its contour is taken.
+    passes : int
+        Estimates, each around the previous one's 0.5 level.
 
     Returns
     -------
@@ -183,74 +374,38 @@ def estimate_band_matte(
     >>> from mitk_ops.simulate_shadow import apply_shadow, cast_shadow_matte, textured_scene
     >>> truth = cast_shadow_matte((256, 256), 0.3, 8.0, seed=1)
     >>> image = apply_shadow(textured_scene((256, 256), 2000.0, 100.0, seed=2), truth, 0.3)
-    >>> est = estimate_band_matte(image, truth >= 0.5, 1 / 0.3, 0.0)
+    >>> est = estimate_band_matte(image, truth >= 0.5, 1 / 0.3, 0.0, along_px=48.0)
     >>> bool(np.abs(est.matte - truth).mean() < 0.01)
     True
     """
+    from scipy.special import ndtr
+
     image = np.asarray(image, np.float32)
-    mask = np.asarray(mask, bool)
+    core = np.asarray(mask, bool)
     usable = np.ones(image.shape, bool) if valid is None else np.asarray(valid, bool)
     gain = np.broadcast_to(np.asarray(gain, np.float32), image.shape)
     offset = np.broadcast_to(np.asarray(offset, np.float32), image.shape)
-    smooth = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), contour_smoothing_px) >= 0.5
-    base = smooth.astype(np.float32)
-    coords = _contour_coordinates(smooth, 4 * along_px)
-    if coords is None or smooth.all() or not smooth.any():
-        return BandMatte(base, float(band_px), float(along_px), 0, (0.0, 0.0, 0.0))
-    contour_id, arc, lengths = coords
-    distance = signed_distance(smooth)  # > 0 lit, < 0 shadow
-    band = (np.abs(distance) <= band_px) & (contour_id >= 0)
-
-    # the light the scene would have without the shadow: the binary correction beyond the
-    # band, its smooth part interpolated across
-    corrected = apply_correction(image, base, gain, offset)
-    light = _smooth_light(corrected, usable & ~band, band_px)
-    transmission = 1.0 / gain
-    skylight = -offset / gain
-    depth = (1.0 - transmission) * light - skylight
-    ok = band & usable & (depth > 1.0)
-    single = np.where(ok, (light - image) / np.where(ok, depth, 1.0), 0.0)
-
-    n_d = int(np.ceil(2 * band_px / _D_BIN_PX)) + 1
-    d_index = np.clip(np.rint((distance + band_px) / _D_BIN_PX), 0, n_d - 1).astype(np.int64)
-    # SciPy only when a shadow is being matted: the shadow check of a shadow-free stack
-    # (`mitk merge`) does without its import
-    from scipy.ndimage import gaussian_filter1d
-
-    matte = base.copy()
-    widths = []
-    for k, length in enumerate(lengths):
-        n_s = max(1, int(np.ceil(length / _S_BIN_PX)))
-        on = ok & (contour_id == k)
-        s_index = np.minimum((arc[on] / _S_BIN_PX).astype(np.int64), n_s - 1)
-        flat = s_index * n_d + d_index[on]
-        total = np.bincount(flat, single[on], n_s * n_d).reshape(n_s, n_d)
-        count = np.bincount(flat, None, n_s * n_d).reshape(n_s, n_d)
-        sigma_bins = along_px / _S_BIN_PX
-        # contours are closed: smoothing wraps around
-        total = gaussian_filter1d(total, sigma_bins, axis=0, mode="wrap")
-        count = gaussian_filter1d(count, sigma_bins, axis=0, mode="wrap")
-        d_centres = np.arange(n_d) * _D_BIN_PX - band_px
-        profile = _filled_profile(total, count, d_centres)
-        widths.extend(np.abs(np.sum((profile > 0.1) & (profile < 0.9), axis=1) * _D_BIN_PX))
-        # bilinear in (s, d) for the band's pixels of this contour
-        members = band & (contour_id == k)
-        s_pos = arc[members] / _S_BIN_PX - 0.5
-        d_pos = (distance[members] + band_px) / _D_BIN_PX
-        s0 = np.floor(s_pos).astype(np.int64)
-        fs = s_pos - s0
-        d0 = np.clip(np.floor(d_pos).astype(np.int64), 0, n_d - 2)
-        fd = np.clip(d_pos - d0, 0.0, 1.0)
-        s_a, s_b = s0 % n_s, (s0 + 1) % n_s
-        value = (1 - fs) * ((1 - fd) * profile[s_a, d0] + fd * profile[s_a, d0 + 1]) + fs * (
-            (1 - fd) * profile[s_b, d0] + fd * profile[s_b, d0 + 1]
-        )
-        matte[members] = value
-    w = np.percentile(widths, [10, 50, 90]) if widths else np.zeros(3)
+    table = ndtr(_U * _PENUMBRA_PER_SIGMA)  # the first guess: a blurred step
+    matte = core.astype(np.float32)
+    widths, contours = np.zeros(1), 0
+    for _ in range(max(1, passes)):
+        if contour_smoothing_px:
+            blurred = cv2.GaussianBlur(core.astype(np.float32), (0, 0), contour_smoothing_px)
+            core = blurred >= 0.5
+        if core.all() or not core.any():
+            break
+        estimate = _one_pass(image, core, usable, gain, offset, float(band_px),
+                             float(along_px), float(delta_along_px), table)
+        if estimate is None:
+            break
+        matte, table, widths, contours = estimate
+        core = matte >= 0.5
+    w = np.percentile(widths, [10, 50, 90])
     return BandMatte(
         matte.astype(np.float32),
         float(band_px),
         float(along_px),
-        len(lengths),
+        int(contours),
         (float(w[0]), float(w[1]), float(w[2])),
+        np.asarray(table, np.float64),
     )
