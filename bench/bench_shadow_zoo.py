@@ -8,11 +8,13 @@ Scenes the correction was not designed on: tuning seeds ``0..N-1``, validation s
   worst);
 - correction (``--correct``): per detected shadow, band/far error ratio
   (`boundary_error_ratio`, band half-width = the scene's widest penumbra), mask IoU and
-  `remove_shadow`'s time, and the same ratio and IoU for `estimate_band_matte` (the
-  non-parametric band matte) with the same correction maps, and for the true matte
+  time of `remove_shadow` with the polygonal outline fit (``matte_method="outline"``, the
+  default) and with the band matte (``"band"``, `estimate_band_matte`: no outline or
+  profile model), and the ratio of the true matte with the band run's correction maps
   (the yardstick).
 
     .venv/bin/python bench/bench_shadow_zoo.py [--bimodal 28] [--shadows 40] [--correct]
+        [--set tuning|validation|both] [--no-detection]
 """
 
 from __future__ import annotations
@@ -29,15 +31,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mitk_ops.shadow import (  # noqa: E402
-    absorb_small_regions,
     apply_correction,
-    correct_shadow,
     detect_shadow,
-    fit_histogram_mixture,
-    label_shadow,
     remove_shadow,
 )
-from mitk_ops.shadow.band_matte import estimate_band_matte  # noqa: E402
 from mitk_ops.simulate_shadow import (  # noqa: E402
     bimodal_scene,
     boundary_error_ratio,
@@ -53,12 +50,6 @@ def _timed(fn, *args):
     t0 = time.perf_counter()
     out = fn(*args)
     return out, time.perf_counter() - t0
-
-
-def _band_matte(image, labels, maps, width):
-    return estimate_band_matte(image, labels, maps.gain_map, maps.offset_map,
-                               band_px=1.2 * width + 4.0, along_px=24.0,
-                               contour_smoothing_px=2.0)
 
 
 def _detection(first: int, n_bimodal: int, n_shadows: int, size: int) -> None:
@@ -88,46 +79,47 @@ def _correction(first: int, n_shadows: int, size: int) -> None:
     rows = []
     for seed in range(first, first + n_shadows):
         scene = zoo_shadow_scene(seed, (size, size))
-        result, dt = _timed(remove_shadow, scene.observed)
-        if not result.has_shadow:
+        outline, dt = _timed(remove_shadow, scene.observed)
+        if not outline.has_shadow:
             continue
+        band, dt_band = _timed(lambda im: remove_shadow(im, matte_method="band"),
+                               scene.observed)
         width = scene.description["width_px"][1]
         truth = scene.matte >= 0.5
-        image = scene.observed
-        fit = fit_histogram_mixture(image)
-        labels = absorb_small_regions(label_shadow(image, fit, 16.0, binning=2),
-                                      int(0.01 * image.size))
-        try:
-            maps = correct_shadow(image, labels, refine_outline_fit=False)
-        except Exception:  # noqa: BLE001 - a scene the polygonal path cannot fit is reported
-            continue
-        band, dt_band = _timed(_band_matte, image, labels, maps, width)
+        maps = band.params["correction"]
+        true_matte = float("nan")
+        if band.has_shadow:
+            # the true matte through the band run's correction (the same maps, re-fitted)
+            from mitk_ops.shadow.correction import correct_shadow
+
+            fitted = correct_shadow(scene.observed, band.mask, matte_method="band")
+            true_matte = boundary_error_ratio(scene.matte, scene.lit, apply_correction(
+                scene.observed, scene.matte, fitted.gain_map, fitted.offset_map), width)
         rows.append((
             seed,
-            boundary_error_ratio(scene.matte, scene.lit, result.corrected, width),
-            _iou(result.mask, truth), dt,
-            boundary_error_ratio(scene.matte, scene.lit, apply_correction(
-                image, band.matte, maps.gain_map, maps.offset_map), width),
-            _iou(band.matte >= 0.5, truth), dt_band,
-            boundary_error_ratio(scene.matte, scene.lit, apply_correction(
-                image, scene.matte, maps.gain_map, maps.offset_map), width),
+            boundary_error_ratio(scene.matte, scene.lit, outline.corrected, width),
+            _iou(outline.mask, truth), dt,
+            boundary_error_ratio(scene.matte, scene.lit, band.corrected, width)
+            if maps else float("nan"),
+            _iou(band.mask, truth), dt_band,
+            true_matte,
         ))
-        print("   seed {} {:<8} {:<10} band/far {:6.2f} IoU {:.4f} {:5.2f} s | band matte "
+        print("   seed {} {:<8} {:<10} outline band/far {:6.2f} IoU {:.4f} {:5.2f} s | band "
               "{:6.2f} IoU {:.4f} {:4.2f} s | true matte {:5.2f}".format(
                   seed, scene.description["outline"], scene.description["profile"],
                   *rows[-1][1:]), flush=True)
     if not rows:
         return
     cols = list(zip(*rows, strict=True))
-    for name, ratio, iou, t in (("remove_shadow", cols[1], cols[2], cols[3]),
-                                ("band matte", cols[4], cols[5], cols[6])):
+    for name, ratio, iou, t in (("outline", cols[1], cols[2], cols[3]),
+                                ("band", cols[4], cols[5], cols[6])):
         print(f"  {name}: band/far median {statistics.median(ratio):.2f} worst {max(ratio):.2f}"
               f" (<= 1.3: {sum(r <= 1.3 for r in ratio)} of {len(ratio)}); IoU median "
               f"{statistics.median(iou):.4f} worst {min(iou):.4f} (>= 0.98: "
               f"{sum(i >= 0.98 for i in iou)}); time median {statistics.median(t):.2f} s "
               f"worst {max(t):.2f} s")
-    print(f"  true matte, same correction: band/far median {statistics.median(cols[7]):.2f} "
-          f"worst {max(cols[7]):.2f}")
+    print(f"  true matte, band run's correction: band/far median "
+          f"{statistics.median(cols[7]):.2f} worst {max(cols[7]):.2f}")
 
 
 def main() -> None:
@@ -136,10 +128,15 @@ def main() -> None:
     parser.add_argument("--shadows", type=int, default=40)
     parser.add_argument("--size", type=int, default=1024)
     parser.add_argument("--correct", action="store_true")
+    parser.add_argument("--set", choices=("tuning", "validation", "both"), default="both")
+    parser.add_argument("--no-detection", action="store_true")
     args = parser.parse_args()
     for name, first in (("tuning", 0), ("validation", 100)):
+        if args.set not in (name, "both"):
+            continue
         print(f"{name} (seeds {first}..), {args.size} px:")
-        _detection(first, args.bimodal, args.shadows, args.size)
+        if not args.no_detection:
+            _detection(first, args.bimodal, args.shadows, args.size)
         if args.correct:
             _correction(first, args.shadows, args.size)
 

@@ -7,6 +7,8 @@ found, the verdict with its reason.
 
 from __future__ import annotations
 
+from functools import cache
+
 import numpy as np
 import pytest
 
@@ -19,6 +21,7 @@ from mitk_ops.simulate_shadow import (
     OUTLINE_KINDS,
     PROFILE_KINDS,
     bimodal_scene,
+    boundary_error_ratio,
     penumbra_profile,
     shadowed_scene,
     zoo_matte,
@@ -100,10 +103,9 @@ def test_a_flat_brick_stack_has_no_shadow():
 
 
 def test_band_matte_recovers_a_soft_edge_without_an_outline_model():
-    """The non-parametric band matte (not yet used by `remove_shadow`: on textured zoo
-    scenes its matte error is 0.06-0.2 RMS in the band, see docs/shadow.md) on an arm
-    shadow without texture: the matte within 0.006 on average, the 8 px penumbra's width
-    read within 20 %."""
+    """The band matte (no outline or profile model; `remove_shadow(matte_method="band")`)
+    on an arm shadow without texture: the matte within 0.006 on average, the 8 px
+    penumbra's width read within 20 %."""
     from mitk_ops.shadow.band_matte import estimate_band_matte
     from mitk_ops.simulate_shadow import apply_shadow, cast_shadow_matte, textured_scene
 
@@ -112,3 +114,66 @@ def test_band_matte_recovers_a_soft_edge_without_an_outline_model():
     estimate = estimate_band_matte(image, truth >= 0.5, 1 / 0.3, 0.0)
     assert np.abs(estimate.matte - truth).mean() < 0.006
     assert estimate.width_px[1] == pytest.approx(8.0, rel=0.2)
+
+
+def test_remove_shadow_with_the_band_matte():
+    """The same scene through `remove_shadow`: the correction fitted, then the band matte
+    with it; the matte within 0.006 on average (away from the frame's border, where the
+    simulator's blur fades the arm's shadow out), the corrected scene within 2 % there."""
+    from mitk_ops.simulate_shadow import apply_shadow, cast_shadow_matte, textured_scene
+
+    truth = cast_shadow_matte((512, 512), 0.3, 8.0, seed=1)
+    lit = textured_scene((512, 512), 2000.0, 1.0, seed=2)
+    result = remove_shadow(apply_shadow(lit, truth, 0.3), matte_method="band")
+    assert result.has_shadow
+    assert result.params["correction"]["matte"]["method"] == "band profile"
+    inner = (slice(16, -16), slice(16, -16))
+    assert np.abs(result.matte - truth)[inner].mean() < 0.006
+    assert np.median(np.abs(result.corrected - lit)[inner] / lit[inner]) < 0.02
+
+
+def test_an_unknown_matte_method_is_rejected():
+    scene = shadowed_scene((256, 256), 8.0, 0)
+    with pytest.raises(ValueError, match="matte method"):
+        remove_shadow(scene.observed, matte_method="closed-form")
+
+
+ZOO_CORRECTION_SEEDS = range(100, 112)
+
+
+@cache
+def _zoo_ratios(seed: int):
+    """(outline, band) band/far error ratios of `remove_shadow` on validation scene `seed`,
+    or None when no shadow is detected."""
+    scene = zoo_shadow_scene(seed)
+    width = scene.description["width_px"][1]
+    ratios = []
+    for method in ("outline", "band"):
+        result = remove_shadow(scene.observed, matte_method=method)
+        if not result.has_shadow:
+            return None
+        ratios.append(boundary_error_ratio(scene.matte, scene.lit, result.corrected, width))
+    return tuple(ratios)
+
+
+@pytest.mark.slow
+def test_the_band_matte_beats_the_outline_fit_on_the_zoo():
+    """Validation scenes 100-111 (7 detected): band/far median 3.78 with the band matte, 6.50
+    with the polygonal outline fit when measured (bench/bench_shadow_zoo.py --correct)."""
+    pairs = [r for r in map(_zoo_ratios, ZOO_CORRECTION_SEEDS) if r is not None]
+    outline, band = (np.array(x) for x in zip(*pairs, strict=True))
+    print(f"outline median {np.median(outline):.2f}, band median {np.median(band):.2f}")
+    assert len(pairs) >= 6
+    assert np.median(band) < 0.8 * np.median(outline)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "target band/far <= 1.3 on every validation scene; measured with the band matte on "
+    "seeds 100-111 (7 detected): median 3.78, worst 7.80 (outline fit: 6.50, 9.76; the "
+    "true matte with the same correction 1.17, worst 1.76). The labelling's boundary "
+    "wanders with the texture by 2-5 px on 32-64 px of edge, more than the fit along the "
+    "edge can follow; see docs/shadow.md"))
+def test_band_error_within_1_3_far_error_on_every_zoo_scene():
+    ratios = [r[1] for r in map(_zoo_ratios, ZOO_CORRECTION_SEEDS) if r is not None]
+    assert max(ratios) <= 1.3

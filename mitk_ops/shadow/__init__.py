@@ -43,7 +43,13 @@ which more than halves the matte's error in the penumbra.
 shadow edge, so the edge neither drags the homography nor wins the sharpness contest.
 """
 
-from mitk_ops.shadow.correction import ShadowCorrection, boundary_weights, correct_shadow
+from mitk_ops.shadow.band_matte import BandMatte, estimate_band_matte
+from mitk_ops.shadow.correction import (
+    MATTE_METHODS,
+    ShadowCorrection,
+    boundary_weights,
+    correct_shadow,
+)
 from mitk_ops.shadow.detection import ShadowDetection, detect_shadow
 from mitk_ops.shadow.labelling import (
     absorb_small_regions,
@@ -68,6 +74,8 @@ ALGORITHM_VERSION = "shadow-1.3"
 
 __all__ = [
     "ALGORITHM_VERSION",
+    "MATTE_METHODS",
+    "BandMatte",
     "EdgeProfile",
     "MatteFit",
     "MixtureFit",
@@ -82,6 +90,7 @@ __all__ = [
     "count_isolated",
     "default_label_binning",
     "detect_shadow",
+    "estimate_band_matte",
     "estimate_matte",
     "fit_edge_profile",
     "fit_histogram_mixture",

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from mitk_ops.errors import BadInputError
+from mitk_ops.shadow.band_matte import BandMatte, estimate_band_matte
 from mitk_ops.shadow.labelling import signed_distance
 from mitk_ops.shadow.matte import MatteFit, estimate_outline, refine_outline_matte
 from mitk_ops.shadow.model import apply_correction
@@ -40,7 +41,8 @@ class ShadowCorrection:
         Half-width of the penumbra band (matte strictly between 0.01 and 0.99).
     local_windows : int
         Boundary windows that contributed to the maps.
-    matte_fit : MatteFit
+    matte_fit : MatteFit or BandMatte
+        The polygonal outline's fit, or the band matte's estimate (`MATTE_METHODS`).
     """
 
     corrected: np.ndarray
@@ -53,7 +55,7 @@ class ShadowCorrection:
     shadow_offset_dn: float
     band_px: float
     local_windows: int
-    matte_fit: MatteFit
+    matte_fit: MatteFit | BandMatte
 
     def to_dict(self) -> dict:
         return {
@@ -68,6 +70,14 @@ class ShadowCorrection:
             "model": "lit = (gain * observed + m * offset) / (gain - m * (gain - 1))",
             "matte": self.matte_fit.to_dict(),
         }
+
+
+#: How `correct_shadow` finds the matte: "outline" renders a polygonal outline blurred by a
+#: Gaussian penumbra, fitted to the image (`mitk_ops.shadow.matte`); "band" estimates it
+#: with no outline or profile model (`mitk_ops.shadow.band_matte`).
+MATTE_METHODS = ("outline", "band")
+# the band matte's half-width: the widest penumbra's half-width and the cut's error
+_BAND_MATTE_PX = 32.0
 
 
 def _tile_sums(values: np.ndarray, block: int) -> np.ndarray:
@@ -124,6 +134,7 @@ def correct_shadow(
     local_px: float | None = 128.0,
     window_px: float = 32.0,
     refine_outline_fit: bool = True,
+    matte_method: str = "outline",
 ) -> ShadowCorrection:
     """Fit and apply the shadow correction, soft across the penumbra.
 
@@ -153,7 +164,11 @@ def correct_shadow(
         See `estimate_matte`.
     refine_outline_fit : bool
         Fit the whole outline jointly once the correction is known
-        (`mitk_ops.shadow.outline.refine_outline`), starting from `estimate_matte`'s.
+        (`mitk_ops.shadow.outline.refine_outline`), starting from `estimate_matte`'s
+        ("outline" only).
+    matte_method : str
+        One of `MATTE_METHODS`. With "band" the correction is fitted on rings beyond the
+        band matte's band, then the matte estimated with it.
 
     Returns
     -------
@@ -164,12 +179,21 @@ def correct_shadow(
     BadInputError
         No step at the boundary, too few pixels beside it, or no darker texture inside.
     """
+    if matte_method not in MATTE_METHODS:
+        raise ValueError(f"unknown matte method {matte_method!r}; choose one of {MATTE_METHODS}")
     image = np.asarray(image, np.float32)
-    matte, matte_fit, polygons = estimate_outline(
-        image, mask, valid, window_px, refined_next=refine_outline_fit
-    )
+    mask = np.asarray(mask, bool)
+    if matte_method == "band":
+        if mask.all() or not mask.any():
+            raise BadInputError("the shadow mask has a single label: no boundary to fit")
+        matte, matte_fit, polygons = mask.astype(np.float32), None, []
+        band = _BAND_MATTE_PX
+    else:
+        matte, matte_fit, polygons = estimate_outline(
+            image, mask, valid, window_px, refined_next=refine_outline_fit
+        )
+        band = matte_fit.band_px
     distance = signed_distance(matte >= 0.5, precise=False)
-    band = matte_fit.band_px
     usable = np.ones(image.shape, bool) if valid is None else np.asarray(valid, bool)
     # the rings start where neither the penumbra nor the high-pass filter's response to the
     # edge reaches
@@ -217,7 +241,12 @@ def correct_shadow(
             o_s = (cv2.GaussianBlur(weight * o_local, (0, 0), sigma_blocks) + prior * offset) / w_s
             gain_map = _upsample(g_s, block, image.shape)
             offset_map = _upsample(o_s, block, image.shape)
-    if refine_outline_fit:
+    if matte_method == "band":
+        matte_fit = estimate_band_matte(
+            image, mask, gain_map, offset_map, valid=usable, band_px=_BAND_MATTE_PX
+        )
+        matte = matte_fit.matte
+    elif refine_outline_fit:
         matte, matte_fit = refine_outline_matte(
             image, matte, matte_fit, polygons, gain_map, offset_map, usable, distance
         )

@@ -72,6 +72,7 @@ def remove_shadow(
     min_region_fraction: float = 0.01,
     window_px: float = 32.0,
     label_binning: int | None = None,
+    matte_method: str = "outline",
 ) -> ShadowResult:
     """Detect the cast shadow, label it and correct it (all steps of this module).
 
@@ -96,6 +97,10 @@ def remove_shadow(
         `label_shadow`'s binning; by default 2 for frames of 768 px and more (a full MI
         frame), 1 below. The cut only seeds the boundary, which is refitted to sub-pixel
         precision on the full-resolution image.
+    matte_method : str
+        `correct_shadow`'s: "outline" (a polygonal outline and a Gaussian penumbra, fitted)
+        or "band" (no outline or profile model; better on curved outlines and penumbrae of
+        other shapes or varying width, worse on the arm's straight edges, docs/shadow.md).
 
     Returns
     -------
@@ -143,6 +148,7 @@ def remove_shadow(
             "min_region_fraction": min_region_fraction,
             "window_px": window_px,
             "label_binning": label_binning,
+            "matte_method": matte_method,
         },
     }
 
@@ -212,7 +218,9 @@ def remove_shadow(
 
     t0 = time.perf_counter()
     try:
-        correction = correct_shadow(image, labels, valid=valid, window_px=window_px)
+        correction = correct_shadow(
+            image, labels, valid=valid, window_px=window_px, matte_method=matte_method
+        )
     except BadInputError as exc:
         return no_shadow(f"no shadow: {exc.problem}", fit)
     timings["correction"] = time.perf_counter() - t0
