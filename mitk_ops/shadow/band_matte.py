@@ -26,9 +26,10 @@ reason `mitk_ops.shadow.outline` fits neighbour differences). Each pixel's evide
 averaged in ``(s, d)`` bins, weighted by its expected spread (the texture is dimmed in the
 shadow, so shadowed pixels say more), and ``delta``, ``w`` are fitted per bin of ``s`` by
 Gauss-Newton, ``P`` by binning all of it in ``(delta - d) / w`` (alternately). The
-labelling's contour wanders with the texture by more than the matte may, so ``delta`` is
-refitted on the shorter scale `delta_along_px` and the whole estimate is repeated around
-the first estimate's own 0.5 level.
+labelling's contour wanders with the texture by more than the matte may: its lobes and bays
+narrower than `open_close_px` are removed first, its pixel staircase smoothed into a
+sub-pixel edge (`distance_smoothing_px`), ``delta`` is refitted on the shorter scale
+`delta_along_px`, and the whole estimate is repeated around the first estimate's edge.
 
 References
 ----------
@@ -132,11 +133,18 @@ def _contour_coordinates(core: np.ndarray, min_length_px: float):
 
 
 def _smooth_light(corrected: np.ndarray, known: np.ndarray, sigma_px: float) -> np.ndarray:
-    """Normalised convolution: `corrected` averaged over `known` pixels at `sigma_px`."""
-    w = known.astype(np.float32)
-    num = cv2.GaussianBlur(corrected * w, (0, 0), sigma_px)
-    den = cv2.GaussianBlur(w, (0, 0), sigma_px)
-    return num / np.maximum(den, 1e-6)
+    """Normalised convolution: `corrected` averaged over `known` pixels at `sigma_px`,
+    computed on pixels binned to a quarter of `sigma_px` (as smooth, ~10x faster)."""
+    h, w = corrected.shape
+    b = max(1, int(sigma_px // 4))
+    weight = known.astype(np.float32)
+    small = (max(1, w // b), max(1, h // b))
+    num = cv2.resize(corrected * weight, small, interpolation=cv2.INTER_AREA)
+    den = cv2.resize(weight, small, interpolation=cv2.INTER_AREA)
+    num = cv2.GaussianBlur(num, (0, 0), sigma_px / b)
+    den = cv2.GaussianBlur(den, (0, 0), sigma_px / b)
+    light = num / np.maximum(den, 1e-6)
+    return cv2.resize(light, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
 def _monotone(profile: np.ndarray) -> np.ndarray:
@@ -229,14 +237,14 @@ def _binned(values, flat, n_rows, n_d, sigma_rows, count=None):
     return total / np.maximum(count, 1e-12), count
 
 
-def _one_pass(image, core, usable, gain, offset, band_px, along_px, delta_along_px, table):
-    """One estimate around the contour of `core`: ``(matte, table, widths, contours)``, or
-    None when `core` has no contour long enough."""
+def _one_pass(image, distance, usable, gain, offset, band_px, along_px, delta_along_px, table):
+    """One estimate around the zero level of `distance`: ``(matte, table, widths, contours,
+    new_distance)``, or None when there is no contour long enough."""
+    core = distance < 0
     coords = _contour_coordinates(core, 4 * along_px)
     if coords is None:
         return None
     contour_id, arc, lengths = coords
-    distance = signed_distance(core)  # > 0 lit, < 0 shadow
     band = (np.abs(distance) <= band_px) & (contour_id >= 0)
     base = core.astype(np.float32)
     corrected = apply_correction(image, base, gain, offset)
@@ -307,9 +315,11 @@ def _one_pass(image, core, usable, gain, offset, band_px, along_px, delta_along_
                                  delta, width, band_px, derivative=True, delta_only=True)
 
     # render: delta and w interpolated along each contour, the profile at each pixel
-    by, bx = np.nonzero(band)
+    near = (np.abs(distance) <= 2 * band_px) & (contour_id >= 0)
+    by, bx = np.nonzero(near)
     ids_b, arcs_b, d_b = contour_id[by, bx], arc[by, bx], distance[by, bx]
     values = np.empty(len(by), np.float64)
+    shifts = np.empty(len(by), np.float64)
     start = 0
     for k, (_, _, n_s) in enumerate(pieces):
         on = ids_b == k
@@ -321,10 +331,30 @@ def _one_pass(image, core, usable, gain, offset, band_px, along_px, delta_along_
         edge = (1 - fs) * dk[sa] + fs * dk[sb]
         w_px = (1 - fs) * wk[sa] + fs * wk[sb]
         values[on] = np.interp((edge - d_b[on]) / w_px, _U, table)
+        shifts[on] = edge
         start += n_s
     matte = base.copy()
-    matte[by, bx] = values
-    return matte, table, width, len(lengths)
+    inband = band[by, bx]
+    matte[by[inband], bx[inband]] = values[inband]
+    new_distance = distance.copy()
+    new_distance[by, bx] = d_b - shifts
+    return matte, table, width, len(lengths), new_distance
+
+
+def _grow(mask: np.ndarray, radius: float) -> np.ndarray:
+    """Pixels within `radius` of `mask` (dilation by a disk; OpenCV's 5x5 chamfer
+    distance, within ~2 %)."""
+    if mask.all():
+        return mask.copy()
+    distance = cv2.distanceTransform((~mask).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_5)
+    return distance <= radius
+
+
+def _open_close(mask: np.ndarray, radius: float) -> np.ndarray:
+    """Opening then closing by a disk of `radius`: protrusions and gaps narrower than the
+    disk removed, straight edges left where they are."""
+    opened = _grow(~_grow(~mask, radius), radius)  # erode, then dilate
+    return ~_grow(~_grow(opened, radius), radius)  # dilate, then erode
 
 
 def estimate_band_matte(
@@ -339,6 +369,8 @@ def estimate_band_matte(
     delta_along_px: float = 16.0,
     contour_smoothing_px: float = 2.0,
     passes: int = 2,
+    open_close_px: float = 6.0,
+    distance_smoothing_px: float = 4.0,
 ) -> BandMatte:
     """Estimate the shadow's matte in a band around the labelled boundary (module docstring).
 
@@ -362,7 +394,15 @@ def estimate_band_matte(
     contour_smoothing_px : float
         The labelling is smoothed this much (Gaussian sigma) before its contour is taken.
     passes : int
-        Estimates, each around the previous one's 0.5 level.
+        Estimates, each around the previous one's edge (its distance field shifted by the
+        fitted position).
+    open_close_px : float
+        The labelling is first opened and closed by a disk of this radius: the cut's lobes
+        and bays narrower than the disk (dark grains joined to the shadow, bright ones cut
+        out of it) go, straight edges stay.
+    distance_smoothing_px : float
+        The signed distance to the labelling is smoothed this much (Gaussian sigma): the
+        pixel staircase of the cut's boundary becomes a sub-pixel edge.
 
     Returns
     -------
@@ -388,18 +428,21 @@ def estimate_band_matte(
     table = ndtr(_U * _PENUMBRA_PER_SIGMA)  # the first guess: a blurred step
     matte = core.astype(np.float32)
     widths, contours = np.zeros(1), 0
-    for _ in range(max(1, passes)):
-        if contour_smoothing_px:
-            blurred = cv2.GaussianBlur(core.astype(np.float32), (0, 0), contour_smoothing_px)
-            core = blurred >= 0.5
-        if core.all() or not core.any():
-            break
-        estimate = _one_pass(image, core, usable, gain, offset, float(band_px),
+    if open_close_px:
+        core = _open_close(core, open_close_px)
+    if contour_smoothing_px:
+        core = cv2.GaussianBlur(core.astype(np.float32), (0, 0), contour_smoothing_px) >= 0.5
+    if core.all() or not core.any():
+        passes = 0
+    distance = signed_distance(core, precise=False) if passes else None
+    if distance_smoothing_px and passes:
+        distance = cv2.GaussianBlur(distance, (0, 0), distance_smoothing_px)
+    for _ in range(max(0, passes)):
+        estimate = _one_pass(image, distance, usable, gain, offset, float(band_px),
                              float(along_px), float(delta_along_px), table)
         if estimate is None:
             break
-        matte, table, widths, contours = estimate
-        core = matte >= 0.5
+        matte, table, widths, contours, distance = estimate
     w = np.percentile(widths, [10, 50, 90])
     return BandMatte(
         matte.astype(np.float32),
