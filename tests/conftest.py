@@ -13,6 +13,26 @@ DATA = Path(__file__).parent / "data" / "mer"
 MI_FRAME = DATA / "1m581290805ilfd2fcp2907m2m1.img"
 
 
+#: Fixtures that simulate or process full-size (1024x1024) stacks, run whole commands or start
+#: Prefect: a test that uses one (directly or through another fixture) is `slow`, i.e. not in
+#: `make test-fast`, whichever module it is in.
+SLOW_FIXTURES = frozenset({
+    "flat_stack", "shadow_stack", "rough_stack", "rough_processed", "prefect_api",
+    "simulated_dir", "shadowed_stack", "runs", "processed", "motorcycle_result",
+})
+#: Doctests (numpydoc Examples) that run a whole study, registration or simulation.
+SLOW_DOCTESTS = frozenset({
+    "mitk_ops.compression.compression_study", "mitk_ops.mosaic.register_meshes",
+    "mitk_ops.simulate_stereo.simulate_stereo_stack",
+})
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())) or item.name in SLOW_DOCTESTS:
+            item.add_marker(pytest.mark.slow)
+
+
 @pytest.fixture(scope="session")
 def flat_stack() -> SimulatedStack:
     """Full-size MI stack of a flat target: 5 images, exposure changing by +-15 % / +-60 DN."""

@@ -418,6 +418,7 @@ def test_images_left_out_of_the_products_are_listed_with_their_reasons(client, s
 
 
 # -- late images, held images, quarantine --------------------------------------------------
+@pytest.mark.slow
 def test_a_grown_stack_lists_its_versions_and_a_sol_its_held_images(tmp_path):
     from store.layout import held_dir
     from store.versions import supersede_current_version
@@ -442,6 +443,7 @@ def test_a_grown_stack_lists_its_versions_and_a_sol_its_held_images(tmp_path):
         assert re.search(r'id="held-images">1 image\(s\) held.*1M000000001EFF0000P2999M2M1', sol)
 
 
+@pytest.mark.slow
 def test_quarantined_files_have_a_page_linked_from_the_sols(tmp_path):
     store = build_fixture_store(tmp_path / "store")
     with TestClient(create_app(store.root)) as c:

@@ -241,6 +241,7 @@ def _hammer_writes(store: str, worker: int, n: int) -> None:
     cat.close()
 
 
+@pytest.mark.slow
 def test_two_processes_can_write_at_once(tmp_path):
     n = 25
     ctx = multiprocessing.get_context("spawn")

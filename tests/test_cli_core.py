@@ -45,6 +45,7 @@ def test_simulate_writes_a_stack_and_its_ground_truth(simulated_dir):
     assert np.load(simulated_dir / "truth" / "map_1.npy").shape == (512, 512, 2)
 
 
+@pytest.mark.slow
 def test_register_writes_registration_json_in_input_order(flat_dir, tmp_path):
     out = tmp_path / "reg"
     assert main(["register", *images_of(flat_dir), "--out", str(out), "--quiet"]) == 0
@@ -64,6 +65,7 @@ def test_register_writes_registration_json_in_input_order(flat_dir, tmp_path):
     assert registered.dtype == np.float32 and registered.shape == (256, 256)
 
 
+@pytest.mark.slow
 def test_merge_writes_merge_maps_and_depth_index(simulated_dir, tmp_path):
     merged_path = tmp_path / "merged.tif"
     index_path = tmp_path / "index.tif"
@@ -99,6 +101,7 @@ def test_merge_writes_merge_maps_and_depth_index(simulated_dir, tmp_path):
     ]
 
 
+@pytest.mark.slow
 def test_merge_outputs_are_readable_by_others_under_umask_022(flat_dir, tmp_path):
     previous = os.umask(0o022)
     try:
@@ -160,6 +163,7 @@ def test_a_flat_image_exits_2_naming_it(small_images, tmp_path):
     assert_bad_input(run_cli("merge", a, b, "--out", str(out / "m.tif")), "black.tif", out)
 
 
+@pytest.mark.slow
 def test_non_overlapping_images_exit_2(small_images, tmp_path):
     other = simulate_stack(n_images=1, binning=4, seed=77).images[0]
     a = write(tmp_path / "a.tif", small_images[0])
@@ -185,6 +189,7 @@ def test_a_missing_file_exits_2(tmp_path):
     assert_bad_input(result, "a.tif", out)
 
 
+@pytest.mark.slow
 def test_pds3_products_are_accepted_directly(tmp_path):
     """The real MI frame and a moved copy of it register through the PDS3 reader."""
     from mitk_ops.imageio import read_image
@@ -230,6 +235,7 @@ def test_depth_mm_without_camera_models_exits_2_before_any_work(small_images, tm
     assert_bad_input(result, "a.tif", out)
 
 
+@pytest.mark.slow
 def test_an_unmatched_pattern_or_a_folder_is_named_not_counted(tmp_path):
     missing = run_cli("merge", str(tmp_path / "image_*.tif"), "--out", str(tmp_path / "m.tif"))
     assert missing.returncode == 2

@@ -67,6 +67,7 @@ def test_help_of_a_2d_command_imports_no_heavy_package(command):
     assert not modules & {*HEAVY, "numpy", "cv2"}, modules & {*HEAVY, "numpy", "cv2"}
 
 
+@pytest.mark.slow
 def test_merge_run_imports_no_prefect_scipy_or_open3d(small_stack, tmp_path):
     out = tmp_path / "merged.tif"
     status, modules = loaded_after("merge", *small_stack, "--out", out, "--quiet")
@@ -75,12 +76,14 @@ def test_merge_run_imports_no_prefect_scipy_or_open3d(small_stack, tmp_path):
     assert "cv2" in modules and not modules & set(HEAVY), modules & set(HEAVY)
 
 
+@pytest.mark.slow
 def test_register_run_imports_no_prefect_scipy_or_open3d(small_stack, tmp_path):
     status, modules = loaded_after("register", *small_stack, "--out", tmp_path, "--quiet")
     assert status == 0 and (tmp_path / "registration.json").exists()
     assert not modules & set(HEAVY), modules & set(HEAVY)
 
 
+@pytest.mark.slow
 def test_inspect_run_imports_no_prefect_scipy_or_open3d():
     status, modules = loaded_after("inspect", MI_FRAME, "--stacks", "--pixels")
     assert status == 0

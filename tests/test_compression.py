@@ -70,6 +70,7 @@ def test_high_frequency_loss_counts_lost_detail_not_added_noise():
     assert high_frequency_loss(cv2.GaussianBlur(detail, (0, 0), 1.0), detail) > 0.5
 
 
+@pytest.mark.slow
 def test_lossless_limit_gives_zero_difference(small_stack):
     """The uncompressed limit: a decompressed-identical stack processed again is identical."""
     baseline = process_stack(small_stack.images)
@@ -113,6 +114,7 @@ def test_curves_are_monotone_in_rate_and_the_recommendation_is_reproducible():
     assert len(set(recommended)) == 1, report  # the same rate on every seed
 
 
+@pytest.mark.slow
 def test_plan_compression_cli_writes_the_study(tmp_path, capsys, small_stack):
     paths = []
     for i, image in enumerate(small_stack.images):

@@ -33,6 +33,7 @@ def pinhole(centre, f=400.0, size=96):
     return CAHV.from_pinhole(centre, np.eye(3), f, f, (size - 1) / 2, (size - 1) / 2)
 
 
+@pytest.mark.slow
 def test_finest_view_wins_not_the_first():
     vertices, faces = plane()
     far, near = pinhole([0, 0, -0.03]), pinhole([0.002, 0, 0.02])

@@ -74,6 +74,7 @@ def test_bad_products_are_reported_and_the_rest_still_shown(mitk, tmp_path):
     assert f"{CROPPED}: image pointer (byte 18432) lies inside the label" in err
 
 
+@pytest.mark.slow
 def test_stacks_of_a_synthetic_downlink(mitk, tmp_path):
     truth = write_synthetic_downlink(tmp_path / "inbox", seed=1, size=32)
     status, out, err = mitk("inspect", truth.folder, "--stacks", "--json")
@@ -89,6 +90,7 @@ def test_stacks_of_a_synthetic_downlink(mitk, tmp_path):
     assert reported == set(truth.quarantined)
 
 
+@pytest.mark.slow
 def test_text_stacks_mark_the_reference(mitk, tmp_path):
     truth = write_synthetic_downlink(tmp_path / "inbox", seed=2, size=32)
     _status, out, _err = mitk("inspect", truth.folder, "--stacks")

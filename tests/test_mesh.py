@@ -64,6 +64,7 @@ def test_decimation_to_stated_size_keeps_the_surface(camera):
     assert p95 < 3e-5
 
 
+@pytest.mark.slow
 def test_exports_carry_the_texture(camera):
     import trimesh
 

@@ -35,6 +35,7 @@ def assert_never_confidently_wrong(sim, result, limit_m):
     return errors
 
 
+@pytest.mark.slow
 def test_pair_registers_from_a_far_arm_start():
     sim = simulate_mesh_mosaic(seed=11, vertices_per_mesh=8000)
     source, target = (mosaic.prepare_mesh(*m) for m in (sim.meshes[1], sim.meshes[0]))
@@ -136,6 +137,7 @@ def test_15_percent_overlap_within_5um_or_flagged(seed):
     assert_never_confidently_wrong(sim, result, 5 * UM)
 
 
+@pytest.mark.slow
 def test_similarity_onto_terrain_recovers_scale():
     sim = simulate_mesh_mosaic(seed=13, vertices_per_mesh=8000, scale_error=0.02)
     terrain = terrain_mesh(sim, spacing_mm=0.5)
@@ -155,6 +157,7 @@ def write_yaml(path, text):
     return path
 
 
+@pytest.mark.slow
 def test_manual_transforms_seed_and_override(tmp_path):
     sim = simulate_mesh_mosaic(seed=12, vertices_per_mesh=6000)
     names = [f"m{i}.glb" for i in range(4)]

@@ -36,6 +36,7 @@ def run(*argv) -> int:
     return main([*map(str, argv), "--quiet"])
 
 
+@pytest.mark.slow
 def test_mesh_register_writes_poses_and_mosaic(mesh_files, tmp_path, capsys):
     paths, sim = mesh_files
     out = tmp_path / "out"
@@ -59,6 +60,7 @@ def test_mesh_register_writes_poses_and_mosaic(mesh_files, tmp_path, capsys):
     assert "meshes registered" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_mesh_register_manual_override(mesh_files, tmp_path):
     paths, sim = mesh_files
     manual = tmp_path / "manual.yaml"
@@ -105,6 +107,7 @@ def _plane_terrain(origin, east, north, half=0.02, n=81):
     return grid_triangles(points)[:2]
 
 
+@pytest.mark.slow
 def test_drape_real_mi_label_onto_terrain(tmp_path, capsys):
     _, record = read_product(MI)
     camera = from_record(record)

@@ -107,6 +107,7 @@ def test_relief_from_depth_map_and_xyz_ignore_outliers_and_tilt():
     assert relief.relief_mm == pytest.approx(bump.max() - bump.min(), rel=0.1)
 
 
+@pytest.mark.slow
 def test_plan_is_the_smallest_count_reaching_the_probability():
     plan = plan_stack(12.0)
     assert plan.meets_target and plan.in_focus_probability >= 0.95
@@ -175,6 +176,7 @@ def test_stacks_taken_as_advised_are_in_focus_and_one_image_fewer_fails_more():
     assert failures_fewer >= failures_advised + 3, (failures_advised, failures_fewer, report)
 
 
+@pytest.mark.slow
 def test_plan_holds_when_the_arm_errs_independently_at_every_image():
     """1 mm RMS at every image, nothing shared: small steps, more images, still in focus."""
     plan = plan_stack(6.0, step_error_mm=1.0, placement_error_mm=0.0)
@@ -186,6 +188,7 @@ def test_plan_holds_when_the_arm_errs_independently_at_every_image():
     assert np.mean(np.array(fractions) >= 0.95) >= 0.95
 
 
+@pytest.mark.slow
 def test_simulated_arm_error_is_along_the_normal_and_leaves_other_draws_alone():
     plain = simulate_stack(n_images=3, binning=16, seed=5)
     zero = simulate_stack(n_images=3, binning=16, seed=5, step_error_mm=0.0)

@@ -92,6 +92,7 @@ def test_histogram_em_recovers_the_two_populations():
     assert 900 < fit.threshold < 1200
 
 
+@pytest.mark.slow
 def test_histogram_em_gives_the_pixel_em_fit():
     """EM on 256 bin centres weighted by counts = EM on every pixel (here 200k of them)."""
     image = scene(8.0)[2]
@@ -239,6 +240,7 @@ def test_soft_matte_beats_the_binary_correction_at_the_boundary(penumbra_px):
 
 
 @pytest.mark.parametrize("penumbra_px", [3.0, 8.0, 15.0])
+@pytest.mark.slow
 def test_the_true_matte_would_leave_no_boundary_artifact(penumbra_px):
     """The yardstick of the next test: with the true matte and the correction as fitted, the
     band's error is close to the far field's (what remains is the fitted gain and offset's
@@ -298,6 +300,7 @@ def test_band_error_on_mi_sized_frames(penumbra_px):
 
 
 @pytest.mark.parametrize("penumbra_px", [8.0, 15.0])
+@pytest.mark.slow
 def test_the_whole_outline_fit_recovers_the_geometry_without_texture(penumbra_px):
     """Without texture (the scene known) the joint fit finds the occluder's outline: the
     edge-by-edge outline is off at the junctions and corners (matte RMS ~0.06 in the band),
@@ -320,6 +323,7 @@ def test_the_whole_outline_fit_recovers_the_geometry_without_texture(penumbra_px
 
 
 @pytest.mark.parametrize("penumbra_px", [3.0, 8.0, 15.0])
+@pytest.mark.slow
 def test_the_whole_outline_fit_improves_on_the_edge_by_edge_one(penumbra_px):
     """The joint fit of all lines (`refine_outline`) against the edge-by-edge outline it
     starts from: the matte's error in the band at least a third lower, and the boundary
@@ -362,6 +366,7 @@ def test_correction_far_from_the_edge_recovers_the_lit_scene():
 # --------------------------------------------------------------------------- the real frame
 
 
+@pytest.mark.slow
 def test_real_frame_mask_separates_the_lit_upper_right():
     """1M581290805 (Opportunity, sol 5104): the arm's shadow covers all but the upper right.
     Reference positions read off the image: the lit region's lower edge runs at rows ~285-295
@@ -525,6 +530,7 @@ def test_apply_correction_inverts_apply_shadow():
     ((512, 256), 0.12, 15.0, 0.32, 5),
     ((384, 512), 0.06, 1.0, 0.46, 6),
 ])
+@pytest.mark.slow
 def test_the_whole_outline_fit_never_makes_the_matte_worse(shape, coverage, penumbra_px,
                                                            transmission, seed):
     """Odd frames, small and large shadows, hard and wide edges: the joint fit keeps or

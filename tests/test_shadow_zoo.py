@@ -72,6 +72,7 @@ def test_no_false_shadow_on_the_bimodal_validation_set():
     assert false == []
 
 
+@pytest.mark.slow
 def test_real_and_simulated_arm_shadows_are_still_detected():
     detection = detect_shadow(read_image(MI_FRAME))
     assert detection.has_shadow, detection.reason
@@ -93,6 +94,7 @@ def test_zoo_shadows_on_rock_are_detected():
     assert len(found) == 33 and sum(found.values()) >= 29
 
 
+@pytest.mark.slow
 def test_a_flat_brick_stack_has_no_shadow():
     stack = simulate_stack(n_images=2, relief_mm=0.0, seed=1, texture="bricks", binning=2,
                            texture_options={"period_px": 40.0})

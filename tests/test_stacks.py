@@ -74,6 +74,7 @@ def test_two_targets_in_one_sequence_are_two_stacks(downlink):
     assert len({s.stack_id for s in spirit}) == 2
 
 
+@pytest.mark.slow
 def test_stack_ids_are_stable_wherever_the_downlink_lies(downlink, tmp_path):
     truth, stacks, _quarantine = downlink
     moved = tmp_path / "elsewhere"
@@ -186,6 +187,7 @@ def test_a_label_without_its_data_file_is_reported(tmp_path):
     assert "not found" in quarantine[0].reason
 
 
+@pytest.mark.slow
 def test_lone_image_beside_a_focus_stack_pairs_with_the_member_at_its_range(tmp_path):
     """A focus stack and one image 15 mm to its side (one sequence): the stack, and a stereo
     pair of that image with the stack member at its range, under the lone image's own id;

@@ -65,11 +65,13 @@ def test_motorcycle_beats_opencv_sgbm(motorcycle_result):
     assert epe < peer_epe
 
 
+@pytest.mark.slow
 def test_motorcycle_targets(motorcycle_result):
     (bad, epe), _ = motorcycle_result
     assert bad <= 0.12 and epe <= 0.7
 
 
+@pytest.mark.slow
 def test_only_unseen_border_pixels_are_filled(motorcycle):
     """The filled pixels are the rows' starts the right image cannot see (by the ground
     truth: ``x - d < 0``, give or take the matcher's edge margin), and they are right."""
@@ -198,6 +200,7 @@ def test_nan_image_rejected(small_pair):
         st.reconstruct_pair(small_pair.left, bad, small_pair.left_model, small_pair.right_model)
 
 
+@pytest.mark.slow
 def test_non_overlapping_pair_rejected(small_pair):
     other = simulate_stereo_pair(seed=8, binning=2)
     with pytest.raises(BadInputError, match="overlap"):
@@ -205,6 +208,7 @@ def test_non_overlapping_pair_rejected(small_pair):
                             small_pair.right_model)
 
 
+@pytest.mark.slow
 def test_binned_pair_reconstructs(small_pair):
     result = st.reconstruct_pair(small_pair.left, small_pair.right, small_pair.left_model,
                                  small_pair.right_model_arm)
@@ -228,6 +232,7 @@ def _distorted(pair, image: np.ndarray, pinhole, distorted) -> tuple[np.ndarray,
     return out, source
 
 
+@pytest.mark.slow
 def test_cahvor_distortion_is_removed_by_the_models(small_pair):
     """Ten times the real MI's radial distortion (R terms of 1M581290805's CAHVOR, whose own
     move pixels by < 1 px at this binning), axis O 2.4 degrees off A. The pair re-imaged

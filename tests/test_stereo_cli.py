@@ -58,6 +58,7 @@ def test_writes_every_product(pair_files, tmp_path, capsys):
     assert not list(tmp_path.glob(".out.*"))  # no staging folder left behind
 
 
+@pytest.mark.slow
 def test_rectified_writes_disparity_only(tmp_path):
     from skimage import data
 
@@ -108,6 +109,7 @@ def test_nan_image(pair_files, tmp_path, capsys):
     _assert_bad(capsys, out, "right.tif", "NaN")
 
 
+@pytest.mark.slow
 def test_non_overlapping_pair(pair_files, tmp_path, capsys):
     folder, _ = pair_files
     other = simulate_stereo_pair(seed=10, binning=2)

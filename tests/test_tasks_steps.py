@@ -207,6 +207,7 @@ def test_job_from_store_rebuilds_the_same_work(processed):
     assert step_digest("ingest", {"job": again}) == step_digest("ingest", {"job": job})
 
 
+@pytest.mark.slow
 def test_only_focus_stacks_and_stereo_pairs_with_rover_and_sol_become_jobs(tmp_path):
     truth = write_synthetic_downlink(tmp_path / "downlink", seed=3, size=64)
     stacks, _quarantine = scan_downlink(truth.folder)
