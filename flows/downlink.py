@@ -27,6 +27,7 @@ from prefect.states import Failed
 
 from flows.runners import default_task_runner, embedded_server_mode
 from mitk_ops.errors import BadInputError
+from mitk_ops.files import sha256_file
 from schemas.pipeline import (
     Downlink,
     PipelineParameters,
@@ -36,7 +37,7 @@ from schemas.pipeline import (
     StoreSettings,
 )
 from schemas.products import QuarantineEntry
-from store.atomic import encode_json, sha256_file, write_bytes_atomic
+from store.atomic import encode_json, write_bytes_atomic
 from store.layout import QUARANTINE_DIR, REPORTS_DIR
 from tasks.common import open_catalog, short_error, state_error
 from tasks.ingest import hold_single, scan_inbox

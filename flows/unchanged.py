@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from mitk_ops import __version__
-from mitk_ops.imageio import sha256_file
+from mitk_ops.files import sha256_file
 from store.layout import CATALOG_FILENAME, REPORTS_DIR, sol_dirname
 
 __all__ = ["UNCHANGED_RECORD", "downlink_state", "record_unchanged_state", "unchanged_report"]

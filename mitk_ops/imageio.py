@@ -6,11 +6,8 @@ Every reader returns a 2-D float32 array in DN (no rescaling) and raises
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import cv2
@@ -18,6 +15,7 @@ import numpy as np
 import tifffile
 
 from mitk_ops.errors import BadInputError
+from mitk_ops.files import atomic_write_bytes
 from mitk_ops.mi import MI_MAX_DN
 
 PDS_SUFFIXES = (".img", ".lbl")  # a detached label stands for its product
@@ -57,7 +55,7 @@ def read_image(path: str | Path) -> np.ndarray:
         raise BadInputError("no such file", path)
     suffix = path.suffix.lower()
     if suffix in PDS_SUFFIXES:
-        from mitk_ops.pds import read_product  # PDS3 reader (ingest issue)
+        from mitk_ops.pds import read_product  # only when needed: pvl is slow to import
 
         pixels, _record = read_product(path)
         image = np.asarray(pixels)
@@ -96,52 +94,6 @@ def _as_single_band_float(image: np.ndarray, path: Path) -> np.ndarray:
     if min(out.shape) < 16:
         raise BadInputError(f"image too small ({out.shape[1]}x{out.shape[0]} px)", path)
     return out
-
-
-def sha256_file(path: str | Path) -> str:
-    """Hex SHA-256 of a file's content (read in chunks: products can be large)."""
-    with open(path, "rb") as fh:
-        return hashlib.file_digest(fh, "sha256").hexdigest()
-
-
-def process_umask() -> int:
-    """The process's file-mode creation mask (e.g. ``0o022``), read without changing it.
-
-    Linux reports it in ``/proc/self/status``; elsewhere it is read by setting and restoring
-    it (not thread-safe, hence the preference for ``/proc``).
-    """
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("Umask:"):
-                return int(line.split()[1], 8)
-    except OSError:
-        pass
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write `data` to `path` via a temporary file in the same folder and a rename.
-
-    A reader never sees a half-written file, and a crash leaves only a ``.tmp`` file behind.
-    The file gets the mode an ordinary ``open(path, "w")`` would give it (``0o666`` less the
-    process umask, e.g. ``0o644``): `tempfile.mkstemp` alone would leave it private (``0o600``)
-    and unreadable to a web server or a colleague.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, 0o666 & ~process_umask())
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def encode_tiff(

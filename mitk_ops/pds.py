@@ -31,7 +31,7 @@ from pvl.grammar import OmniGrammar
 from mitk_ops import names
 from mitk_ops.camera import camera_model_from_label
 from mitk_ops.errors import BadInputError
-from mitk_ops.imageio import sha256_file
+from mitk_ops.files import sha256_file
 from schemas.products import MerFilename, ProductRecord
 
 __all__ = [

@@ -22,7 +22,8 @@ from pvl.collections import PVLGroup, PVLModule, PVLObject, Quantity
 
 from mitk_ops import names
 from mitk_ops.camera import CAHV, CAHVOR
-from mitk_ops.imageio import atomic_write_bytes, write_png
+from mitk_ops.files import atomic_write_bytes
+from mitk_ops.imageio import write_png
 from mitk_ops.mi import MI_MAX_DN
 from schemas.products import MODEL_VECTORS, CameraModelRecord
 

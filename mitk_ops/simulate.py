@@ -244,7 +244,13 @@ def make_height_field(
 
 
 @dataclass
-class _Scene:
+class Scene:
+    """A simulated target: albedo and height (mm above the base plane) on one texel grid.
+
+    The base plane is ``Z = base_distance_mm`` in the world frame (mm); texel ``(0, 0)`` lies
+    at world ``(X, Y) = origin_mm`` and texels are ``texel_mm`` apart.
+    """
+
     albedo: np.ndarray
     height: np.ndarray
     origin_mm: tuple[float, float]  # world (X, Y) of texel (0, 0)
@@ -252,21 +258,23 @@ class _Scene:
     base_distance_mm: float
 
 
-def _texel_coords(
-    scene: _Scene, x_mm: np.ndarray, y_mm: np.ndarray
+def texel_coords(
+    scene: Scene, x_mm: np.ndarray, y_mm: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
+    """The texel coordinates (u, v), float32, of world positions (mm) on `scene`'s grid."""
     return (
         ((x_mm - scene.origin_mm[0]) / scene.texel_mm).astype(np.float32),
         ((y_mm - scene.origin_mm[1]) / scene.texel_mm).astype(np.float32),
     )
 
 
-def _sample(field_map: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+def sample_field(field_map: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a texel field at float32 texel coordinates (reflected borders)."""
     return cv2.remap(field_map, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
 
-def _cast_rays(
-    scene: _Scene,
+def cast_rays(
+    scene: Scene,
     camera: MICamera,
     rotation: np.ndarray,
     centre_mm: np.ndarray,
@@ -288,8 +296,8 @@ def _cast_rays(
     for _ in range(iterations):
         x_mm = centre_mm[0] + t * dirs_world[0]
         y_mm = centre_mm[1] + t * dirs_world[1]
-        u, v = _texel_coords(scene, x_mm, y_mm)
-        height = _sample(scene.height, u, v).astype(np.float64)
+        u, v = texel_coords(scene, x_mm, y_mm)
+        height = sample_field(scene.height, u, v).astype(np.float64)
         t_new = (scene.base_distance_mm - height - centre_mm[2]) / dirs_world[2]
         # damped update: stable also on the steeper flanks
         t = 0.5 * t + 0.5 * t_new if _ < iterations // 2 else t_new
@@ -477,7 +485,7 @@ def simulate_stack(
     half_extent_mm = 0.5 * base_distance_mm * (max(camera.shape) / camera.fx) + 3.0
     n_texels = int(np.ceil(2 * half_extent_mm / texel_mm))
     footprint_mm = base_distance_mm / camera.fx  # object-side pixel size at the base plane
-    scene = _Scene(
+    scene = Scene(
         albedo=make_named_texture(
             texture,
             (n_texels, n_texels),
@@ -518,14 +526,14 @@ def simulate_stack(
 
     transmission = vignetting_field(camera.shape, vignetting)
     # Reference rays: the surface point behind every reference pixel and its depth.
-    ref_x_mm, ref_y_mm, ref_depth = _cast_rays(scene, camera, rotations[0], centres[0])
+    ref_x_mm, ref_y_mm, ref_depth = cast_rays(scene, camera, rotations[0], centres[0])
     ref_points = np.stack([ref_x_mm, ref_y_mm, ref_depth])  # reference camera = world frame
 
     images, maps, blur_ref, mattes, homographies = [], [], [], [], []
     for k in range(n_images):
-        x_mm, y_mm, depth = _cast_rays(scene, camera, rotations[k], centres[k])
-        u, v = _texel_coords(scene, x_mm, y_mm)
-        radiance = illumination_dn * _sample(scene.albedo, u, v)
+        x_mm, y_mm, depth = cast_rays(scene, camera, rotations[k], centres[k])
+        u, v = texel_coords(scene, x_mm, y_mm)
+        radiance = illumination_dn * sample_field(scene.albedo, u, v)
         radiance = apply_defocus(radiance, camera.blur_sigma_px(depth)) * transmission
         dn = gains_abs[k] * radiance + offsets_abs[k]
         matte = None
@@ -558,8 +566,8 @@ def simulate_stack(
         blur_ref.append(np.hypot(defocus_ref_px, psf_ref_px).astype(np.float32))
         homographies.append(plane_homography(camera, rotations[k], centres[k], mean_plane_mm))
 
-    u, v = _texel_coords(scene, ref_x_mm, ref_y_mm)
-    radiance_ref = illumination_dn * _sample(scene.albedo, u, v) * transmission
+    u, v = texel_coords(scene, ref_x_mm, ref_y_mm)
+    radiance_ref = illumination_dn * sample_field(scene.albedo, u, v) * transmission
     sharp = np.minimum(gains_abs[0] * radiance_ref + offsets_abs[0], MI_MAX_DN)
     # I_ref = gain_i * I_i + offset_i with I_i = a_i R + b_i and I_ref = a_0 R + b_0
     gains = [gains_abs[0] / a for a in gains_abs]

@@ -18,7 +18,7 @@ import numpy as np
 
 from mitk_ops.mesh import grid_triangles
 from mitk_ops.mosaic import apply_transform
-from mitk_ops.simulate import MICamera, _sample, make_height_field, rotation_from_rotvec
+from mitk_ops.simulate import MICamera, make_height_field, rotation_from_rotvec, sample_field
 from mitk_ops.simulate_stereo import MM
 from mitk_ops.textures import smooth_noise
 
@@ -70,7 +70,7 @@ def _surface(height, origin_mm, texel_mm, base_mm, x_mm, y_mm) -> np.ndarray:
     u = ((np.ravel(x_mm) - origin_mm[0]) / texel_mm).astype(np.float32)
     v = ((np.ravel(y_mm) - origin_mm[1]) / texel_mm).astype(np.float32)
     # cv2.remap takes maps below 32767 rows: sample in chunks
-    z = np.concatenate([_sample(height, u[k:k + 30000, None], v[k:k + 30000, None]).ravel()
+    z = np.concatenate([sample_field(height, u[k:k + 30000, None], v[k:k + 30000, None]).ravel()
                         for k in range(0, len(u), 30000)]).astype(np.float64)
     return np.column_stack([np.ravel(x_mm), np.ravel(y_mm), base_mm - z])
 

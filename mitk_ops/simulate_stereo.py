@@ -20,14 +20,14 @@ from mitk_ops.camera import CAHV
 from mitk_ops.simulate import (
     MI_MAX_DN,
     MICamera,
-    _cast_rays,
-    _sample,
-    _Scene,
-    _texel_coords,
+    Scene,
     add_sensor_noise,
     apply_defocus,
+    cast_rays,
     make_height_field,
     rotation_from_rotvec,
+    sample_field,
+    texel_coords,
 )
 from mitk_ops.textures import make_named_texture
 
@@ -77,22 +77,22 @@ def _model(camera: MICamera, rotation: np.ndarray, centre_mm: np.ndarray) -> CAH
     )
 
 
-def _render(scene: _Scene, camera: MICamera, rotation: np.ndarray, centre_mm: np.ndarray,
+def _render(scene: Scene, camera: MICamera, rotation: np.ndarray, centre_mm: np.ndarray,
             rng: np.random.Generator, illumination_dn: float, offset_dn: float, noise: bool,
             defocus: bool = True):
     """Image of the scene from one camera, and the world points its pixels see (mm)."""
-    x_mm, y_mm, depth = _cast_rays(scene, camera, rotation, centre_mm)
-    u, v = _texel_coords(scene, x_mm, y_mm)
-    radiance = illumination_dn * _sample(scene.albedo, u, v)
+    x_mm, y_mm, depth = cast_rays(scene, camera, rotation, centre_mm)
+    u, v = texel_coords(scene, x_mm, y_mm)
+    radiance = illumination_dn * sample_field(scene.albedo, u, v)
     dn = (apply_defocus(radiance, camera.blur_sigma_px(depth)) if defocus else radiance)
     dn = dn + offset_dn
     image = add_sensor_noise(dn, rng) if noise else np.clip(dn, 0, MI_MAX_DN).astype(np.float32)
-    z_mm = scene.base_distance_mm - _sample(scene.height, u, v).astype(np.float64)
+    z_mm = scene.base_distance_mm - sample_field(scene.height, u, v).astype(np.float64)
     return image, np.stack([x_mm, y_mm, z_mm], axis=-1)
 
 
 def _make_scene(camera: MICamera, rng: np.random.Generator, relief_mm: float,
-                baseline_mm: float, binning: int) -> _Scene:
+                baseline_mm: float, binning: int) -> Scene:
     """A rock (texture and relief) wide enough for both cameras, base plane half the relief
     beyond the focus distance."""
     base_distance_mm = camera.focus_distance_mm + 0.5 * relief_mm
@@ -102,7 +102,7 @@ def _make_scene(camera: MICamera, rng: np.random.Generator, relief_mm: float,
     x0, x1 = -half_field_mm - margin_mm, baseline_mm + half_field_mm + margin_mm
     y0, y1 = -half_field_mm - margin_mm, half_field_mm + margin_mm
     shape = (int(np.ceil((y1 - y0) / texel_mm)), int(np.ceil((x1 - x0) / texel_mm)))
-    scene = _Scene(
+    scene = Scene(
         albedo=make_named_texture("rock", shape, rng, texel_mm=texel_mm, pixel_mm=texel_mm),
         height=make_height_field(shape, rng, texel_mm, relief_mm),
         origin_mm=(x0, y0),

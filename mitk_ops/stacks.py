@@ -33,7 +33,8 @@ import numpy as np
 
 from mitk_ops import camera as cmod
 from mitk_ops.errors import BadInputError
-from mitk_ops.imageio import PDS_SUFFIXES, PLAIN_SUFFIXES, sha256_file
+from mitk_ops.files import sha256_file
+from mitk_ops.imageio import PDS_SUFFIXES, PLAIN_SUFFIXES
 from mitk_ops.pds import LABEL_SUFFIXES, data_file_for_label, read_product
 from schemas.products import ProductRecord, QuarantineEntry, StackRecord
 

@@ -19,7 +19,8 @@ import numpy as np
 from pydantic import BaseModel
 
 from mitk_ops.errors import MitkError
-from mitk_ops.imageio import atomic_write_bytes, encode_tiff, sha256_file
+from mitk_ops.files import atomic_write_bytes, sha256_file
+from mitk_ops.imageio import encode_tiff
 from schemas.provenance import Provenance
 
 __all__ = [

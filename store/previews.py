@@ -28,15 +28,10 @@ import cv2
 import numpy as np
 
 from mitk_ops.errors import BadInputError
+from mitk_ops.files import sha256_file
 from schemas.provenance import Provenance
 from schemas.store import PreviewFile, PreviewIndex
-from store.atomic import (
-    encode_png,
-    sha256_bytes,
-    sha256_file,
-    write_bytes_atomic,
-    write_json_atomic,
-)
+from store.atomic import encode_png, sha256_bytes, write_bytes_atomic, write_json_atomic
 from store.layout import StackPaths
 
 if TYPE_CHECKING:

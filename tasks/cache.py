@@ -28,10 +28,10 @@ from typing import Any
 
 from pydantic import BaseModel
 
+from mitk_ops.files import sha256_file
 from mitk_ops.imageio import PRODUCT_FORMAT
 from schemas.pipeline import StoreSettings, canonical_hash
 from schemas.provenance import mitk_version
-from store.atomic import sha256_file
 
 __all__ = [
     "ALGORITHM_MODULES",

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from mitk_ops.errors import BadInputError
-from mitk_ops.imageio import atomic_write_bytes
+from mitk_ops.files import atomic_write_bytes, sha256_file
 from schemas.pipeline import (
     IngestedStack,
     ParallaxProducts,
@@ -34,7 +34,6 @@ from schemas.pipeline import (
 )
 from schemas.provenance import InputRef
 from schemas.store import Manifest
-from store.atomic import sha256_file
 from store.layout import StackPaths
 from store.manifest import read_manifest
 

@@ -19,6 +19,7 @@ from typing import Any
 from prefect import task
 
 from mitk_ops.errors import BadInputError
+from mitk_ops.files import sha256_file
 from schemas.pipeline import (
     Downlink,
     IngestedStack,
@@ -30,7 +31,7 @@ from schemas.pipeline import (
 )
 from schemas.products import StackRecord
 from schemas.provenance import InputRef, Provenance
-from store.atomic import encode_json, sha256_bytes, sha256_file
+from store.atomic import encode_json, sha256_bytes
 from store.layout import StackPaths, held_dir, held_images
 from store.manifest import write_product
 from tasks.cache import step_digest
@@ -198,7 +199,7 @@ def held_products(store: StoreSettings, sols: list[tuple[str, int]]) -> list[Any
 def hold_single(stack: SkippedStack, store: StoreSettings) -> list[str]:
     """Keep the lone image of a sequence in ``<rover>/sol<NNNN>/_held/`` until its stack's
     other images arrive (then it joins them: `scan_inbox`). Returns the held paths."""
-    from mitk_ops.imageio import atomic_write_bytes
+    from mitk_ops.files import atomic_write_bytes
     from mitk_ops.pds import find_label
 
     folder = held_dir(store.root_path, stack.rover, stack.sol)

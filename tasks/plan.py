@@ -13,9 +13,10 @@ import json
 
 from prefect import task
 
+from mitk_ops.files import sha256_file
 from schemas.pipeline import CompressionStudyRecord, StoreSettings
 from schemas.provenance import InputRef
-from store.atomic import encode_json, encode_png, sha256_file
+from store.atomic import encode_json, encode_png
 from store.manifest import read_manifest, write_product
 from tasks.cache import algorithm_version, step_digest
 from tasks.common import (

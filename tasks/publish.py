@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mitk_ops.files import sha256_file
 from schemas.pipeline import (
     IngestedStack,
     MergeProducts,
@@ -21,7 +22,6 @@ from schemas.pipeline import (
     StoreSettings,
 )
 from schemas.provenance import ProductRef
-from store.atomic import sha256_file
 from store.previews import PREVIEWS_JSON, publish_previews
 from tasks.cache import step_digest
 from tasks.common import (

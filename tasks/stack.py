@@ -99,7 +99,7 @@ STALE_TEMP_S = 600.0
 def remove_stale_temp_files(stack_dir: Path, older_than_s: float = STALE_TEMP_S) -> list[Path]:
     """Delete the hidden ``.<name>.*.tmp`` files a killed process left in a stack folder.
 
-    Atomic writes (`mitk_ops.imageio.atomic_write_bytes`) write to such a file and rename it:
+    Atomic writes (`mitk_ops.files.atomic_write_bytes`) write to such a file and rename it:
     a process killed in between leaves it behind, never a partial product. Only files not
     modified for `older_than_s` are removed, so a concurrent run's writes are left alone.
     """

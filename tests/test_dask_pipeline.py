@@ -22,7 +22,7 @@ import tifffile
 
 from flows.demo import write_demo_downlink
 from flows.runners import local_prefect_server
-from store.atomic import sha256_file
+from mitk_ops.files import sha256_file
 from store.catalog import Catalog
 from store.layout import StackPaths
 from store.manifest import read_manifest

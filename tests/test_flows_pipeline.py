@@ -27,9 +27,9 @@ from flows.demo import write_demo_downlink
 from flows.downlink import downlink_flow
 from flows.reprocess import reprocess_stack_flow
 from mitk_ops.errors import BadInputError
+from mitk_ops.files import sha256_file
 from mitk_ops.simulate import oracle_merge, psnr
 from schemas.pipeline import RunReport
-from store.atomic import sha256_file
 from store.catalog import Catalog
 from store.layout import StackPaths
 from store.manifest import read_manifest

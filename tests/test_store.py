@@ -12,11 +12,11 @@ import pytest
 import tifffile
 
 from mitk_ops.errors import BadInputError
+from mitk_ops.files import sha256_file
 from schemas.provenance import InputRef, ProductRef, Provenance
 from store.atomic import (
     ProductConflictError,
     sha256_bytes,
-    sha256_file,
     write_bytes_atomic,
     write_json_atomic,
     write_png_atomic,

@@ -11,12 +11,12 @@ import argparse
 from pathlib import Path
 
 from flows.commands.downlink import (
-    _store_parameters,
     add_runner_arguments,
     add_store_arguments,
     begin_server_start,
     print_report,
     run_flow,
+    store_parameters,
 )
 from mitk_ops.errors import BadInputError
 from store.layout import ROVERS
@@ -76,6 +76,6 @@ def run(args: argparse.Namespace) -> int:
         sols=args.sols,
         archive=str(args.archive.resolve()) if args.archive else None,
         concurrency=args.concurrency,
-        **_store_parameters(args),
+        **store_parameters(args),
     )
     return print_report(result, as_json=args.json)

@@ -27,6 +27,7 @@ __all__ = [
     "print_report",
     "retry_hint",
     "served_deployment",
+    "store_parameters",
     "FlowRunResult",
 ]
 
@@ -249,8 +250,10 @@ def find_report(store: Path, flow_run_id: str) -> Any:
     return None
 
 
-def _store_parameters(args: argparse.Namespace) -> dict[str, Any]:
-    # absolute: a served deployment runs them in another process and folder
+def store_parameters(args: argparse.Namespace) -> dict[str, Any]:
+    """The store and pipeline parameters of ``--store``, ``--catalog``, ``--results``,
+    ``--no-shadow`` and ``--force`` for a flow run (paths absolute: a served deployment runs
+    them in another process and folder)."""
     return {
         "store": str(args.store.resolve()),
         "catalog_url": args.catalog,
@@ -339,7 +342,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.inbox.is_dir():
         raise BadInputError("inbox folder not found", args.inbox)
     inbox, store = args.inbox.resolve(), args.store.resolve()
-    parameters = dict(inbox=str(inbox), three_d=args.three_d, **_store_parameters(args))
+    parameters = dict(inbox=str(inbox), three_d=args.three_d, **store_parameters(args))
     check_runner(args.runner)
     if embedded_server_mode() and not args.force:
         last = unchanged_report(store, inbox, parameters)

@@ -40,10 +40,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def load_cameras(path: Path, images: list[Path]) -> dict[str, object]:
     """Camera models from a CAMS.json, by image basename (only those present)."""
-    from flows.commands.stereo import _model_from_json, read_cameras_document
+    from flows.commands.stereo import camera_model_from_json, read_cameras_document
 
     document = read_cameras_document(path)
-    return {image.name: _model_from_json(document[image.name], path, image.name)
+    return {image.name: camera_model_from_json(document[image.name], path, image.name)
             for image in images if image.name in document}
 
 
@@ -51,11 +51,11 @@ def run(args: argparse.Namespace) -> int:
     """Run ``mitk drape``; BadInputError propagates (exit 2)."""
     import numpy as np
 
-    from flows.commands.stereo import _read, write_outputs
+    from flows.commands.stereo import read_image_and_model, write_outputs
     from mitk_ops import __version__
     from mitk_ops import drape as dr
     from mitk_ops.camera import from_record
-    from mitk_ops.imageio import sha256_file
+    from mitk_ops.files import sha256_file
     from mitk_ops.mesh import read_mesh_file
     from mitk_ops.stereo import stretch_limits
 
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     given = load_cameras(args.cameras, args.images) if args.cameras else {}
     images, cameras = [], []
     for path in args.images:
-        pixels, record = _read(path)
+        pixels, record = read_image_and_model(path)
         if path.name in given:
             cameras.append(given[path.name])
         elif record is not None:

@@ -60,7 +60,8 @@ def run(args: argparse.Namespace) -> int:
     # the algorithms are imported here, not with the parser: `mitk merge --help` stays instant
     import numpy as np
 
-    from mitk_ops.imageio import atomic_write_bytes, write_npy, write_tiff
+    from mitk_ops.files import atomic_write_bytes
+    from mitk_ops.imageio import write_npy, write_tiff
     from mitk_ops.mi import MI_MAX_DN
     from mitk_ops.process import process_stack
     from mitk_ops.register import registration_document

@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     from flows.commands.stereo import write_outputs
     from mitk_ops import __version__
     from mitk_ops import mosaic as mo
-    from mitk_ops.imageio import sha256_file
+    from mitk_ops.files import sha256_file
     from mitk_ops.mesh import read_mesh_file
 
     progress = StageProgress("mesh-register", enabled=not args.quiet)

@@ -121,7 +121,7 @@ def _read_xyz(path: Path):
 
 def _target(args: argparse.Namespace):
     """The TargetRelief and a provenance record of where it came from."""
-    from mitk_ops.imageio import sha256_file
+    from mitk_ops.files import sha256_file
     from mitk_ops.planning import TargetRelief, relief_from_depth_map, relief_from_xyz
 
     if args.relief_mm is not None:
@@ -227,7 +227,8 @@ def _write_outputs(folder: Path, document: dict, charts: dict) -> None:
     """plan.json and the charts, each written atomically (everything computed beforehand)."""
     import cv2
 
-    from mitk_ops.imageio import atomic_write_bytes, write_png
+    from mitk_ops.files import atomic_write_bytes
+    from mitk_ops.imageio import write_png
 
     if folder.exists() and not folder.is_dir():
         raise BadInputError("--out must be a folder", folder)
@@ -332,7 +333,7 @@ def run_compression(args: argparse.Namespace) -> int:
     from flows.commands._common import StageProgress
     from mitk_ops import __version__
     from mitk_ops import compression as codec_study
-    from mitk_ops.imageio import sha256_file
+    from mitk_ops.files import sha256_file
     from mitk_ops.stackio import load_stack
 
     progress = StageProgress("plan compression", enabled=not args.quiet)

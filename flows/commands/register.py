@@ -25,7 +25,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     # the algorithms are imported here, not with the parser: `mitk register --help` stays instant
-    from mitk_ops.imageio import atomic_write_bytes, write_tiff
+    from mitk_ops.files import atomic_write_bytes
+    from mitk_ops.imageio import write_tiff
     from mitk_ops.process import homography_maps, registered_images
     from mitk_ops.register import register_stack, registration_document, trusted_indices
     from mitk_ops.stackio import load_stack

@@ -5,12 +5,12 @@ from __future__ import annotations
 import argparse
 
 from flows.commands.downlink import (
-    _store_parameters,
     add_runner_arguments,
     add_store_arguments,
     begin_server_start,
     print_report,
     run_flow,
+    store_parameters,
 )
 
 __all__ = ["register", "run"]
@@ -45,6 +45,6 @@ def run(args: argparse.Namespace) -> int:
 
     result = run_flow(
         reprocess_stack_flow, args, server_start=server_start, stack_id=args.stack_id,
-        **_store_parameters(args),
+        **store_parameters(args),
     )
     return print_report(result, as_json=args.json)

@@ -21,7 +21,8 @@ import numpy as np
 
 from mitk_ops import __version__
 from mitk_ops.errors import BadInputError
-from mitk_ops.imageio import atomic_write_bytes, read_image, sha256_file, write_png, write_tiff
+from mitk_ops.files import atomic_write_bytes, sha256_file
+from mitk_ops.imageio import read_image, write_png, write_tiff
 from mitk_ops.shadow import remove_shadow
 
 OUTPUTS = ("shadow_mask.png", "shadow_matte.tif", "corrected.tif", "shadow.json")

@@ -8,7 +8,8 @@ from pathlib import Path
 
 from flows.commands._common import StageProgress
 from mitk_ops.errors import BadInputError
-from mitk_ops.imageio import atomic_write_bytes, write_npy, write_tiff
+from mitk_ops.files import atomic_write_bytes
+from mitk_ops.imageio import write_npy, write_tiff
 from mitk_ops.simulate import simulate_stack
 from mitk_ops.textures import TEXTURES
 

@@ -24,7 +24,7 @@ from typing import Any
 
 from flows.commands._common import StageProgress
 from mitk_ops.errors import BadInputError
-from mitk_ops.imageio import process_umask
+from mitk_ops.files import process_umask
 
 DISPARITY_FILE = "disparity.tif"
 
@@ -57,7 +57,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
-def _read(path: Path):
+def read_image_and_model(path: Path):
     """Pixels (float32 DN) and the label's camera-model record (None for plain files)."""
     from mitk_ops.imageio import PDS_SUFFIXES, read_image
 
@@ -70,7 +70,7 @@ def _read(path: Path):
     return read_image(path), None
 
 
-def _model_from_json(entry: Any, source: Path, key: str):
+def camera_model_from_json(entry: Any, source: Path, key: str):
     """A camera model from a ``{"C", "A", "H", "V"[, "O", "R"[, "E", "T", "P"]]}`` object."""
     from mitk_ops.camera import from_record
     from schemas.products import CameraModelRecord
@@ -114,7 +114,7 @@ def load_cameras(path: Path, left: Path, right: Path):
         key = image.name if image.name in document else side
         if key not in document:
             raise BadInputError(f"no camera model for {image.name!r} (nor {side!r})", path)
-        models.append(_model_from_json(document[key], path, key))
+        models.append(camera_model_from_json(document[key], path, key))
     return models
 
 
@@ -146,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
 
     from mitk_ops import __version__
     from mitk_ops import stereo as st
-    from mitk_ops.imageio import sha256_file
+    from mitk_ops.files import sha256_file
     from store.atomic import encode_tiff
 
     progress = StageProgress("stereo", enabled=not args.quiet)
@@ -154,8 +154,8 @@ def run(args: argparse.Namespace) -> int:
         raise BadInputError("--out exists and is not a folder", args.out)
     if args.triangles is not None and args.triangles < 100:
         raise BadInputError(f"--triangles must be >= 100, got {args.triangles}")
-    left, left_record = _read(args.left)
-    right, right_record = _read(args.right)
+    left, left_record = read_image_and_model(args.left)
+    right, right_record = read_image_and_model(args.right)
     d_range = (args.min_disparity, args.max_disparity)
     if None not in d_range and d_range[1] <= d_range[0]:
         raise BadInputError(f"--max-disparity {d_range[1]} is not above --min-disparity "
