@@ -23,7 +23,7 @@ __all__ = [
     "StepRecord",
     "StackSummary",
     "SolSummary",
-    "ProductRecord",
+    "CatalogProduct",
     "ManifestEntry",
     "Manifest",
     "PreviewFile",
@@ -112,7 +112,7 @@ class SolSummary(_Record):
     status: StackStatus
 
 
-class ProductRecord(_Record):
+class CatalogProduct(_Record):
     """One product row of the catalog (path relative to the store root)."""
 
     path: str

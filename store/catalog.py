@@ -43,7 +43,7 @@ from schemas.store import (
     FINAL_STEPS,
     STEP_STATUSES,
     STEPS,
-    ProductRecord,
+    CatalogProduct,
     SolSummary,
     StackSummary,
     StepRecord,
@@ -460,7 +460,7 @@ class Catalog:
         stack_id: str | None = None,
         step: str | None = None,
         provenance: Provenance | dict[str, Any] | None = None,
-    ) -> ProductRecord:
+    ) -> CatalogProduct:
         """Record (or update) a product by its store-relative path.
 
         Parameters
@@ -477,7 +477,7 @@ class Catalog:
 
         Returns
         -------
-        ProductRecord
+        CatalogProduct
         """
         if Path(path).is_absolute() or ".." in Path(path).parts:
             raise BadInputError("product paths in the catalog are relative to the store root", path)
@@ -485,7 +485,7 @@ class Catalog:
         if provenance is not None:
             prov = Provenance.model_validate(provenance).model_dump(mode="json")
 
-        def work(session: Session) -> ProductRecord:
+        def work(session: Session) -> CatalogProduct:
             row = session.scalar(select(_ProductRow).where(_ProductRow.path == path))
             if row is None:
                 row = _ProductRow(path=path, created_at=_now())
@@ -500,7 +500,7 @@ class Catalog:
                 prov,
             )
             session.flush()
-            return _product_record(row)
+            return _catalog_product(row)
 
         return self._write_retrying(work)
 
@@ -593,7 +593,7 @@ class Catalog:
             raise KeyError(f"unknown stack {stack_id!r}")
         return summary.model_dump()
 
-    def products(self, stack_id: str) -> list[ProductRecord]:
+    def products(self, stack_id: str) -> list[CatalogProduct]:
         """Every recorded product of a stack, by path."""
         with self._reading() as session:
             rows = session.scalars(
@@ -601,7 +601,7 @@ class Catalog:
                 .where(_ProductRow.stack_id == stack_id)
                 .order_by(_ProductRow.path)
             )
-            return [_product_record(row) for row in rows]
+            return [_catalog_product(row) for row in rows]
 
     def sols_needing_work(
         self, rover: str, sol_range: Iterable[int], force: bool = False
@@ -737,8 +737,8 @@ def _sol_summary(rover: str, sol: int, statuses: list[str]) -> SolSummary:
     )
 
 
-def _product_record(row: _ProductRow) -> ProductRecord:
-    return ProductRecord(
+def _catalog_product(row: _ProductRow) -> CatalogProduct:
+    return CatalogProduct(
         path=row.path,
         sha256=row.sha256,
         kind=row.kind,

@@ -1,6 +1,6 @@
 """A stack's ``manifest.json``: every product of the stack with its provenance.
 
-`write_product` is the one call a pipeline step needs to put a full-precision product into the
+`store_product` is the one call a pipeline step needs to put a full-precision product into the
 store: it writes the file atomically, records the product and its provenance in the manifest
 (keeping the record of any version it replaced), and optionally in the catalog.
 """
@@ -31,7 +31,7 @@ from store.layout import StackPaths
 if TYPE_CHECKING:
     from store.catalog import Catalog
 
-__all__ = ["read_manifest", "record_in_manifest", "write_product"]
+__all__ = ["read_manifest", "record_in_manifest", "store_product"]
 
 _LOCK_NAME = ".manifest.lock"
 
@@ -109,7 +109,7 @@ def record_in_manifest(
         return True
 
 
-def write_product(
+def store_product(
     stack_paths: StackPaths,
     relpath: str,
     data: np.ndarray | bytes,

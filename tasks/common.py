@@ -2,7 +2,7 @@
 provenance records, and which errors are worth a retry.
 
 No algorithm here: tasks load inputs, call `mitk_ops`, write products through
-`store.manifest.write_product` and return `schemas.pipeline` descriptors.
+`store.manifest.store_product` and return `schemas.pipeline` descriptors.
 """
 
 from __future__ import annotations

@@ -387,10 +387,10 @@ def _write_files(folder: Path, files: list[tuple[str, np.ndarray]],
 
 
 def _cache_in_store(paths, folder, name, image, kind, units, provenance, catalog) -> Path:
-    from store.manifest import write_product
+    from store.manifest import store_product
 
     relpath = f"{folder.name}/{name}"
-    write_product(paths, relpath, np.asarray(image, np.float32), kind=kind,
+    store_product(paths, relpath, np.asarray(image, np.float32), kind=kind,
                   provenance=provenance, units=units, step="export", catalog=catalog)
     return paths.dir / relpath
 

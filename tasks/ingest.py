@@ -33,7 +33,7 @@ from schemas.products import StackRecord
 from schemas.provenance import InputRef, Provenance
 from store.atomic import encode_json, sha256_bytes
 from store.layout import StackPaths, held_dir, held_images
-from store.manifest import write_product
+from store.manifest import store_product
 from tasks.cache import step_digest
 from tasks.common import (
     STEP_RETRY_DELAYS_S,
@@ -300,7 +300,7 @@ def ingest_stack(job: StackJob, store: StoreSettings) -> IngestedStack:
                 parameters={"stack_id": job.stack_id, "member": k},
                 algorithm_version=INGEST_VERSION,
             )
-            ref, result = write_product(paths, f"raw/{member.name}", data, kind="raw",
+            ref, result = store_product(paths, f"raw/{member.name}", data, kind="raw",
                                         provenance=provenance, step="ingest", catalog=catalog)
             changed |= result.status != "unchanged"
             label_ref = None
@@ -309,7 +309,7 @@ def ingest_stack(job: StackJob, store: StoreSettings) -> IngestedStack:
                 label = _read_checked(member.label_path, member.label_sha256)
                 label_prov = provenance.model_copy(update={
                     "inputs": [InputRef(path=member.label_path, sha256=sha256_bytes(label))]})
-                label_ref, result = write_product(
+                label_ref, result = store_product(
                     paths, f"raw/{label_name}", label, kind="raw_label",
                     provenance=label_prov, step="ingest", catalog=catalog)
                 changed |= result.status != "unchanged"
@@ -318,7 +318,7 @@ def ingest_stack(job: StackJob, store: StoreSettings) -> IngestedStack:
             inputs=[InputRef(path=r.data.path, sha256=r.data.sha256) for r in raw],
             parameters={"stack_id": job.stack_id}, algorithm_version=INGEST_VERSION,
         )
-        record_ref, _ = write_product(paths, STACK_RECORD, encode_json(job), kind="stack_record",
+        record_ref, _ = store_product(paths, STACK_RECORD, encode_json(job), kind="stack_record",
                                       provenance=record_prov, step="ingest", catalog=catalog)
     if changed:
         # New inputs: whatever later steps made from the old ones is out of date until redone.

@@ -18,7 +18,7 @@ from schemas.pipeline import (
     ShadowProducts,
     StoreSettings,
 )
-from store.manifest import write_product
+from store.manifest import store_product
 from tasks.cache import step_digest
 from tasks.common import (
     Timer,
@@ -78,7 +78,7 @@ def merge_stack(
         )
 
         def put(relpath, array, kind, units):
-            ref_, _ = write_product(paths, relpath, array, kind=kind, provenance=provenance,
+            ref_, _ = store_product(paths, relpath, array, kind=kind, provenance=provenance,
                                     units=units, step="merge", catalog=catalog)
             return ref_
 

@@ -24,7 +24,7 @@ from schemas.pipeline import (
     StoreSettings,
 )
 from schemas.provenance import ProductRef
-from store.manifest import write_product
+from store.manifest import store_product
 from tasks.cache import cache_key_fn, step_digest
 from tasks.common import (
     Timer,
@@ -146,7 +146,7 @@ def mesh_stereo(stack: IngestedStack, stereo: StereoProducts, store: StoreSettin
              "texture_stretch_dn": [round(limits[0], 3), round(limits[1], 3)]})
         refs = {}
         for name, data in files.items():
-            refs[name], _ = write_product(paths, f"stereo/{name}", data, kind=_KINDS[name],
+            refs[name], _ = store_product(paths, f"stereo/{name}", data, kind=_KINDS[name],
                                           provenance=provenance, step="mesh", catalog=catalog)
     return MeshProducts(
         stack_id=stack.stack_id, rover=stack.rover, sol=stack.sol, step="mesh",

@@ -25,7 +25,7 @@ from schemas.pipeline import (
     ShadowProducts,
     StoreSettings,
 )
-from store.manifest import write_product
+from store.manifest import store_product
 from tasks.cache import step_digest
 from tasks.common import (
     Timer,
@@ -99,7 +99,7 @@ def estimate_parallax(
             # the map's precision goes into its manifest entry with the rest of its provenance
             map_provenance = provenance.model_copy(update={"parameters": {
                 **provenance.parameters, "map_encoding": _encoding_summary(encoding)}})
-            ref_map, _ = write_product(paths, f"parallax/map_{i}.tif", data,
+            ref_map, _ = store_product(paths, f"parallax/map_{i}.tif", data,
                                        kind="correspondence_map", provenance=map_provenance,
                                        units="px", step="parallax", catalog=catalog)
             maps.append(ref_map)

@@ -17,7 +17,7 @@ from mitk_ops.files import sha256_file
 from schemas.pipeline import CompressionStudyRecord, StoreSettings
 from schemas.provenance import InputRef
 from store.atomic import encode_json, encode_png
-from store.manifest import read_manifest, write_product
+from store.manifest import read_manifest, store_product
 from tasks.cache import algorithm_version, step_digest
 from tasks.common import (
     Timer,
@@ -113,10 +113,10 @@ def study_stack_compression(
         }
         document.pop("timings_s")  # wall times would make every run's bytes different
         chart = study_chart(study)[..., ::-1]  # RGB -> OpenCV's BGR
-        study_ref, _ = write_product(paths, STUDY_JSON, encode_json(document),
+        study_ref, _ = store_product(paths, STUDY_JSON, encode_json(document),
                                      kind="compression_study", provenance=provenance,
                                      step="compression", catalog=catalog)
-        chart_ref, _ = write_product(paths, STUDY_PNG, encode_png(chart),
+        chart_ref, _ = store_product(paths, STUDY_PNG, encode_png(chart),
                                      kind="compression_chart", provenance=provenance,
                                      step="compression", catalog=catalog)
     return CompressionStudyRecord(

@@ -19,7 +19,7 @@ from schemas.pipeline import (
     StoreSettings,
 )
 from store.atomic import encode_json
-from store.manifest import write_product
+from store.manifest import store_product
 from tasks.cache import step_digest
 from tasks.common import (
     Timer,
@@ -79,7 +79,7 @@ def register_images(
         ]
         document = registration_document([raw.data.path for raw in stack.raw], registrations,
                                          ref)
-        record, _ = write_product(paths, "registered/registration.json", encode_json(document),
+        record, _ = store_product(paths, "registered/registration.json", encode_json(document),
                                   kind="registration", provenance=provenance,
                                   step="register", catalog=catalog)
     return RegistrationProducts(

@@ -14,7 +14,7 @@ import numpy as np
 
 from schemas.pipeline import IngestedStack, ShadowImage, ShadowProducts, StoreSettings
 from store.atomic import encode_json, encode_png
-from store.manifest import write_product
+from store.manifest import store_product
 from tasks.cache import step_digest
 from tasks.common import (
     Timer,
@@ -63,7 +63,7 @@ def detect_shadows(stack: IngestedStack, store: StoreSettings) -> ShadowProducts
             provenance = provenance_for("shadow", [raw.data], {"image": i})
 
             def put(relpath, data, kind, units=None, provenance=provenance):
-                ref, _ = write_product(paths, relpath, data, kind=kind, provenance=provenance,
+                ref, _ = store_product(paths, relpath, data, kind=kind, provenance=provenance,
                                        units=units, step="shadow", catalog=catalog)
                 return ref
 
@@ -87,7 +87,7 @@ def detect_shadows(stack: IngestedStack, store: StoreSettings) -> ShadowProducts
                                                            "shadow_fraction"})
                        for im in images],
         }
-        summary_ref, _ = write_product(paths, "shadow/shadow.json", encode_json(summary),
+        summary_ref, _ = store_product(paths, "shadow/shadow.json", encode_json(summary),
                                        kind="shadow_summary", provenance=provenance,
                                        step="shadow", catalog=catalog)
     return ShadowProducts(

@@ -17,7 +17,7 @@ from prefect import task
 from mitk_ops.errors import BadInputError
 from schemas.pipeline import IngestedStack, StereoProducts, StoreSettings
 from store.atomic import encode_json
-from store.manifest import write_product
+from store.manifest import store_product
 from tasks.cache import cache_key_fn, step_digest
 from tasks.common import (
     Timer,
@@ -86,7 +86,7 @@ def reconstruct_stereo(stack: IngestedStack, store: StoreSettings) -> StereoProd
                     "left_model": models[left].to_record().model_dump(exclude_none=True)}
 
         def put(relpath, data, kind, units=None):
-            ref, _ = write_product(paths, relpath, data, kind=kind, provenance=provenance,
+            ref, _ = store_product(paths, relpath, data, kind=kind, provenance=provenance,
                                    units=units, step="stereo", catalog=catalog)
             return ref
 

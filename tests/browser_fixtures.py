@@ -1,7 +1,7 @@
 """Synthetic product stores for the browser tests and benchmark, made with the store API only.
 
 Until the pipeline's demo flow exists, `build_fixture_store` writes what the publish step will:
-full-precision TIFFs with provenance (`store.manifest.write_product`), previews
+full-precision TIFFs with provenance (`store.manifest.store_product`), previews
 (`store.previews.publish_previews`) and catalog rows. Each frame k has its own brightness and
 texture period, so a test can tell from pixels alone which frame a view displays.
 
@@ -19,7 +19,7 @@ import numpy as np
 from schemas.provenance import InputRef, Provenance
 from store.catalog import Catalog
 from store.layout import StackPaths
-from store.manifest import write_product
+from store.manifest import store_product
 from store.previews import publish_previews
 
 __all__ = [
@@ -120,7 +120,7 @@ def add_done_stack(
     shadow = ((xx < w // 5) & (yy > h // 2)).astype(np.uint8) * 255 if with_shadow else None
 
     def product(relpath, data, kind, step, units=None):
-        write_product(
+        store_product(
             paths,
             relpath,
             data,

@@ -18,7 +18,7 @@ from schemas.provenance import Provenance
 from store.atomic import encode_json
 from store.catalog import Catalog
 from store.layout import StackPaths
-from store.manifest import write_product
+from store.manifest import store_product
 
 CHROMIUM = Path("/usr/bin/chromium")
 # WebGL without a GPU: Chromium's software renderer
@@ -52,10 +52,10 @@ def _mesh_store(root: Path) -> Path:
     paths = StackPaths(root, rover, sol, stack_id)
     provenance = Provenance(algorithm_version=meshing.ALGORITHM_VERSION)
     for name, data in meshing.export_files(mesh).items():
-        write_product(paths, f"stereo/{name}", data, kind="mesh", provenance=provenance,
+        store_product(paths, f"stereo/{name}", data, kind="mesh", provenance=provenance,
                       step="mesh", catalog=catalog)
     record = {"left_model": camera.to_record().model_dump(exclude_none=True)}
-    write_product(paths, "stereo/stereo.json", encode_json(record), kind="stereo_record",
+    store_product(paths, "stereo/stereo.json", encode_json(record), kind="stereo_record",
                   provenance=provenance, step="stereo", catalog=catalog)
     for step in ("ingest", "stereo", "mesh"):
         catalog.set_step(stack_id, step, "done")

@@ -326,7 +326,7 @@ def test_a_transient_io_error_is_retried_and_bad_data_is_not(small_inbox, tmp_pa
 
     jobs = scan_inbox.fn(str(small_inbox.folder)).jobs
     flaky, bad = jobs[0].stack_id, jobs[2].stack_id
-    original = tasks.merge.write_product
+    original = tasks.merge.store_product
     hiccups = {"left": 1}
 
     def flaky_write(stack_paths, *args, **kwargs):
@@ -335,7 +335,7 @@ def test_a_transient_io_error_is_retried_and_bad_data_is_not(small_inbox, tmp_pa
             raise OSError(5, "Input/output error (NFS hiccup)")
         return original(stack_paths, *args, **kwargs)
 
-    monkeypatch.setattr(tasks.merge, "write_product", flaky_write)
+    monkeypatch.setattr(tasks.merge, "store_product", flaky_write)
     faults[("register", bad)] = BadInputError("image 2 is flat", "X.IMG")
     state, report = run(downlink_flow, inbox=str(small_inbox.folder), store=str(tmp_path))
 

@@ -24,7 +24,7 @@ from store.atomic import (
 )
 from store.catalog import Catalog
 from store.layout import StackPaths, parse_sol_dirname, sol_dirname
-from store.manifest import read_manifest, write_product
+from store.manifest import read_manifest, store_product
 from store.previews import apply_stretch, make_preview, publish_previews, read_previews
 
 
@@ -151,13 +151,13 @@ def test_png_round_trips_8_bit(tmp_path):
 
 
 # -- manifest ----------------------------------------------------------------------------
-def test_write_product_records_file_manifest_and_catalog(tmp_path):
+def test_store_product_records_file_manifest_and_catalog(tmp_path):
     paths = StackPaths(tmp_path, "sim", 3, "stackA")
     catalog = Catalog(tmp_path)
     catalog.upsert_stack("stackA", rover="sim", sol=3, n_images=1, members=["a.img"])
     merged = np.full((20, 30), 1234.5, np.float32)
 
-    product, result = write_product(
+    product, result = store_product(
         paths,
         "merge/merged.tif",
         merged,
@@ -187,26 +187,26 @@ def test_write_product_records_file_manifest_and_catalog(tmp_path):
 def test_rewriting_a_product_keeps_history_and_refuses_reused_provenance(tmp_path):
     paths = StackPaths(tmp_path, "sim", 3, "stackA")
     v1 = _prov("1")
-    write_product(
+    store_product(
         paths, "merge/merged.tif", np.zeros((4, 4), np.uint16), kind="merged", provenance=v1
     )
     manifest_mtime = paths.manifest.stat().st_mtime_ns
 
     # The same content again: nothing is rewritten, not even the manifest.
-    _, same = write_product(
+    _, same = store_product(
         paths, "merge/merged.tif", np.zeros((4, 4), np.uint16), kind="merged", provenance=v1
     )
     assert same.status == "unchanged" and paths.manifest.stat().st_mtime_ns == manifest_mtime
 
     # Other content under the old record is refused; the old file survives.
     with pytest.raises(ProductConflictError):
-        write_product(
+        store_product(
             paths, "merge/merged.tif", np.ones((4, 4), np.uint16), kind="merged", provenance=v1
         )
     assert tifffile.imread(paths.merge / "merged.tif").max() == 0
 
     # A new record replaces it and the old version stays in the manifest's history.
-    _, replaced = write_product(
+    _, replaced = store_product(
         paths, "merge/merged.tif", np.ones((4, 4), np.uint16), kind="merged", provenance=_prov("2")
     )
     assert replaced.status == "replaced"
@@ -215,11 +215,11 @@ def test_rewriting_a_product_keeps_history_and_refuses_reused_provenance(tmp_pat
     assert [h["provenance"]["algorithm_version"] for h in entry.history] == ["1"]
 
 
-def test_write_product_refuses_paths_leaving_the_stack(tmp_path):
+def test_store_product_refuses_paths_leaving_the_stack(tmp_path):
     paths = StackPaths(tmp_path, "sim", 3, "stackA")
     for bad in ("../other/x.tif", "/etc/x.tif", "merge/../../x.tif"):
         with pytest.raises(ValueError):
-            write_product(paths, bad, b"x", kind="raw", provenance=_prov())
+            store_product(paths, bad, b"x", kind="raw", provenance=_prov())
 
 
 def test_provenance_input_hash_ignores_time_and_host():

@@ -15,7 +15,7 @@ from schemas.provenance import ProductRef, Provenance
 from store.atomic import ProductConflictError
 from store.catalog import Catalog
 from store.layout import StackPaths
-from store.manifest import write_product
+from store.manifest import store_product
 from tasks.cache import algorithm_version, fingerprint, outputs_intact, step_digest, step_key
 from tasks.common import is_transient
 
@@ -90,7 +90,7 @@ def done_step(tmp_path):
     catalog.upsert_stack("s1", rover="sim", sol=3, n_images=2, members=["X.IMG", "Y.IMG"])
     prov = Provenance(algorithm_version="merge-1")
     for name in ("merged.tif", "depth_index.tif"):
-        write_product(paths, f"merge/{name}", np.full((4, 4), 7, np.uint16), kind=name,
+        store_product(paths, f"merge/{name}", np.full((4, 4), 7, np.uint16), kind=name,
                       provenance=prov, step="merge", catalog=catalog)
     digest = "d" * 64
     catalog.set_step("s1", "merge", "done", algorithm_version="merge-1", input_hash=digest)
