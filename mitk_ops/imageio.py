@@ -183,9 +183,25 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
     atomic_write_bytes(path, encoded.tobytes())
 
 
-def to_uint16_dn(image: np.ndarray, max_dn: int = MI_MAX_DN) -> np.ndarray:
+def to_uint16_dn(image: np.ndarray, max_dn: float = MI_MAX_DN) -> np.ndarray:
     """Round a float DN image to uint16, clipped to ``0..max_dn`` (12-bit MI data by default)."""
     return np.clip(np.rint(image), 0, max_dn).astype(np.uint16)
+
+
+def dn_ceiling(images: list[np.ndarray]) -> float:
+    """The largest DN a product made from `images` may hold (for `to_uint16_dn`).
+
+    12-bit data, the MI's, stay within ``0..4095`` (a merge's interpolation may not leave
+    the sensor's range); deeper data (16-bit plain images) keep their own maximum.
+
+    Examples
+    --------
+    >>> dn_ceiling([np.full((4, 4), 4000.0), np.full((4, 4), 12.0)])
+    4095.0
+    >>> dn_ceiling([np.full((4, 4), 60000.0)])
+    60000.0
+    """
+    return max(float(MI_MAX_DN), max(float(np.max(image)) for image in images))
 
 
 def write_npy(path: str | Path, array: np.ndarray) -> None:

@@ -23,6 +23,7 @@ from tasks.cache import step_digest
 from tasks.common import (
     Timer,
     limit_threads,
+    load_image,
     load_map,
     open_catalog,
     provenance_for,
@@ -44,7 +45,7 @@ def merge_stack(
     store: StoreSettings,
 ) -> MergeProducts:
     """Merge the stack into one all-in-focus image, with its winner and depth maps."""
-    from mitk_ops.imageio import to_uint16_dn
+    from mitk_ops.imageio import dn_ceiling, to_uint16_dn
     from mitk_ops.process import merge_trusted, weights_in_reference
     from tasks.register import registrations_of
 
@@ -82,7 +83,9 @@ def merge_stack(
                                     units=units, step="merge", catalog=catalog)
             return ref_
 
-        merged = put("merge/merged.tif", to_uint16_dn(result.merged), "merged", "DN")
+        # the raw images' range, not the corrected ones': 12-bit data stay 12-bit
+        ceiling = dn_ceiling([load_image(store.root_path / raw.data.path) for raw in stack.raw])
+        merged = put("merge/merged.tif", to_uint16_dn(result.merged, ceiling), "merged", "DN")
         index = put("merge/depth_index.tif", result.index.astype(np.uint8), "depth_index",
                     "index")
         depth = depth_range = None

@@ -58,11 +58,9 @@ def _mi_focus_distance_mm() -> float:
 
 def run(args: argparse.Namespace) -> int:
     # the algorithms are imported here, not with the parser: `mitk merge --help` stays instant
-    import numpy as np
 
     from mitk_ops.files import atomic_write_bytes
-    from mitk_ops.imageio import write_npy, write_tiff
-    from mitk_ops.mi import MI_MAX_DN
+    from mitk_ops.imageio import dn_ceiling, to_uint16_dn, write_npy, write_tiff
     from mitk_ops.process import process_stack
     from mitk_ops.register import registration_document
     from mitk_ops.stackio import load_stack
@@ -86,9 +84,7 @@ def run(args: argparse.Namespace) -> int:
         progress=progress,
     )
     warn_untrusted(progress, stack.names, result.reasons(), "left out of the merge")
-    # 12-bit data stay 12-bit; deeper inputs keep their range
-    top = max(float(MI_MAX_DN), max(float(im.max()) for im in stack.images))
-    merged = np.clip(np.rint(result.merge.merged), 0, top).astype(np.uint16)
+    merged = to_uint16_dn(result.merge.merged, dn_ceiling(stack.images))
     # nothing is written until everything is computed
     write_tiff(args.out, merged)
     if args.depth_index is not None:
