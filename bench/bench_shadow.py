@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 from mitk_ops.imageio import read_image  # noqa: E402
 from mitk_ops.shadow import apply_correction, remove_shadow  # noqa: E402
-from mitk_ops.simulate import add_sensor_noise  # noqa: E402
+from mitk_ops.simulate_sensor import add_sensor_noise  # noqa: E402
 from mitk_ops.simulate_shadow import (  # noqa: E402
     apply_shadow,
     cast_shadow_matte,

@@ -31,6 +31,7 @@ from mitk_ops.mi import (
     MI_SHAPE,
 )
 from mitk_ops.pyramid import outside_image
+from mitk_ops.simulate_sensor import add_sensor_noise
 from mitk_ops.textures import TEXTURES, add_specular_spots, make_named_texture, smooth_noise
 
 
@@ -363,19 +364,6 @@ def apply_defocus(sharp: np.ndarray, sigma_px: np.ndarray, n_levels: int = 12) -
     below = stacked[lower, rows, cols]
     above = stacked[np.minimum(lower + 1, n_levels - 1), rows, cols]
     return (below * (1 - frac) + above * frac).astype(np.float32)
-
-
-def add_sensor_noise(
-    dn: np.ndarray,
-    rng: np.random.Generator,
-    electrons_per_dn: float = 30.0,
-    read_noise_dn: float = 0.8,
-    max_dn: int = MI_MAX_DN,
-) -> np.ndarray:
-    """Shot (Poisson) and read (Gaussian) noise, then 12-bit quantisation to uint16."""
-    electrons = rng.poisson(np.clip(dn, 0, None).astype(np.float64) * electrons_per_dn)
-    noisy = electrons / electrons_per_dn + rng.normal(0.0, read_noise_dn, dn.shape)
-    return np.clip(np.rint(noisy), 0, max_dn).astype(np.uint16)
 
 
 def simulate_stack(

@@ -23,7 +23,8 @@ from mitk_ops.camera import CAHV
 from mitk_ops.drape import sample_bilinear, terrain_scene
 from mitk_ops.mesh import grid_triangles
 from mitk_ops.mi import MI_MAX_DN
-from mitk_ops.simulate import add_sensor_noise, rotation_from_rotvec
+from mitk_ops.simulate import rotation_from_rotvec
+from mitk_ops.simulate_sensor import add_sensor_noise
 from mitk_ops.simulate_stereo import MM
 from mitk_ops.stereo import moved_model
 from mitk_ops.textures import make_named_texture, smooth_noise

@@ -26,6 +26,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from mitk_ops.simulate_sensor import add_sensor_noise
+
 # A Gaussian-blurred step rises from 10 % to 90 % over 2 * 1.2816 sigma.
 PENUMBRA_10_90_PER_SIGMA = 2.0 * 1.2815516
 
@@ -275,7 +277,6 @@ def shadowed_scene(
     `textured_scene` (2000 DN, seed ``seed + 10``), `apply_shadow`, then
     `mitk_ops.simulate.add_sensor_noise` (seed `seed`).
     """
-    from mitk_ops.simulate import add_sensor_noise
 
     matte = cast_shadow_matte(shape, coverage=coverage, penumbra_px=penumbra_px, seed=seed)
     lit = textured_scene(shape, 2000.0, texture_dn, seed=seed + 10)
@@ -626,7 +627,6 @@ def zoo_shadow_scene(seed: int, shape: tuple[int, int] = (1024, 1024)) -> ZooSce
     >>> scene.observed.shape, scene.description["outline"] in OUTLINE_KINDS
     ((128, 128), True)
     """
-    from mitk_ops.simulate import add_sensor_noise
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, 7001]))
     outline = OUTLINE_KINDS[seed % len(OUTLINE_KINDS)]
@@ -673,7 +673,6 @@ def bimodal_scene(seed: int, shape: tuple[int, int] = (1024, 1024)) -> ZooScene:
     MI's noise; "dust_on_rock" blends bright dust over dark rock through a smooth random
     mask (blobby patches with soft edges, the case most like a shadow in shape).
     """
-    from mitk_ops.simulate import add_sensor_noise
     from mitk_ops.textures import smooth_noise
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, 7002]))

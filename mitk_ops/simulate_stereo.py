@@ -21,7 +21,6 @@ from mitk_ops.simulate import (
     MI_MAX_DN,
     MICamera,
     Scene,
-    add_sensor_noise,
     apply_defocus,
     cast_rays,
     make_height_field,
@@ -29,6 +28,7 @@ from mitk_ops.simulate import (
     sample_field,
     texel_coords,
 )
+from mitk_ops.simulate_sensor import add_sensor_noise
 from mitk_ops.textures import make_named_texture
 
 MM = 1e-3  # metres per millimetre

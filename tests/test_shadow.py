@@ -30,7 +30,7 @@ from mitk_ops.shadow import (
 )
 from mitk_ops.shadow.matte import estimate_outline
 from mitk_ops.shadow.outline import refine_outline
-from mitk_ops.simulate import add_sensor_noise
+from mitk_ops.simulate_sensor import add_sensor_noise
 from mitk_ops.simulate_shadow import (
     apply_shadow,
     boundary_bands,

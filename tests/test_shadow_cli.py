@@ -11,7 +11,7 @@ import tifffile
 
 from flows.cli import main
 from mitk_ops.imageio import write_tiff
-from mitk_ops.simulate import add_sensor_noise
+from mitk_ops.simulate_sensor import add_sensor_noise
 from mitk_ops.simulate_shadow import apply_shadow, cast_shadow_matte, textured_scene
 from tests.conftest import MI_FRAME
 
