@@ -142,7 +142,16 @@ def correlate_3x3(
         diff *= diff
         diff *= valid_f
         diff *= _shifted(valid_f, dx, dy, padded_valid)
-        costs[k] = cv2.blur(diff, ksize)[::stride, ::stride]
+        cost = cv2.blur(diff, ksize)
+        if dx or dy:
+            # centre the window on the midpoints of the compared pixel pairs (x, x + d): the
+            # average of the windows at x and x - d. A window fixed on the reference's pixels
+            # sums different pixel pairs for +d and -d, and their difference (the squared
+            # texture gradient at the window's edges) biases the subpixel minimum even where
+            # the images agree exactly, by up to ~0.04 px on sharp periodic texture.
+            cost += _shifted(cost, -dx, -dy)
+            cost *= 0.5
+        costs[k] = cost[::stride, ::stride]
     coeffs = np.tensordot(_FIT, costs, axes=1)  # (6, H, W)
     _, bx, by, axx, ayy, axy = coeffs
     # minimum of the quadratic: [[2axx, axy], [axy, 2ayy]] d = -[bx, by]
@@ -182,6 +191,59 @@ def smooth_by_confidence(
     fill = _push_pull(np.stack(numerators, axis=-1), weight)
     alpha = np.clip(weight / min_weight, 0.0, 1.0)[..., None]
     return (alpha * local + (1 - alpha) * fill).astype(np.float32)
+
+
+def smooth_by_confidence_linear(
+    field: np.ndarray,
+    confidence: np.ndarray,
+    sigma_px: float,
+    min_weight: float = 0.2,
+    slope_ridge: float = 0.1,
+) -> np.ndarray:
+    """First-order normalised convolution of a (H, W, C) field: a local plane, not a mean.
+
+    Each value is the intercept of the confidence- and Gaussian-weighted least-squares plane
+    ``f(x + t) ~= a + b . t`` around it. Where the confident pixels are spread unevenly (the
+    grout lines of tiles, a few grains in dust) the weighted *mean* of a sloping field is
+    pulled towards their centroid; the plane is not, so the field can be smoothed over a wider
+    window with no bias on its slope. `slope_ridge` (relative to ``sigma_px^2``) damps the
+    slopes where the confident pixels lie on a line and the plane is ill-posed across it.
+    Holes are filled as in `smooth_by_confidence`.
+    """
+    radius = int(np.ceil(3 * sigma_px))
+    t = np.arange(-radius, radius + 1, dtype=np.float64)
+    g = np.exp(-0.5 * (t / sigma_px) ** 2)
+    g /= g.sum()
+    k0, k1, k2 = (g.astype(np.float32), (t * g).astype(np.float32), (t * t * g).astype(np.float32))
+
+    def sep(image: np.ndarray, kx: np.ndarray, ky: np.ndarray) -> np.ndarray:
+        return cv2.sepFilter2D(image, cv2.CV_32F, kx, ky, borderType=cv2.BORDER_CONSTANT)
+
+    c = np.ascontiguousarray(confidence, np.float32)
+    s0, sx, sy = sep(c, k0, k0), sep(c, k1, k0), sep(c, k0, k1)
+    sxx, sxy, syy = sep(c, k2, k0), sep(c, k1, k1), sep(c, k0, k2)
+    ridge = np.float32(slope_ridge * sigma_px**2) * s0
+    sxx, syy = sxx + ridge, syy + ridge
+    # first row of the inverse of [[s0, sx, sy], [sx, sxx, sxy], [sy, sxy, syy]]
+    c00 = sxx * syy - sxy * sxy
+    c01 = sy * sxy - sx * syy
+    c02 = sx * sxy - sy * sxx
+    det = s0 * c00 + sx * c01 + sy * c02
+    ok = det > 1e-12 * np.maximum(s0, 1e-12) ** 3
+    safe = np.where(ok, det, 1.0)
+    out = np.empty(field.shape, np.float32)
+    numerators = []
+    for ch in range(field.shape[-1]):
+        fc = np.ascontiguousarray(field[..., ch] * c, np.float32)
+        f0 = sep(fc, k0, k0)
+        numerators.append(f0)
+        plane = (c00 * f0 + c01 * sep(fc, k1, k0) + c02 * sep(fc, k0, k1)) / safe
+        out[..., ch] = np.where(ok, plane, f0 / np.maximum(s0, 1e-12))
+    if float(s0.min()) >= min_weight:
+        return out
+    fill = _push_pull(np.stack(numerators, axis=-1), s0)
+    alpha = np.clip(s0 / min_weight, 0.0, 1.0)[..., None]
+    return (alpha * out + (1 - alpha) * fill).astype(np.float32)
 
 
 def _push_pull(numerator: np.ndarray, weight: np.ndarray, min_weight: float = 0.2) -> np.ndarray:
@@ -234,6 +296,9 @@ def estimate_parallax(
     fine_stride: int = 2,
     coarse_iterations: int = 1,
     weights_ref: np.ndarray | None = None,
+    local_gain_sigma_px: float = 16.0,
+    plane_smoothing: bool = False,
+    smooth_increment: bool = False,
 ) -> ParallaxResult:
     """Dense correspondence map of `image` to `reference`, starting from a homography.
 
@@ -283,6 +348,7 @@ def estimate_parallax(
         else gaussian_pyramid(np.asarray(weights_ref, np.float32), n_levels)
     )
     coarsest = n_levels - 1
+    smoother = smooth_by_confidence_linear if plane_smoothing else smooth_by_confidence
     # The unknown is the parallax field p (map minus the homography), kept on a "field grid":
     # every level pixel, except on the finest level where every `fine_stride`-th one suffices
     # (p is smoothed over `smoothing_px` anyway) while the correlation still uses every pixel.
@@ -328,6 +394,10 @@ def estimate_parallax(
                 & (correspondence[..., 1] >= 0)
                 & (correspondence[..., 1] <= rows - 1)
             )
+            if local_gain_sigma_px:
+                warped *= _local_gain(
+                    ref_l, warped, valid, max(2.0, local_gain_sigma_px / 2**level)
+                )
             shift, curvature = correlate_3x3(ref_l, warped, valid, window, stride=stride)
             confidence_field = _normalise_confidence(curvature)
             if w_pyr is not None:
@@ -335,8 +405,11 @@ def estimate_parallax(
             # Regularise the accumulated parallax, not only this iteration's correction: the
             # window measurement cannot see map errors finer than the window, so unsmoothed
             # jitter would add up over the iterations instead of being corrected.
-            updated = field + _map_jacobian_times(prediction_field + field, shift, stride)
-            new_field = smooth_by_confidence(updated, confidence_field, sigma)
+            correction = _map_jacobian_times(prediction_field + field, shift, stride)
+            if smooth_increment:
+                new_field = field + smoother(correction, confidence_field, sigma)
+            else:
+                new_field = smoother(field + correction, confidence_field, sigma)
             step = new_field - field
             field = new_field
             magnitude = np.hypot(step[..., 0], step[..., 1])
@@ -360,6 +433,26 @@ def estimate_parallax(
         iterations=iterations,
         final_update_px=update,
     )
+
+
+def _local_gain(
+    reference: np.ndarray, warped: np.ndarray, valid: np.ndarray, sigma_px: float
+) -> np.ndarray:
+    """Smooth gain field ``G`` with ``reference ~= G * warped`` (ratio of local means).
+
+    The registration's photometry is one gain and offset per image, but vignetting fixed to
+    the camera moves over the scene with the arm: the residual exposure then varies across
+    the frame, and an intensity gradient inside a correlation window shifts its minimum.
+    Means over `sigma_px` are blind to the defocus and the small misalignment the correlation
+    corrects.
+    """
+    valid_f = valid.astype(np.float32)
+    weight = cv2.GaussianBlur(valid_f, (0, 0), sigma_px)
+    ref_mean = cv2.GaussianBlur(reference * valid_f, (0, 0), sigma_px)
+    img_mean = cv2.GaussianBlur(warped * valid_f, (0, 0), sigma_px)
+    ok = (weight > 0.1) & (img_mean > 1e-3 * weight) & (ref_mean > 1e-3 * weight)
+    gain = np.where(ok, ref_mean / np.where(ok, img_mean, 1.0), 1.0)
+    return np.clip(gain, 0.5, 2.0).astype(np.float32)
 
 
 def _resample_field(field: np.ndarray, shape: tuple[int, int], factor: float) -> np.ndarray:
