@@ -297,7 +297,7 @@ def estimate_parallax(
     coarse_iterations: int = 1,
     weights_ref: np.ndarray | None = None,
     local_gain_sigma_px: float = 16.0,
-    plane_smoothing: bool = False,
+    plane_smoothing: bool = True,
     smooth_increment: bool = False,
 ) -> ParallaxResult:
     """Dense correspondence map of `image` to `reference`, starting from a homography.
