@@ -105,6 +105,7 @@ def focal_section_merge(
     camera_distances_mm: list[float] | None = None,
     focus_distance_mm: float | None = None,
     weights_ref: list[np.ndarray | None] | None = None,
+    highlight_percentile: float | None = 99.5,
 ) -> MergeResult:
     """Merge a registered stack into one all-in-focus image.
 
@@ -143,9 +144,16 @@ def focal_section_merge(
     log_sharpness = np.empty((n,) + shape, np.float32)
     resampled = np.empty((n,) + shape, np.float32)
 
+    ceiling = _highlight_ceiling(images[reference_index], highlight_percentile)
+
     def contest_entry(i: int) -> None:
         sharp = sharpness_in_reference(
-            images[i], correspondence_maps[i], gains[i], sharpness_sigma_px
+            images[i],
+            correspondence_maps[i],
+            gains[i],
+            sharpness_sigma_px,
+            # the same ceiling on the rock for every image: in its own photometry
+            ceiling_dn=None if ceiling is None else (ceiling - offsets[i]) / gains[i],
         )
         if weights_ref is not None and weights_ref[i] is not None:
             sharp = np.where(sharp >= 0, sharp * weights_ref[i], sharp)
@@ -181,6 +189,14 @@ def focal_section_merge(
         / max(float(np.mean(_variation_of(resampled[reference_index]))), 1e-12)
     )
     return MergeResult(merged=merged, index=index, depth_mm=depth, sharpness_gain=gain)
+
+
+def _highlight_ceiling(reference: np.ndarray, percentile: float | None) -> float | None:
+    """The reference's `percentile` of intensity (DN), above which the contest is blind."""
+    if percentile is None:
+        return None
+    sample = np.asarray(reference)[::4, ::4]
+    return float(np.percentile(sample[np.isfinite(sample)], percentile))
 
 
 def _argmax_over_images(values: np.ndarray) -> np.ndarray:

@@ -54,6 +54,8 @@ def sharpness_in_reference(
     correspondence_map: np.ndarray,
     gain: float = 1.0,
     sigma_px: float = 1.5,
+    *,
+    ceiling_dn: float | None = None,
 ) -> np.ndarray:
     """Sharpness of `image` at every reference pixel, computed on the original image.
 
@@ -74,11 +76,18 @@ def sharpness_in_reference(
     sigma_px : float
         Gaussian weight of the local variation, in reference pixels.
 
+    ceiling_dn : float, optional
+        Intensities are capped at this (this image's DN) before the variation is measured:
+        a glint's defocused halo is a broad ramp of thousands of DN whose variation would
+        outbid the sharp texture around it in every blurred image.
+
     Returns
     -------
     sharpness : (H, W) float32
         DN^2 in reference units; -1 where the image does not see the reference pixel.
     """
     own_sigma = sigma_px * map_scale(correspondence_map)
+    if ceiling_dn is not None:
+        image = np.minimum(np.asarray(image, np.float32), np.float32(ceiling_dn))
     variation = local_variation(image, own_sigma) * np.float32(gain * gain)
     return sample_through_map(variation, correspondence_map, unseen=-1.0)
