@@ -21,7 +21,7 @@ from mitk_ops.sharpness import sharpness_in_reference
 
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "merge-1.0"
+ALGORITHM_VERSION = "merge-1.1"
 
 
 @dataclass
@@ -39,12 +39,15 @@ class MergeResult:
         distances and the focus distance are known.
     sharpness_gain : float
         Mean sharpness of the merge over the mean sharpness of the reference image alone.
+    depth_confidence : (H, W) float32 or None
+        0..1 beside `depth_mm` (`depth_from_focus`): how decided the focus contest is there.
     """
 
     merged: np.ndarray
     index: np.ndarray
     depth_mm: np.ndarray | None
     sharpness_gain: float
+    depth_confidence: np.ndarray | None = None
 
 
 def resample_to_reference(
@@ -179,16 +182,25 @@ def focal_section_merge(
     cleaned_seen = np.take_along_axis(log_sharpness, cleaned[None].astype(np.intp), 0)[0]
     index = np.where(np.isfinite(cleaned_seen), cleaned, index).astype(np.uint8)
     merged = _blend(resampled, index, blend_sigma_px, reference_index)
-    depth = None
+    depth = depth_confidence = None
     if camera_distances_mm is not None and focus_distance_mm is not None:
-        depth = depth_from_focus(
-            log_sharpness, camera_distances_mm, focus_distance_mm, reference_index
+        depth, depth_confidence = depth_from_focus(
+            log_sharpness,
+            camera_distances_mm,
+            focus_distance_mm,
+            reference_index,
         )
     gain = float(
         np.mean(cv2.GaussianBlur(_variation_of(merged), (0, 0), 1.0))
         / max(float(np.mean(_variation_of(resampled[reference_index]))), 1e-12)
     )
-    return MergeResult(merged=merged, index=index, depth_mm=depth, sharpness_gain=gain)
+    return MergeResult(
+        merged=merged,
+        index=index,
+        depth_mm=depth,
+        sharpness_gain=gain,
+        depth_confidence=depth_confidence,
+    )
 
 
 def _highlight_ceiling(reference: np.ndarray, percentile: float | None) -> float | None:
@@ -246,13 +258,27 @@ def depth_from_focus(
     camera_distances_mm: list[float],
     focus_distance_mm: float,
     reference_index: int = 0,
-) -> np.ndarray:
+    *,
+    focus_sigma_px: float = 6.0,
+    regularise_sigma_px: float = 10.0,
+    min_contrast: float = 0.05,
+) -> tuple[np.ndarray, np.ndarray]:
     """Depth (mm from the reference camera along its axis) of the sharpest focus per pixel.
 
-    The winner's neighbours in the stack refine it: a parabola through the log-sharpness of
-    images k-1, k, k+1 gives a fractional stack position, interpolated in camera distance. A
-    surface point in focus in image k lies `focus_distance_mm` from camera k, i.e. at
-    ``d_ref - d_k + focus_distance_mm`` from the reference camera.
+    A surface point in focus in image k lies `focus_distance_mm` from camera k, i.e. at
+    ``d_ref - d_k + focus_distance_mm`` from the reference camera. Per pixel:
+
+    1. each image's log sharpness is averaged over `focus_sigma_px` (the focus curve of one
+       pixel is noise; the relief is smooth on that scale);
+    2. a parabola through the log sharpness of the best image and its stack neighbours
+       gives a fractional stack position (a Gaussian focus curve is a parabola in log), its
+       curvature the confidence: how sharply the contest is decided;
+    3. positions are averaged over `regularise_sigma_px` with that confidence as weight
+       (`mitk_ops.parallax.smooth_by_confidence`), so flat contests (low texture, a step
+       well inside the depth of field) take their decided neighbourhood's depth instead of
+       salt-and-pepper;
+    4. NaN where no image is sharper than another by `min_contrast` (log units) within
+       reach: nothing there to tell the depth by.
 
     Parameters
     ----------
@@ -261,11 +287,20 @@ def depth_from_focus(
     camera_distances_mm : list of float, length N
     focus_distance_mm : float
     reference_index : int
+    focus_sigma_px, regularise_sigma_px : float
+        Gaussian sigmas (reference pixels) of steps 1 and 3.
+    min_contrast : float
+        Step 4's threshold on the spread of the log sharpness over the stack.
 
     Returns
     -------
     depth : (H, W) float32
+        mm; NaN where undecided.
+    confidence : (H, W) float32
+        0..1: the local weight of decided contests (1 = as decided as the median pixel).
     """
+    from mitk_ops.parallax import smooth_by_confidence
+
     n = log_sharpness.shape[0]
     distances = np.asarray(camera_distances_mm, np.float64)
     if distances.shape != (n,):
@@ -273,21 +308,54 @@ def depth_from_focus(
     reference_distance = distances[reference_index]
     # neighbours in focus are neighbours in distance: work far to near whatever the input order
     order = np.argsort(distances)[::-1]
-    log_sharpness = log_sharpness[order]
     distances = distances[order]
-    k = _argmax_over_images(log_sharpness).astype(np.intp)
-    position = k.astype(np.float32)
+    curves = np.empty(log_sharpness.shape, np.float32)
+    for j, i in enumerate(order):
+        seen = np.isfinite(log_sharpness[i]).astype(np.float32)
+        values = np.where(seen > 0, log_sharpness[i], 0.0).astype(np.float32)
+        weight = cv2.GaussianBlur(seen, (0, 0), focus_sigma_px)
+        mean = cv2.GaussianBlur(values, (0, 0), focus_sigma_px) / np.maximum(weight, 1e-6)
+        curves[j] = np.where(seen > 0, mean, -np.inf)
+    k = _argmax_over_images(curves).astype(np.intp)
+    rows, cols = np.indices(k.shape)
     if n >= 3:
         kc = np.clip(k, 1, n - 2)
-        rows, cols = np.indices(k.shape)
-        left = log_sharpness[kc - 1, rows, cols]
-        mid = log_sharpness[kc, rows, cols]
-        right = log_sharpness[kc + 1, rows, cols]
+        left, mid, right = (curves[kc + d, rows, cols] for d in (-1, 0, 1))
         with np.errstate(invalid="ignore", divide="ignore"):
             denom = left - 2 * mid + right
-            offset = np.where(np.isfinite(denom) & (denom < 0), 0.5 * (left - right) / denom, 0.0)
-        interior = (k >= 1) & (k <= n - 2)
-        position = np.where(interior, kc + np.clip(offset, -0.5, 0.5), k).astype(np.float32)
-    camera_distance = np.interp(position, np.arange(n), distances)
+            decided = np.isfinite(denom) & (denom < 0)
+            offset = np.where(decided, 0.5 * (left - right) / denom, 0.0)
+        # at the ends of the stack the peak may lie beyond it: keep the end image, weighted
+        # by how much sharper it is than its neighbour
+        position = np.where(
+            (k >= 1) & (k <= n - 2), kc + np.clip(offset, -1.0, 1.0), k
+        ).astype(np.float32)
+        strength = np.where(decided, -denom, 0.0)
+        end = (k == 0) | (k == n - 1)
+        neighbour = curves[np.where(k == 0, 1, n - 2), rows, cols]
+        with np.errstate(invalid="ignore"):
+            strength = np.where(end, np.nan_to_num(mid - neighbour, posinf=0.0), strength)
+    else:
+        position = k.astype(np.float32)
+        with np.errstate(invalid="ignore"):
+            spread = np.nan_to_num(curves.max(axis=0) - curves.min(axis=0), posinf=0.0)
+        strength = spread if n == 2 else np.ones(k.shape, np.float32)
+    strength = np.clip(np.nan_to_num(strength, nan=0.0), 0.0, None).astype(np.float32)
+    typical = float(np.median(strength[strength > 0])) if np.any(strength > 0) else 1.0
+    confidence = np.clip(strength / max(typical, 1e-12), 0.0, 1.0).astype(np.float32)
+    smoothed = smooth_by_confidence(position[..., None], confidence, regularise_sigma_px)[..., 0]
+    with np.errstate(invalid="ignore"):
+        spread = np.nan_to_num(
+            np.max(curves, axis=0) - np.min(np.where(np.isfinite(curves), curves, np.inf), axis=0),
+            nan=0.0,
+            posinf=0.0,
+        )
+    reach = cv2.GaussianBlur(confidence, (0, 0), regularise_sigma_px)
+    spread_near = cv2.GaussianBlur(spread.astype(np.float32), (0, 0), regularise_sigma_px)
+    undecided = spread_near < min_contrast
+    camera_distance = np.interp(np.clip(smoothed, 0, n - 1), np.arange(n), distances)
     depth = reference_distance - camera_distance + focus_distance_mm
-    return depth.astype(np.float32)
+    depth = np.where(undecided, np.nan, depth)
+    return depth.astype(np.float32), np.where(undecided, 0.0, np.clip(reach, 0, 1)).astype(
+        np.float32
+    )

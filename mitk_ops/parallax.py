@@ -29,7 +29,7 @@ from mitk_ops.pyramid import gaussian_pyramid, homography_grid, homography_to_le
 # costs at dx, dy in {-1, 0, 1}; rows of the pseudo-inverse applied to the 9 costs.
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "parallax-1.0"
+ALGORITHM_VERSION = "parallax-1.1"
 
 _SHIFTS = [(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
 _DESIGN = np.array([[1, dx, dy, dx * dx, dy * dy, dx * dy] for dx, dy in _SHIFTS], np.float64)
