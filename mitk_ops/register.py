@@ -184,12 +184,15 @@ def _normaliser(shape: tuple[int, int]) -> np.ndarray:
 
 
 def _warp(
-    image: np.ndarray, homography: np.ndarray, shape: tuple[int, int]
+    image: np.ndarray,
+    homography: np.ndarray,
+    shape: tuple[int, int],
+    interpolation: int = cv2.INTER_LINEAR,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sample `image` at ``H x`` on a grid of `shape`; also return the (H, W, 2) grid."""
     grid = homography_grid(homography, shape)
     warped = cv2.remap(
-        image, grid[..., 0], grid[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        image, grid[..., 0], grid[..., 1], interpolation, borderMode=cv2.BORDER_REPLICATE
     )
     return warped, grid
 
@@ -962,7 +965,9 @@ def register_image(
     # pyramids above blur each image in its own grid, and the images of a stack differ in
     # magnification: on fine periodic texture that alone biases the gain by several percent.
     photo_level = min(1, levels - 1)
-    warped0, grid0 = _warp(raw_image, homography, raw_reference.shape)
+    # Lanczos: bilinear interpolation damps the texture by an amount that varies with the
+    # sub-pixel phase, which on high-contrast stripes biased the gain by up to 1 %
+    warped0, grid0 = _warp(raw_image, homography, raw_reference.shape, cv2.INTER_LANCZOS4)
     valid0 = _inside(grid0, raw_image.shape).astype(np.float32)
     # only fully trusted pixels: shadow edges and clipped plateaus would bias the exposure
     if weights_ref is not None:
