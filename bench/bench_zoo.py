@@ -1,6 +1,6 @@
 """Registration over the stack zoo: within spec, flagged, or silently wrong, per split.
 
-    .venv/bin/python bench/bench_zoo.py [--split validation] [--n 30] [--binning 2]
+    .venv/bin/python bench/bench_zoo.py [--split validation] [--n 30] [--start 0] [--binning 2]
 
 Prints one line per stack (worst image error, merge PSNR against the oracle's, confidence,
 images left out, time) and a summary: the share within spec (flat <= 0.01 px homography RMS,
@@ -28,6 +28,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--split", default="validation", choices=["tuning", "validation"])
     parser.add_argument("--n", type=int, default=30)
+    parser.add_argument("--start", type=int, default=0, help="index of the first scene")
     parser.add_argument("--binning", type=int, default=2)
     parser.add_argument("--json", type=Path, help="also write per-stack figures to this file")
     args = parser.parse_args()
@@ -35,7 +36,7 @@ def main() -> None:
     within = flagged = silent = 0
     good_conf, bad_conf, times = [], [], []
     periodic = periodic_ok = 0
-    for scene in zoo_scenes(args.split, args.n):
+    for scene in zoo_scenes(args.split, args.n, start=args.start):
         stack = simulate_zoo_stack(scene, binning=args.binning)
         start = time.perf_counter()
         try:
@@ -90,7 +91,7 @@ def main() -> None:
             flush=True,
         )
     n = args.n
-    print(f"\n{args.split}, {n} stacks at binning {args.binning}:")
+    print(f"\n{args.split} {args.start}..{args.start + n - 1}, {n} stacks at binning {args.binning}:")
     print(
         f"  within spec {within}/{n} ({within / n:.0%}), flagged or refused {flagged}, "
         f"silent > 1 px: {silent}"

@@ -395,9 +395,11 @@ def estimate_parallax(
                 & (correspondence[..., 1] <= rows - 1)
             )
             if local_gain_sigma_px:
-                warped *= _local_gain(
-                    ref_l, warped, valid, max(2.0, local_gain_sigma_px / 2**level)
-                )
+                if count == 1:  # smooth and slow: once per level
+                    exposure = _local_gain(
+                        ref_l, warped, valid, max(2.0, local_gain_sigma_px / 2**level)
+                    )
+                warped *= exposure
             shift, curvature = correlate_3x3(ref_l, warped, valid, window, stride=stride)
             confidence_field = _normalise_confidence(curvature)
             if w_pyr is not None:
@@ -447,12 +449,19 @@ def _local_gain(
     corrects.
     """
     valid_f = valid.astype(np.float32)
-    weight = cv2.GaussianBlur(valid_f, (0, 0), sigma_px)
-    ref_mean = cv2.GaussianBlur(reference * valid_f, (0, 0), sigma_px)
-    img_mean = cv2.GaussianBlur(warped * valid_f, (0, 0), sigma_px)
+    # on a copy 4x smaller (the field is smooth over sigma_px >= 2), then upsampled
+    down = 2 if sigma_px >= 8 else 0
+    planes = [valid_f, reference * valid_f, warped * valid_f]
+    for _ in range(down):
+        planes = [cv2.pyrDown(p) for p in planes]
+    weight, ref_mean, img_mean = (
+        cv2.GaussianBlur(p, (0, 0), sigma_px / 2**down) for p in planes
+    )
     ok = (weight > 0.1) & (img_mean > 1e-3 * weight) & (ref_mean > 1e-3 * weight)
-    gain = np.where(ok, ref_mean / np.where(ok, img_mean, 1.0), 1.0)
-    return np.clip(gain, 0.5, 2.0).astype(np.float32)
+    gain = np.clip(np.where(ok, ref_mean / np.where(ok, img_mean, 1.0), 1.0), 0.5, 2.0)
+    if down:
+        gain = cv2.resize(gain, (valid.shape[1], valid.shape[0]), interpolation=cv2.INTER_LINEAR)
+    return gain.astype(np.float32)
 
 
 def _resample_field(field: np.ndarray, shape: tuple[int, int], factor: float) -> np.ndarray:

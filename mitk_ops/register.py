@@ -269,6 +269,83 @@ class _SamplePoints:
         )
 
 
+# Relative exposure varying across the frame by more than this (95th percentile of the
+# local gain's departure from 1, over 32 px) is vignetting moving with the camera: the pair
+# is registered again on flat-fielded images. Tuning zoo: <= 0.0022 without vignetting,
+# >= 0.0097 at 40 % fall-off.
+EXPOSURE_FIELD_TOLERANCE = 0.005
+# Scale of the flat field (level-0 pixels): well above any texture the images are matched by.
+FLAT_FIELD_SIGMA_PX = 32.0
+
+
+def _flat_fielded(image: np.ndarray, sigma_px: float = FLAT_FIELD_SIGMA_PX) -> np.ndarray:
+    """`image` over its own low-pass, in DN-like units (times the low-pass's mean).
+
+    Vignetting fixed to the camera multiplies each image by the same smooth field in its own
+    frame; dividing by the image's own low-pass removes it (and the scene's own slow albedo
+    variation, which both images share), while the texture that positions the images stays.
+    """
+    down = 3  # the low-pass on a level-3 copy, upsampled: the same field, ~50x cheaper
+    small = image
+    for _ in range(down):
+        small = cv2.pyrDown(small)
+    small = cv2.GaussianBlur(small, (0, 0), sigma_px / 2**down)
+    lowpass = cv2.resize(small, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_LINEAR)
+    lowpass = np.maximum(lowpass, 1e-3 * max(float(np.mean(lowpass)), 1e-6))
+    return (image * (np.float32(np.mean(lowpass)) / lowpass)).astype(np.float32)
+
+
+def _refine_under_exposure_field(
+    ref_pyr: list[np.ndarray],
+    img_pyr: list[np.ndarray],
+    homography: np.ndarray,
+    gain: float,
+    offset: float,
+    weights_ref: np.ndarray | None,
+    weights_img: np.ndarray | None,
+    tolerance_px: float,
+) -> tuple[np.ndarray, dict] | None:
+    """Re-solve the homography on flat-fielded images when the exposure varies over the frame.
+
+    One gain and offset per image cannot describe vignetting that moves with the arm: the
+    misfit is an intensity gradient, and the least-squares homography shifts to absorb it
+    (0.02-0.05 px on flat targets at 40 % fall-off). Returns None when the local gain of the
+    registered pair is uniform within `EXPOSURE_FIELD_TOLERANCE` (nothing to correct; the
+    check runs on a coarse level of the pyramids, ``ref_pyr`` and ``img_pyr``).
+    """
+    check = min(2, len(ref_pyr) - 1)
+    reference, image = ref_pyr[check], img_pyr[check]
+    warped, grid = _warp(image, homography_to_level(homography, check), reference.shape)
+    valid = _inside(grid, image.shape).astype(np.float32)
+    sigma = FLAT_FIELD_SIGMA_PX / 2**check
+    weight = cv2.GaussianBlur(valid, (0, 0), sigma)
+    ref_mean = cv2.GaussianBlur(reference * valid, (0, 0), sigma)
+    img_mean = cv2.GaussianBlur((gain * warped + offset) * valid, (0, 0), sigma)
+    ok = (weight > 0.9) & (img_mean > 1e-3 * weight) & (ref_mean > 1e-3 * weight)
+    if ok.sum() < 64:
+        return None
+    local_gain = ref_mean[ok] / img_mean[ok]
+    spread = float(np.percentile(np.abs(local_gain - 1.0), 95))
+    if spread < EXPOSURE_FIELD_TOLERANCE:
+        return None
+    h, _, _, diag = _level_lm(
+        _flat_fielded(ref_pyr[0]),
+        _flat_fielded(img_pyr[0]),
+        homography,
+        1.0,
+        0.0,
+        "homography",
+        weights_ref,
+        max_iterations=12,
+        tolerance_px=tolerance_px,
+        stride=_stride_for(ref_pyr[0].shape),
+        scale_floor=0.5,
+        weights_img=weights_img,
+    )
+    diag["exposure_field"] = True
+    return h, diag
+
+
 def _sample_at(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return cv2.remap(image, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
 
@@ -958,6 +1035,22 @@ def register_image(
             h_level = homography_to_level(homography_from_level(h_level, level), level - 1)
 
     homography = h_level / h_level[2, 2]
+    refined = _refine_under_exposure_field(
+        ref_pyr,
+        img_pyr,
+        homography,
+        gain,
+        offset,
+        None if w_pyr is None else w_pyr[0],
+        None if w_img_pyr is None else w_img_pyr[0],
+        tolerance_px,
+    )
+    if refined is not None:
+        homography, diag = refined
+        diag["level"] = 0
+        diagnostics.append(diag)
+        total_iterations += diag["iterations"]
+        homography = homography / homography[2, 2]
     final = diagnostics[-1]
     _check_plausible(homography, gain, final, reference.shape, name)
     # Photometry: the raw image resampled into the reference grid first, so that every blur
