@@ -193,55 +193,90 @@ def smooth_by_confidence(
     return (alpha * local + (1 - alpha) * fill).astype(np.float32)
 
 
-def smooth_by_confidence_linear(
+def smooth_by_confidence_polynomial(
     field: np.ndarray,
     confidence: np.ndarray,
     sigma_px: float,
+    *,
+    order: int = 2,
     min_weight: float = 0.2,
-    slope_ridge: float = 0.1,
+    ridge: float = 0.1,
 ) -> np.ndarray:
-    """First-order normalised convolution of a (H, W, C) field: a local plane, not a mean.
+    """Normalised convolution of order 1 or 2 of a (H, W, C) field: a local polynomial fit.
 
     Each value is the intercept of the confidence- and Gaussian-weighted least-squares plane
-    ``f(x + t) ~= a + b . t`` around it. Where the confident pixels are spread unevenly (the
-    grout lines of tiles, a few grains in dust) the weighted *mean* of a sloping field is
-    pulled towards their centroid; the plane is not, so the field can be smoothed over a wider
-    window with no bias on its slope. `slope_ridge` (relative to ``sigma_px^2``) damps the
-    slopes where the confident pixels lie on a line and the plane is ill-posed across it.
-    Holes are filled as in `smooth_by_confidence`.
+    (order 1) or quadric (order 2) ``f(x + t) ~= a + b . t (+ t' C t)`` around it. The
+    zeroth-order average (`smooth_by_confidence`) is pulled towards the centroid of the
+    confident pixels where they are spread unevenly (grout lines of tiles, a few grains in
+    dust) and flattens the relief's curvature by ``sigma^2 / 2`` times the Laplacian; the
+    fit is exact for a plane (quadric), so the field can be smoothed over a wider window
+    against noise without flattening the relief. `ridge` (relative to the powers of
+    ``sigma_px``) damps the higher terms where the confident pixels do not pin them (all on
+    a line). Holes are filled as in `smooth_by_confidence`. From ``sigma_px >= 4`` (8) the
+    fit runs on a copy 2 (4) times smaller, the result being smooth on that scale, and is
+    interpolated back.
     """
+    if order not in (1, 2):
+        raise ValueError(f"order must be 1 or 2, got {order}")
+    confidence = np.ascontiguousarray(confidence, np.float32)
+    weighted = [np.ascontiguousarray(field[..., c] * confidence) for c in range(field.shape[-1])]
+    down = 2 if sigma_px >= 8 else 1 if sigma_px >= 4 else 0
+    for _ in range(down):
+        confidence = cv2.pyrDown(confidence)
+        weighted = [cv2.pyrDown(w) for w in weighted]
+    fitted = _polynomial_fit(confidence, weighted, sigma_px / 2**down, order, min_weight, ridge)
+    if not down:
+        return fitted
+    return _resample_field(fitted, field.shape[:2], 0.5**down)
+
+
+def _polynomial_fit(
+    confidence: np.ndarray,
+    weighted: list[np.ndarray],
+    sigma_px: float,
+    order: int,
+    min_weight: float,
+    ridge: float,
+) -> np.ndarray:
+    """`smooth_by_confidence_polynomial` on the confidence and the confidence-weighted field
+    channels (``field[..., c] * confidence``), at this resolution."""
     radius = int(np.ceil(3 * sigma_px))
     t = np.arange(-radius, radius + 1, dtype=np.float64)
     g = np.exp(-0.5 * (t / sigma_px) ** 2)
     g /= g.sum()
-    k0, k1, k2 = (g.astype(np.float32), (t * g).astype(np.float32), (t * t * g).astype(np.float32))
+    kernels = [(t**p * g).astype(np.float32) for p in range(2 * order + 1)]
+    # monomials t_x^i t_y^j of the fit
+    basis = [(i, total - i) for total in range(order + 1) for i in range(total, -1, -1)]
 
-    def sep(image: np.ndarray, kx: np.ndarray, ky: np.ndarray) -> np.ndarray:
-        return cv2.sepFilter2D(image, cv2.CV_32F, kx, ky, borderType=cv2.BORDER_CONSTANT)
+    def moment(image: np.ndarray, px: int, py: int) -> np.ndarray:
+        return cv2.sepFilter2D(
+            image, cv2.CV_32F, kernels[px], kernels[py], borderType=cv2.BORDER_CONSTANT
+        )
 
-    c = np.ascontiguousarray(confidence, np.float32)
-    s0, sx, sy = sep(c, k0, k0), sep(c, k1, k0), sep(c, k0, k1)
-    sxx, sxy, syy = sep(c, k2, k0), sep(c, k1, k1), sep(c, k0, k2)
-    ridge = np.float32(slope_ridge * sigma_px**2) * s0
-    sxx, syy = sxx + ridge, syy + ridge
-    # first row of the inverse of [[s0, sx, sy], [sx, sxx, sxy], [sy, sxy, syy]]
-    c00 = sxx * syy - sxy * sxy
-    c01 = sy * sxy - sx * syy
-    c02 = sx * sxy - sy * sxx
-    det = s0 * c00 + sx * c01 + sy * c02
-    ok = det > 1e-12 * np.maximum(s0, 1e-12) ** 3
-    safe = np.where(ok, det, 1.0)
-    out = np.empty(field.shape, np.float32)
-    numerators = []
-    for ch in range(field.shape[-1]):
-        fc = np.ascontiguousarray(field[..., ch] * c, np.float32)
-        f0 = sep(fc, k0, k0)
-        numerators.append(f0)
-        plane = (c00 * f0 + c01 * sep(fc, k1, k0) + c02 * sep(fc, k0, k1)) / safe
-        out[..., ch] = np.where(ok, plane, f0 / np.maximum(s0, 1e-12))
+    cache: dict[tuple[int, int], np.ndarray] = {}
+    n = len(basis)
+    normal = np.empty(confidence.shape + (n, n), np.float32)
+    for i, (ix, iy) in enumerate(basis):
+        for j, (jx, jy) in enumerate(basis):
+            key = (ix + jx, iy + jy)
+            if key not in cache:
+                cache[key] = moment(confidence, *key)
+            normal[..., i, j] = cache[key]
+    s0 = cache[0, 0]
+    for i, (ix, iy) in enumerate(basis[1:], start=1):
+        normal[..., i, i] += np.float32(ridge * sigma_px ** (2 * (ix + iy))) * s0
+    ok = s0 > 1e-6 * max(float(s0.max()), 1e-12)
+    normal[~ok] = np.eye(n, dtype=np.float32)
+    rhs = np.stack(
+        [np.stack([moment(w, bx, by) for bx, by in basis], axis=-1) for w in weighted], axis=-1
+    )
+    intercept = np.linalg.solve(normal, rhs)[..., 0, :]
+    numerators = np.stack([rhs[..., 0, c] for c in range(len(weighted))], axis=-1)
+    mean = numerators / np.maximum(s0, 1e-12)[..., None]
+    out = np.where(ok[..., None], intercept, mean).astype(np.float32)
     if float(s0.min()) >= min_weight:
         return out
-    fill = _push_pull(np.stack(numerators, axis=-1), s0)
+    fill = _push_pull(numerators, s0)
     alpha = np.clip(s0 / min_weight, 0.0, 1.0)[..., None]
     return (alpha * out + (1 - alpha) * fill).astype(np.float32)
 
@@ -290,15 +325,14 @@ def estimate_parallax(
     *,
     n_levels: int = 3,
     window_px: int = 11,
-    smoothing_px: float = 12.0,
+    smoothing_px: float = 18.0,
     max_iterations: int = 6,
     tolerance_px: float = 0.01,
     fine_stride: int = 2,
     coarse_iterations: int = 1,
     weights_ref: np.ndarray | None = None,
     local_gain_sigma_px: float = 16.0,
-    plane_smoothing: bool = True,
-    smooth_increment: bool = False,
+    smoothing_order: int = 2,
 ) -> ParallaxResult:
     """Dense correspondence map of `image` to `reference`, starting from a homography.
 
@@ -315,7 +349,12 @@ def estimate_parallax(
     window_px : int
         Correlation window side at full resolution (halved, kept odd, per coarser level).
     smoothing_px : float
-        Gaussian sigma of the confidence-weighted smoothing of each correction.
+        Gaussian sigma of the confidence-weighted smoothing of the parallax field.
+    smoothing_order : int
+        0: weighted mean (`smooth_by_confidence`); 1 or 2: local plane or quadric
+        (`smooth_by_confidence_polynomial`), which does not flatten the relief's slopes and
+        curvature and so can smooth the noise over a wider window (tuning zoo at 10-15 mm:
+        map error 0.04-0.08 px -> 0.02-0.06 px).
     max_iterations : int
         Iterations on the finest level at most (it stops earlier once the update is
         negligible).
@@ -328,6 +367,9 @@ def estimate_parallax(
         window costs still use every pixel) and interpolated: it is smooth on that scale.
     weights_ref : (H, W) float array in 0..1, optional
         Extra confidence per reference pixel (e.g. 0 across shadow boundaries).
+    local_gain_sigma_px : float
+        Scale of the local exposure correction (`_local_gain`; 0 = none): vignetting that
+        moves with the arm leaves an intensity gradient that would shift the windows.
 
     Returns
     -------
@@ -348,7 +390,15 @@ def estimate_parallax(
         else gaussian_pyramid(np.asarray(weights_ref, np.float32), n_levels)
     )
     coarsest = n_levels - 1
-    smoother = smooth_by_confidence_linear if plane_smoothing else smooth_by_confidence
+    if smoothing_order:
+
+        def smoother(values: np.ndarray, weights: np.ndarray, sigma_px: float) -> np.ndarray:
+            return smooth_by_confidence_polynomial(
+                values, weights, sigma_px, order=smoothing_order
+            )
+
+    else:
+        smoother = smooth_by_confidence
     # The unknown is the parallax field p (map minus the homography), kept on a "field grid":
     # every level pixel, except on the finest level where every `fine_stride`-th one suffices
     # (p is smoothed over `smoothing_px` anyway) while the correlation still uses every pixel.
@@ -408,10 +458,7 @@ def estimate_parallax(
             # window measurement cannot see map errors finer than the window, so unsmoothed
             # jitter would add up over the iterations instead of being corrected.
             correction = _map_jacobian_times(prediction_field + field, shift, stride)
-            if smooth_increment:
-                new_field = field + smoother(correction, confidence_field, sigma)
-            else:
-                new_field = smoother(field + correction, confidence_field, sigma)
+            new_field = smoother(field + correction, confidence_field, sigma)
             step = new_field - field
             field = new_field
             magnitude = np.hypot(step[..., 0], step[..., 1])
