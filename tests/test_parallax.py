@@ -4,7 +4,12 @@ import cv2
 import numpy as np
 import pytest
 
-from mitk_ops.parallax import correlate_3x3, estimate_parallax
+from mitk_ops.parallax import (
+    correlate_3x3,
+    estimate_parallax,
+    smooth_by_confidence,
+    smooth_by_confidence_polynomial,
+)
 from mitk_ops.pyramid import homography_grid
 from mitk_ops.textures import make_named_texture
 from tests.conftest import seen_by_all
@@ -66,6 +71,44 @@ def test_window_correlation_measures_subpixel_shifts():
         assert np.median(shift[inner][..., 0]) == pytest.approx(true_shift, abs=0.05)
         assert np.median(shift[inner][..., 1]) == pytest.approx(0.0, abs=0.03)
         assert np.median(curvature[inner]) > 0
+
+
+def test_window_correlation_is_unbiased_at_exact_alignment_on_sharp_tiles():
+    # the iteration stops where the measured shift is zero, so a shift measured between two
+    # identical images is a bias it can never remove; a window fixed on the reference's
+    # pixels measured up to ~0.04 px here from the grout lines at its edges
+    rng = np.random.default_rng(3)
+    tiles = make_named_texture(
+        "tiles", (256, 256), rng, texel_mm=0.02, pixel_mm=0.02, options={"period_px": 30}
+    )
+    image = cv2.GaussianBlur(tiles * 3000, (0, 0), 0.6)
+    shift, curvature = correlate_3x3(image, image, np.ones(image.shape, bool), 11)
+    inner = np.s_[16:-16, 16:-16]
+    magnitude = np.hypot(shift[inner][..., 0], shift[inner][..., 1])[curvature[inner] > 0]
+    assert np.percentile(magnitude, 90) < 1e-4
+
+
+def test_polynomial_smoothing_keeps_the_curvature_that_the_mean_flattens():
+    # a sloped, curved field known mostly along lines (what grout lines give the correlation)
+    ys, xs = np.mgrid[0:200, 0:200].astype(np.float32)
+    sloped = 0.02 * xs + 0.01 * ys
+    curved = (sloped + 1e-4 * (xs - 100) ** 2 + 5e-5 * (ys - 80) ** 2)[..., None]
+    lines = ((xs % 25 < 2) | (ys % 31 < 2)).astype(np.float32)
+    confidence = cv2.GaussianBlur(lines, (0, 0), 3.0)
+    inner = np.s_[40:-40, 40:-40]
+
+    def error(smoothed, field):
+        return float(np.median(np.abs(smoothed - field)[inner]))
+
+    mean = error(smooth_by_confidence(curved, confidence, 12.0), curved)
+    quadric = error(smooth_by_confidence_polynomial(curved, confidence, 12.0, order=2), curved)
+    assert quadric < 0.35 * mean and quadric < 0.01, (quadric, mean)
+    # with uniform confidence the plane is exact for a plane, the quadric for a quadric up
+    # to its ridge and the interpolation from its 4x smaller copy
+    uniform = np.ones_like(confidence)
+    for order, field, tolerance in ((1, sloped[..., None], 1e-4), (2, curved, 3e-3)):
+        smoothed = smooth_by_confidence_polynomial(field, uniform, 12.0, order=order)
+        assert error(smoothed, field) < tolerance, order
 
 
 def test_low_texture_pixels_get_low_confidence_and_a_smooth_fill():
