@@ -262,6 +262,7 @@ def depth_from_focus(
     focus_sigma_px: float = 6.0,
     regularise_sigma_px: float = 10.0,
     min_contrast: float = 0.05,
+    min_reach: float = 0.1,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Depth (mm from the reference camera along its axis) of the sharpest focus per pixel.
 
@@ -278,7 +279,8 @@ def depth_from_focus(
        well inside the depth of field) take their decided neighbourhood's depth instead of
        salt-and-pepper;
     4. NaN where no image is sharper than another by `min_contrast` (log units) within
-       reach: nothing there to tell the depth by.
+       reach, or where the decided contests within reach weigh less than `min_reach`:
+       nothing there to tell the depth by.
 
     Parameters
     ----------
@@ -291,6 +293,8 @@ def depth_from_focus(
         Gaussian sigmas (reference pixels) of steps 1 and 3.
     min_contrast : float
         Step 4's threshold on the spread of the log sharpness over the stack.
+    min_reach : float
+        Step 4's threshold on the Gaussian-weighted confidence around a pixel.
 
     Returns
     -------
@@ -352,7 +356,9 @@ def depth_from_focus(
         )
     reach = cv2.GaussianBlur(confidence, (0, 0), regularise_sigma_px)
     spread_near = cv2.GaussianBlur(spread.astype(np.float32), (0, 0), regularise_sigma_px)
-    undecided = spread_near < min_contrast
+    # nothing decided within reach (a featureless patch), or no image sharper than another
+    # anywhere near (a stack stepping well inside its depth of field)
+    undecided = (reach < min_reach) | (spread_near < min_contrast)
     camera_distance = np.interp(np.clip(smoothed, 0, n - 1), np.arange(n), distances)
     depth = reference_distance - camera_distance + focus_distance_mm
     depth = np.where(undecided, np.nan, depth)

@@ -9,6 +9,7 @@ from mitk_ops.errors import BadInputError
 from mitk_ops.merge import focal_section_merge
 from mitk_ops.sharpness import local_variation, sharpness_in_reference
 from mitk_ops.simulate import oracle_merge, psnr
+from mitk_ops.zoo import simulate_zoo_stack, zoo_scenes
 from tests.conftest import seen_by_all
 
 
@@ -150,3 +151,50 @@ def test_an_unsorted_stack_gives_the_same_depth(small_rough_stack):
     # identical but for ties in the contest, broken by position (a few pixels in 10^4)
     assert np.mean(np.abs(shuffled.merged - sorted_merge.merged)[mask] > 0.1) < 1e-3
     assert np.mean(np.array(order)[shuffled.index][mask] == sorted_merge.index[mask]) > 0.999
+
+
+def test_glint_halos_do_not_outbid_the_sharp_texture_around_them():
+    # glints clip at 4095 DN; defocused, each is a broad ramp of thousands of DN whose local
+    # variation beat the sharp texture around it, and the merge took the blurred image there
+    # (a stack of the zoo's tuning split)
+    scene = next(s for s in zoo_scenes("tuning", 30, start=20) if s.category == "specular")
+    stack = simulate_zoo_stack(scene, binning=2)
+    assert np.mean(stack.images[0] >= 4095) > 1e-3
+    mask = seen_by_all(stack)
+    oracle = psnr(oracle_merge(stack)[0], stack.sharp_reference, mask)
+    args = (stack.images, stack.correspondence_maps, stack.gains, stack.offsets)
+    kwargs = dict(camera_distances_mm=stack.camera_distances_mm)
+    capped = psnr(focal_section_merge(*args, **kwargs).merged, stack.sharp_reference, mask)
+    uncapped = focal_section_merge(*args, highlight_percentile=None, **kwargs).merged
+    assert capped >= oracle - 0.5
+    assert capped > psnr(uncapped, stack.sharp_reference, mask) + 1.0
+
+
+def test_depth_from_focus_is_smooth_nan_where_nothing_is_sharp_and_has_a_confidence():
+    rng = np.random.default_rng(4)
+    texture = cv2.GaussianBlur(rng.normal(2000, 400, (160, 160)).astype(np.float32), (0, 0), 0.7)
+    texture[40:120, 40:120] = 2000.0  # featureless: no image can be sharper than another
+    distances = [72.0, 71.0, 70.0, 69.0, 68.0]
+    # in best focus in image 2 everywhere: the others blurred by their distance from it
+    images = [
+        cv2.GaussianBlur(texture, (0, 0), 0.3 + 0.8 * abs(k - 2)) for k in range(len(distances))
+    ]
+    identity = np.stack(np.meshgrid(np.arange(160), np.arange(160)), axis=-1).astype(np.float32)
+    merge = focal_section_merge(
+        images,
+        [identity] * 5,
+        [1.0] * 5,
+        [0.0] * 5,
+        camera_distances_mm=distances,
+        focus_distance_mm=70.0,
+    )
+    # image 2's focus plane is 2 mm nearer than the reference's: depth 70 + 72 - 70
+    textured = np.zeros((160, 160), bool)
+    textured[10:30, 10:150] = True
+    depth = merge.depth_mm
+    # NaN beyond the reach of the smoothing scales (6 + 10 px) into the patch
+    assert np.isnan(depth[70:90, 70:90]).all()
+    assert np.nanmax(np.abs(depth[textured] - 72.0)) < 0.25  # a quarter of the 1 mm step
+    assert merge.depth_confidence.shape == depth.shape
+    assert merge.depth_confidence[70:90, 70:90].max() == 0.0
+    assert np.median(merge.depth_confidence[textured]) > 0.5

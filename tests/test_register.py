@@ -156,3 +156,40 @@ def test_tiny_images_are_refused():
     tiny = [rng.uniform(0, 4000, (20, 20)) for _ in range(2)]
     with pytest.raises(BadInputError, match="too small"):
         register_stack(tiny, names=["a.tif", "b.tif"])
+
+
+def test_vignetting_that_moves_with_the_arm_does_not_shift_the_homography():
+    # 40 % fall-off at the corners, fixed to the camera: one gain and offset per image cannot
+    # describe it, and the least-squares homography shifted by 0.02-0.05 px to absorb it
+    stack = simulate_stack(
+        n_images=3, relief_mm=0.0, binning=2, seed=17, lateral_error_mm=0.9, vignetting=0.4
+    )
+    shape = stack.images[0].shape
+    for k in (1, 2):
+        reg = register_image(stack.images[0], stack.images[k])
+        assert reg.levels[-1].get("exposure_field")
+        truth = stack.homographies_ref_to_img[k]
+        error = homography_error_rms(reg.homography_ref_to_img, truth, shape)
+        assert error <= 0.01, (k, error)
+
+
+def test_uniform_exposure_is_not_flat_fielded():
+    stack = simulate_stack(n_images=2, relief_mm=0.0, binning=2, seed=18, lateral_error_mm=0.9)
+    reg = register_image(stack.images[0], stack.images[1])
+    assert not reg.levels[-1].get("exposure_field")
+
+
+def test_the_exposure_of_high_contrast_stripes_is_not_biased_by_interpolation():
+    # laminated texture: bilinear resampling damped the stripes by an amount that varies
+    # with the sub-pixel phase, which biased the gain by 0.5-1 % (the merge lost ~1 dB)
+    stack = simulate_stack(
+        n_images=4,
+        relief_mm=0.0,
+        binning=2,
+        seed=22,
+        texture="laminated",
+        texture_options={"period_px": 30.0},
+    )
+    for k in range(1, 4):
+        reg = register_image(stack.images[0], stack.images[k])
+        assert reg.gain == pytest.approx(stack.gains[k], abs=0.0015), k
