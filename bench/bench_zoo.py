@@ -91,7 +91,8 @@ def main() -> None:
             flush=True,
         )
     n = args.n
-    print(f"\n{args.split} {args.start}..{args.start + n - 1}, {n} stacks at binning {args.binning}:")
+    last = args.start + n - 1
+    print(f"\n{args.split} {args.start}..{last}, {n} stacks at binning {args.binning}:")
     print(
         f"  within spec {within}/{n} ({within / n:.0%}), flagged or refused {flagged}, "
         f"silent > 1 px: {silent}"

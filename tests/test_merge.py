@@ -83,7 +83,12 @@ def test_winners_follow_the_true_focus_and_give_depth(rough_stack, rough_merge):
     assert np.mean(near_oracle[mask]) > 0.95
     depth_error = np.abs(rough_merge.depth_mm - rough_stack.depth_mm)[mask]
     step = abs(rough_stack.camera_distances_mm[1] - rough_stack.camera_distances_mm[0])
-    assert np.median(depth_error) < 0.4 * step  # mm; the stack samples depth every `step`
+    # on textured rock the depth of nine pixels in ten can be told (NaN where it cannot:
+    # measured 93 %), to a few hundredths of the stack's step (0.02), with no speckle
+    decided = np.isfinite(depth_error)
+    assert decided.mean() > 0.9
+    assert np.median(depth_error[decided]) < 0.1 * step
+    assert np.mean(depth_error[decided] > step) < 0.01
     assert rough_merge.sharpness_gain > 1.0
 
 

@@ -81,10 +81,11 @@ def test_periodic_validation_stacks_have_no_wrong_peak_registration(validation_r
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="target >= 90 % of validation stacks within spec or flagged; measured 19/30 (63 %) "
-    "with none flagged: the rest are registered right but miss on 10-15 mm relief (map "
-    "end-point error 0.05-0.07 px) or merge 1-2.3 dB below the oracle on high-contrast "
-    "textures (bench/bench_zoo.py)",
+    reason="target >= 90 % of validation stacks within spec or flagged; measured 26/30 (87 %) "
+    "with none flagged (bench/bench_zoo.py; 17/20 on this test's first 20): the misses are "
+    "the three dust stacks, noise-limited at binning 2 (rough: map end-point error median "
+    "0.062-0.063 px, spec 0.05; flat: 0.015 px homography RMS, spec 0.01, about twice the "
+    "Cramer-Rao bound), and one flat vignetted stack at 0.011 px",
 )
 def test_every_validation_stack_is_within_spec_or_flagged(validation_results):
     ok = [
