@@ -29,7 +29,7 @@ from mitk_ops.pyramid import gaussian_pyramid, homography_grid, homography_to_le
 # costs at dx, dy in {-1, 0, 1}; rows of the pseudo-inverse applied to the 9 costs.
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "parallax-1.0"
+ALGORITHM_VERSION = "parallax-1.1"
 
 _SHIFTS = [(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
 _DESIGN = np.array([[1, dx, dy, dx * dx, dy * dy, dx * dy] for dx, dy in _SHIFTS], np.float64)
@@ -142,7 +142,16 @@ def correlate_3x3(
         diff *= diff
         diff *= valid_f
         diff *= _shifted(valid_f, dx, dy, padded_valid)
-        costs[k] = cv2.blur(diff, ksize)[::stride, ::stride]
+        cost = cv2.blur(diff, ksize)
+        if dx or dy:
+            # centre the window on the midpoints of the compared pixel pairs (x, x + d): the
+            # average of the windows at x and x - d. A window fixed on the reference's pixels
+            # sums different pixel pairs for +d and -d, and their difference (the squared
+            # texture gradient at the window's edges) biases the subpixel minimum even where
+            # the images agree exactly, by up to ~0.04 px on sharp periodic texture.
+            cost += _shifted(cost, -dx, -dy)
+            cost *= 0.5
+        costs[k] = cost[::stride, ::stride]
     coeffs = np.tensordot(_FIT, costs, axes=1)  # (6, H, W)
     _, bx, by, axx, ayy, axy = coeffs
     # minimum of the quadratic: [[2axx, axy], [axy, 2ayy]] d = -[bx, by]
@@ -182,6 +191,94 @@ def smooth_by_confidence(
     fill = _push_pull(np.stack(numerators, axis=-1), weight)
     alpha = np.clip(weight / min_weight, 0.0, 1.0)[..., None]
     return (alpha * local + (1 - alpha) * fill).astype(np.float32)
+
+
+def smooth_by_confidence_polynomial(
+    field: np.ndarray,
+    confidence: np.ndarray,
+    sigma_px: float,
+    *,
+    order: int = 2,
+    min_weight: float = 0.2,
+    ridge: float = 0.1,
+) -> np.ndarray:
+    """Normalised convolution of order 1 or 2 of a (H, W, C) field: a local polynomial fit.
+
+    Each value is the intercept of the confidence- and Gaussian-weighted least-squares plane
+    (order 1) or quadric (order 2) ``f(x + t) ~= a + b . t (+ t' C t)`` around it. The
+    zeroth-order average (`smooth_by_confidence`) is pulled towards the centroid of the
+    confident pixels where they are spread unevenly (grout lines of tiles, a few grains in
+    dust) and flattens the relief's curvature by ``sigma^2 / 2`` times the Laplacian; the
+    fit is exact for a plane (quadric), so the field can be smoothed over a wider window
+    against noise without flattening the relief. `ridge` (relative to the powers of
+    ``sigma_px``) damps the higher terms where the confident pixels do not pin them (all on
+    a line). Holes are filled as in `smooth_by_confidence`. From ``sigma_px >= 4`` (8) the
+    fit runs on a copy 2 (4) times smaller, the result being smooth on that scale, and is
+    interpolated back.
+    """
+    if order not in (1, 2):
+        raise ValueError(f"order must be 1 or 2, got {order}")
+    confidence = np.ascontiguousarray(confidence, np.float32)
+    weighted = [np.ascontiguousarray(field[..., c] * confidence) for c in range(field.shape[-1])]
+    down = 2 if sigma_px >= 8 else 1 if sigma_px >= 4 else 0
+    for _ in range(down):
+        confidence = cv2.pyrDown(confidence)
+        weighted = [cv2.pyrDown(w) for w in weighted]
+    fitted = _polynomial_fit(confidence, weighted, sigma_px / 2**down, order, min_weight, ridge)
+    if not down:
+        return fitted
+    return _resample_field(fitted, field.shape[:2], 0.5**down)
+
+
+def _polynomial_fit(
+    confidence: np.ndarray,
+    weighted: list[np.ndarray],
+    sigma_px: float,
+    order: int,
+    min_weight: float,
+    ridge: float,
+) -> np.ndarray:
+    """`smooth_by_confidence_polynomial` on the confidence and the confidence-weighted field
+    channels (``field[..., c] * confidence``), at this resolution."""
+    radius = int(np.ceil(3 * sigma_px))
+    t = np.arange(-radius, radius + 1, dtype=np.float64)
+    g = np.exp(-0.5 * (t / sigma_px) ** 2)
+    g /= g.sum()
+    kernels = [(t**p * g).astype(np.float32) for p in range(2 * order + 1)]
+    # monomials t_x^i t_y^j of the fit
+    basis = [(i, total - i) for total in range(order + 1) for i in range(total, -1, -1)]
+
+    def moment(image: np.ndarray, px: int, py: int) -> np.ndarray:
+        return cv2.sepFilter2D(
+            image, cv2.CV_32F, kernels[px], kernels[py], borderType=cv2.BORDER_CONSTANT
+        )
+
+    cache: dict[tuple[int, int], np.ndarray] = {}
+    n = len(basis)
+    normal = np.empty(confidence.shape + (n, n), np.float32)
+    for i, (ix, iy) in enumerate(basis):
+        for j, (jx, jy) in enumerate(basis):
+            key = (ix + jx, iy + jy)
+            if key not in cache:
+                cache[key] = moment(confidence, *key)
+            normal[..., i, j] = cache[key]
+    s0 = cache[0, 0]
+    for i, (ix, iy) in enumerate(basis[1:], start=1):
+        normal[..., i, i] += np.float32(ridge * sigma_px ** (2 * (ix + iy))) * s0
+    ok = s0 > 1e-6 * max(float(s0.max()), 1e-12)
+    normal[~ok] = np.eye(n, dtype=np.float32)
+    rhs = np.stack(
+        [np.stack([moment(w, bx, by) for bx, by in basis], axis=-1) for w in weighted], axis=-1
+    )
+    intercept = np.linalg.solve(normal, rhs)[..., 0, :]
+    numerators = np.stack([rhs[..., 0, c] for c in range(len(weighted))], axis=-1)
+    mean = numerators / np.maximum(s0, 1e-12)[..., None]
+    out = np.where(ok[..., None], intercept, mean).astype(np.float32)
+    if float(s0.min()) >= min_weight:
+        return out
+    fill = _push_pull(numerators, s0)
+    alpha = np.clip(s0 / min_weight, 0.0, 1.0)[..., None]
+    return (alpha * out + (1 - alpha) * fill).astype(np.float32)
 
 
 def _push_pull(numerator: np.ndarray, weight: np.ndarray, min_weight: float = 0.2) -> np.ndarray:
@@ -228,12 +325,14 @@ def estimate_parallax(
     *,
     n_levels: int = 3,
     window_px: int = 11,
-    smoothing_px: float = 12.0,
+    smoothing_px: float = 18.0,
     max_iterations: int = 6,
     tolerance_px: float = 0.01,
     fine_stride: int = 2,
     coarse_iterations: int = 1,
     weights_ref: np.ndarray | None = None,
+    local_gain_sigma_px: float = 16.0,
+    smoothing_order: int = 2,
 ) -> ParallaxResult:
     """Dense correspondence map of `image` to `reference`, starting from a homography.
 
@@ -250,7 +349,12 @@ def estimate_parallax(
     window_px : int
         Correlation window side at full resolution (halved, kept odd, per coarser level).
     smoothing_px : float
-        Gaussian sigma of the confidence-weighted smoothing of each correction.
+        Gaussian sigma of the confidence-weighted smoothing of the parallax field.
+    smoothing_order : int
+        0: weighted mean (`smooth_by_confidence`); 1 or 2: local plane or quadric
+        (`smooth_by_confidence_polynomial`), which does not flatten the relief's slopes and
+        curvature and so can smooth the noise over a wider window (tuning zoo at 10-15 mm:
+        map error 0.04-0.08 px -> 0.02-0.06 px).
     max_iterations : int
         Iterations on the finest level at most (it stops earlier once the update is
         negligible).
@@ -263,6 +367,9 @@ def estimate_parallax(
         window costs still use every pixel) and interpolated: it is smooth on that scale.
     weights_ref : (H, W) float array in 0..1, optional
         Extra confidence per reference pixel (e.g. 0 across shadow boundaries).
+    local_gain_sigma_px : float
+        Scale of the local exposure correction (`_local_gain`; 0 = none): vignetting that
+        moves with the arm leaves an intensity gradient that would shift the windows.
 
     Returns
     -------
@@ -283,6 +390,15 @@ def estimate_parallax(
         else gaussian_pyramid(np.asarray(weights_ref, np.float32), n_levels)
     )
     coarsest = n_levels - 1
+    if smoothing_order:
+
+        def smoother(values: np.ndarray, weights: np.ndarray, sigma_px: float) -> np.ndarray:
+            return smooth_by_confidence_polynomial(
+                values, weights, sigma_px, order=smoothing_order
+            )
+
+    else:
+        smoother = smooth_by_confidence
     # The unknown is the parallax field p (map minus the homography), kept on a "field grid":
     # every level pixel, except on the finest level where every `fine_stride`-th one suffices
     # (p is smoothed over `smoothing_px` anyway) while the correlation still uses every pixel.
@@ -328,6 +444,12 @@ def estimate_parallax(
                 & (correspondence[..., 1] >= 0)
                 & (correspondence[..., 1] <= rows - 1)
             )
+            if local_gain_sigma_px:
+                if count == 1:  # smooth and slow: once per level
+                    exposure = _local_gain(
+                        ref_l, warped, valid, max(2.0, local_gain_sigma_px / 2**level)
+                    )
+                warped *= exposure
             shift, curvature = correlate_3x3(ref_l, warped, valid, window, stride=stride)
             confidence_field = _normalise_confidence(curvature)
             if w_pyr is not None:
@@ -335,8 +457,8 @@ def estimate_parallax(
             # Regularise the accumulated parallax, not only this iteration's correction: the
             # window measurement cannot see map errors finer than the window, so unsmoothed
             # jitter would add up over the iterations instead of being corrected.
-            updated = field + _map_jacobian_times(prediction_field + field, shift, stride)
-            new_field = smooth_by_confidence(updated, confidence_field, sigma)
+            correction = _map_jacobian_times(prediction_field + field, shift, stride)
+            new_field = smoother(field + correction, confidence_field, sigma)
             step = new_field - field
             field = new_field
             magnitude = np.hypot(step[..., 0], step[..., 1])
@@ -360,6 +482,33 @@ def estimate_parallax(
         iterations=iterations,
         final_update_px=update,
     )
+
+
+def _local_gain(
+    reference: np.ndarray, warped: np.ndarray, valid: np.ndarray, sigma_px: float
+) -> np.ndarray:
+    """Smooth gain field ``G`` with ``reference ~= G * warped`` (ratio of local means).
+
+    The registration's photometry is one gain and offset per image, but vignetting fixed to
+    the camera moves over the scene with the arm: the residual exposure then varies across
+    the frame, and an intensity gradient inside a correlation window shifts its minimum.
+    Means over `sigma_px` are blind to the defocus and the small misalignment the correlation
+    corrects.
+    """
+    valid_f = valid.astype(np.float32)
+    # on a copy 4x smaller (the field is smooth over sigma_px >= 2), then upsampled
+    down = 2 if sigma_px >= 8 else 0
+    planes = [valid_f, reference * valid_f, warped * valid_f]
+    for _ in range(down):
+        planes = [cv2.pyrDown(p) for p in planes]
+    weight, ref_mean, img_mean = (
+        cv2.GaussianBlur(p, (0, 0), sigma_px / 2**down) for p in planes
+    )
+    ok = (weight > 0.1) & (img_mean > 1e-3 * weight) & (ref_mean > 1e-3 * weight)
+    gain = np.clip(np.where(ok, ref_mean / np.where(ok, img_mean, 1.0), 1.0), 0.5, 2.0)
+    if down:
+        gain = cv2.resize(gain, (valid.shape[1], valid.shape[0]), interpolation=cv2.INTER_LINEAR)
+    return gain.astype(np.float32)
 
 
 def _resample_field(field: np.ndarray, shape: tuple[int, int], factor: float) -> np.ndarray:
