@@ -36,7 +36,8 @@ import tifffile
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from mitk_ops.simulate import psnr, simulate_stack  # noqa: E402
+from mitk_ops.metrics import psnr  # noqa: E402
+from mitk_ops.simulate import simulate_stack  # noqa: E402
 
 PEER_TOOLS = ("align_image_stack", "enfuse")
 GNU_TIME = "/usr/bin/time" if Path("/usr/bin/time").exists() else None

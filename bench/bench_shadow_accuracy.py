@@ -26,6 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from mitk_ops.metrics import boundary_bands, boundary_error_ratio  # noqa: E402
 from mitk_ops.shadow import (  # noqa: E402
     absorb_small_regions,
     apply_correction,
@@ -34,11 +35,7 @@ from mitk_ops.shadow import (  # noqa: E402
     fit_histogram_mixture,
     label_shadow,
 )
-from mitk_ops.simulate_shadow import (  # noqa: E402
-    boundary_bands,
-    boundary_error_ratio,
-    shadowed_scene,
-)
+from mitk_ops.simulate_shadow import shadowed_scene  # noqa: E402
 
 PENUMBRAE_PX = (3.0, 8.0, 15.0)
 TARGET = 1.5

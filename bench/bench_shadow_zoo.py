@@ -30,16 +30,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from mitk_ops.metrics import boundary_error_ratio  # noqa: E402
 from mitk_ops.shadow import (  # noqa: E402
     apply_correction,
     detect_shadow,
     remove_shadow,
 )
-from mitk_ops.simulate_shadow import (  # noqa: E402
-    bimodal_scene,
-    boundary_error_ratio,
-    zoo_shadow_scene,
-)
+from mitk_ops.simulate_shadow import bimodal_scene, zoo_shadow_scene  # noqa: E402
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:

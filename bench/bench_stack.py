@@ -94,7 +94,8 @@ def main() -> None:
     import tifffile
 
     from bench.baselines import laplacian_energy_merge
-    from mitk_ops.simulate import oracle_merge, psnr, simulate_stack
+    from mitk_ops.metrics import psnr
+    from mitk_ops.simulate import oracle_merge, simulate_stack
 
     stack = simulate_stack(n_images=5, relief_mm=12.0, seed=13)
     with tempfile.TemporaryDirectory() as tmp:
@@ -120,7 +121,7 @@ def main() -> None:
         maps = [np.load(folder / f"est_map_{i}.npy") for i in range(5)]
         homographies = [np.array(h) for h in json.loads((folder / "est.json").read_text())]
 
-    from mitk_ops.simulate import homography_error_rms
+    from mitk_ops.metrics import homography_error_rms
 
     seen = np.all([np.isfinite(m[..., 0]) for m in stack.correspondence_maps], axis=0)
     seen[:8], seen[-8:], seen[:, :8], seen[:, -8:] = False, False, False, False

@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from mitk_ops.errors import RegistrationError
+from mitk_ops.metrics import homography_error_rms, psnr
 from mitk_ops.process import process_stack
-from mitk_ops.simulate import homography_error_rms, oracle_merge, psnr
+from mitk_ops.simulate import oracle_merge
 from mitk_ops.zoo import map_end_point_errors, seen_by_all, simulate_zoo_stack, zoo_scenes
 
 

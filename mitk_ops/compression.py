@@ -41,9 +41,9 @@ import cv2
 import numpy as np
 
 from mitk_ops.errors import BadInputError
+from mitk_ops.metrics import homography_error_rms, psnr
 from mitk_ops.mi import MI_MAX_DN
 from mitk_ops.parallel import map_in_threads
-from mitk_ops.simulate import homography_error_rms, psnr
 
 # Bump when the results change for the same inputs (the on-demand study's cache keys on it,
 # together with the versions of the steps it runs).

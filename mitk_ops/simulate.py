@@ -32,7 +32,12 @@ from mitk_ops.mi import (
 )
 from mitk_ops.pyramid import outside_image
 from mitk_ops.simulate_sensor import add_sensor_noise
-from mitk_ops.textures import TEXTURES, add_specular_spots, make_named_texture, smooth_noise
+from mitk_ops.textures import (
+    TEXTURES,
+    add_specular_spots,
+    make_height_field,
+    make_named_texture,
+)
 
 
 @dataclass(frozen=True)
@@ -224,24 +229,6 @@ def plane_homography(
         @ np.linalg.inv(K)
     )
     return H / H[2, 2]
-
-
-def make_height_field(
-    shape: tuple[int, int], rng: np.random.Generator, texel_mm: float, relief_mm: float
-) -> np.ndarray:
-    """Smooth random relief (mm), minimum 0 and peak-to-valley ``relief_mm``.
-
-    Features are 3-10 mm wide (cobbles, rinds, vugs) so that slopes stay moderate and the
-    surface seen by the MI is a single-valued height field without occlusions.
-    """
-    if relief_mm <= 0:
-        return np.zeros(shape, np.float32)
-    height = np.zeros(shape, np.float32)
-    for scale_mm, amplitude in ((6.0, 1.0), (2.5, 0.35)):
-        height += amplitude * smooth_noise(shape, scale_mm / texel_mm, rng)
-    height -= height.min()
-    height *= relief_mm / (height.max() + 1e-12)
-    return height.astype(np.float32)
 
 
 @dataclass
@@ -639,19 +626,6 @@ def surface_depths_mm(stack: SimulatedStack) -> list[np.ndarray]:
     return depths
 
 
-def homography_error_rms(
-    homography_est: np.ndarray, homography_true: np.ndarray, shape: tuple[int, int]
-) -> float:
-    """RMS distance (px) between where two homographies send every pixel of an image of `shape`."""
-    rows, cols = shape
-    ys, xs = np.mgrid[0:rows, 0:cols]
-    pts = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)]).astype(np.float64)
-    a = homography_est @ pts
-    b = homography_true @ pts
-    d = a[:2] / a[2] - b[:2] / b[2]
-    return float(np.sqrt(np.mean(np.sum(d**2, axis=0))))
-
-
 def oracle_merge(stack: SimulatedStack) -> tuple[np.ndarray, np.ndarray]:
     """The best merge the stack allows: true maps, true photometry, truly least blurred image.
 
@@ -680,10 +654,3 @@ def oracle_merge(stack: SimulatedStack) -> tuple[np.ndarray, np.ndarray]:
     return merged, index
 
 
-def psnr(image: np.ndarray, truth: np.ndarray, mask: np.ndarray | None = None) -> float:
-    """Peak signal-to-noise ratio (dB) against `truth` with the 12-bit peak (4095 DN)."""
-    diff = np.asarray(image, np.float64) - np.asarray(truth, np.float64)
-    if mask is not None:
-        diff = diff[mask]
-    mse = float(np.mean(diff**2))
-    return float(10 * np.log10(MI_MAX_DN**2 / max(mse, 1e-12)))

@@ -18,9 +18,9 @@ import numpy as np
 
 from mitk_ops.mesh import grid_triangles
 from mitk_ops.mosaic import apply_transform
-from mitk_ops.simulate import MICamera, make_height_field, rotation_from_rotvec, sample_field
+from mitk_ops.simulate import MICamera, rotation_from_rotvec, sample_field
 from mitk_ops.simulate_stereo import MM
-from mitk_ops.textures import smooth_noise
+from mitk_ops.textures import make_height_field, smooth_noise
 
 # Ground footprint of one MI stereo mesh (the overlap of a pair with a 15 mm baseline), mm.
 MESH_FOOTPRINT_MM = (15.0, 31.0)

@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from mitk_ops.simulate_sensor import add_sensor_noise
+from mitk_ops.textures import make_height_field, make_named_texture, smooth_noise
 
 # A Gaussian-blurred step rises from 10 % to 90 % over 2 * 1.2816 sigma.
 PENUMBRA_10_90_PER_SIGMA = 2.0 * 1.2815516
@@ -285,46 +286,6 @@ def shadowed_scene(
     return ShadowScene(matte, lit, observed)
 
 
-def boundary_bands(matte_true: np.ndarray, penumbra_px: float):
-    """``(band, far)`` masks: within `penumbra_px` of the true shadow's edge, and beyond
-    ``2 penumbra_px + 8`` px of it."""
-    from mitk_ops.shadow import signed_distance
-
-    distance = signed_distance(np.asarray(matte_true) >= 0.5)
-    return np.abs(distance) <= penumbra_px, np.abs(distance) > 2 * penumbra_px + 8
-
-
-def boundary_error_ratio(
-    matte_true: np.ndarray, lit: np.ndarray, corrected: np.ndarray, penumbra_px: float
-) -> float:
-    """RMS error of a shadow correction in the penumbra band over the RMS error far from the
-    edge, side by side: 1 means no boundary artifact at all.
-
-    Each side's constant misfit far from the edge (a gain/offset error, not a boundary
-    artifact, and shared by the band) is removed first, and the far error is taken with the
-    band's own mix of shadowed and lit pixels.
-
-    Parameters
-    ----------
-    matte_true, lit : (H, W) arrays
-        Ground truth (`ShadowScene`).
-    corrected : (H, W) array
-        The corrected image, DN.
-    penumbra_px : float
-        The band's half-width (`boundary_bands`).
-    """
-    band, far = boundary_bands(matte_true, penumbra_px)
-    err = np.asarray(corrected, np.float64) - lit
-    shadowed = np.asarray(matte_true) >= 0.5
-    for side in (shadowed, ~shadowed):
-        err[side] -= err[far & side].mean()
-    share = (band & shadowed).sum() / band.sum()
-    far_ms = share * np.mean(err[far & shadowed] ** 2) + (1 - share) * np.mean(
-        err[far & ~shadowed] ** 2
-    )
-    return float(np.sqrt(np.mean(err[band] ** 2) / far_ms))
-
-
 # --------------------------------------------------------------------------- the scene zoo
 #
 # Scenes the correction was not designed on: outlines that are not the arm's polygons,
@@ -401,7 +362,6 @@ def penumbra_profile(t: np.ndarray, kind: str) -> np.ndarray:
 
 def _smooth_field(shape, rng, scale_px: float) -> np.ndarray:
     """Smooth random field in 0..1 (correlation length `scale_px`)."""
-    from mitk_ops.textures import smooth_noise
 
     field = smooth_noise(shape, scale_px, rng)
     return ((field - field.min()) / (np.ptp(field) + 1e-12)).astype(np.float32)
@@ -569,7 +529,6 @@ def zoo_matte(
 
 def _shading(shape, rng, relief: float) -> np.ndarray:
     """Lambertian shading of a random relief under an oblique sun (mean 1)."""
-    from mitk_ops.simulate import make_height_field
 
     height = make_height_field(shape, rng, 0.03, 1.0) / 0.03  # px units, ~33 px of relief
     gy, gx = np.gradient(cv2.GaussianBlur(height, (0, 0), 2.0) * relief)
@@ -581,7 +540,6 @@ def _shading(shape, rng, relief: float) -> np.ndarray:
 
 
 def _albedo(name: str, shape, rng, options=None) -> np.ndarray:
-    from mitk_ops.textures import make_named_texture
 
     return make_named_texture(name, shape, rng, texel_mm=0.03, pixel_mm=0.03, options=options)
 
@@ -673,7 +631,6 @@ def bimodal_scene(seed: int, shape: tuple[int, int] = (1024, 1024)) -> ZooScene:
     MI's noise; "dust_on_rock" blends bright dust over dark rock through a smooth random
     mask (blobby patches with soft edges, the case most like a shadow in shape).
     """
-    from mitk_ops.textures import smooth_noise
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, 7002]))
     kind = BIMODAL_KINDS[seed % len(BIMODAL_KINDS)]

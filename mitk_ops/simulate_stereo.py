@@ -23,13 +23,12 @@ from mitk_ops.simulate import (
     Scene,
     apply_defocus,
     cast_rays,
-    make_height_field,
     rotation_from_rotvec,
     sample_field,
     texel_coords,
 )
 from mitk_ops.simulate_sensor import add_sensor_noise
-from mitk_ops.textures import make_named_texture
+from mitk_ops.textures import make_height_field, make_named_texture
 
 MM = 1e-3  # metres per millimetre
 

@@ -1,4 +1,5 @@
-"""Albedo textures for the simulator: the default rock and a zoo of textures it never made.
+"""Albedo textures and relief for the simulator: the default rock, a zoo of textures it never
+made, and the random height field (`make_height_field`) of every simulated target.
 
 Registration and shadow detection tuned on one texture fail on others: periodic patterns
 (many near-equal correlation peaks), bimodal grains (a histogram that looks like a shadow),
@@ -304,3 +305,21 @@ def make_named_texture(
     if name not in TEXTURES:
         raise ValueError(f"unknown texture {name!r}; choose one of {', '.join(TEXTURES)}")
     return TEXTURES[name](shape, rng, texel_mm, pixel_mm, dict(options or {}))
+
+
+def make_height_field(
+    shape: tuple[int, int], rng: np.random.Generator, texel_mm: float, relief_mm: float
+) -> np.ndarray:
+    """Smooth random relief (mm), minimum 0 and peak-to-valley ``relief_mm``.
+
+    Features are 3-10 mm wide (cobbles, rinds, vugs) so that slopes stay moderate and the
+    surface seen by the MI is a single-valued height field without occlusions.
+    """
+    if relief_mm <= 0:
+        return np.zeros(shape, np.float32)
+    height = np.zeros(shape, np.float32)
+    for scale_mm, amplitude in ((6.0, 1.0), (2.5, 0.35)):
+        height += amplitude * smooth_noise(shape, scale_mm / texel_mm, rng)
+    height -= height.min()
+    height *= relief_mm / (height.max() + 1e-12)
+    return height.astype(np.float32)

@@ -11,7 +11,8 @@ import pytest
 import tifffile
 
 from flows.cli import main
-from mitk_ops.simulate import homography_error_rms, psnr, simulate_stack
+from mitk_ops.metrics import homography_error_rms, psnr
+from mitk_ops.simulate import simulate_stack
 from tests.conftest import MI_FRAME
 
 

@@ -25,8 +25,9 @@ from mitk_ops.compression import (
     recommend,
 )
 from mitk_ops.errors import BadInputError
+from mitk_ops.metrics import psnr
 from mitk_ops.process import process_stack
-from mitk_ops.simulate import psnr, simulate_stack
+from mitk_ops.simulate import simulate_stack
 
 RATES = (0.5, 1.0, 2.0, 4.0, 8.0)
 VALIDATION_SEEDS = (101, 102, 103)

@@ -28,7 +28,8 @@ from flows.downlink import downlink_flow
 from flows.reprocess import reprocess_stack_flow
 from mitk_ops.errors import BadInputError
 from mitk_ops.files import sha256_file
-from mitk_ops.simulate import oracle_merge, psnr
+from mitk_ops.metrics import psnr
+from mitk_ops.simulate import oracle_merge
 from schemas.pipeline import RunReport
 from store.catalog import Catalog
 from store.layout import StackPaths

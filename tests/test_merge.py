@@ -7,8 +7,9 @@ import pytest
 from bench.baselines import laplacian_energy_merge
 from mitk_ops.errors import BadInputError
 from mitk_ops.merge import focal_section_merge
+from mitk_ops.metrics import psnr
 from mitk_ops.sharpness import local_variation, sharpness_in_reference
-from mitk_ops.simulate import oracle_merge, psnr
+from mitk_ops.simulate import oracle_merge
 from mitk_ops.zoo import simulate_zoo_stack, zoo_scenes
 from tests.conftest import seen_by_all
 

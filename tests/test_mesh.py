@@ -97,9 +97,10 @@ def test_merged_texture_is_sharper_than_the_left_image():
     (defocus blur sigma > 0.6 px, a third of it), and no worse where it is in focus; through
     the homography alone it is not (the parallax of 14 mm of relief matters)."""
     from mitk_ops.mesh import merged_on_image_grid
+    from mitk_ops.metrics import psnr
     from mitk_ops.process import process_stack
     from mitk_ops.sharpness import local_variation
-    from mitk_ops.simulate import MICamera, psnr
+    from mitk_ops.simulate import MICamera
     from mitk_ops.simulate_stereo import simulate_stereo_stack
 
     sim = simulate_stereo_stack(seed=101, n_images=5, relief_mm=14.0, binning=1)

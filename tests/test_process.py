@@ -2,8 +2,9 @@
 
 import pytest
 
+from mitk_ops.metrics import psnr
 from mitk_ops.process import process_stack
-from mitk_ops.simulate import psnr, simulate_stack
+from mitk_ops.simulate import simulate_stack
 from tests.conftest import seen_by_all
 
 

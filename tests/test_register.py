@@ -6,8 +6,9 @@ import pytest
 
 from mitk_ops.errors import BadInputError, RegistrationError
 from mitk_ops.imageio import read_image
+from mitk_ops.metrics import homography_error_rms
 from mitk_ops.register import register_image, register_stack
-from mitk_ops.simulate import homography_error_rms, simulate_stack
+from mitk_ops.simulate import simulate_stack
 from tests.conftest import MI_FRAME
 
 

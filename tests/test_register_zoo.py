@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 from mitk_ops.errors import RegistrationError
+from mitk_ops.metrics import homography_error_rms, psnr
 from mitk_ops.process import process_stack
 from mitk_ops.register import register_image, register_stack, trusted_indices
-from mitk_ops.simulate import homography_error_rms, oracle_merge, psnr, simulate_stack
+from mitk_ops.simulate import oracle_merge, simulate_stack
 from mitk_ops.zoo import map_end_point_errors, seen_by_all, simulate_zoo_stack, zoo_scenes
 
 

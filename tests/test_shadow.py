@@ -16,6 +16,7 @@ import pytest
 
 from mitk_ops.errors import BadInputError
 from mitk_ops.imageio import read_image
+from mitk_ops.metrics import boundary_bands, boundary_error_ratio
 from mitk_ops.shadow import (
     absorb_small_regions,
     apply_correction,
@@ -33,8 +34,6 @@ from mitk_ops.shadow.outline import refine_outline
 from mitk_ops.simulate_sensor import add_sensor_noise
 from mitk_ops.simulate_shadow import (
     apply_shadow,
-    boundary_bands,
-    boundary_error_ratio,
     cast_shadow_matte,
     penumbra_sigma,
     shadowed_scene,

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from mitk_ops.imageio import read_image
+from mitk_ops.metrics import boundary_error_ratio
 from mitk_ops.shadow import remove_shadow
 from mitk_ops.shadow.detection import detect_shadow
 from mitk_ops.simulate import simulate_stack
@@ -21,7 +22,6 @@ from mitk_ops.simulate_shadow import (
     OUTLINE_KINDS,
     PROFILE_KINDS,
     bimodal_scene,
-    boundary_error_ratio,
     penumbra_profile,
     shadowed_scene,
     zoo_matte,

@@ -5,7 +5,8 @@ import numpy as np
 import pvl
 import pytest
 
-from mitk_ops.simulate import MICamera, homography_error_rms, simulate_stack
+from mitk_ops.metrics import homography_error_rms
+from mitk_ops.simulate import MICamera, simulate_stack
 from tests.conftest import MI_FRAME, seen_by_all
 
 
