@@ -28,6 +28,7 @@ def test_shadow_handling_keeps_the_merge_clean(shadowed_stack, small_rough_stack
     assert handled >= 45.0  # dB; the same rock without any shadow merges to ~52 dB
 
 
+@pytest.mark.slow
 def test_without_parallax_removal_the_merge_is_worse_on_a_rough_rock(small_rough_stack):
     mask = seen_by_all(small_rough_stack)
     truth = small_rough_stack.sharp_reference

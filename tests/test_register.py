@@ -128,6 +128,7 @@ def test_16_bit_data_register_like_12_bit_data():
     assert reg.overlap > 0.7
 
 
+@pytest.mark.slow
 def test_clipped_highlights_do_not_bias_the_exposure():
     stack = simulate_stack(
         n_images=2,

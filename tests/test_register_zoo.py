@@ -97,6 +97,7 @@ def test_every_validation_stack_is_within_spec_or_flagged(validation_results):
     assert len(ok) >= 0.9 * len(validation_results)
 
 
+@pytest.mark.slow
 def test_a_wrong_period_shifted_start_loses_to_the_true_one():
     # a start one brick period away (what a single phase-correlation peak gets wrong) is a
     # rival the lattice check finds and beats
@@ -118,6 +119,7 @@ def test_a_wrong_period_shifted_start_loses_to_the_true_one():
     assert reg.trusted
 
 
+@pytest.mark.slow
 def test_images_of_another_target_are_flagged_exactly():
     a = simulate_stack(n_images=4, relief_mm=0.0, binning=4, seed=201)
     b = simulate_stack(n_images=2, relief_mm=0.0, binning=4, seed=202, texture="tiles")
@@ -130,6 +132,7 @@ def test_images_of_another_target_are_flagged_exactly():
     assert result.excluded == [3] and 3 not in np.unique(result.merge.index)
 
 
+@pytest.mark.slow
 def test_two_unrelated_images_are_refused():
     a = simulate_stack(n_images=1, binning=4, seed=203).images[0]
     b = simulate_stack(n_images=1, binning=4, seed=204, texture="grains").images[0]
@@ -137,6 +140,7 @@ def test_two_unrelated_images_are_refused():
         process_stack([a, b], 0, shadow=False)
 
 
+@pytest.mark.slow
 def test_half_the_stack_of_another_target_fails_the_stack():
     a = simulate_stack(n_images=3, relief_mm=0.0, binning=4, seed=205)
     b = simulate_stack(n_images=3, relief_mm=0.0, binning=4, seed=206, texture="woven")
@@ -146,6 +150,7 @@ def test_half_the_stack_of_another_target_fails_the_stack():
         )
 
 
+@pytest.mark.slow
 def test_confidence_separates_good_from_wrong_registrations():
     # good: zoo registrations within 0.05 px; wrong: forced to stay a period off by refusing
     # every other start (the confidence must then say so)
