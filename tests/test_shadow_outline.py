@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mitk_ops.shadow.outline import Line, _chords, _merge_pair, render_matte
+from mitk_ops.shadow.outline import Line, lines_through_corners, merge_adjacent_lines, render_matte
 
 
 def line(p0, p1, outward):
@@ -31,7 +31,9 @@ def test_joining_two_long_collinear_lines_keeps_the_far_corner():
     """The joined line ends where the second one ended, even when that corner is farther
     from the second line's middle than a corner may move in one step (26 px here)."""
     vertices, lines = rectangle_with_split_top()
-    joined_vertices, joined_lines, shorter = _merge_pair(vertices, lines, 0, max_move_px=26.0)
+    joined_vertices, joined_lines, shorter = merge_adjacent_lines(
+        vertices, lines, 0, max_move_px=26.0
+    )
     assert len(joined_lines) == 4
     assert shorter == pytest.approx(200.0)
     np.testing.assert_allclose(joined_vertices,
@@ -45,7 +47,7 @@ def test_joining_across_the_polygons_first_vertex():
     vertices, lines = rectangle_with_split_top()
     # start the polygon at the split point: the two top pieces are now lines 4 and 0
     vertices, lines = np.roll(vertices, -1, axis=0), lines[1:] + lines[:1]
-    joined_vertices, joined_lines, _ = _merge_pair(vertices, lines, 4, max_move_px=26.0)
+    joined_vertices, joined_lines, _ = merge_adjacent_lines(vertices, lines, 4, max_move_px=26.0)
     assert len(joined_lines) == 4
     got = {tuple(np.round(v, 6)) for v in joined_vertices}
     assert got == {(100.0, 100.0), (500.0, 100.0), (500.0, 300.0), (100.0, 300.0)}
@@ -57,7 +59,7 @@ def test_a_line_off_its_corners_becomes_their_chord():
     vertices, lines = rectangle_with_split_top()
     off = lines[2]
     lines[2] = Line(off.point + 1.5 * off.normal, off.direction, off.normal, off.kind)
-    fixed = _chords(vertices, lines)
+    fixed = lines_through_corners(vertices, lines)
     assert fixed[2] is not lines[2]
     for corner in (vertices[2], vertices[3]):
         assert abs((corner - fixed[2].point) @ fixed[2].normal) < 1e-9
@@ -71,7 +73,7 @@ def test_a_chord_renders_the_same_matte():
     off = lines[2]
     lines[2] = Line(off.point + 1.5 * off.normal, off.direction, off.normal, off.kind)
     before = render_matte([(vertices, lines, 1.0, False, 8e4)], (400, 600), 3.0)
-    after = render_matte([(vertices, _chords(vertices, lines), 1.0, False, 8e4)], (400, 600),
-                         3.0)
+    fixed = lines_through_corners(vertices, lines)
+    after = render_matte([(vertices, fixed, 1.0, False, 8e4)], (400, 600), 3.0)
     assert np.abs(after - before).max() < 1e-6
     assert before[200, 300] > 0.99 and before[50, 300] < 0.01

@@ -241,7 +241,7 @@ def _pair_segments(vertices, i: int):
     )
 
 
-def _merge_pair(vertices, lines, i: int, max_move_px: float):
+def merge_adjacent_lines(vertices, lines, i: int, max_move_px: float):
     """Lines ``i`` and ``i + 1`` replaced by one: their length-weighted mean line."""
     j = (i + 1) % len(lines)
     a, b = lines[i], lines[j]
@@ -259,7 +259,7 @@ def _merge_pair(vertices, lines, i: int, max_move_px: float):
     return _corners(lines, vertices, max_move_px), lines, min(len_a, len_b)
 
 
-def _chords(vertices, lines, tolerance_px: float = 0.05):
+def lines_through_corners(vertices, lines, tolerance_px: float = 0.05):
     """Each free line that does not pass through its two corners (where a corner could
     not be an intersection: nearly parallel neighbours, or one that would move too far)
     replaced by the chord between them: the matte is rendered from the corners, and a
@@ -285,13 +285,13 @@ def _chords(vertices, lines, tolerance_px: float = 0.05):
 
 def _tidy(polygons, max_move_px: float):
     """Corners re-intersected, collapsed lines dropped, lines made to pass through their
-    corners (`_chords`)."""
+    corners (`lines_through_corners`)."""
     out = []
     for vertices, lines, sign, is_hole, area in polygons:
         lines = list(lines)
         vertices = _corners(lines, np.asarray(vertices, np.float64), max_move_px)
         vertices, lines = _drop_collapsed(vertices, lines, max_move_px)
-        lines = _chords(vertices, lines)
+        lines = lines_through_corners(vertices, lines)
         out.append((vertices, lines, sign, is_hole, area))
     return out
 
@@ -561,7 +561,9 @@ class _Problem:
         """`state` with the first collinear pair the image agrees to join, joined."""
         for p, (vertices, lines, sign, is_hole, area) in enumerate(state.polygons):
             for i in _collinear_pairs(vertices, lines):
-                new_vertices, new_lines, shorter = _merge_pair(vertices, lines, i, self.max_move)
+                new_vertices, new_lines, shorter = merge_adjacent_lines(
+                    vertices, lines, i, self.max_move
+                )
                 polygons = list(state.polygons)
                 polygons[p] = (new_vertices, new_lines, sign, is_hole, area)
                 trial = self.state(polygons, state.sigma)
