@@ -76,7 +76,7 @@ def _content_digest(inbox: Path) -> str:
 
 
 def downlink_state(inbox: Path, parameters: dict[str, Any], store: Path,
-                   sols: Iterable[tuple[str, int]], *, content: bool = True) -> dict[str, str]:
+                   sols: Iterable[tuple[str, int]]) -> dict[str, str]:
     """Digests of what a downlink run's outcome depends on.
 
     Parameters
@@ -89,19 +89,15 @@ def downlink_state(inbox: Path, parameters: dict[str, Any], store: Path,
         The store root.
     sols : iterable of (rover, sol)
         The sols whose stored files count (by name, size and modification time).
-    content : bool
-        Also hash the inbox files' content (the "content" digest); False gives the listing only.
 
     Returns
     -------
     dict
-        ``{"listing": hex}`` (names, sizes, code, parameters, store files' stat), and
-        ``"content"`` (the inbox files' SHA-256) unless `content` is False.
+        ``{"listing": hex, "content": hex}``: names, sizes, code, parameters and the store
+        files' stat; the inbox files' SHA-256.
     """
-    digests = {"listing": _listing_digest(inbox, parameters, store, sols)}
-    if content:
-        digests["content"] = _content_digest(inbox)
-    return digests
+    return {"listing": _listing_digest(inbox, parameters, store, sols),
+            "content": _content_digest(inbox)}
 
 
 def record_unchanged_state(store: Path, inbox: Path, parameters: dict[str, Any],
@@ -134,8 +130,8 @@ def unchanged_report(store: Path, inbox: Path, parameters: dict[str, Any]) -> An
         return None
     if record.get("format") != _FORMAT or report.failed:
         return None
-    now = downlink_state(inbox, parameters, store, report.sols, content=False)
-    if now["listing"] != digests.get("listing"):
+    # the cheap digest first: the inbox is hashed only when its listing is unchanged
+    if _listing_digest(inbox, parameters, store, report.sols) != digests.get("listing"):
         return None
     if _content_digest(inbox) != digests.get("content"):
         return None

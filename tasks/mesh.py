@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from prefect import task
 
 from schemas.pipeline import (
     IngestedStack,
@@ -25,7 +24,7 @@ from schemas.pipeline import (
 )
 from schemas.provenance import ProductRef
 from store.manifest import store_product
-from tasks.cache import cache_key_fn, step_digest
+from tasks.cache import step_digest
 from tasks.common import (
     Timer,
     limit_threads,
@@ -33,9 +32,9 @@ from tasks.common import (
     load_product,
     open_catalog,
     provenance_for,
-    retry_if_transient,
     stack_paths,
     step_status,
+    step_task,
 )
 from tasks.derived import REGISTRATION_RECORD
 from tasks.stereo import load_pair, pair_order
@@ -103,9 +102,7 @@ def _texture(store: StoreSettings, image: np.ndarray, source: MergedTexture) -> 
                                 offset=float(entry["offset"]))
 
 
-@task(name="mesh", cache_key_fn=cache_key_fn("mesh"), persist_result=True,
-      cache_result_in_memory=False, retries=2, retry_delay_seconds=[2, 10],
-      retry_condition_fn=retry_if_transient, task_run_name="mesh-{stack.stack_id}")
+@step_task("mesh", run_name="mesh-{stack.stack_id}")
 def mesh_stereo(stack: IngestedStack, stereo: StereoProducts, store: StoreSettings,
                 textures: list[MergedTexture] | None = None) -> MeshProducts:
     """Build, decimate, texture and export the mesh of a stereo pair's points (to

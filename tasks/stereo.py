@@ -12,21 +12,20 @@ logged as a warning).
 from __future__ import annotations
 
 import numpy as np
-from prefect import task
 
 from mitk_ops.errors import BadInputError
 from schemas.pipeline import IngestedStack, StereoProducts, StoreSettings
 from store.atomic import encode_json
 from store.manifest import store_product
-from tasks.cache import cache_key_fn, step_digest
+from tasks.cache import step_digest
 from tasks.common import (
     Timer,
     limit_threads,
     open_catalog,
     provenance_for,
-    retry_if_transient,
     stack_paths,
     step_status,
+    step_task,
     task_logger,
 )
 
@@ -56,9 +55,7 @@ def load_pair(stack: IngestedStack, store: StoreSettings):
     return images, models
 
 
-@task(name="stereo", cache_key_fn=cache_key_fn("stereo"), persist_result=True,
-      cache_result_in_memory=False, retries=2, retry_delay_seconds=[2, 10],
-      retry_condition_fn=retry_if_transient, task_run_name="stereo-{stack.stack_id}")
+@step_task("stereo", run_name="stereo-{stack.stack_id}")
 def reconstruct_stereo(stack: IngestedStack, store: StoreSettings) -> StereoProducts:
     """Reconstruct a stereo pair: refined pose, disparity and left-grid points.
 
