@@ -204,6 +204,46 @@ def dn_ceiling(images: list[np.ndarray]) -> float:
     return max(float(MI_MAX_DN), max(float(np.max(image)) for image in images))
 
 
+def saturation_level(saturation_dn: float | str | None, *images: np.ndarray) -> float | None:
+    """The DN at and above which pixels of `images` are taken as clipped.
+
+    Parameters
+    ----------
+    saturation_dn : float, "auto" or None
+        A number is the level itself; None: nothing is clipped. "auto" looks for the plateau
+        that a clipped sensor leaves at its maximum: the images' largest value when at least
+        one pixel in 10 000 (and 16 pixels) hold it but not all do, else None. An unclipped
+        image reaches its maximum in a few pixels only.
+    *images : array
+        The pixels to judge together (e.g. a reference and an image, or a frame's valid
+        pixels).
+
+    Returns
+    -------
+    float or None
+
+    Examples
+    --------
+    >>> clipped = np.minimum(np.arange(10_000.0).reshape(100, 100), 4095)
+    >>> saturation_level("auto", clipped)
+    4095.0
+    >>> saturation_level("auto", np.arange(10_000.0).reshape(100, 100)) is None
+    True
+    >>> saturation_level(3000, clipped)
+    3000.0
+    """
+    if saturation_dn is None:
+        return None
+    if saturation_dn != "auto":
+        return float(saturation_dn)
+    total = sum(int(np.size(image)) for image in images)
+    if total == 0:  # every pixel missing (e.g. an all-zero frame): nothing is clipped
+        return None
+    top = max(float(np.max(image)) for image in images)
+    at_top = sum(int(np.count_nonzero(np.asarray(image) >= top)) for image in images)
+    return top if max(16, total // 10_000) <= at_top < total else None
+
+
 def write_npy(path: str | Path, array: np.ndarray) -> None:
     """Write an array as ``.npy``, atomically (e.g. correspondence maps, NaN kept)."""
     buffer = io.BytesIO()

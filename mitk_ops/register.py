@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from mitk_ops.errors import BadInputError, RegistrationError
+from mitk_ops.imageio import saturation_level
 from mitk_ops.parallel import map_in_threads
 from mitk_ops.pyramid import (
     gaussian_pyramid,
@@ -896,8 +897,8 @@ def register_image(
         The same for the image's own pixels (looked up where each reference pixel lands).
     saturation_dn : float, "auto" or None
         Pixels at or above this level in either raw image (and 3 px around them, where the
-        presmoothing spreads the clipping) get zero weight. "auto": 4095 for 12-bit data,
-        65535 for 16-bit data, none for float data beyond that.
+        presmoothing spreads the clipping) get zero weight (see
+        `mitk_ops.imageio.saturation_level`; "auto": the plateau a clipped sensor leaves).
     n_levels : int, optional
         Pyramid levels; by default down to a ~100 px coarsest level.
     homography_levels : int
@@ -1127,18 +1128,6 @@ def _inlier_rms(
     weights, _ = _robust_weights(residual, valid)
     inliers = weights > 0.5
     return float(np.sqrt(np.mean(residual[inliers] ** 2))) if inliers.any() else float("inf")
-
-
-def saturation_level(saturation_dn: float | str | None, *images: np.ndarray) -> float | None:
-    """The clipping level to mask: explicit, or "auto" from the data's range."""
-    if saturation_dn is None or saturation_dn != "auto":
-        return None if saturation_dn is None else float(saturation_dn)
-    top = max(float(np.max(im)) for im in images)
-    if top <= 4095:
-        return 4095.0  # MI data: 12 bits
-    if top <= 65535:
-        return 65535.0
-    return None
 
 
 def _unsaturated(

@@ -23,7 +23,6 @@ from tasks.cache import step_digest
 from tasks.common import (
     Timer,
     limit_threads,
-    load_image,
     load_map,
     open_catalog,
     provenance_for,
@@ -31,7 +30,7 @@ from tasks.common import (
     step_status,
     step_task,
 )
-from tasks.shadow import shadow_weights, stack_images
+from tasks.shadow import raw_dn_ceiling, shadow_weights, stack_images
 
 __all__ = ["merge_stack"]
 
@@ -45,7 +44,7 @@ def merge_stack(
     store: StoreSettings,
 ) -> MergeProducts:
     """Merge the stack into one all-in-focus image, with its winner and depth maps."""
-    from mitk_ops.imageio import dn_ceiling, to_uint16_dn
+    from mitk_ops.imageio import to_uint16_dn
     from mitk_ops.process import merge_trusted, weights_in_reference
     from tasks.register import registrations_of
 
@@ -57,6 +56,8 @@ def merge_stack(
     ref = stack.reference_index
     with step_status(catalog, stack.stack_id, "merge", digest), Timer() as timer:
         images = stack_images(stack, shadow, store)
+        # the raw images' range, not the corrected ones': 12-bit data stay 12-bit
+        ceiling = raw_dn_ceiling(stack, shadow, images, store)
         maps = [load_map(store, product) for product in parallax.maps]
         # Shadow weights, in each image's own grid, are carried to the reference grid by
         # that image's map so that shadow edges do not win the sharpness contest there.
@@ -83,8 +84,6 @@ def merge_stack(
                                     units=units, step="merge", catalog=catalog)
             return ref_
 
-        # the raw images' range, not the corrected ones': 12-bit data stay 12-bit
-        ceiling = dn_ceiling([load_image(store.root_path / raw.data.path) for raw in stack.raw])
         merged = put("merge/merged.tif", to_uint16_dn(result.merged, ceiling), "merged", "DN")
         index = put("merge/depth_index.tif", result.index.astype(np.uint8), "depth_index",
                     "index")

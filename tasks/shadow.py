@@ -129,6 +129,21 @@ def stack_images(
     return images
 
 
+def raw_dn_ceiling(
+    stack: IngestedStack, shadow: ShadowProducts, images: list[np.ndarray], store: StoreSettings
+) -> float:
+    """`mitk_ops.imageio.dn_ceiling` of the stack's raw images, given its `stack_images`: only
+    the shadow-corrected ones are read again (a correction may leave the sensor's range)."""
+    from mitk_ops.imageio import dn_ceiling
+
+    raws = []
+    for raw, image in zip(stack.raw, images, strict=True):
+        record = shadow.image(raw.index)
+        corrected = record is not None and record.has_shadow and record.corrected is not None
+        raws.append(load_image(store.root_path / raw.data.path) if corrected else image)
+    return dn_ceiling(raws)
+
+
 def shadow_weights(
     shadow: ShadowProducts, store: StoreSettings, n_images: int
 ) -> list[np.ndarray | None]:

@@ -142,6 +142,17 @@ def test_dask_runner_is_refused_without_a_real_prefect_server(demo_inbox, tmp_pa
                 "--runner", "dask", env=client_env(None, tmp_path / "home"), timeout=60)
     assert done.returncode == 2
     assert "needs a real Prefect server" in done.stderr
+
+
+@pytest.mark.parametrize("command", [["backfill", "--rover", "spirit", "--sols", "3"],
+                                     ["reprocess", "s1"]])
+def test_backfill_and_reprocess_refuse_worker_processes_before_reading_the_store(command,
+                                                                                 tmp_path):
+    done = mitk(*command, "--store", str(tmp_path / "store"), "--runner", "dask",
+                env=client_env(None, tmp_path / "home"), timeout=60)
+    assert done.returncode == 2
+    assert "needs a real Prefect server" in done.stderr
+    assert not (tmp_path / "store").exists()
     assert "prefect server start" in done.stderr and "PREFECT_API_URL" in done.stderr
     assert not (tmp_path / "store").exists()
 

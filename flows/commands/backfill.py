@@ -61,8 +61,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the backfill flow; returns the exit status."""
     from flows.backfill import backfill_flow, parse_sols
+    from flows.runners import check_runner
 
     parse_sols(args.sols)  # bad ranges are usage errors, before anything starts
+    check_runner(args.runner)
     if args.archive is not None and not args.archive.is_dir():
         raise BadInputError("archive folder not found", args.archive)
     if args.concurrency < 1:

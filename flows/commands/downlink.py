@@ -147,10 +147,10 @@ def begin_server_start(args: argparse.Namespace) -> Any:
     """In embedded mode, start Prefect's temporary server in the background now
     (`flows.runners.EmbeddedServerStart`); None with a real server. Give it to `run_flow`.
 
-    The runner is checked first: a usage error must not leave a server starting."""
-    from flows.runners import EmbeddedServerStart, check_runner, embedded_server_mode
+    Check ``args.runner`` (`flows.runners.check_runner`) before: a usage error must not leave
+    a server starting."""
+    from flows.runners import EmbeddedServerStart, embedded_server_mode
 
-    check_runner(args.runner)
     return EmbeddedServerStart() if embedded_server_mode() else None
 
 
@@ -163,8 +163,9 @@ def run_flow(flow: Any, args: argparse.Namespace, *, server_start: Any = None,
     Raises
     ------
     BadInputError
-        For a runner that needs a real Prefect server in embedded mode, or when the flow
-        failed on bad input (e.g. an unknown stack).
+        For a runner that needs a real Prefect server in embedded mode (checked here unless
+        `server_start` is given: its caller checked), or when the flow failed on bad input
+        (e.g. an unknown stack).
     """
     from prefect import tags
 
@@ -177,7 +178,8 @@ def run_flow(flow: Any, args: argparse.Namespace, *, server_start: Any = None,
         start_embedded_server,
     )
 
-    check_runner(args.runner)
+    if server_start is None:
+        check_runner(args.runner)
     deployment = served_deployment(flow.name)
     if deployment is not None:
         return _run_deployment(deployment, parameters)
@@ -343,7 +345,7 @@ def run(args: argparse.Namespace) -> int:
         raise BadInputError("inbox folder not found", args.inbox)
     inbox, store = args.inbox.resolve(), args.store.resolve()
     parameters = dict(inbox=str(inbox), three_d=args.three_d, **store_parameters(args))
-    check_runner(args.runner)
+    check_runner(args.runner)  # a usage error also on an unchanged rerun
     if embedded_server_mode() and not args.force:
         last = unchanged_report(store, inbox, parameters)
         if last is not None:

@@ -32,8 +32,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the reprocess flow; returns the exit status."""
+    from flows.runners import check_runner
     from store.catalog import Catalog
 
+    check_runner(args.runner)
     # Unknown stacks and stores are bad input: say so before a flow run is made.
     with Catalog(args.catalog or args.store, create=False) as catalog:
         if catalog.stack(args.stack_id) is None:

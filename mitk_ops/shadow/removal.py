@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from mitk_ops.errors import BadInputError
+from mitk_ops.imageio import saturation_level
 from mitk_ops.shadow.correction import correct_shadow
 from mitk_ops.shadow.detection import detect_shadow
 from mitk_ops.shadow.labelling import FULL_FRAME_PX, absorb_small_regions, label_shadow
@@ -49,19 +50,6 @@ def default_label_binning(shape) -> int:
     return 2 if min(shape) >= FULL_FRAME_PX else 1
 
 
-def _saturation_level(image: np.ndarray, saturation_dn) -> float | None:
-    if saturation_dn is None:
-        return None
-    if saturation_dn != "auto":
-        return float(saturation_dn)
-    if image.size == 0:  # every pixel missing (e.g. an all-zero frame): nothing is clipped
-        return None
-    top = float(image.max())
-    # a clipped sensor leaves a plateau at its maximum; an unclipped image has a few pixels
-    at_top = int((image >= top).sum())
-    return top if at_top >= max(16, image.size // 10_000) and at_top < image.size else None
-
-
 def remove_shadow(
     image: np.ndarray,
     *,
@@ -83,8 +71,8 @@ def remove_shadow(
     smoothness : float
         Prior strength of `label_shadow`.
     saturation_dn : float, "auto" or None
-        Pixels at or above this level are clipped: lit, and not used in fits. "auto" takes
-        the image maximum when it is a plateau (a clipped sensor); None: no saturation.
+        Pixels at or above this level are clipped: lit, and not used in fits (see
+        `mitk_ops.imageio.saturation_level`; "auto": the plateau a clipped sensor leaves).
     missing_dn : float or None
         Value of missing pixels (MI products use 0): no evidence, left unchanged.
     border_px : int
@@ -125,7 +113,7 @@ def remove_shadow(
 
     valid = np.ones(image.shape, bool)
     missing = (image == np.float32(missing_dn)) if missing_dn is not None else np.zeros_like(valid)
-    level = _saturation_level(image[~missing] if missing.any() else image, saturation_dn)
+    level = saturation_level(saturation_dn, image[~missing] if missing.any() else image)
     saturated = (image >= np.float32(level)) if level is not None else np.zeros_like(valid)
     valid &= ~missing & ~saturated
     if border_px > 0 and min(image.shape) > 4 * border_px:
