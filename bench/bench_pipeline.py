@@ -101,8 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     os.environ["PREFECT_HOME"] = str(work / "client")
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
     try:
-        from flows.demo import write_demo_downlink
         from flows.runners import make_task_runner
+        from mitk_ops.simulate_downlink import write_demo_downlink
 
         inbox = work / "inbox"
         shutil.rmtree(inbox, ignore_errors=True)

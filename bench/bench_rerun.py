@@ -33,8 +33,8 @@ def main() -> None:
     parser.add_argument("--reruns", type=int, default=2)
     args = parser.parse_args()
 
-    from flows.demo import write_demo_downlink
     from flows.unchanged import UNCHANGED_RECORD
+    from mitk_ops.simulate_downlink import write_demo_downlink
 
     with tempfile.TemporaryDirectory(prefix="mitk-bench-rerun-") as tmp:
         root = Path(tmp)

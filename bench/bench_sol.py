@@ -36,7 +36,7 @@ def main() -> None:
     parser.add_argument("--binning", type=int, default=1, choices=(1, 2, 4))
     args = parser.parse_args()
 
-    from flows.demo import write_demo_downlink
+    from mitk_ops.simulate_downlink import write_demo_downlink
 
     with tempfile.TemporaryDirectory(prefix="mitk-bench-sol-") as tmp:
         root = Path(tmp)

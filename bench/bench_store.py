@@ -2,9 +2,9 @@
 
 Runs the real downlink flow (threads, Prefect's embedded server) on
 
-1. the demo downlink (`flows.demo.write_demo_downlink` with ``mitk demo``'s defaults: 5 stacks
-   of 4 512x512 frames, one with a cast shadow), or an existing store (``--demo-store``, e.g.
-   one ``mitk demo --store DIR`` filled);
+1. the demo downlink (`mitk_ops.simulate_downlink.write_demo_downlink` with ``mitk demo``'s
+   defaults: 5 stacks of 4 512x512 frames, one with a cast shadow), or an existing store
+   (``--demo-store``, e.g. one ``mitk demo --store DIR`` filled);
 2. a bench downlink of full-size stacks (``--stacks`` stacks of 5 1024x1024 frames, the first
    with a cast shadow),
 
@@ -135,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
-    from flows.demo import write_demo_downlink
+    from mitk_ops.simulate_downlink import write_demo_downlink
 
     if args.export_only is not None:
         time_export(args.export_only.resolve(), args.repeats)

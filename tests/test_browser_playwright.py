@@ -97,7 +97,7 @@ def _demo_flow_store(folder: Path) -> Path:
     import subprocess
     import sys
 
-    from flows.demo import write_demo_downlink
+    from mitk_ops.simulate_downlink import write_demo_downlink
 
     demo = write_demo_downlink(folder / "inbox", n_rovers=1, n_sols=1, n_stacks=3, n_images=4,
                                binning=4, shadow_stacks=0, seed=11)

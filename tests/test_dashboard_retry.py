@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from flows.demo import write_demo_downlink
+from mitk_ops.simulate_downlink import write_demo_downlink
 from mitk_ops.stacks import scan_downlink
 
 CHROMIUM = Path("/usr/bin/chromium")

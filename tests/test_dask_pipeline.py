@@ -20,9 +20,9 @@ import httpx
 import pytest
 import tifffile
 
-from flows.demo import write_demo_downlink
 from flows.runners import local_prefect_server
 from mitk_ops.files import sha256_file
+from mitk_ops.simulate_downlink import write_demo_downlink
 from store.catalog import Catalog
 from store.layout import StackPaths
 from store.manifest import read_manifest

@@ -23,13 +23,13 @@ import mitk_ops.register
 import tasks.merge
 import tasks.publish
 from flows.backfill import backfill_flow
-from flows.demo import write_demo_downlink
 from flows.downlink import downlink_flow
 from flows.reprocess import reprocess_stack_flow
 from mitk_ops.errors import BadInputError
 from mitk_ops.files import sha256_file
 from mitk_ops.metrics import psnr
 from mitk_ops.simulate import oracle_merge
+from mitk_ops.simulate_downlink import write_demo_downlink
 from schemas.pipeline import RunReport
 from store.catalog import Catalog
 from store.layout import StackPaths

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import tifffile
 
-from flows.demo import write_stereo_pair, write_stereo_stack
 from flows.downlink import downlink_flow
+from mitk_ops.simulate_downlink import write_stereo_pair, write_stereo_stack
 from schemas.pipeline import RunReport
 from store.catalog import Catalog
 from store.layout import StackPaths

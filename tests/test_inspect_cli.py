@@ -10,7 +10,7 @@ import pytest
 import tifffile
 
 from flows import cli
-from mitk_ops.pds_write import write_synthetic_downlink
+from mitk_ops.simulate_downlink import write_synthetic_downlink
 
 DATA = Path(__file__).parent / "data" / "mer"
 MI = DATA / "1m581290805ilfd2fcp2907m2m1.img"

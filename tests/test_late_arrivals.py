@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import tifffile
 
-from flows.demo import write_demo_downlink
+from mitk_ops.simulate_downlink import write_demo_downlink
 from mitk_ops.stacks import join_stored_stacks, scan_downlink
 
 

@@ -49,10 +49,10 @@ def test_plan_page_shows_the_relief_and_the_images_it_would_have_needed(fixture_
 def test_compression_study_flow_writes_each_stacks_study_and_the_page_shows_it(
     tmp_path, prefect_api
 ):
-    from flows.demo import write_demo_downlink
     from flows.downlink import store_settings
     from flows.plan import compression_study_flow
     from mitk_ops.errors import BadInputError
+    from mitk_ops.simulate_downlink import write_demo_downlink
     from store.catalog import Catalog
     from tasks.ingest import ingest_stack, scan_inbox
 

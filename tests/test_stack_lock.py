@@ -38,8 +38,8 @@ def test_a_lock_not_refreshed_for_half_an_hour_is_taken_over(tmp_path, monkeypat
 @pytest.mark.usefixtures("prefect_api")
 def test_a_second_run_waits_for_the_stack_then_finds_it_done(tmp_path, monkeypatch):
     import tasks.stack
-    from flows.demo import write_demo_downlink
     from flows.downlink import downlink_flow
+    from mitk_ops.simulate_downlink import write_demo_downlink
 
     monkeypatch.setattr(tasks.stack, "LOCK_POLL_S", 0.2)
     demo = write_demo_downlink(tmp_path / "inbox", n_rovers=1, n_sols=1, n_stacks=1,

@@ -11,7 +11,8 @@ import pytest
 
 from mitk_ops.imageio import write_png
 from mitk_ops.pds import read_product
-from mitk_ops.pds_write import mi_like_camera_model, write_product, write_synthetic_downlink
+from mitk_ops.pds_write import mi_like_camera_model, write_product
+from mitk_ops.simulate_downlink import write_synthetic_downlink
 from mitk_ops.stacks import group_plain_images, scan_downlink, sort_downlink
 
 DATA = Path(__file__).parent / "data" / "mer"
@@ -192,7 +193,7 @@ def test_lone_image_beside_a_focus_stack_pairs_with_the_member_at_its_range(tmp_
     """A focus stack and one image 15 mm to its side (one sequence): the stack, and a stereo
     pair of that image with the stack member at its range, under the lone image's own id;
     the image arriving after the stack was stored gives the same pair, the stack untouched."""
-    from flows.demo import write_stereo_stack
+    from mitk_ops.simulate_downlink import write_stereo_stack
     from mitk_ops.stacks import join_stored_stacks
 
     members, sim = write_stereo_stack(tmp_path / "all", seed=3, binning=4)

@@ -131,7 +131,7 @@ def test_bad_camera_json(pair_files, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_models_from_pds3_labels(tmp_path):
-    from flows.demo import write_stereo_pair
+    from mitk_ops.simulate_downlink import write_stereo_pair
 
     members, pair = write_stereo_pair(tmp_path / "inbox", seed=12, binning=2)
     out = tmp_path / "out"

@@ -19,7 +19,6 @@ from fastapi.testclient import TestClient
 
 from browser.app import create_app
 from flows.cli import main
-from flows.demo import write_demo_downlink
 from flows.downlink import store_settings
 from mitk_ops.imageio import (
     MAP_PRECISION_PX,
@@ -39,6 +38,7 @@ from mitk_ops.process import (
     weights_in_reference,
 )
 from mitk_ops.pyramid import homography_grid
+from mitk_ops.simulate_downlink import write_demo_downlink
 from store.layout import StackPaths, stored_bytes
 from store.manifest import read_manifest
 from store.previews import apply_stretch, read_previews

@@ -14,13 +14,12 @@ import numpy as np
 import pytest
 import tifffile
 
-from flows.demo import write_demo_downlink
 from flows.downlink import store_settings
 from mitk_ops.errors import BadInputError
 from mitk_ops.files import sha256_file
 from mitk_ops.imageio import read_correspondence_map
-from mitk_ops.pds_write import write_synthetic_downlink
 from mitk_ops.simulate import MICamera
+from mitk_ops.simulate_downlink import write_demo_downlink, write_synthetic_downlink
 from mitk_ops.stacks import scan_downlink
 from store.catalog import Catalog
 from store.layout import StackPaths
