@@ -15,7 +15,17 @@ __all__ = ["sha256_file", "process_umask", "atomic_write_bytes"]
 
 
 def sha256_file(path: str | Path) -> str:
-    """Hex SHA-256 of a file's content (read in chunks: products can be large)."""
+    """Hex SHA-256 of a file's content (read in chunks: products can be large).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> path = Path(tempfile.mkdtemp()) / "empty"
+    >>> path.write_bytes(b"")
+    0
+    >>> sha256_file(path)
+    'e3b0c44298fc1c149afbf4c8996fb92427ae41e4649b934ca495991b7852b855'
+    """
     with open(path, "rb") as fh:
         return hashlib.file_digest(fh, "sha256").hexdigest()
 

@@ -49,6 +49,15 @@ def read_image(path: str | Path) -> np.ndarray:
     ------
     BadInputError
         Missing or unreadable file, not a single-band image, non-finite pixels.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> folder = Path(tempfile.mkdtemp())
+    >>> write_tiff(folder / "frame.tif", np.arange(4096, dtype=np.uint16).reshape(64, 64))
+    >>> image = read_image(folder / "frame.tif")
+    >>> image.dtype, image.shape, float(image[63, 63])
+    (dtype('float32'), (64, 64), 4095.0)
     """
     path = Path(path)
     if not path.is_file():
@@ -184,7 +193,13 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
 
 
 def to_uint16_dn(image: np.ndarray, max_dn: float = MI_MAX_DN) -> np.ndarray:
-    """Round a float DN image to uint16, clipped to ``0..max_dn`` (12-bit MI data by default)."""
+    """Round a float DN image to uint16, clipped to ``0..max_dn`` (12-bit MI data by default).
+
+    Examples
+    --------
+    >>> to_uint16_dn(np.array([-3.0, 12.4, 5000.0]))
+    array([   0,   12, 4095], dtype=uint16)
+    """
     return np.clip(np.rint(image), 0, max_dn).astype(np.uint16)
 
 

@@ -88,6 +88,11 @@ def sol_from_sclk(sclk: float, rover: str) -> int:
     Returns
     -------
     sol : int
+
+    Examples
+    --------
+    >>> sol_from_sclk(581279073.0, "opportunity")
+    5104
     """
     if rover not in SOL_EPOCH_SCLK:
         raise ValueError(f"no sol clock for rover {rover!r}")
@@ -133,6 +138,12 @@ def parse_filename(name: str | Path) -> MerFilename:
     ------
     BadInputError
         Not a MER name, naming the first field that is wrong (e.g. unknown camera letter).
+
+    Examples
+    --------
+    >>> parsed = parse_filename("1M581279073EFF1234P2901M2M1.IMG")
+    >>> parsed.rover, parsed.camera, parsed.sclk, parsed.site, parsed.sequence_id
+    ('opportunity', 'MI', 581279073, 12, 'p2901')
     """
     base = Path(name).name
     match = _STEM_RE.match(base)
@@ -213,6 +224,13 @@ def format_filename(
     Returns
     -------
     stem : str
+
+    Examples
+    --------
+    >>> name = format_filename(rover="opportunity", camera="MI", sclk=581279073.0, site=12,
+    ...                        position=34, sequence_id="p2901")
+    >>> name
+    '1M581279073EFF1234P2901M2M1'
     """
     letter = CAMERA_LETTER_OF.get(camera.upper(), camera.upper())
     if letter not in CAMERA_LETTERS:

@@ -307,6 +307,20 @@ def process_stack(
     Returns
     -------
     StackResult
+
+    Examples
+    --------
+    The merge of a simulated rough rock is sharper than any of its images against the oracle
+    (the scene rendered all in focus):
+
+    >>> from mitk_ops.metrics import psnr
+    >>> from mitk_ops.simulate import oracle_merge, simulate_stack
+    >>> stack = simulate_stack(n_images=3, relief_mm=8.0, binning=4, seed=1)
+    >>> result = process_stack(stack.images, 0)
+    >>> oracle, _ = oracle_merge(stack)
+    >>> best_single = max(psnr(image, oracle) for image in stack.images)
+    >>> bool(psnr(result.merge.merged, oracle) > best_single + 2)
+    True
     """
 
     def report(stage):

@@ -21,7 +21,13 @@ def n_levels_for(shape: tuple[int, int], coarsest_min_side: int = 96) -> int:
 
 
 def gaussian_pyramid(image: np.ndarray, n_levels: int) -> list[np.ndarray]:
-    """Levels 0 (the image itself, as float32) to ``n_levels - 1``, each half the previous size."""
+    """Levels 0 (the image itself, as float32) to ``n_levels - 1``, each half the previous size.
+
+    Examples
+    --------
+    >>> [level.shape for level in gaussian_pyramid(np.zeros((64, 64), np.float32), 3)]
+    [(64, 64), (32, 32), (16, 16)]
+    """
     levels = [np.ascontiguousarray(image, dtype=np.float32)]
     for _ in range(n_levels - 1):
         levels.append(cv2.pyrDown(levels[-1]))
@@ -35,7 +41,16 @@ def level_scaling(levels_down: int) -> np.ndarray:
 
 
 def homography_to_level(homography: np.ndarray, levels_down: int) -> np.ndarray:
-    """Express a level-0 homography (ref -> img) on a coarser level: ``S H S^-1``."""
+    """Express a level-0 homography (ref -> img) on a coarser level: ``S H S^-1``.
+
+    Examples
+    --------
+    A shift of (4, -2) px on a level is a shift of (2, -1) px one level down:
+
+    >>> shift = np.array([[1.0, 0, 4], [0, 1, -2], [0, 0, 1]])
+    >>> homography_to_level(shift, 1)[:2, 2]
+    array([ 2., -1.])
+    """
     scaling = level_scaling(levels_down)
     h = scaling @ homography @ np.linalg.inv(scaling)
     return h / h[2, 2]
@@ -55,6 +70,13 @@ def homography_grid(homography: np.ndarray, shape: tuple[int, int]) -> np.ndarra
     -------
     points : (rows, cols, 2) float32
         ``(x, y)`` image coordinates of each reference pixel.
+
+    Examples
+    --------
+    >>> shift = np.array([[1.0, 0, 4], [0, 1, -2], [0, 0, 1]])
+    >>> grid = homography_grid(shift, (2, 3))
+    >>> grid.shape, grid[1, 2]  # (x, y) of reference pixel row 1, column 2
+    ((2, 3, 2), array([ 6., -1.], dtype=float32))
     """
     rows, cols = shape
     xs = np.arange(cols, dtype=np.float64)

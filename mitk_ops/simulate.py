@@ -431,6 +431,14 @@ def simulate_stack(
     Returns
     -------
     SimulatedStack
+
+    Examples
+    --------
+    >>> stack = simulate_stack(n_images=3, relief_mm=4.0, binning=8, seed=1)
+    >>> len(stack.images), stack.images[0].shape, len(stack.homographies_ref_to_img)
+    (3, (128, 128), 3)
+    >>> bool(np.allclose(stack.homographies_ref_to_img[0], np.eye(3)))  # image 0: the reference
+    True
     """
     if n_images < 1:
         raise ValueError(f"n_images must be >= 1, got {n_images}")

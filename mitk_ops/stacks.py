@@ -590,6 +590,17 @@ def scan_downlink(
         PDS3 stacks (by rover, sol, clock), then plain-image stacks.
     quarantine : list of QuarantineEntry
         Every file not in a stack, with the reason, sorted by path.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> from mitk_ops.simulate_downlink import write_synthetic_downlink
+    >>> truth = write_synthetic_downlink(tempfile.mkdtemp(), seed=1, size=32)
+    >>> stacks, quarantined = scan_downlink(truth.folder)
+    >>> sorted(s.kind for s in stacks) == sorted(kind for kind, _ in truth.stacks)
+    True
+    >>> len(quarantined) == len(truth.quarantined)
+    True
     """
     folder = Path(folder)
     products, plain, quarantine, ignored = find_products(folder)

@@ -314,6 +314,13 @@ def make_height_field(
 
     Features are 3-10 mm wide (cobbles, rinds, vugs) so that slopes stay moderate and the
     surface seen by the MI is a single-valued height field without occlusions.
+
+    Examples
+    --------
+    >>> heights = make_height_field((64, 64), np.random.default_rng(0), texel_mm=0.03,
+    ...                             relief_mm=5.0)
+    >>> heights.shape, float(heights.min()), float(heights.max())
+    ((64, 64), 0.0, 5.0)
     """
     if relief_mm <= 0:
         return np.zeros(shape, np.float32)

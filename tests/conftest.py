@@ -23,7 +23,8 @@ SLOW_FIXTURES = frozenset({
 #: Doctests (numpydoc Examples) that run a whole study, registration or simulation.
 SLOW_DOCTESTS = frozenset({
     "mitk_ops.compression.compression_study", "mitk_ops.mosaic.register_meshes",
-    "mitk_ops.simulate_stereo.simulate_stereo_stack",
+    "mitk_ops.simulate_stereo.simulate_stereo_stack", "mitk_ops.process.process_stack",
+    "mitk_ops.stacks.scan_downlink",
 })
 
 

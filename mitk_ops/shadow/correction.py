@@ -178,6 +178,16 @@ def correct_shadow(
     ------
     BadInputError
         No step at the boundary, too few pixels beside it, or no darker texture inside.
+
+    Examples
+    --------
+    The simulated shadow lets 35 % of the light through:
+
+    >>> from mitk_ops.simulate_shadow import shadowed_scene
+    >>> scene = shadowed_scene((256, 256), transmission=0.35, seed=1)
+    >>> correction = correct_shadow(scene.observed, scene.matte >= 0.5)
+    >>> round(correction.transmission, 2)
+    0.35
     """
     if matte_method not in MATTE_METHODS:
         raise ValueError(f"unknown matte method {matte_method!r}; choose one of {MATTE_METHODS}")

@@ -204,6 +204,14 @@ def label_shadow(
     -------
     mask : (H, W) bool ndarray
         True = shadow.
+
+    Examples
+    --------
+    >>> from mitk_ops.simulate_shadow import shadowed_scene
+    >>> scene = shadowed_scene((256, 256), seed=1)
+    >>> shadow = label_shadow(scene.observed)  # the pixel cut, before any sub-pixel outline
+    >>> float(np.mean(shadow == (scene.matte >= 0.5))) > 0.97
+    True
     """
     image = np.asarray(image, np.float32)
     if fit is None:

@@ -131,6 +131,14 @@ def fit_histogram_mixture(
     MixtureFit
         Component 0 is the darker (shadow) population. A flat image or one with too few
         valid pixels gives ``is_bimodal=False`` with the reason, never an exception.
+
+    Examples
+    --------
+    >>> from mitk_ops.simulate_shadow import shadowed_scene
+    >>> scene = shadowed_scene((256, 256), coverage=0.25, seed=1)
+    >>> fit = fit_histogram_mixture(scene.observed)
+    >>> fit.is_bimodal, round(float(fit.weights[0]), 2)
+    (True, 0.22)
     """
     values = np.asarray(image, np.float32)
     values = values[valid] if valid is not None else values.ravel()

@@ -101,6 +101,17 @@ def remove_shadow(
     ------
     BadInputError
         Not a 2-D array, or non-finite pixels.
+
+    Examples
+    --------
+    >>> from mitk_ops.simulate_shadow import shadowed_scene
+    >>> scene = shadowed_scene((256, 256), seed=1)
+    >>> result = remove_shadow(scene.observed)
+    >>> result.has_shadow, float(np.mean(result.mask == (scene.matte >= 0.5))) > 0.99
+    (True, True)
+    >>> before = np.abs(scene.observed - scene.lit).mean()
+    >>> bool(np.abs(result.corrected - scene.lit).mean() < 0.25 * before)
+    True
     """
     t_start = time.perf_counter()
     image = np.asarray(image)
