@@ -741,6 +741,15 @@ def read_product(
         Naming the file and the problem: no label, label not PDS3, not a MER product, unknown
         camera, missing data file, truncated or corrupt pixel data, unsupported sample type
         or bits.
+
+    Examples
+    --------
+    The real MI frame of the tests (Opportunity, sol 5104, a detached label):
+
+    >>> frame = Path(__file__).parents[1] / "tests/data/mer/1m581290805ilfd2fcp2907m2m1.img"
+    >>> pixels, record = read_product(frame)
+    >>> pixels.shape, record.rover, record.sol, record.camera, record.camera_model.type
+    ((1024, 1024), 'opportunity', 5104, 'MI', 'CAHVOR')
     """
     path = Path(path)
     label_path, data_path, attached = find_label(path)

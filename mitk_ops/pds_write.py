@@ -167,6 +167,18 @@ def write_product(
     -------
     path : Path
         The data file.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> folder = Path(tempfile.mkdtemp())
+    >>> model = mi_like_camera_model([0.9, -0.1, 0.2], axis=[0, 0, 1.0], right=[1.0, 0, 0], size=64)
+    >>> path = write_product(folder / "frame.IMG", np.full((64, 64), 1234, np.uint16),
+    ...                      rover="opportunity", sol=5104, sclk=581279073.0, camera_model=model)
+    >>> from mitk_ops.pds import read_product
+    >>> pixels, record = read_product(path)
+    >>> float(pixels[0, 0]), record.rover, record.sol, record.camera_model.type
+    (1234.0, 'opportunity', 5104, 'CAHVOR')
     """
     path = Path(path)
     pixels = np.asarray(pixels)
