@@ -573,8 +573,7 @@ def refine_outline_matte(image, matte, matte_fit, polygons, gain_map, offset_map
     The interpolation is used on both sides of the band's edge too, not the corrected image
     itself: the misfit is then the texture the smooth scene leaves out everywhere, which is
     what its spread model describes, instead of texture in the band and almost nothing
-    beyond it (that step in the misfit biased the edges; 15 px penumbra, 8 scenes: band/far
-    2.69 -> 2.30).
+    beyond it (that step in the misfit biases the edges, docs/shadow.md).
     """
     if not _refinable(polygons, image.shape):
         return matte, matte_fit
