@@ -288,13 +288,26 @@ def _map_prediction(homography: np.ndarray, shape: tuple[int, int]) -> np.ndarra
     return homography_grid(np.asarray(homography, np.float64), shape)
 
 
-def _quantise_field(cmap: np.ndarray, prediction: np.ndarray) -> np.ndarray | None:
-    """(2, H, W) int16 counts of the parallax field, or None if it exceeds the int16 range."""
+def _field_counts(cmap: np.ndarray, prediction: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The parallax field in counts of 1/256 px, rounded: (H, W, 2) float32 (0 where unseen)
+    and the (H, W) unseen mask; None if the field exceeds the int16 range. float32 is exact
+    here: scaling by a power of two and rounding lose nothing a float64 detour would keep."""
     unseen = ~np.isfinite(cmap).all(axis=-1)
-    field = np.where(unseen[..., None], 0.0, cmap - prediction)
-    counts = np.rint(field.astype(np.float64) * MAP_COUNTS_PER_PX)
+    counts = np.subtract(cmap, prediction, dtype=np.float32)
+    counts *= np.float32(MAP_COUNTS_PER_PX)
+    np.rint(counts, out=counts)
+    counts[unseen] = 0.0
     if np.abs(counts).max(initial=0) > _MAP_LIMIT:
         return None
+    return counts, unseen
+
+
+def _quantise_field(cmap: np.ndarray, prediction: np.ndarray) -> np.ndarray | None:
+    """(2, H, W) int16 counts of the parallax field, or None if it exceeds the int16 range."""
+    field = _field_counts(cmap, prediction)
+    if field is None:
+        return None
+    counts, unseen = field
     counts = counts.astype(np.int16)
     counts[unseen] = MAP_UNSEEN_CODE
     return np.ascontiguousarray(np.moveaxis(counts, -1, 0))
@@ -339,8 +352,15 @@ def snap_correspondence_map(correspondence_map: np.ndarray, homography: np.ndarr
     """
     cmap = np.asarray(correspondence_map, np.float32)
     prediction = _map_prediction(homography, cmap.shape[:2])
-    counts = _quantise_field(cmap, prediction)
-    return cmap.copy() if counts is None else _dequantise_field(counts, prediction)
+    field = _field_counts(cmap, prediction)
+    if field is None:
+        return cmap.copy()
+    # what `_dequantise_field` computes from the stored counts, without the int16 round trip
+    snapped, unseen = field
+    snapped *= np.float32(1 / MAP_COUNTS_PER_PX)
+    snapped += prediction
+    snapped[unseen] = np.nan
+    return snapped
 
 
 def encode_correspondence_map(
