@@ -34,6 +34,7 @@ investigation, J. Geophys. Res. 108(E12), 8063 (12-to-8-bit square-root tables).
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 
@@ -275,6 +276,9 @@ class CompressionStudy:
     baseline_converged : bool
         Every image of the uncompressed run converged; when False the comparison describes
         an unreliable registration and should not be trusted.
+    n_runs : int
+        Runs of the path made: one per distinct decoded stack (a rate whose stack decodes
+        to pixels already run, e.g. a lossless one, reuses that run).
     """
 
     rates: list[RateResult]
@@ -289,6 +293,7 @@ class CompressionStudy:
     shape: tuple[int, int]
     n_images: int
     timings_s: dict = field(default_factory=dict)
+    n_runs: int = 0
 
     def to_dict(self) -> dict:
         """JSON-ready study (the ``plan.json`` of ``mitk plan compression``)."""
@@ -350,6 +355,14 @@ def recommend(results: Sequence[RateResult]) -> float | None:
     return chosen
 
 
+def _content_key(images: Sequence[np.ndarray]) -> str:
+    digest = hashlib.sha256()
+    for image in images:
+        digest.update(repr((image.shape, image.dtype.str)).encode())
+        digest.update(np.ascontiguousarray(image).data)
+    return digest.hexdigest()
+
+
 def compression_study(
     images: Sequence[np.ndarray],
     reference_index: int = 0,
@@ -409,16 +422,22 @@ def compression_study(
         raise BadInputError(f"rates must be > 0 bits per pixel, got {rates}")
     pixels = [as_integer_dn(im, nm) for im, nm in zip(images, names, strict=True)]
     timings = {"compress": 0.0, "process": 0.0}
+    runs: dict[str, object] = {}  # decoded stack's content -> its run
 
     def run(stack_images):
-        start = time.perf_counter()
-        result = process_stack(
-            list(stack_images), reference_index, parallax=parallax, shadow=shadow, names=names
-        )
-        timings["process"] += time.perf_counter() - start
-        return result
+        # the path is deterministic: a stack decoded to the same pixels as one already run
+        # (a lossless rate; JPEG at its top quality for two targets) gives the same result
+        stack_images = [np.asarray(im, np.float32) for im in stack_images]
+        key = _content_key(stack_images)
+        if key not in runs:
+            start = time.perf_counter()
+            runs[key] = process_stack(
+                stack_images, reference_index, parallax=parallax, shadow=shadow, names=names
+            )
+            timings["process"] += time.perf_counter() - start
+        return runs[key]
 
-    baseline = run([p.astype(np.float32) for p in pixels])
+    baseline = run(pixels)
     if progress is not None:
         progress("uncompressed run done")
     studied: dict[str, list[RateResult]] = {"jpeg2000": [], "jpeg": []}
@@ -431,10 +450,7 @@ def compression_study(
             )
             timings["compress"] += time.perf_counter() - start
             ordered = [compressed[i] for i in range(len(pixels))]
-            if all(c.lossless for c in ordered):
-                result = baseline  # the same input: the same (deterministic) run
-            else:
-                result = run([c.decoded for c in ordered])
+            result = run([c.decoded for c in ordered])
             measures = compare_runs(baseline, result, reference_index)
             image_psnr = float(
                 np.mean([psnr(c.decoded, p) for c, p in zip(ordered, pixels, strict=True)])
@@ -477,6 +493,7 @@ def compression_study(
         shape=tuple(pixels[0].shape),
         n_images=len(pixels),
         timings_s=timings,
+        n_runs=len(runs),
     )
 
 

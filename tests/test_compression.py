@@ -86,6 +86,24 @@ def test_lossless_limit_gives_zero_difference(small_stack):
 
 
 @pytest.mark.slow
+def test_rates_that_decode_to_the_same_stack_share_one_run(small_stack):
+    """JPEG at its top quality for both targets, JPEG 2000 lossless at 12 bpp: the path runs
+    once per distinct decoded stack, and rates sharing a stack report the same figures."""
+    study = compression_study(small_stack.images, rates=[8.0, 12.0])
+    stacks = {tuple(np.asarray(compress(im, rate).decoded, np.float32).tobytes()
+                    for im in small_stack.images)
+              for compress in (compress_jpeg2000, compress_jpeg) for rate in (8.0, 12.0)}
+    stacks.add(tuple(np.asarray(im, np.float32).tobytes() for im in small_stack.images))
+    assert study.n_runs == len(stacks) < 1 + 4
+    top_8, top_12 = study.jpeg
+    assert top_8.bits_per_pixel == top_12.bits_per_pixel
+    assert top_8.registration_diff_px == top_12.registration_diff_px
+    assert top_8.merge_psnr_db == top_12.merge_psnr_db
+    lossless = study.rates[-1]
+    assert lossless.lossless and lossless.registration_diff_px == 0.0
+
+
+@pytest.mark.slow
 def test_curves_are_monotone_in_rate_and_the_recommendation_is_reproducible():
     recommended, report = [], []
     for seed in VALIDATION_SEEDS:
