@@ -239,6 +239,19 @@ def mesh_from_xyz(
     Returns
     -------
     GridMesh
+
+    Examples
+    --------
+    A flat patch 70 mm in front of a pinhole camera, meshed to 500 triangles:
+
+    >>> from mitk_ops.camera import CAHV
+    >>> camera = CAHV.from_pinhole([0, 0, 0], np.eye(3), 2370.0, 2370.0, 31.5, 31.5)
+    >>> rows, cols = np.mgrid[0:64, 0:64]
+    >>> xyz = np.stack([(cols - 31.5) / 2370 * 0.07, (rows - 31.5) / 2370 * 0.07,
+    ...                 np.full(cols.shape, 0.07)], axis=-1)
+    >>> mesh = mesh_from_xyz(xyz, np.full((64, 64), 128, np.uint8), camera, target_triangles=500)
+    >>> len(mesh.faces), bool(0 <= mesh.uv.min() and mesh.uv.max() <= 1)
+    (500, True)
     """
     if texture.shape != xyz.shape[:2]:
         raise ValueError(f"texture shape {texture.shape} differs from the grid {xyz.shape[:2]}")

@@ -684,6 +684,17 @@ def read_manual_transforms(path: str | Path, names: Sequence[str]) -> dict[int, 
     ------
     BadInputError
         Unreadable file, unknown mesh, malformed transform.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> path = Path(tempfile.mkdtemp()) / "transforms.yaml"
+    >>> _ = path.write_text("transforms:\\n"
+    ...                     "  b.glb: {translation_mm: [0.8, -0.2, 0.0]}\\n"
+    ...                     "  0: {rotation_deg: [0, 0, 90], mode: override}\\n")
+    >>> manual = read_manual_transforms(path, ["a.glb", "b.glb"])
+    >>> manual[0].mode, manual[1].mode, (manual[1].transform[:3, 3] * 1000).round(3).tolist()
+    ('override', 'seed', [0.8, -0.2, 0.0])
     """
     import yaml
 
