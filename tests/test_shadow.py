@@ -414,6 +414,21 @@ def test_real_frame_corrected_halves_match(pair):
     assert sh_contrast / lit_contrast == pytest.approx(1.0, abs=0.10)
 
 
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "the goal is the corrected halves' mean and texture contrast within 5 %; measured (outline "
+    "matte, the default) mean -3.4 / -6.3 / -3.6 % and contrast +3.9 / -9.7 / -6.6 % for the "
+    "three window pairs (band matte: -4.1 / -4.0 / -6.7 % and +12.9 / +2.1 / +3.4 %); the "
+    "rock's own variation between windows 115 px apart is not known (docs/shadow.md)"))
+def test_real_frame_corrected_halves_within_five_percent():
+    corrected = real_result().corrected
+    for (lit_rows, lit_cols), (sh_rows, sh_cols) in REAL_WINDOW_PAIRS:
+        lit_mean, lit_contrast = _mean_and_contrast(corrected, lit_rows, lit_cols)
+        sh_mean, sh_contrast = _mean_and_contrast(corrected, sh_rows, sh_cols)
+        assert sh_mean / lit_mean == pytest.approx(1.0, abs=0.05)
+        assert sh_contrast / lit_contrast == pytest.approx(1.0, abs=0.05)
+
+
 def test_real_frame_missing_pixels_stay_missing():
     image, res = real_frame(), real_result()
     missing = image == 0
