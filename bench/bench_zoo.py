@@ -2,11 +2,13 @@
 
     .venv/bin/python bench/bench_zoo.py [--split validation] [--n 30] [--start 0] [--binning 2]
 
-Prints one line per stack (worst image error, merge PSNR against the oracle's, confidence,
-images left out, time) and a summary: the share within spec (flat <= 0.01 px homography RMS,
-rough <= 0.05 px map end-point median, PSNR >= oracle - 1 dB), flagged stacks, silent outputs
-with more than 1 px error (must be zero), and the confidence ranges of registrations within
-0.05 px and beyond 1 px.
+Prints one line per stack (worst image error, the worst noise-predicted homography error,
+merge PSNR against the oracle's, confidence, images left out, time) and a summary: the share
+within spec (flat <= 0.01 px homography RMS, rough <= 0.05 px map end-point median, PSNR >=
+oracle - 1 dB), flagged stacks (an image left out, or a registration flagged, e.g. as less
+precise than the target), the share within spec or flagged, silent outputs with more than 1 px
+error (must be zero), and the confidence ranges of registrations within 0.05 px and beyond
+1 px.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="also write per-stack figures to this file")
     args = parser.parse_args()
     rows: list[dict] = []
-    within = flagged = silent = 0
+    within = flagged = accounted = silent = 0
     good_conf, bad_conf, times = [], [], []
     periodic = periodic_ok = 0
     for scene in zoo_scenes(args.split, args.n, start=args.start):
@@ -46,6 +48,7 @@ def main() -> None:
             )
         except RegistrationError as exc:
             flagged += 1
+            accounted += 1
             print(f"{scene.name:26s} REFUSED {str(exc)[:90]}")
             continue
         times.append(time.perf_counter() - start)
@@ -69,8 +72,11 @@ def main() -> None:
         oracle = psnr(oracle_merge(stack)[0], stack.sharp_reference, mask)
         limit = 0.01 if scene.flat else 0.05
         ok = not result.excluded and max(errors) <= limit and ours >= oracle - 1.0
+        is_flagged = bool(result.excluded) or any(r.flags for r in result.registrations)
         within += ok
-        flagged += bool(result.excluded)
+        flagged += is_flagged
+        accounted += ok or is_flagged
+        predicted = max((r.predicted_error_px or 0.0) for r in regs)
         if scene.periodic:
             periodic += 1
             periodic_ok += max(errors) <= 0.05
@@ -79,6 +85,8 @@ def main() -> None:
                 "scene": scene.name,
                 "flat": scene.flat,
                 "worst_px": float(max(errors)),
+                "predicted_px": float(predicted),
+                "flagged": is_flagged,
                 "psnr_db": float(ours),
                 "oracle_db": float(oracle),
                 "seconds": times[-1],
@@ -86,9 +94,10 @@ def main() -> None:
         )
         print(
             f"{scene.name:26s} relief {scene.relief_mm:5.1f} n={scene.n_images} worst "
-            f"{max(errors):6.3f} px  PSNR {ours:5.1f} (oracle {oracle:5.1f})  min conf "
-            f"{min(r.confidence for r in regs):.2f}  left out {result.excluded}  "
-            f"{times[-1]:.1f} s  {'ok' if ok else 'OUT OF SPEC'}",
+            f"{max(errors):6.3f} px (predicted H {predicted:.3f})  PSNR {ours:5.1f} (oracle "
+            f"{oracle:5.1f})  min conf {min(r.confidence for r in regs):.2f}  left out "
+            f"{result.excluded}  {times[-1]:.1f} s  "
+            f"{'ok' if ok else 'FLAGGED' if is_flagged else 'OUT OF SPEC'}",
             flush=True,
         )
     n = args.n
@@ -96,7 +105,7 @@ def main() -> None:
     print(f"\n{args.split} {args.start}..{last}, {n} stacks at binning {args.binning}:")
     print(
         f"  within spec {within}/{n} ({within / n:.0%}), flagged or refused {flagged}, "
-        f"silent > 1 px: {silent}"
+        f"within spec or flagged {accounted}/{n} ({accounted / n:.0%}), silent > 1 px: {silent}"
     )
     print(f"  periodic within 0.05 px: {periodic_ok}/{periodic}")
     if good_conf:

@@ -43,7 +43,7 @@ from mitk_ops.register_start import (
 
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "register-2.1"
+ALGORITHM_VERSION = "register-2.2"
 
 CAUCHY_C = 2.385  # 95 % efficiency on Gaussian residuals
 MIN_TEXTURE_DN = 2.0  # below this standard deviation an image is "flat" for 12-bit MI data
@@ -81,9 +81,14 @@ class Registration:
     confidence : float
         0..1, see `registration_confidence`; below `CONFIDENCE_GATE` the image is not trusted.
     flags : list of str
-        Why the registration is doubtful (empty when it is trusted).
+        Why the registration is doubtful, or (trusted, but short of `PRECISION_TARGET_PX`)
+        less precise than the toolkit's target.
     consistency : float or None
         Departure of its scale from the stack's (`scale_consistency`), when distances are known.
+    predicted_error_px : float or None
+        RMS error over the frame (px) that the images' noise alone leaves in the homography,
+        from the final LM system (`estimate_noise_dn`, the sandwich covariance); None for the
+        reference and failed images. Above `PRECISION_TARGET_PX` the registration is flagged.
     """
 
     homography_ref_to_img: np.ndarray
@@ -100,6 +105,7 @@ class Registration:
     confidence: float = 1.0
     flags: list[str] = field(default_factory=list)
     consistency: float | None = None
+    predicted_error_px: float | None = None
 
     @classmethod
     def identity(cls) -> Registration:
@@ -148,6 +154,9 @@ class Registration:
             "flags": list(self.flags),
             "trusted": self.trusted,
             "scale_departure": None if self.consistency is None else round(self.consistency, 5),
+            "predicted_error_px": None
+            if self.predicted_error_px is None
+            else round(self.predicted_error_px, 5),
             **({} if self.start is None else self.start.to_dict()),
         }
 
@@ -304,6 +313,7 @@ def _refine_under_exposure_field(
     weights_ref: np.ndarray | None,
     weights_img: np.ndarray | None,
     tolerance_px: float,
+    noise: _NoiseModel | None = None,
 ) -> tuple[np.ndarray, dict] | None:
     """Re-solve the homography on flat-fielded images when the exposure varies over the frame.
 
@@ -341,6 +351,7 @@ def _refine_under_exposure_field(
         stride=_stride_for(ref_pyr[0].shape),
         scale_floor=0.5,
         weights_img=weights_img,
+        noise=noise,
     )
     diag["exposure_field"] = True
     return h, diag
@@ -363,8 +374,13 @@ def _level_lm(
     stride: int = 1,
     scale_floor: float = 0.5,
     weights_img: np.ndarray | None = None,
+    noise: _NoiseModel | None = None,
 ) -> tuple[np.ndarray, float, float, dict]:
-    """LM iterations on one pyramid level. Returns the new H, gain, offset and diagnostics."""
+    """LM iterations on one pyramid level. Returns the new H, gain, offset and diagnostics.
+
+    With `noise` (a homography level), ``diag["predicted_error_px"]`` is the RMS error over
+    the frame that the images' noise alone leaves in the solution (`_predicted_error`).
+    """
     shape = reference.shape
     rows, cols = shape
     norm = _normaliser(shape)
@@ -454,6 +470,10 @@ def _level_lm(
         if not improved or moved < tolerance_px:
             diag["converged"] = True
             break
+    if noise is not None and model == "homography" and max_iterations > 0:
+        diag["predicted_error_px"] = _predicted_error(
+            jac, w, hessian, points, shape, stride, noise, gain, norm, homography
+        )
     inliers = weights > 0.5
     diag["rms_dn"] = (
         float(np.sqrt(np.mean(residual[inliers] ** 2))) if inliers.any() else float("inf")
@@ -463,6 +483,124 @@ def _level_lm(
     diag["scale_dn"] = scale
     diag["gain"], diag["offset"] = gain, offset
     return homography, gain, offset, diag
+
+
+# Registrations whose noise-predicted error (`_predicted_error`) exceeds this are flagged: the
+# toolkit's precision target for flat targets (px RMS over the frame). Such an image is still
+# merged (it is far from wrong), but its registration.json says it is only this precise.
+PRECISION_TARGET_PX = 0.01
+# Immerkaer's noise-estimation kernel: the difference of two Laplacians, blind to planar
+# intensity, ``sum(k^2) = 36``.
+_NOISE_KERNEL = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+
+
+def estimate_noise_dn(image: np.ndarray) -> float:
+    """Standard deviation of the pixel noise of `image` (DN), robust to sparse texture.
+
+    Immerkaer's estimator with a median instead of a mean: the image filtered by a kernel
+    that cancels smooth intensity leaves white noise times 6, and 1.4826 times its median
+    absolute value is a scale that the few textured pixels barely move.
+
+    Parameters
+    ----------
+    image : (H, W) array
+        Raw (not presmoothed) DN image.
+
+    Returns
+    -------
+    sigma : float
+        DN.
+
+    References
+    ----------
+    .. [1] J. Immerkaer, "Fast noise variance estimation", Computer Vision and Image
+       Understanding 64(2), 300-302, 1996.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> noisy = 1000 + rng.normal(0, 5.0, (256, 256)).astype(np.float32)
+    >>> round(estimate_noise_dn(noisy), 1)
+    5.0
+    """
+    filtered = cv2.filter2D(np.asarray(image, np.float32), -1, _NOISE_KERNEL)[1:-1, 1:-1]
+    return float(1.4826 * np.median(np.abs(filtered[::2, ::2]))) / 6.0
+
+
+@dataclass(frozen=True)
+class _NoiseModel:
+    """White pixel noise of the raw reference and image (DN^2), before the presmoothing."""
+
+    variance_ref: float
+    variance_img: float
+    presmooth_sigma_px: float
+
+
+def _predicted_error(
+    jac: np.ndarray,
+    w: np.ndarray,
+    hessian: np.ndarray,
+    points: _SamplePoints,
+    shape: tuple[int, int],
+    stride: int,
+    noise: _NoiseModel,
+    gain: float,
+    norm: np.ndarray,
+    homography: np.ndarray,
+    n_grid: int = 16,
+) -> float:
+    """RMS over the frame (level px) of the homography error that the noise alone causes.
+
+    The weighted Gauss-Newton solution moves by ``dtheta = A^-1 sum_i w_i J_i e_i`` for
+    residual noise ``e``; its covariance is the sandwich ``A^-1 M A^-1`` with
+    ``M = sum_ij w_i w_j J_i J_j^T cov(e_i, e_j)``. The residual noise is the two images'
+    white noise (``var_ref + gain^2 var_img``) through the presmoothing Gaussian, so that
+    samples closer than a few sigma are correlated: ``cov(d) = var exp(-d^2 / 4 sigma^2) /
+    (4 pi sigma^2)``, a small convolution on the sample lattice. The 8 homography parameters'
+    covariance (gain and offset marginalised) is propagated to the displacement of a grid of
+    points over the frame.
+    """
+    variance = noise.variance_ref + gain**2 * noise.variance_img
+    sigma = noise.presmooth_sigma_px
+    if sigma > 0.3:
+        radius = int(np.ceil(5.3 * sigma / stride))
+        t = stride * np.arange(-radius, radius + 1, dtype=np.float64)
+        k1 = np.exp(-(t**2) / (4 * sigma**2))
+        kernel = (np.outer(k1, k1) / (4 * np.pi * sigma**2)).astype(np.float32)
+    else:
+        kernel = np.ones((1, 1), np.float32)
+    scores = jac * w[None, :]  # (P, N)
+    correlated = np.stack(
+        [
+            cv2.filter2D(
+                row.reshape(points.grid_shape), -1, kernel, borderType=cv2.BORDER_CONSTANT
+            ).ravel()
+            for row in scores
+        ]
+    )
+    meat = variance * (scores @ correlated.T).astype(np.float64)
+    try:
+        bread = np.linalg.inv(hessian)
+    except np.linalg.LinAlgError:
+        return float("inf")
+    covariance = (bread @ meat @ bread)[:8, :8]
+    # displacement (normalised units) of grid points per homography parameter
+    rows, cols = shape
+    ys, xs = np.mgrid[0 : rows - 1 : n_grid * 1j, 0 : cols - 1 : n_grid * 1j]
+    xn = (norm[0, 0] * xs + norm[0, 2]).ravel()
+    yn = (norm[1, 1] * ys + norm[1, 2]).ravel()
+    h_n = norm @ homography @ np.linalg.inv(norm)
+    h_n /= h_n[2, 2]
+    den = h_n[2, 0] * xn + h_n[2, 1] * yn + 1.0
+    un = (h_n[0, 0] * xn + h_n[0, 1] * yn + h_n[0, 2]) / den
+    vn = (h_n[1, 0] * xn + h_n[1, 1] * yn + h_n[1, 2]) / den
+    zero = np.zeros_like(xn)
+    du = np.stack([xn, yn, np.ones_like(xn), zero, zero, zero, -un * xn, -un * yn]) / den
+    dv = np.stack([zero, zero, zero, xn, yn, np.ones_like(xn), -vn * xn, -vn * yn]) / den
+    variance_px = np.einsum("pn,pq,qn->n", du, covariance, du) + np.einsum(
+        "pn,pq,qn->n", dv, covariance, dv
+    )
+    return float(np.sqrt(max(float(np.mean(variance_px)), 0.0)) / norm[0, 0])
 
 
 def _apply_step(h_n: np.ndarray, dh: np.ndarray, model: str) -> np.ndarray:
@@ -938,6 +1076,11 @@ def register_image(
         weights_ref = _unsaturated(reference, level, weights_ref)
         weights_img = _unsaturated(image, level, weights_img)
     levels = n_levels or n_levels_for(reference.shape)
+    noise = _NoiseModel(
+        estimate_noise_dn(raw_reference) ** 2,
+        estimate_noise_dn(raw_image) ** 2,
+        max(presmooth_sigma_px, 0.0),
+    )
     if presmooth_sigma_px > 0:
         reference = cv2.GaussianBlur(reference, (0, 0), presmooth_sigma_px)
         image = cv2.GaussianBlur(image, (0, 0), presmooth_sigma_px)
@@ -1021,6 +1164,7 @@ def register_image(
             stride=_stride_for(ref_level.shape),
             scale_floor=0.5,
             weights_img=None if w_img_pyr is None else w_img_pyr[level],
+            noise=noise if level == 0 else None,
         )
         diag["level"] = level
         diagnostics.append(diag)
@@ -1044,6 +1188,7 @@ def register_image(
         None if w_pyr is None else w_pyr[0],
         None if w_img_pyr is None else w_img_pyr[0],
         tolerance_px,
+        noise,
     )
     if refined is not None:
         homography, diag = refined
@@ -1076,6 +1221,13 @@ def register_image(
         raise RegistrationError(f"{name}: too few usable pixels to fit the exposure")
     gain_lp, offset_lp = photometric_fit(ref_photo, warped, valid, sigma_px=8.0 / 2**photo_level)
     _, ncc, _ = _hypothesis_score(pyramids, homography, selection_level)
+    predicted = final.get("predicted_error_px")
+    flags = []
+    if predicted is not None and predicted > PRECISION_TARGET_PX:
+        flags.append(
+            f"low texture: the noise alone leaves a predicted {predicted:.3f} px RMS error "
+            f"(target {PRECISION_TARGET_PX} px); merged, but only this precise"
+        )
     return Registration(
         homography_ref_to_img=homography,
         gain=gain_lp,
@@ -1092,6 +1244,8 @@ def register_image(
         confidence=registration_confidence(
             ncc=ncc, margin=start.margin, inlier_fraction=final["inlier_fraction"]
         ),
+        flags=flags,
+        predicted_error_px=predicted,
     )
 
 

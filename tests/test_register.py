@@ -7,7 +7,12 @@ import pytest
 from mitk_ops.errors import BadInputError, RegistrationError
 from mitk_ops.imageio import read_image
 from mitk_ops.metrics import homography_error_rms
-from mitk_ops.register import register_image, register_stack
+from mitk_ops.register import (
+    PRECISION_TARGET_PX,
+    estimate_noise_dn,
+    register_image,
+    register_stack,
+)
 from mitk_ops.simulate import simulate_stack
 from tests.conftest import MI_FRAME
 
@@ -195,3 +200,38 @@ def test_the_exposure_of_high_contrast_stripes_is_not_biased_by_interpolation():
     for k in range(1, 4):
         reg = register_image(stack.images[0], stack.images[k])
         assert reg.gain == pytest.approx(stack.gains[k], abs=0.0015), k
+
+
+def test_the_noise_estimate_is_the_sensor_noise():
+    # the simulator's sensor: shot noise at 30 e-/DN plus 0.8 DN read noise, on dust at
+    # ~1700 DN: sqrt(1700 / 30 + 0.64) = 7.6 DN; the few specks do not inflate the estimate
+    clean = simulate_stack(
+        n_images=1, relief_mm=0.0, binning=2, seed=31, texture="dust", noise=False
+    ).images[0]
+    noisy = simulate_stack(n_images=1, relief_mm=0.0, binning=2, seed=31, texture="dust").images[0]
+    expected = float(np.sqrt(np.median(clean) / 30.0 + 0.8**2))
+    assert estimate_noise_dn(noisy) == pytest.approx(expected, rel=0.1)
+    assert estimate_noise_dn(clean) < 0.2 * expected
+
+
+@pytest.mark.slow
+def test_the_predicted_error_is_the_error_noise_leaves():
+    # one noise-free pair of a low-texture target, registered under 8 draws of white noise:
+    # the RMS over the draws of the true error is what the LM system predicts from the noise
+    stack = simulate_stack(
+        n_images=2, relief_mm=0.0, binning=4, seed=32, texture="dust", noise=False
+    )
+    truth = stack.homographies_ref_to_img[1]
+    shape = stack.images[0].shape
+    rng = np.random.default_rng(5)
+    errors, predicted = [], []
+    for _ in range(8):
+        ref, img = (im + rng.normal(0.0, 12.0, shape) for im in stack.images)
+        reg = register_image(ref, img, initial_homography=truth)
+        errors.append(homography_error_rms(reg.homography_ref_to_img, truth, shape))
+        predicted.append(reg.predicted_error_px)
+    actual = float(np.sqrt(np.mean(np.square(errors))))
+    assert 0.6 < actual / float(np.mean(predicted)) < 1.6, (errors, predicted)
+    # and it is large enough here to be flagged, with its figure
+    assert all(p > PRECISION_TARGET_PX for p in predicted)
+    assert "predicted" in reg.flags[0] and reg.trusted

@@ -11,7 +11,12 @@ import pytest
 from mitk_ops.errors import RegistrationError
 from mitk_ops.metrics import homography_error_rms, psnr
 from mitk_ops.process import process_stack
-from mitk_ops.register import register_image, register_stack, trusted_indices
+from mitk_ops.register import (
+    PRECISION_TARGET_PX,
+    register_image,
+    register_stack,
+    trusted_indices,
+)
 from mitk_ops.simulate import oracle_merge, simulate_stack
 from mitk_ops.zoo import map_end_point_errors, seen_by_all, simulate_zoo_stack, zoo_scenes
 
@@ -49,6 +54,12 @@ def validation_results():
     return rows
 
 
+def flagged(result) -> bool:
+    """The stack says it is short of trust or of precision: an image left out, or a
+    registration flagged (e.g. a noise-predicted error above the precision target)."""
+    return bool(result.excluded) or any(r.flags for r in result.registrations)
+
+
 def within_spec(scene, stack, result) -> bool:
     errors = image_errors(scene, stack, result)
     mask = seen_by_all(stack)
@@ -80,21 +91,42 @@ def test_periodic_validation_stacks_have_no_wrong_peak_registration(validation_r
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="target >= 90 % of validation stacks within spec or flagged; measured 26/30 (87 %) "
-    "with none flagged (bench/bench_zoo.py; 17/20 on this test's first 20): the misses are "
-    "the three dust stacks, noise-limited at binning 2 (rough: map end-point error median "
-    "0.062-0.063 px, spec 0.05; flat: 0.015 px homography RMS, spec 0.01, about twice the "
-    "Cramer-Rao bound), and one flat vignetted stack at 0.011 px",
-)
 def test_every_validation_stack_is_within_spec_or_flagged(validation_results):
     ok = [
         scene.name
         for scene, stack, result, _ in validation_results
-        if result is None or result.excluded or within_spec(scene, stack, result)
+        if result is None or flagged(result) or within_spec(scene, stack, result)
     ]
     assert len(ok) >= 0.9 * len(validation_results)
+
+
+@pytest.mark.slow
+def test_no_precise_flat_stack_carries_a_precision_flag(validation_results):
+    flat = [(s, st, r) for s, st, r, _ in validation_results if s.flat and r is not None]
+    assert len(flat) >= 4
+    for scene, stack, result in flat:
+        if max(image_errors(scene, stack, result)) <= 0.5 * PRECISION_TARGET_PX:
+            assert not any(r.flags for r in result.registrations), scene.name
+
+
+@pytest.mark.slow
+def test_a_low_texture_stack_is_flagged_by_its_predicted_error():
+    # the validation split's flat dust stack: its images are noise-limited (noise-free:
+    # ~0.001 px), and the error the LM system predicts from the noise is each image's true
+    # error within the scatter of one noise draw; above the target, each is flagged, merged
+    scene = zoo_scenes("validation", 1, start=25)[0]
+    assert scene.flat and scene.category == "dust"
+    stack = simulate_zoo_stack(scene, binning=2)
+    result = process_stack(
+        stack.images, 0, shadow=False, camera_distances_mm=stack.camera_distances_mm
+    )
+    errors = image_errors(scene, stack, result)
+    assert max(errors) > PRECISION_TARGET_PX  # really short of the target
+    for err, reg in zip(errors, result.registrations[1:], strict=True):
+        assert err / 2.5 < reg.predicted_error_px < 2.5 * err, (err, reg.predicted_error_px)
+        if reg.predicted_error_px > PRECISION_TARGET_PX:
+            assert reg.trusted and "predicted" in reg.flags[0]
+    assert flagged(result) and result.excluded == []
 
 
 @pytest.mark.slow
