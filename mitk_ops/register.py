@@ -279,29 +279,12 @@ class _SamplePoints:
 
 
 # Relative exposure varying across the frame by more than this (95th percentile of the
-# local gain's departure from 1, over 32 px) is vignetting moving with the camera: the pair
-# is registered again on flat-fielded images. Tuning zoo: <= 0.0022 without vignetting,
-# >= 0.0097 at 40 % fall-off.
+# local gain's departure from 1, over `EXPOSURE_CHECK_SIGMA_PX`) is vignetting moving with the
+# camera: the pair is registered again with a gain field. Tuning zoo: <= 0.0022 without
+# vignetting, >= 0.0097 at 40 % fall-off.
 EXPOSURE_FIELD_TOLERANCE = 0.005
-# Scale of the flat field (level-0 pixels): well above any texture the images are matched by.
-FLAT_FIELD_SIGMA_PX = 32.0
-
-
-def _flat_fielded(image: np.ndarray, sigma_px: float = FLAT_FIELD_SIGMA_PX) -> np.ndarray:
-    """`image` over its own low-pass, in DN-like units (times the low-pass's mean).
-
-    Vignetting fixed to the camera multiplies each image by the same smooth field in its own
-    frame; dividing by the image's own low-pass removes it (and the scene's own slow albedo
-    variation, which both images share), while the texture that positions the images stays.
-    """
-    down = 3  # the low-pass on a level-3 copy, upsampled: the same field, ~50x cheaper
-    small = image
-    for _ in range(down):
-        small = cv2.pyrDown(small)
-    small = cv2.GaussianBlur(small, (0, 0), sigma_px / 2**down)
-    lowpass = cv2.resize(small, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_LINEAR)
-    lowpass = np.maximum(lowpass, 1e-3 * max(float(np.mean(lowpass)), 1e-6))
-    return (image * (np.float32(np.mean(lowpass)) / lowpass)).astype(np.float32)
+# Scale of the local gain of that check (level-0 pixels): well above any texture.
+EXPOSURE_CHECK_SIGMA_PX = 32.0
 
 
 def _refine_under_exposure_field(
@@ -315,11 +298,15 @@ def _refine_under_exposure_field(
     tolerance_px: float,
     noise: _NoiseModel | None = None,
 ) -> tuple[np.ndarray, dict] | None:
-    """Re-solve the homography on flat-fielded images when the exposure varies over the frame.
+    """Re-solve the homography with a gain field when the exposure varies over the frame.
 
     One gain and offset per image cannot describe vignetting that moves with the arm: the
     misfit is an intensity gradient, and the least-squares homography shifts to absorb it
-    (0.02-0.05 px on flat targets at 40 % fall-off). Returns None when the local gain of the
+    (0.02-0.05 px on flat targets at 40 % fall-off). Vignetting ``T`` fixed to the camera makes
+    the gain between the images ``T(x) / T(H x)``, smooth over the frame: the LM fits it as a
+    quadratic polynomial (`_level_lm`'s `gain_field`) together with the homography. (Dividing
+    each image by its own low-pass instead left 0.005-0.013 px on the tuning zoo's flat
+    vignetted stacks; the gain field 0.001-0.002 px.) Returns None when the local gain of the
     registered pair is uniform within `EXPOSURE_FIELD_TOLERANCE` (nothing to correct; the
     check runs on a coarse level of the pyramids, ``ref_pyr`` and ``img_pyr``).
     """
@@ -327,7 +314,7 @@ def _refine_under_exposure_field(
     reference, image = ref_pyr[check], img_pyr[check]
     warped, grid = _warp(image, homography_to_level(homography, check), reference.shape)
     valid = _inside(grid, image.shape).astype(np.float32)
-    sigma = FLAT_FIELD_SIGMA_PX / 2**check
+    sigma = EXPOSURE_CHECK_SIGMA_PX / 2**check
     weight = cv2.GaussianBlur(valid, (0, 0), sigma)
     ref_mean = cv2.GaussianBlur(reference * valid, (0, 0), sigma)
     img_mean = cv2.GaussianBlur((gain * warped + offset) * valid, (0, 0), sigma)
@@ -339,11 +326,11 @@ def _refine_under_exposure_field(
     if spread < EXPOSURE_FIELD_TOLERANCE:
         return None
     h, _, _, diag = _level_lm(
-        _flat_fielded(ref_pyr[0]),
-        _flat_fielded(img_pyr[0]),
+        ref_pyr[0],
+        img_pyr[0],
         homography,
-        1.0,
-        0.0,
+        gain,
+        offset,
         "homography",
         weights_ref,
         max_iterations=12,
@@ -352,6 +339,7 @@ def _refine_under_exposure_field(
         scale_floor=0.5,
         weights_img=weights_img,
         noise=noise,
+        gain_field=True,
     )
     diag["exposure_field"] = True
     return h, diag
@@ -375,11 +363,14 @@ def _level_lm(
     scale_floor: float = 0.5,
     weights_img: np.ndarray | None = None,
     noise: _NoiseModel | None = None,
+    gain_field: bool = False,
 ) -> tuple[np.ndarray, float, float, dict]:
     """LM iterations on one pyramid level. Returns the new H, gain, offset and diagnostics.
 
     With `noise` (a homography level), ``diag["predicted_error_px"]`` is the RMS error over
     the frame that the images' noise alone leaves in the solution (`_predicted_error`).
+    With `gain_field` the gain is a quadratic polynomial over the reference frame (5 more
+    parameters, ``diag["gain_field"]``; the returned gain is its value at the centre).
     """
     shape = reference.shape
     rows, cols = shape
@@ -395,14 +386,23 @@ def _level_lm(
     user_weights = None if weights_ref is None else weights_ref[points.index].astype(np.float32)
     corners = np.array([[0, cols - 1, cols - 1, 0], [0, 0, rows - 1, rows - 1], [1, 1, 1, 1.0]])
     margin = 1.0
+    basis = (
+        np.stack([xn, yn, xn * xn, xn * yn, yn * yn])
+        if gain_field
+        else np.empty((0, xn.size), np.float32)
+    )
+    n_geometric = 4 if model == "similarity" else 8
 
-    def evaluate(h: np.ndarray, g: float, o: float):
+    def local_gain(g: float, f: np.ndarray) -> np.ndarray | np.float32:
+        return (np.float32(g) + f.astype(np.float32) @ basis) if len(f) else np.float32(g)
+
+    def evaluate(h: np.ndarray, g: float, o: float, f: np.ndarray):
         u, v = points.warp(h)
         warped = _sample_at(image, u, v)
         uf, vf = u.ravel(), v.ravel()
         valid = base_valid & (uf >= margin) & (uf <= cols - 1 - margin)
         valid &= (vf >= margin) & (vf <= rows - 1 - margin)
-        residual = ref_values - (g * warped + o)
+        residual = ref_values - (local_gain(g, f) * warped + o)
         trust = user_weights
         if weights_img is not None:  # the image's own trust, where each pixel lands now
             sampled = _sample_at(weights_img, u, v)
@@ -411,7 +411,8 @@ def _level_lm(
 
     lam = 1e-3
     diag = {"model": model, "iterations": 0, "converged": False}
-    uv, warped, valid, residual, trust = evaluate(homography, gain, offset)
+    field = np.zeros(len(basis))
+    uv, warped, valid, residual, trust = evaluate(homography, gain, offset, field)
     weights, scale = _robust_weights(residual, valid, scale_floor)
     cost = _cauchy_cost(residual, valid, scale, trust)
     for iteration in range(max_iterations):
@@ -422,8 +423,9 @@ def _level_lm(
         den = (h_n[2, 0] * xn + h_n[2, 1] * yn + 1.0).astype(np.float32)
         un = ((h_n[0, 0] * xn + h_n[0, 1] * yn + h_n[0, 2]) / den).astype(np.float32)
         vn = ((h_n[1, 0] * xn + h_n[1, 1] * yn + h_n[1, 2]) / den).astype(np.float32)
-        gx = _sample_at(gx_img, *uv) * np.float32(gain * pixel_scale)
-        gy = _sample_at(gy_img, *uv) * np.float32(gain * pixel_scale)
+        local = local_gain(gain, field) * pixel_scale
+        gx = _sample_at(gx_img, *uv) * local
+        gy = _sample_at(gy_img, *uv) * local
         w = weights.astype(np.float32)
         if trust is not None:
             w = w * trust
@@ -434,7 +436,7 @@ def _level_lm(
             gxd, gyd = gx / den, gy / den
             proj = gxd * un + gyd * vn
             columns = [gxd * xn, gxd * yn, gxd, gyd * xn, gyd * yn, gyd, -proj * xn, -proj * yn]
-        columns += [warped, np.ones_like(xn)]
+        columns += [warped * b for b in basis] + [warped, np.ones_like(xn)]
         # parameters in rows: (P, N) rows are contiguous, so building and weighting are cheap
         jac = np.stack(columns)  # d(model)/d(theta); residual = ref - model
         jw = jac * w[None, :]
@@ -448,11 +450,12 @@ def _level_lm(
             except np.linalg.LinAlgError:
                 lam *= 10
                 continue
-            h_new_n = _apply_step(h_n, step[:-2], model)
+            h_new_n = _apply_step(h_n, step[:n_geometric], model)
             h_new = norm_inv @ h_new_n @ norm
             h_new /= h_new[2, 2]
             g_new, o_new = gain + step[-2], offset + step[-1]
-            uv2, w2, v2, r2, t2 = evaluate(h_new, g_new, o_new)
+            f_new = field + step[n_geometric:-2]
+            uv2, w2, v2, r2, t2 = evaluate(h_new, g_new, o_new, f_new)
             if v2.sum() < 0.05 * v2.size:
                 lam *= 10
                 continue
@@ -460,6 +463,7 @@ def _level_lm(
             if new_cost <= cost:
                 moved = _corner_motion(homography, h_new, corners)
                 homography, gain, offset = h_new, float(g_new), float(o_new)
+                field = f_new
                 uv, warped, valid, residual, trust = uv2, w2, v2, r2, t2
                 weights, scale = _robust_weights(residual, valid, scale_floor)
                 cost = _cauchy_cost(residual, valid, scale, trust)
@@ -482,6 +486,8 @@ def _level_lm(
     diag["inlier_fraction"] = float(inliers.sum() / max(int(valid.sum()), 1))
     diag["scale_dn"] = scale
     diag["gain"], diag["offset"] = gain, offset
+    if gain_field:
+        diag["gain_field"] = field.tolist()
     return homography, gain, offset, diag
 
 

@@ -168,6 +168,7 @@ def test_tiny_images_are_refused():
 def test_vignetting_that_moves_with_the_arm_does_not_shift_the_homography():
     # 40 % fall-off at the corners, fixed to the camera: one gain and offset per image cannot
     # describe it, and the least-squares homography shifted by 0.02-0.05 px to absorb it
+    # (flat-fielding each image by its own low-pass left up to 0.013 px; the gain field ~0.002)
     stack = simulate_stack(
         n_images=3, relief_mm=0.0, binning=2, seed=17, lateral_error_mm=0.9, vignetting=0.4
     )
@@ -177,10 +178,10 @@ def test_vignetting_that_moves_with_the_arm_does_not_shift_the_homography():
         assert reg.levels[-1].get("exposure_field")
         truth = stack.homographies_ref_to_img[k]
         error = homography_error_rms(reg.homography_ref_to_img, truth, shape)
-        assert error <= 0.01, (k, error)
+        assert error <= 0.005, (k, error)
 
 
-def test_uniform_exposure_is_not_flat_fielded():
+def test_uniform_exposure_gets_no_gain_field():
     stack = simulate_stack(n_images=2, relief_mm=0.0, binning=2, seed=18, lateral_error_mm=0.9)
     reg = register_image(stack.images[0], stack.images[1])
     assert not reg.levels[-1].get("exposure_field")
