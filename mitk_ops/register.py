@@ -5,7 +5,11 @@ parameters, gain and offset by Levenberg-Marquardt (Gauss-Newton with adaptive d
 coarse to fine on a Gaussian pyramid: rotation + scale + translation on the coarse levels, the
 full homography on the two finest. ``rho`` is the Cauchy loss with a scale re-estimated from
 the residuals' MAD at every iteration, so shadows, dust and changed pixels get small weights
-instead of dragging the solution; saturated and off-image pixels get zero weight.
+instead of dragging the solution; saturated and off-image pixels get zero weight. Where the
+exposure varies over the frame (vignetting moving with the arm) the gain becomes a smooth
+field fitted with the homography. Every solution carries the error that the images' noise
+alone leaves in it (`estimate_noise_dn`, propagated through the final LM system): a
+low-texture target registered less precisely than `PRECISION_TARGET_PX` is flagged.
 
 A global search (phase correlation over a grid of scales and rotations) on the coarsest level
 gives the starting point, so no initial guess is needed for arm placement errors of the MI's
@@ -304,11 +308,10 @@ def _refine_under_exposure_field(
     misfit is an intensity gradient, and the least-squares homography shifts to absorb it
     (0.02-0.05 px on flat targets at 40 % fall-off). Vignetting ``T`` fixed to the camera makes
     the gain between the images ``T(x) / T(H x)``, smooth over the frame: the LM fits it as a
-    quadratic polynomial (`_level_lm`'s `gain_field`) together with the homography. (Dividing
-    each image by its own low-pass instead left 0.005-0.013 px on the tuning zoo's flat
-    vignetted stacks; the gain field 0.001-0.002 px.) Returns None when the local gain of the
-    registered pair is uniform within `EXPOSURE_FIELD_TOLERANCE` (nothing to correct; the
-    check runs on a coarse level of the pyramids, ``ref_pyr`` and ``img_pyr``).
+    quadratic polynomial (`_level_lm`'s `gain_field`) together with the homography (figures:
+    docs/registration.md). Returns None when the local gain of the registered pair is uniform
+    within `EXPOSURE_FIELD_TOLERANCE` (nothing to correct; the check runs on a coarse level of
+    the pyramids, ``ref_pyr`` and ``img_pyr``).
     """
     check = min(2, len(ref_pyr) - 1)
     reference, image = ref_pyr[check], img_pyr[check]

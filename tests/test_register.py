@@ -167,8 +167,8 @@ def test_tiny_images_are_refused():
 
 def test_vignetting_that_moves_with_the_arm_does_not_shift_the_homography():
     # 40 % fall-off at the corners, fixed to the camera: one gain and offset per image cannot
-    # describe it, and the least-squares homography shifted by 0.02-0.05 px to absorb it
-    # (flat-fielding each image by its own low-pass left up to 0.013 px; the gain field ~0.002)
+    # describe it, and the least-squares homography shifted by 0.02-0.05 px to absorb it; the
+    # gain field the LM fits with the homography leaves the noise's ~0.002 px
     stack = simulate_stack(
         n_images=3, relief_mm=0.0, binning=2, seed=17, lateral_error_mm=0.9, vignetting=0.4
     )

@@ -91,13 +91,21 @@ def test_periodic_validation_stacks_have_no_wrong_peak_registration(validation_r
 
 
 @pytest.mark.slow
-def test_every_validation_stack_is_within_spec_or_flagged(validation_results):
-    ok = [
+def test_validation_stacks_are_within_spec_or_flagged(validation_results):
+    # every stack within spec or flagged, and at least 90 % within spec (bench/bench_zoo.py
+    # over 30: 27 within spec, the 3 low-texture dust stacks flagged by their predicted error)
+    within = [
         scene.name
         for scene, stack, result, _ in validation_results
-        if result is None or flagged(result) or within_spec(scene, stack, result)
+        if result is not None and not result.excluded and within_spec(scene, stack, result)
     ]
-    assert len(ok) >= 0.9 * len(validation_results)
+    unaccounted = [
+        scene.name
+        for scene, stack, result, _ in validation_results
+        if result is not None and not flagged(result) and scene.name not in within
+    ]
+    assert unaccounted == []
+    assert len(within) >= 0.9 * len(validation_results), within
 
 
 @pytest.mark.slow
