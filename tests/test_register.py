@@ -14,6 +14,7 @@ from mitk_ops.register import (
     register_stack,
 )
 from mitk_ops.simulate import simulate_stack
+from mitk_ops.simulate_sensor import add_sensor_noise
 from tests.conftest import MI_FRAME
 
 
@@ -209,7 +210,7 @@ def test_the_noise_estimate_is_the_sensor_noise():
     clean = simulate_stack(
         n_images=1, relief_mm=0.0, binning=2, seed=31, texture="dust", noise=False
     ).images[0]
-    noisy = simulate_stack(n_images=1, relief_mm=0.0, binning=2, seed=31, texture="dust").images[0]
+    noisy = add_sensor_noise(clean, np.random.default_rng(31))
     expected = float(np.sqrt(np.median(clean) / 30.0 + 0.8**2))
     assert estimate_noise_dn(noisy) == pytest.approx(expected, rel=0.1)
     assert estimate_noise_dn(clean) < 0.2 * expected
