@@ -5,7 +5,11 @@ parameters, gain and offset by Levenberg-Marquardt (Gauss-Newton with adaptive d
 coarse to fine on a Gaussian pyramid: rotation + scale + translation on the coarse levels, the
 full homography on the two finest. ``rho`` is the Cauchy loss with a scale re-estimated from
 the residuals' MAD at every iteration, so shadows, dust and changed pixels get small weights
-instead of dragging the solution; saturated and off-image pixels get zero weight.
+instead of dragging the solution; saturated and off-image pixels get zero weight. Where the
+exposure varies over the frame (vignetting moving with the arm) the gain becomes a smooth
+field fitted with the homography. Every solution carries the error that the images' noise
+alone leaves in it (`estimate_noise_dn`, propagated through the final LM system): a
+low-texture target registered less precisely than `PRECISION_TARGET_PX` is flagged.
 
 A global search (phase correlation over a grid of scales and rotations) on the coarsest level
 gives the starting point, so no initial guess is needed for arm placement errors of the MI's
@@ -44,7 +48,7 @@ from mitk_ops.register_start import (
 
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "register-2.1"
+ALGORITHM_VERSION = "register-2.2"
 
 CAUCHY_C = 2.385  # 95 % efficiency on Gaussian residuals
 MIN_TEXTURE_DN = 2.0  # below this standard deviation an image is "flat" for 12-bit MI data
@@ -82,9 +86,14 @@ class Registration:
     confidence : float
         0..1, see `registration_confidence`; below `CONFIDENCE_GATE` the image is not trusted.
     flags : list of str
-        Why the registration is doubtful (empty when it is trusted).
+        Why the registration is doubtful, or (trusted, but short of `PRECISION_TARGET_PX`)
+        less precise than the toolkit's target.
     consistency : float or None
         Departure of its scale from the stack's (`scale_consistency`), when distances are known.
+    predicted_error_px : float or None
+        RMS error over the frame (px) that the images' noise alone leaves in the homography,
+        from the final LM system (`estimate_noise_dn`, the sandwich covariance); None for the
+        reference and failed images. Above `PRECISION_TARGET_PX` the registration is flagged.
     """
 
     homography_ref_to_img: np.ndarray
@@ -101,6 +110,7 @@ class Registration:
     confidence: float = 1.0
     flags: list[str] = field(default_factory=list)
     consistency: float | None = None
+    predicted_error_px: float | None = None
 
     @classmethod
     def identity(cls) -> Registration:
@@ -149,6 +159,9 @@ class Registration:
             "flags": list(self.flags),
             "trusted": self.trusted,
             "scale_departure": None if self.consistency is None else round(self.consistency, 5),
+            "predicted_error_px": None
+            if self.predicted_error_px is None
+            else round(self.predicted_error_px, 5),
             **({} if self.start is None else self.start.to_dict()),
         }
 
@@ -271,29 +284,12 @@ class _SamplePoints:
 
 
 # Relative exposure varying across the frame by more than this (95th percentile of the
-# local gain's departure from 1, over 32 px) is vignetting moving with the camera: the pair
-# is registered again on flat-fielded images. Tuning zoo: <= 0.0022 without vignetting,
-# >= 0.0097 at 40 % fall-off.
+# local gain's departure from 1, over `EXPOSURE_CHECK_SIGMA_PX`) is vignetting moving with the
+# camera: the pair is registered again with a gain field. Tuning zoo: <= 0.0022 without
+# vignetting, >= 0.0097 at 40 % fall-off.
 EXPOSURE_FIELD_TOLERANCE = 0.005
-# Scale of the flat field (level-0 pixels): well above any texture the images are matched by.
-FLAT_FIELD_SIGMA_PX = 32.0
-
-
-def _flat_fielded(image: np.ndarray, sigma_px: float = FLAT_FIELD_SIGMA_PX) -> np.ndarray:
-    """`image` over its own low-pass, in DN-like units (times the low-pass's mean).
-
-    Vignetting fixed to the camera multiplies each image by the same smooth field in its own
-    frame; dividing by the image's own low-pass removes it (and the scene's own slow albedo
-    variation, which both images share), while the texture that positions the images stays.
-    """
-    down = 3  # the low-pass on a level-3 copy, upsampled: the same field, ~50x cheaper
-    small = image
-    for _ in range(down):
-        small = cv2.pyrDown(small)
-    small = cv2.GaussianBlur(small, (0, 0), sigma_px / 2**down)
-    lowpass = cv2.resize(small, (image.shape[1], image.shape[0]), interpolation=cv2.INTER_LINEAR)
-    lowpass = np.maximum(lowpass, 1e-3 * max(float(np.mean(lowpass)), 1e-6))
-    return (image * (np.float32(np.mean(lowpass)) / lowpass)).astype(np.float32)
+# Scale of the local gain of that check (level-0 pixels): well above any texture.
+EXPOSURE_CHECK_SIGMA_PX = 32.0
 
 
 def _refine_under_exposure_field(
@@ -305,20 +301,24 @@ def _refine_under_exposure_field(
     weights_ref: np.ndarray | None,
     weights_img: np.ndarray | None,
     tolerance_px: float,
+    noise: _NoiseModel | None = None,
 ) -> tuple[np.ndarray, dict] | None:
-    """Re-solve the homography on flat-fielded images when the exposure varies over the frame.
+    """Re-solve the homography with a gain field when the exposure varies over the frame.
 
     One gain and offset per image cannot describe vignetting that moves with the arm: the
     misfit is an intensity gradient, and the least-squares homography shifts to absorb it
-    (0.02-0.05 px on flat targets at 40 % fall-off). Returns None when the local gain of the
-    registered pair is uniform within `EXPOSURE_FIELD_TOLERANCE` (nothing to correct; the
-    check runs on a coarse level of the pyramids, ``ref_pyr`` and ``img_pyr``).
+    (0.02-0.05 px on flat targets at 40 % fall-off). Vignetting ``T`` fixed to the camera makes
+    the gain between the images ``T(x) / T(H x)``, smooth over the frame: the LM fits it as a
+    quadratic polynomial (`_level_lm`'s `gain_field`) together with the homography (figures:
+    docs/registration.md). Returns None when the local gain of the registered pair is uniform
+    within `EXPOSURE_FIELD_TOLERANCE` (nothing to correct; the check runs on a coarse level of
+    the pyramids, ``ref_pyr`` and ``img_pyr``).
     """
     check = min(2, len(ref_pyr) - 1)
     reference, image = ref_pyr[check], img_pyr[check]
     warped, grid = _warp(image, homography_to_level(homography, check), reference.shape)
     valid = _inside(grid, image.shape).astype(np.float32)
-    sigma = FLAT_FIELD_SIGMA_PX / 2**check
+    sigma = EXPOSURE_CHECK_SIGMA_PX / 2**check
     weight = cv2.GaussianBlur(valid, (0, 0), sigma)
     ref_mean = cv2.GaussianBlur(reference * valid, (0, 0), sigma)
     img_mean = cv2.GaussianBlur((gain * warped + offset) * valid, (0, 0), sigma)
@@ -330,11 +330,11 @@ def _refine_under_exposure_field(
     if spread < EXPOSURE_FIELD_TOLERANCE:
         return None
     h, _, _, diag = _level_lm(
-        _flat_fielded(ref_pyr[0]),
-        _flat_fielded(img_pyr[0]),
+        ref_pyr[0],
+        img_pyr[0],
         homography,
-        1.0,
-        0.0,
+        gain,
+        offset,
         "homography",
         weights_ref,
         max_iterations=12,
@@ -342,6 +342,8 @@ def _refine_under_exposure_field(
         stride=_stride_for(ref_pyr[0].shape),
         scale_floor=0.5,
         weights_img=weights_img,
+        noise=noise,
+        gain_field=True,
     )
     diag["exposure_field"] = True
     return h, diag
@@ -364,8 +366,16 @@ def _level_lm(
     stride: int = 1,
     scale_floor: float = 0.5,
     weights_img: np.ndarray | None = None,
+    noise: _NoiseModel | None = None,
+    gain_field: bool = False,
 ) -> tuple[np.ndarray, float, float, dict]:
-    """LM iterations on one pyramid level. Returns the new H, gain, offset and diagnostics."""
+    """LM iterations on one pyramid level. Returns the new H, gain, offset and diagnostics.
+
+    With `noise` (a homography level), ``diag["predicted_error_px"]`` is the RMS error over
+    the frame that the images' noise alone leaves in the solution (`_predicted_error`).
+    With `gain_field` the gain is a quadratic polynomial over the reference frame (5 more
+    parameters, ``diag["gain_field"]``; the returned gain is its value at the centre).
+    """
     shape = reference.shape
     rows, cols = shape
     norm = _normaliser(shape)
@@ -380,14 +390,23 @@ def _level_lm(
     user_weights = None if weights_ref is None else weights_ref[points.index].astype(np.float32)
     corners = np.array([[0, cols - 1, cols - 1, 0], [0, 0, rows - 1, rows - 1], [1, 1, 1, 1.0]])
     margin = 1.0
+    basis = (
+        np.stack([xn, yn, xn * xn, xn * yn, yn * yn])
+        if gain_field
+        else np.empty((0, xn.size), np.float32)
+    )
+    n_geometric = 4 if model == "similarity" else 8
 
-    def evaluate(h: np.ndarray, g: float, o: float):
+    def local_gain(g: float, f: np.ndarray) -> np.ndarray | np.float32:
+        return (np.float32(g) + f.astype(np.float32) @ basis) if len(f) else np.float32(g)
+
+    def evaluate(h: np.ndarray, g: float, o: float, f: np.ndarray):
         u, v = points.warp(h)
         warped = _sample_at(image, u, v)
         uf, vf = u.ravel(), v.ravel()
         valid = base_valid & (uf >= margin) & (uf <= cols - 1 - margin)
         valid &= (vf >= margin) & (vf <= rows - 1 - margin)
-        residual = ref_values - (g * warped + o)
+        residual = ref_values - (local_gain(g, f) * warped + o)
         trust = user_weights
         if weights_img is not None:  # the image's own trust, where each pixel lands now
             sampled = _sample_at(weights_img, u, v)
@@ -396,7 +415,8 @@ def _level_lm(
 
     lam = 1e-3
     diag = {"model": model, "iterations": 0, "converged": False}
-    uv, warped, valid, residual, trust = evaluate(homography, gain, offset)
+    field = np.zeros(len(basis))
+    uv, warped, valid, residual, trust = evaluate(homography, gain, offset, field)
     weights, scale = _robust_weights(residual, valid, scale_floor)
     cost = _cauchy_cost(residual, valid, scale, trust)
     for iteration in range(max_iterations):
@@ -407,8 +427,9 @@ def _level_lm(
         den = (h_n[2, 0] * xn + h_n[2, 1] * yn + 1.0).astype(np.float32)
         un = ((h_n[0, 0] * xn + h_n[0, 1] * yn + h_n[0, 2]) / den).astype(np.float32)
         vn = ((h_n[1, 0] * xn + h_n[1, 1] * yn + h_n[1, 2]) / den).astype(np.float32)
-        gx = _sample_at(gx_img, *uv) * np.float32(gain * pixel_scale)
-        gy = _sample_at(gy_img, *uv) * np.float32(gain * pixel_scale)
+        local = local_gain(gain, field) * pixel_scale
+        gx = _sample_at(gx_img, *uv) * local
+        gy = _sample_at(gy_img, *uv) * local
         w = weights.astype(np.float32)
         if trust is not None:
             w = w * trust
@@ -419,7 +440,7 @@ def _level_lm(
             gxd, gyd = gx / den, gy / den
             proj = gxd * un + gyd * vn
             columns = [gxd * xn, gxd * yn, gxd, gyd * xn, gyd * yn, gyd, -proj * xn, -proj * yn]
-        columns += [warped, np.ones_like(xn)]
+        columns += [warped * b for b in basis] + [warped, np.ones_like(xn)]
         # parameters in rows: (P, N) rows are contiguous, so building and weighting are cheap
         jac = np.stack(columns)  # d(model)/d(theta); residual = ref - model
         jw = jac * w[None, :]
@@ -433,11 +454,12 @@ def _level_lm(
             except np.linalg.LinAlgError:
                 lam *= 10
                 continue
-            h_new_n = _apply_step(h_n, step[:-2], model)
+            h_new_n = _apply_step(h_n, step[:n_geometric], model)
             h_new = norm_inv @ h_new_n @ norm
             h_new /= h_new[2, 2]
             g_new, o_new = gain + step[-2], offset + step[-1]
-            uv2, w2, v2, r2, t2 = evaluate(h_new, g_new, o_new)
+            f_new = field + step[n_geometric:-2]
+            uv2, w2, v2, r2, t2 = evaluate(h_new, g_new, o_new, f_new)
             if v2.sum() < 0.05 * v2.size:
                 lam *= 10
                 continue
@@ -445,6 +467,7 @@ def _level_lm(
             if new_cost <= cost:
                 moved = _corner_motion(homography, h_new, corners)
                 homography, gain, offset = h_new, float(g_new), float(o_new)
+                field = f_new
                 uv, warped, valid, residual, trust = uv2, w2, v2, r2, t2
                 weights, scale = _robust_weights(residual, valid, scale_floor)
                 cost = _cauchy_cost(residual, valid, scale, trust)
@@ -455,6 +478,10 @@ def _level_lm(
         if not improved or moved < tolerance_px:
             diag["converged"] = True
             break
+    if noise is not None and model == "homography" and max_iterations > 0:
+        diag["predicted_error_px"] = _predicted_error(
+            jac, w, hessian, points, shape, stride, noise, gain, norm, homography
+        )
     inliers = weights > 0.5
     diag["rms_dn"] = (
         float(np.sqrt(np.mean(residual[inliers] ** 2))) if inliers.any() else float("inf")
@@ -463,7 +490,127 @@ def _level_lm(
     diag["inlier_fraction"] = float(inliers.sum() / max(int(valid.sum()), 1))
     diag["scale_dn"] = scale
     diag["gain"], diag["offset"] = gain, offset
+    if gain_field:
+        diag["gain_field"] = field.tolist()
     return homography, gain, offset, diag
+
+
+# Registrations whose noise-predicted error (`_predicted_error`) exceeds this are flagged: the
+# toolkit's precision target for flat targets (px RMS over the frame). Such an image is still
+# merged (it is far from wrong), but its registration.json says it is only this precise.
+PRECISION_TARGET_PX = 0.01
+# Immerkaer's noise-estimation kernel: the difference of two Laplacians, blind to planar
+# intensity, ``sum(k^2) = 36``.
+_NOISE_KERNEL = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+
+
+def estimate_noise_dn(image: np.ndarray) -> float:
+    """Standard deviation of the pixel noise of `image` (DN), robust to sparse texture.
+
+    Immerkaer's estimator with a median instead of a mean: the image filtered by a kernel
+    that cancels smooth intensity leaves white noise times 6, and 1.4826 times its median
+    absolute value is a scale that the few textured pixels barely move.
+
+    Parameters
+    ----------
+    image : (H, W) array
+        Raw (not presmoothed) DN image.
+
+    Returns
+    -------
+    sigma : float
+        DN.
+
+    References
+    ----------
+    .. [1] J. Immerkaer, "Fast noise variance estimation", Computer Vision and Image
+       Understanding 64(2), 300-302, 1996.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> noisy = 1000 + rng.normal(0, 5.0, (256, 256)).astype(np.float32)
+    >>> round(estimate_noise_dn(noisy), 1)
+    5.0
+    """
+    filtered = cv2.filter2D(np.asarray(image, np.float32), -1, _NOISE_KERNEL)[1:-1, 1:-1]
+    return float(1.4826 * np.median(np.abs(filtered[::2, ::2]))) / 6.0
+
+
+@dataclass(frozen=True)
+class _NoiseModel:
+    """White pixel noise of the raw reference and image (DN^2), before the presmoothing."""
+
+    variance_ref: float
+    variance_img: float
+    presmooth_sigma_px: float
+
+
+def _predicted_error(
+    jac: np.ndarray,
+    w: np.ndarray,
+    hessian: np.ndarray,
+    points: _SamplePoints,
+    shape: tuple[int, int],
+    stride: int,
+    noise: _NoiseModel,
+    gain: float,
+    norm: np.ndarray,
+    homography: np.ndarray,
+    n_grid: int = 16,
+) -> float:
+    """RMS over the frame (level px) of the homography error that the noise alone causes.
+
+    The weighted Gauss-Newton solution moves by ``dtheta = A^-1 sum_i w_i J_i e_i`` for
+    residual noise ``e``; its covariance is the sandwich ``A^-1 M A^-1`` with
+    ``M = sum_ij w_i w_j J_i J_j^T cov(e_i, e_j)``. The residual noise is the two images'
+    white noise (``var_ref + gain^2 var_img``) through the presmoothing Gaussian, so that
+    samples closer than a few sigma are correlated: ``cov(d) = var exp(-d^2 / 4 sigma^2) /
+    (4 pi sigma^2)``, a small convolution on the sample lattice. The 8 homography parameters'
+    covariance (gain and offset marginalised) is propagated to the displacement of a grid of
+    points over the frame.
+    """
+    variance = noise.variance_ref + gain**2 * noise.variance_img
+    sigma = noise.presmooth_sigma_px
+    if sigma > 0.3:
+        radius = int(np.ceil(5.3 * sigma / stride))
+        t = stride * np.arange(-radius, radius + 1, dtype=np.float64)
+        k1 = np.exp(-(t**2) / (4 * sigma**2))
+        kernel = (np.outer(k1, k1) / (4 * np.pi * sigma**2)).astype(np.float32)
+    else:
+        kernel = np.ones((1, 1), np.float32)
+    scores = jac * w[None, :]  # (P, N)
+    correlated = np.stack(
+        [
+            cv2.filter2D(
+                row.reshape(points.grid_shape), -1, kernel, borderType=cv2.BORDER_CONSTANT
+            ).ravel()
+            for row in scores
+        ]
+    )
+    meat = variance * (scores @ correlated.T).astype(np.float64)
+    try:
+        bread = np.linalg.inv(hessian)
+    except np.linalg.LinAlgError:
+        return float("inf")
+    covariance = (bread @ meat @ bread)[:8, :8]
+    # displacement (normalised units) of grid points per homography parameter
+    rows, cols = shape
+    ys, xs = np.mgrid[0 : rows - 1 : n_grid * 1j, 0 : cols - 1 : n_grid * 1j]
+    xn = (norm[0, 0] * xs + norm[0, 2]).ravel()
+    yn = (norm[1, 1] * ys + norm[1, 2]).ravel()
+    h_n = norm @ homography @ np.linalg.inv(norm)
+    h_n /= h_n[2, 2]
+    den = h_n[2, 0] * xn + h_n[2, 1] * yn + 1.0
+    un = (h_n[0, 0] * xn + h_n[0, 1] * yn + h_n[0, 2]) / den
+    vn = (h_n[1, 0] * xn + h_n[1, 1] * yn + h_n[1, 2]) / den
+    zero = np.zeros_like(xn)
+    du = np.stack([xn, yn, np.ones_like(xn), zero, zero, zero, -un * xn, -un * yn]) / den
+    dv = np.stack([zero, zero, zero, xn, yn, np.ones_like(xn), -vn * xn, -vn * yn]) / den
+    variance_px = np.einsum("pn,pq,qn->n", du, covariance, du) + np.einsum(
+        "pn,pq,qn->n", dv, covariance, dv
+    )
+    return float(np.sqrt(max(float(np.mean(variance_px)), 0.0)) / norm[0, 0])
 
 
 def _apply_step(h_n: np.ndarray, dh: np.ndarray, model: str) -> np.ndarray:
@@ -939,6 +1086,11 @@ def register_image(
         weights_ref = _unsaturated(reference, level, weights_ref)
         weights_img = _unsaturated(image, level, weights_img)
     levels = n_levels or n_levels_for(reference.shape)
+    noise = _NoiseModel(
+        estimate_noise_dn(raw_reference) ** 2,
+        estimate_noise_dn(raw_image) ** 2,
+        max(presmooth_sigma_px, 0.0),
+    )
     if presmooth_sigma_px > 0:
         reference = cv2.GaussianBlur(reference, (0, 0), presmooth_sigma_px)
         image = cv2.GaussianBlur(image, (0, 0), presmooth_sigma_px)
@@ -1022,6 +1174,7 @@ def register_image(
             stride=_stride_for(ref_level.shape),
             scale_floor=0.5,
             weights_img=None if w_img_pyr is None else w_img_pyr[level],
+            noise=noise if level == 0 else None,
         )
         diag["level"] = level
         diagnostics.append(diag)
@@ -1045,6 +1198,7 @@ def register_image(
         None if w_pyr is None else w_pyr[0],
         None if w_img_pyr is None else w_img_pyr[0],
         tolerance_px,
+        noise,
     )
     if refined is not None:
         homography, diag = refined
@@ -1077,6 +1231,13 @@ def register_image(
         raise RegistrationError(f"{name}: too few usable pixels to fit the exposure")
     gain_lp, offset_lp = photometric_fit(ref_photo, warped, valid, sigma_px=8.0 / 2**photo_level)
     _, ncc, _ = _hypothesis_score(pyramids, homography, selection_level)
+    predicted = final.get("predicted_error_px")
+    flags = []
+    if predicted is not None and predicted > PRECISION_TARGET_PX:
+        flags.append(
+            f"low texture: the noise alone leaves a predicted {predicted:.3f} px RMS error "
+            f"(target {PRECISION_TARGET_PX} px); merged, but only this precise"
+        )
     return Registration(
         homography_ref_to_img=homography,
         gain=gain_lp,
@@ -1093,6 +1254,8 @@ def register_image(
         confidence=registration_confidence(
             ncc=ncc, margin=start.margin, inlier_fraction=final["inlier_fraction"]
         ),
+        flags=flags,
+        predicted_error_px=predicted,
     )
 
 
