@@ -1057,8 +1057,8 @@ def register_image(
     presmooth_sigma_px : float
         Both images are low-passed by this Gaussian before matching. Real MI frames are sharp
         to the pixel (aliased): resampling such data biases the SSD minimum by up to ~0.1 px;
-        a 1.5 px blur removes that bias (real MI frame shifted by a known subpixel amount:
-        0.125 -> 0.003 px) and costs nothing on band-limited data.
+        a 1.5 px blur removes that bias and costs nothing on band-limited data
+        (docs/registration.md).
     name : str
         Used in error messages.
 
