@@ -282,6 +282,15 @@ def summary_markdown(report: RunReport, title: str) -> str:
             for index, reason in s.flagged_images.items()
         ]
         lines.append("")
+    cautioned = [s for s in report.stacks if s.caution_images]
+    if cautioned:
+        lines += ["## Images merged with a caution (in the products, flagged)", ""]
+        lines += [
+            f"- `{s.stack_id}` image {index}: {reason}"
+            for s in cautioned
+            for index, reason in s.caution_images.items()
+        ]
+        lines.append("")
     if report.failed:
         lines += ["## Failed stacks", ""]
         lines += [

@@ -123,6 +123,13 @@ class StackResult:
             out[i] = "; ".join(flags) or "doubtful"
         return out
 
+    def cautions(self) -> dict[int, str]:
+        """Images in the merge whose registration still carries a flag (e.g. a predicted
+        error above the precision target): index -> the flags."""
+        excluded = set(self.excluded)
+        return {i: "; ".join(reg.flags) for i, reg in enumerate(self.registrations)
+                if i not in excluded and reg.flags}
+
 
 def homography_maps(
     registrations: list[Registration],

@@ -366,6 +366,11 @@ class RegistrationProducts(StepOutput):
         """Images left out of the products, with their reasons."""
         return [im for im in self.images if not im.trusted]
 
+    @property
+    def cautioned(self) -> list[ImageRegistration]:
+        """Images in the products whose registration still carries a flag."""
+        return [im for im in self.images if im.trusted and im.flags]
+
 
 class ParallaxImage(_Record):
     """Parallax statistics of one image (px, over the reference pixels it sees)."""
@@ -490,6 +495,11 @@ class StackOutcome(_Record):
     shadow_images: list[int] = Field(default_factory=list)
     flagged_images: dict[int, str] = Field(
         default_factory=dict, description="images left out of the products: index -> reason"
+    )
+    caution_images: dict[int, str] = Field(
+        default_factory=dict,
+        description="images in the products whose registration carries a flag (e.g. a "
+        "predicted error above the precision target): index -> flags",
     )
     min_confidence: float | None = None
 

@@ -292,10 +292,17 @@ def _process_locked(steps: _Steps, job: StackJob, store: StoreSettings,
     outcome.flagged_images.update(
         {p.index: "; ".join(p.flags) for p in parallax.images if not p.trusted}
     )
+    outcome.caution_images = {
+        im.index: "; ".join(im.flags) for im in registration.cautioned
+        if im.index not in outcome.flagged_images
+    }
     for index, reason in outcome.flagged_images.items():
         # a flagged stack completes, but never silently: the log and a warning artifact say so
         logger.warning("stack %s: image %d left out of the products: %s", job.stack_id,
                        index, reason)
+    for index, reason in outcome.caution_images.items():
+        logger.warning("stack %s: image %d merged with a caution: %s", job.stack_id, index,
+                       reason)
     outcome.max_parallax_px = parallax.max_parallax_px
     outcome.sharpness_gain = merge.sharpness_gain
     outcome.shadow_images = [im.index for im in shadow.images if im.has_shadow]
@@ -366,6 +373,13 @@ def _table_artifact(job, ingested, shadow, registration, parallax, merge, outcom
         f"{outcome.max_rms_dn:.2f} DN; steps "
         + ", ".join(f"{s} {m}" for s, m in outcome.steps.items())
     )
+    if outcome.caution_images:
+        description = (
+            f"**CAUTION: {len(outcome.caution_images)} image(s) merged with a flag** "
+            + "; ".join(f"image {i}: {r}" for i, r in outcome.caution_images.items())
+            + ". "
+            + description
+        )
     if outcome.flagged_images:
         description = (
             f"**WARNING: {len(outcome.flagged_images)} image(s) left out of the products** "

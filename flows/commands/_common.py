@@ -47,6 +47,6 @@ class StageProgress:
 def warn_untrusted(
     progress: StageProgress, names: list[str], reasons: dict[int, str], what: str
 ) -> None:
-    """One warning line per left-out image, with its reasons."""
+    """One warning line per image named in `reasons` (left out, or kept with a caution)."""
     for i, reason in reasons.items():
         progress.warn(f"{names[i]}: {what} ({reason})")

@@ -299,6 +299,8 @@ def _print_report_body(report: Any, *, unchanged: bool = False) -> None:
             )
             for index, reason in s.flagged_images.items():
                 print(f"    FLAGGED image {index} left out of the products: {reason}")
+            for index, reason in s.caution_images.items():
+                print(f"    CAUTION image {index} merged with a flag: {reason}")
         else:
             print(
                 f"  FAILED  {s.rover} sol {s.sol}  {s.stack_id}  at "

@@ -84,6 +84,7 @@ def run(args: argparse.Namespace) -> int:
         progress=progress,
     )
     warn_untrusted(progress, stack.names, result.reasons(), "left out of the merge")
+    warn_untrusted(progress, stack.names, result.cautions(), "merged with a caution")
     merged = to_uint16_dn(result.merge.merged, dn_ceiling(stack.images))
     # nothing is written until everything is computed
     write_tiff(args.out, merged)
