@@ -591,28 +591,81 @@ def _quarantine_notes(root: Path) -> list[dict[str, Any]]:
     return sorted(notes, key=lambda n: (-n["mtime"], n["source"]))
 
 
+def _camera_view(root: Path, stereo_record: str) -> dict | None:
+    """The viewer's start: a pair's left camera axis and image "down" (from its stereo.json)."""
+    record = resolve_store_file(root, stereo_record)
+    if record is None:
+        return None
+    try:
+        document = json.loads(record.read_text())
+    except (OSError, ValueError):
+        return None
+    model = document.get("left_model")
+    if not (isinstance(model, dict) and {"A", "V"} <= set(model)):
+        return None
+    a, v = model["A"], model["V"]
+    # image "down" is V minus its component along A (the CAHV V = vs * down + vc * A)
+    along = sum(x * y for x, y in zip(v, a, strict=True))
+    return {"axis": a, "down": [x - along * y for x, y in zip(v, a, strict=True)]}
+
+
+def _read_json(root: Path, relpath: str) -> dict:
+    path = resolve_store_file(root, relpath)
+    try:
+        document = json.loads(path.read_text()) if path is not None else {}
+    except (OSError, ValueError):
+        document = {}
+    return document if isinstance(document, dict) else {}
+
+
 def _mesh_view(root: Path, paths: StackPaths, manifest: Manifest | None) -> dict | None:
-    """The 3-D viewer's data for a stereo pair's mesh: GLB URL and the left camera's pose."""
+    """The 3-D viewer's data: a stereo pair's mesh, a mosaic's meshes or a draped terrain (GLB
+    URL, the camera to start from, and for a mosaic each mesh's confidence and flags, for a
+    terrain each image's share)."""
     if manifest is None:
         return None
-    glb = next((p for p in manifest.products if p.endswith("/stereo/mesh.glb")), None)
-    if glb is None:
-        return None
-    camera = None
-    record = resolve_store_file(root, glb.rsplit("/", 1)[0] + "/stereo.json")
-    if record is not None:
-        try:
-            document = json.loads(record.read_text())
-        except (OSError, ValueError):
-            document = {}
-        model = document.get("left_model")
-        if isinstance(model, dict) and {"A", "V"} <= set(model):
-            a = model["A"]
-            v = model["V"]
-            # image "down" is V minus its component along A (the CAHV V = vs * down + vc * A)
-            along = sum(x * y for x, y in zip(v, a, strict=True))
-            camera = {"axis": a, "down": [x - along * y for x, y in zip(v, a, strict=True)]}
-    return {"url": f"/files/{glb}", "camera": camera}
+    found = {p.split("/", 3)[-1]: p for p in manifest.products}
+    if "stereo/mesh.glb" in found:
+        glb = found["stereo/mesh.glb"]
+        return {"kind": "mesh", "title": "3-D mesh", "url": f"/files/{glb}",
+                "hint": "Textured with the left image, in the camera models' frame (metres).",
+                "camera": _camera_view(root, glb.rsplit("/", 1)[0] + "/stereo.json")}
+    if "mosaic/mosaic.glb" in found:
+        poses = _read_json(root, found.get("mosaic/poses.json", ""))
+        meshes = []
+        for entry in poses.get("meshes", []):
+            stack_id = str(entry.get("stack_id", "?"))
+            meshes.append({
+                "stack_id": stack_id,
+                "url": f"/rovers/{paths.rover}/sols/{paths.sol}/stacks/{stack_id}",
+                "confidence": entry.get("confidence"), "source": entry.get("source"),
+                "uncertainty_um": entry.get("uncertainty_um"),
+                "reliable": bool(entry.get("reliable")), "flags": entry.get("flags", [])})
+        first = poses.get("meshes", [{}])[0].get("path", "") if poses.get("meshes") else ""
+        return {"kind": "mosaic", "title": "3-D mosaic", "url":
+                f"/files/{found['mosaic/mosaic.glb']}",
+                "hint": "Every pair's mesh placed by the registration, in the frame of the "
+                        "first pair's mesh (metres).",
+                "camera": _camera_view(root, first.rsplit("/", 1)[0] + "/stereo.json")
+                if first else None,
+                "meshes": meshes, "missing": poses.get("missing", {})}
+    if "drape/draped.glb" in found:
+        record = _read_json(root, found.get("drape/drape.json", ""))
+        images = [{"name": str(im.get("path", "?")).rsplit("/", 1)[-1],
+                   "textured": im.get("vertices_textured"),
+                   "blended": im.get("vertices_blended"),
+                   "occluded": im.get("vertices_occluded"),
+                   "resolution_um": (im.get("ground_resolution_m") or {}).get("median")}
+                  for im in record.get("images", [])]
+        for im in images:
+            if im["resolution_um"] is not None:
+                im["resolution_um"] = im["resolution_um"] * 1e6
+        return {"kind": "terrain", "title": "Draped terrain", "url":
+                f"/files/{found['drape/draped.glb']}",
+                "hint": f"The MI images of frame {record.get('frame', '?')} on the terrain "
+                        "mesh, each vertex from its finest unoccluded view (metres).",
+                "camera": None, "images": images, "terrain": record.get("terrain", {})}
+    return None
 
 
 def _etags(header: str) -> set[str]:

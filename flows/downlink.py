@@ -50,6 +50,7 @@ __all__ = [
     "store_settings",
     "quarantine_files",
     "run_stacks",
+    "run_mosaics_and_terrains",
     "finish_run",
     "summary_markdown",
     "downlink_flow",
@@ -253,6 +254,45 @@ def run_stacks(
     return [outcomes[k] for k in range(total)]
 
 
+def run_mosaics_and_terrains(
+    downlink: Downlink, store: StoreSettings, *, force: bool = False
+) -> tuple[list[StackOutcome], list[str]]:
+    """The 3-D branch after the stereo pairs: register each mosaic of pairs
+    (`tasks.mosaic.run_mosaic`) and drape each terrain (`tasks.drape.run_terrain`).
+
+    Returns
+    -------
+    outcomes : list of StackOutcome
+        Mosaics, then terrains, in the downlink's order.
+    notes : list of str
+        One per mesh of a mosaic whose pose is not trusted (never published silently).
+    """
+    from tasks.drape import run_terrain
+    from tasks.mosaic import run_mosaic
+
+    logger = get_run_logger()
+    jobs = [*downlink.mosaics, *downlink.terrains]
+    futures = [run_mosaic.submit(job, store, force) if job.kind == "mosaic"
+               else run_terrain.submit(job, store, force) for job in jobs]
+    outcomes, notes = [], []
+    for job, future in zip(jobs, futures, strict=True):
+        future.wait()
+        state = future.state
+        if state.is_completed():
+            outcome = future.result()
+        else:
+            outcome = _failed_outcome(job, state, store)
+            logger.error("%s %s failed%s: %s", job.kind, job.stack_id,
+                         f" at {outcome.failed_step}" if outcome.failed_step else "",
+                         outcome.error)
+        outcomes.append(outcome)
+        if job.kind == "mosaic":
+            for reason in outcome.flagged_images.values():
+                notes.append(f"mosaic {job.stack_id}: LOW CONFIDENCE {reason}")
+                logger.warning("mosaic %s: LOW CONFIDENCE %s", job.stack_id, reason)
+    return outcomes, notes
+
+
 def summary_markdown(report: RunReport, title: str) -> str:
     """The run's markdown summary: stacks, failures, quarantined and skipped files."""
     lines = [f"# {title}", "", f"**{report.summary_line()}** in {report.wall_s:.1f} s", ""]
@@ -391,6 +431,10 @@ def downlink_flow(
     report.stacks = run_stacks(downlink.jobs, settings,
                                PipelineParameters(shadow=shadow, three_d=three_d),
                                force=force, label="downlink")
+    if downlink.mosaics or downlink.terrains:  # the 3-D branch, after the pairs' meshes
+        outcomes, notes = run_mosaics_and_terrains(downlink, settings, force=force)
+        report.stacks += outcomes
+        report.notes += notes
     catalog = open_catalog(settings)
     for rover, sol in downlink.sols:
         catalog.record_sol(rover, sol)

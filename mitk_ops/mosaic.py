@@ -1032,3 +1032,30 @@ def register_to_terrain(
     source, target = prepare_mesh(*mesh), prepare_mesh(*terrain, border_band=2.0)
     return register_pair(source, target, start, similarity=True, reach_m=reach_m,
                          max_uncertainty_m=max_uncertainty_m)
+
+
+def mosaic_glb(meshes: Sequence, transforms: Sequence[np.ndarray], names: Sequence[str]) -> bytes:
+    """One GLB of every mesh placed in the mosaic frame, one node per mesh (textures kept).
+
+    Parameters
+    ----------
+    meshes : sequence of trimesh.Trimesh
+        As read (`mitk_ops.mesh.read_mesh_file`), each in its own coordinates, m.
+    transforms : sequence of (4, 4) float arrays
+        Mesh -> mosaic frame (`MeshPose.transform`).
+    names : sequence of str
+        Node names, unique.
+
+    Returns
+    -------
+    bytes
+        The binary glTF.
+    """
+    import trimesh
+
+    scene = trimesh.Scene()
+    for mesh, transform, name in zip(meshes, transforms, names, strict=True):
+        placed = mesh.copy()
+        placed.apply_transform(np.asarray(transform, np.float64))
+        scene.add_geometry(placed, node_name=name, geom_name=name)
+    return scene.export(file_type="glb")

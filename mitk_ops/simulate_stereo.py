@@ -91,15 +91,16 @@ def _render(scene: Scene, camera: MICamera, rotation: np.ndarray, centre_mm: np.
 
 
 def _make_scene(camera: MICamera, rng: np.random.Generator, relief_mm: float,
-                baseline_mm: float, binning: int) -> Scene:
-    """A rock (texture and relief) wide enough for both cameras, base plane half the relief
-    beyond the focus distance."""
+                baseline_mm: float, binning: int, extra_mm: tuple[float, float] = (0.0, 0.0),
+                ) -> Scene:
+    """A rock (texture and relief) wide enough for both cameras (and cameras up to
+    `extra_mm` (x, y) further on), base plane half the relief beyond the focus distance."""
     base_distance_mm = camera.focus_distance_mm + 0.5 * relief_mm
     texel_mm = 0.012 * binning
     half_field_mm = 0.5 * base_distance_mm * (max(camera.shape) / camera.fx)
     margin_mm = 3.0
-    x0, x1 = -half_field_mm - margin_mm, baseline_mm + half_field_mm + margin_mm
-    y0, y1 = -half_field_mm - margin_mm, half_field_mm + margin_mm
+    x0, x1 = -half_field_mm - margin_mm, baseline_mm + extra_mm[0] + half_field_mm + margin_mm
+    y0, y1 = -half_field_mm - margin_mm, extra_mm[1] + half_field_mm + margin_mm
     shape = (int(np.ceil((y1 - y0) / texel_mm)), int(np.ceil((x1 - x0) / texel_mm)))
     scene = Scene(
         albedo=make_named_texture("rock", shape, rng, texel_mm=texel_mm, pixel_mm=texel_mm),
@@ -300,3 +301,118 @@ def simulate_stereo_stack(
                        False, defocus=False)
     return SimulatedStereoStack(pair=pair, stack=stack, stack_models=models, left_index=middle,
                                 all_in_focus=sharp.astype(np.float32))
+
+
+@dataclass
+class SimulatedStereoMosaic:
+    """A 2 x 2 mosaic of MI stereo pairs of one rock, with the truth of every station's pose.
+
+    Attributes
+    ----------
+    pairs : list of (left, right) pairs of (H, W) uint16
+        The images of each station, in station order (row by row).
+    true_models : list of (CAHV, CAHV)
+        The true left and right cameras (world frame, metres).
+    reported_models : list of (CAHV, CAHV)
+        What the labels say: each station's arm pose error applied to both cameras.
+    arm_transforms : list of (4, 4) float64
+        Per station, true world -> arm-reported coordinates: a mesh made from the reported
+        models is this transform of the true surface, so ``inv(arm_transforms[k])`` is mesh
+        k's true pose (`mitk_ops.simulate_mosaic.vertex_rms_error`).
+    mesh_footprint_mm : (float, float)
+        Width (x) and height (y) of the surface both cameras of a pair see, at the base plane.
+    steps_mm : (float, float)
+        Station spacing along x (columns) and y (rows).
+    parameters : dict
+    """
+
+    pairs: list
+    true_models: list
+    reported_models: list
+    arm_transforms: list
+    mesh_footprint_mm: tuple
+    steps_mm: tuple
+    parameters: dict = field(default_factory=dict)
+
+
+def simulate_stereo_mosaic(
+    seed: int = 0,
+    overlap: tuple[float, float] = (0.5, 0.25),
+    relief_mm: float | None = None,
+    baseline_mm: float = 15.0,
+    arm_error_mm: float = 1.0,
+    arm_rotation_error_deg: float = 2.0,
+    binning: int = 4,
+    noise: bool = True,
+) -> SimulatedStereoMosaic:
+    """Simulate a 2 x 2 mosaic of MI stereo pairs: four stations, each a sideways pair.
+
+    The stations' left cameras lie on a grid (columns along +X, rows along +Y, all looking
+    along +Z); each pair's right camera is `baseline_mm` along +X. Each station's arm pose is
+    wrong by `arm_error_mm` in a random direction and `arm_rotation_error_deg` about a random
+    axis through its left camera (`mitk_ops.simulate_mosaic.arm_error_transform`), the same
+    for both cameras of the station (the arm's error over a pair's short move is left out).
+
+    Parameters
+    ----------
+    seed : int
+    overlap : (float, float)
+        Overlap of neighbouring pairs' meshes across columns (x) and rows (y), fractions of
+        the mesh footprint's side. Across columns the cameras of neighbouring stations
+        interleave (a mesh is ~16 mm wide, the baseline 15 mm): below ~0.5 a station's left
+        camera comes within 0.1 field of its neighbour's right one once the arm errors are
+        added, and the sorter takes the two for a focus station.
+    relief_mm : float, optional
+        Default drawn in 2..5 mm from the seed.
+    baseline_mm : float
+    arm_error_mm, arm_rotation_error_deg : float
+    binning : int
+        4: 256 x 256 images (fast, for flow tests).
+    noise : bool
+
+    Returns
+    -------
+    SimulatedStereoMosaic
+
+    Examples
+    --------
+    >>> sim = simulate_stereo_mosaic(seed=1, binning=8)
+    >>> len(sim.pairs), sim.pairs[0][0].shape
+    (4, (128, 128))
+    """
+    from mitk_ops.simulate_mosaic import arm_error_transform
+
+    rng = np.random.default_rng(seed)
+    if relief_mm is None:
+        relief_mm = float(rng.uniform(2.0, 5.0))
+    camera = MICamera().binned(binning)
+    base_distance_mm = camera.focus_distance_mm + 0.5 * relief_mm
+    field_mm = base_distance_mm * (max(camera.shape) / camera.fx)
+    footprint = (field_mm - baseline_mm, field_mm)
+    steps = ((1.0 - overlap[0]) * footprint[0], (1.0 - overlap[1]) * footprint[1])
+    scene = _make_scene(camera, rng, relief_mm, baseline_mm, binning, extra_mm=steps)
+    identity = np.eye(3)
+    pairs, true_models, reported, transforms = [], [], [], []
+    for row in range(2):
+        for col in range(2):
+            left_c = np.array([col * steps[0], row * steps[1], 0.0])
+            right_c = left_c + np.array([baseline_mm, 0.0, 0.0])
+            images = tuple(_render(scene, camera, identity, c, rng, 3400.0, 120.0, noise)[0]
+                           for c in (left_c, right_c))
+            models = tuple(_model(camera, identity, c) for c in (left_c, right_c))
+            arm = arm_error_transform(rng, left_c * MM, arm_error_mm, arm_rotation_error_deg)
+            rotation = arm[:3, :3]
+            moved = tuple(CAHV(arm[:3, :3] @ m.C + arm[:3, 3], rotation @ m.A, rotation @ m.H,
+                               rotation @ m.V) for m in models)
+            pairs.append(images)
+            true_models.append(models)
+            reported.append(moved)
+            transforms.append(arm)
+    parameters = dict(seed=seed, overlap=tuple(overlap), relief_mm=relief_mm,
+                      baseline_mm=baseline_mm, arm_error_mm=arm_error_mm,
+                      arm_rotation_error_deg=arm_rotation_error_deg, binning=binning,
+                      noise=noise)
+    return SimulatedStereoMosaic(pairs=pairs, true_models=true_models,
+                                 reported_models=reported, arm_transforms=transforms,
+                                 mesh_footprint_mm=footprint, steps_mm=steps,
+                                 parameters=parameters)

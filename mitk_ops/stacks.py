@@ -7,7 +7,12 @@ falls in another image's field, in fractions of the image width. Images whose fi
 centre (to 10 % of the field) are at one *station*: the camera moved along its axis, and two
 or more of them form a focus stack, ordered far to near (docs/design.md: reference = farthest).
 Single images whose fields overlap or touch (closer than 1.5 fields) form a stereo pair (two,
-less than 0.6 field apart) or a mosaic. A single image less than 0.6 field beside a focus stack
+less than 0.6 field apart) or a mosaic. In a mosaic, images taken one after the other (clock
+order) less than 0.6 field apart are a stereo pair; two or more such pairs make a *mosaic of
+stereo pairs*: each pair is a stereo stack of its own, and a ``mosaic`` stack (id: its first
+image's, ``-mosaic`` added) names them in `StackRecord.pairs` (their meshes are registered into
+one, docs/mosaic.md); its unpaired images, if any, form a mosaic or single of their own.
+A single image less than 0.6 field beside a focus stack
 forms a stereo pair with the stack's member nearest to it along its axis (the same range: the
 same scale and focus); that member is then in both stacks, and the pair's mesh is textured
 with the stack's merge. Anything else is a single.
@@ -47,6 +52,7 @@ DEFAULT_RANGE_M = 2.0
 SAME_STATION_FIELDS = 0.1
 NEIGHBOUR_FIELDS = 1.5
 STEREO_MAX_FIELDS = 0.6
+STEREO_MAX_AXIAL = 0.2  # a mosaic's stereo pair: move along the axis / sideways move, at most
 
 _SIGNATURES = (b"\x89PNG\r\n\x1a\n", b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+", b"\xff\xd8")
 
@@ -146,6 +152,54 @@ def _lateral_stack(members: list[ProductRecord], fields_apart: float) -> StackRe
     return _make_stack(kind, members, baseline_mm=baseline * 1000.0)
 
 
+#: Suffix of a mosaic-of-pairs stack's id (its first pair's id would be the same otherwise).
+MOSAIC_SUFFIX = "-mosaic"
+
+
+def _stereo_pairs(members: list[ProductRecord], apart: np.ndarray) -> list[tuple[int, int]]:
+    """Stereo pairs among a cluster's images: consecutive in clock order (the arm takes a
+    pair's two images one after the other), less than `STEREO_MAX_FIELDS` apart, greedily
+    from the first. `members` are in clock order, `apart` their field offsets."""
+    models = [cmod.from_record(r) for r in members]
+    pairs, k = [], 0
+    while k + 1 < len(members):
+        step = models[k + 1].C - models[k].C
+        along = abs(float(step @ models[k].A))
+        sideways = float(np.linalg.norm(step - (step @ models[k].A) * models[k].A))
+        # a pair is a sideways move at one range (an arm move to a new standoff is not)
+        if (SAME_STATION_FIELDS <= apart[k, k + 1] < STEREO_MAX_FIELDS
+                and along < STEREO_MAX_AXIAL * sideways):
+            pairs.append((k, k + 1))
+            k += 2
+        else:
+            k += 1
+    return pairs
+
+
+def _lateral_stacks(members: list[ProductRecord], apart: np.ndarray) -> list[StackRecord]:
+    """A cluster of overlapping lone images: a stereo pair, a mosaic of stereo pairs (the
+    pairs and the mosaic naming them, then a stack of any unpaired images), or a mosaic."""
+    order = sorted(range(len(members)), key=lambda k: members[k].sclk)
+    members = [members[k] for k in order]
+    apart = apart[np.ix_(order, order)]
+    pairs = _stereo_pairs(members, apart) if len(members) > 3 else []
+    if len(pairs) < 2:
+        return [_lateral_stack(members, float(apart.max()))]
+    stacks = [_lateral_stack([members[a], members[b]], float(apart[a, b])) for a, b in pairs]
+    paired = sorted(k for pair in pairs for k in pair)
+    mosaic = _lateral_stack([members[k] for k in paired], float(apart.max()))
+    stacks.append(mosaic.model_copy(update={
+        "kind": "mosaic", "stack_id": mosaic.stack_id + MOSAIC_SUFFIX,
+        "pairs": [s.stack_id for s in stacks]}))
+    rest = [k for k in range(len(members)) if k not in paired]
+    if len(rest) == 1:
+        stacks.append(_make_stack("single", [members[rest[0]]]))
+    elif rest:
+        stacks.append(_lateral_stack([members[k] for k in rest],
+                                     float(apart[np.ix_(rest, rest)].max())))
+    return stacks
+
+
 def _pair_with_focus_station(
     records: list[ProductRecord], lone: int, stations: list[list[int]], apart: np.ndarray
 ) -> StackRecord | None:
@@ -184,8 +238,7 @@ def _sort_group(records: list[ProductRecord]) -> list[StackRecord]:
                 pair = _pair_with_focus_station(records, lone[cluster[0]], focus, apart)
                 stacks.append(pair or _make_stack("single", members))
             else:
-                widest = float(sub[np.ix_(cluster, cluster)].max())
-                stacks.append(_lateral_stack(members, widest))
+                stacks += _lateral_stacks(members, sub[np.ix_(cluster, cluster)])
     return stacks
 
 
@@ -331,6 +384,8 @@ def join_stored_stacks(
     passthrough: list[StackRecord] = []
     arrived: list[ProductRecord] = []
     for stack in new:
+        if stack.pairs is not None:
+            continue  # a mosaic of pairs: its records are its pairs', sorted again below
         if not stack.records:
             passthrough.append(stack)
             continue
@@ -358,15 +413,23 @@ def join_stored_stacks(
     stacks: list[StackRecord] = []
     grown: dict[str, int] = {}
     for records in groups.values():
-        for stack in _sort_group(records):
-            if not any(r.sha256 in arrived_hashes for r in stack.records):
-                continue  # a stored stack this downlink did not touch
+        group = _sort_group(records)
+        renamed: dict[str, str] = {}
+        for k, stack in enumerate(group):
             owners = sorted({owner_of[r.sha256, stack.kind] for r in stack.records
                              if (r.sha256, stack.kind) in owner_of})
             if owners:
-                stack = stack.model_copy(update={"stack_id": owners[0]})
-                if len(stack.records) != size_of[owners[0]] or len(owners) > 1:
+                renamed[stack.stack_id] = owners[0]
+                group[k] = stack = stack.model_copy(update={"stack_id": owners[0]})
+                touched = any(r.sha256 in arrived_hashes for r in stack.records)
+                if touched and (len(stack.records) != size_of[owners[0]] or len(owners) > 1):
                     grown[owners[0]] = size_of[owners[0]]
+        for stack in group:
+            if not any(r.sha256 in arrived_hashes for r in stack.records):
+                continue  # a stored stack this downlink did not touch
+            if stack.pairs is not None:  # a mosaic names its pairs by their stored ids
+                stack = stack.model_copy(update={"pairs": [renamed.get(p, p)
+                                                           for p in stack.pairs]})
             stacks.append(stack)
     stacks.sort(key=_stack_order)
     return JoinedStacks(stacks + passthrough, grown, quarantine)
@@ -591,8 +654,13 @@ def scan_downlink(
     quarantine : list of QuarantineEntry
         Every file not in a stack, with the reason, sorted by path.
     """
+    from mitk_ops.terrain import terrain_files
+
     folder = Path(folder)
     products, plain, quarantine, ignored = find_products(folder)
+    # terrain meshes and their JSON are read by the 3-D branch (mitk_ops.terrain)
+    _descriptors, claimed = terrain_files(folder)
+    ignored = [entry for entry in ignored if Path(entry.path).resolve() not in claimed]
     # in a downlink a stray file is an anomaly: put aside (nothing is lost), with the reason
     quarantine += [entry for entry in ignored if Path(entry.path).is_file()]
     for entry in ignored:

@@ -44,6 +44,13 @@ __all__ = [
     "MergeProducts",
     "PublishRecord",
     "CompressionStudyRecord",
+    "MosaicJob",
+    "MosaicMember",
+    "MeshPose",
+    "MosaicProducts",
+    "TerrainJob",
+    "DrapeImage",
+    "DrapeProducts",
     "StackOutcome",
     "RunReport",
     "canonical_hash",
@@ -179,6 +186,50 @@ class StackJob(_Record):
         }
 
 
+class MosaicJob(_Record):
+    """A mosaic of stereo pairs to register (`tasks.mosaic`): the sorter's ``mosaic`` stack.
+
+    `members` are its pairs' stack ids in clock order; the first pair's mesh is the mosaic's
+    frame (``fixed``). A pair that arrives in a later downlink joins the mosaic, which keeps
+    its id (`tasks.mosaic.mosaic_jobs`).
+    """
+
+    stack_id: str
+    rover: str
+    sol: int
+    kind: Literal["mosaic"] = "mosaic"
+    members: list[str] = Field(description="the stereo pairs' stack ids, clock order")
+
+    def fingerprint(self) -> dict[str, Any]:
+        return {"stack_id": self.stack_id, "rover": self.rover, "sol": self.sol,
+                "members": list(self.members)}
+
+
+class TerrainJob(_Record):
+    """A Pancam/Navcam terrain mesh of a site and the MI images to drape on it (`tasks.drape`).
+
+    The terrain arrives as a mesh file (PLY, OBJ, GLB; metres) beside a ``*.terrain.json``
+    naming its rover, sol and frame (docs/mosaic.md); `members` are the MI images whose camera
+    models are in that frame.
+    """
+
+    stack_id: str
+    rover: str
+    sol: int
+    kind: Literal["terrain"] = "terrain"
+    descriptor: SourceFile = Field(description="the *.terrain.json")
+    mesh: SourceFile = Field(description="the terrain mesh file")
+    frame: str = Field(description="reference frame and index, e.g. 'ROVER_FRAME(12,35)'")
+    camera: str | None = Field(None, description="the camera it was made from (NAVCAM...)")
+    members: list[SourceFile] = Field(description="MI images in the frame, clock order")
+    source: str
+
+    def fingerprint(self) -> dict[str, Any]:
+        return {"stack_id": self.stack_id, "frame": self.frame,
+                "descriptor": self.descriptor.fingerprint(), "mesh": self.mesh.fingerprint(),
+                "members": [m.fingerprint() for m in self.members]}
+
+
 class SkippedStack(_Record):
     """A stack of the downlink the 2-D pipeline does not process, and why."""
 
@@ -196,6 +247,10 @@ class Downlink(_Record):
     inbox: str
     scanned_at: datetime = Field(default_factory=_now)
     jobs: list[StackJob] = Field(default_factory=list)
+    mosaics: list[MosaicJob] = Field(
+        default_factory=list, description="mosaics of stereo pairs, run after their pairs")
+    terrains: list[TerrainJob] = Field(
+        default_factory=list, description="terrain meshes to drape MI images on")
     skipped: list[SkippedStack] = Field(default_factory=list)
     quarantine: list[QuarantineEntry] = Field(default_factory=list)
     sols: list[tuple[str, int]] = Field(
@@ -466,6 +521,64 @@ class MeshProducts(StepOutput):
     mtl: ProductRef = Field(description="stereo/mesh.mtl")
     texture: ProductRef = Field(description="stereo/mesh.png")
     n_triangles: int
+
+
+class MosaicMember(_Record):
+    """A stereo pair's mesh as a mosaic's member (its mesh step done)."""
+
+    stack_id: str
+    mesh: ProductRef = Field(description="the pair's stereo/mesh.glb")
+    stereo_record: ProductRef = Field(description="the pair's stereo/stereo.json")
+    stereo_reliable: bool = Field(description="the pair's reconstruction was trusted")
+
+
+class MeshPose(_Record):
+    """One mesh's pose in a mosaic (`mitk_ops.mosaic.MeshPose`)."""
+
+    stack_id: str
+    transform: list[list[float]] = Field(description="4x4, mesh -> mosaic frame, m")
+    confidence: float
+    uncertainty_um: float = Field(description="predicted RMS vertex error (1 sigma), um")
+    reliable: bool
+    flags: list[str] = Field(default_factory=list)
+    source: str
+
+
+class MosaicProducts(StepOutput):
+    """The mosaic step's output: ``mosaic/poses.json`` and ``mosaic/mosaic.glb``."""
+
+    poses: ProductRef = Field(description="mosaic/poses.json (`mitk mesh-register`'s)")
+    glb: ProductRef = Field(description="mosaic/mosaic.glb: every mesh placed, one node each")
+    fixed: str = Field(description="the pair whose mesh is the mosaic's frame")
+    meshes: list[MeshPose]
+    missing: dict[str, str] = Field(
+        default_factory=dict, description="pairs left out (no mesh yet): stack id -> why")
+
+    @property
+    def flagged(self) -> list[MeshPose]:
+        """Meshes whose pose is not trusted, with their flags."""
+        return [m for m in self.meshes if not m.reliable]
+
+
+class DrapeImage(_Record):
+    """What one MI image gave a draped terrain (`mitk_ops.drape.DrapeResult.per_image`)."""
+
+    name: str
+    vertices_textured: int
+    vertices_blended: int
+    vertices_occluded: int
+    ground_resolution_m: dict[str, float | None] = Field(default_factory=dict)
+
+
+class DrapeProducts(StepOutput):
+    """The drape step's output: ``drape/draped.glb`` and ``drape/drape.json``."""
+
+    glb: ProductRef = Field(description="drape/draped.glb: the terrain with its UV atlas")
+    record: ProductRef = Field(description="drape/drape.json: per-image statistics")
+    terrain: ProductRef = Field(description="terrain/<mesh>: the terrain as it arrived")
+    images: list[DrapeImage]
+    n_vertices: int
+    vertices_textured: int
 
 
 # --------------------------------------------------------------------------- run reports

@@ -193,6 +193,11 @@ class StackRecord(BaseModel):
     baseline_mm: float | None = Field(
         None, description="largest camera-centre separation across the axis (stereo/mosaic), mm"
     )
+    pairs: list[str] | None = Field(
+        None,
+        description="a mosaic of stereo pairs: its pairs' stack ids in clock order (each pair "
+        "is also a stereo stack of its own); None for other stacks",
+    )
     source: Literal["label", "folder", "manifest"] = "label"
     warnings: list[str] = Field(default_factory=list)
 

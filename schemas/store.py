@@ -31,15 +31,17 @@ __all__ = [
 ]
 
 #: Pipeline steps of a stack, in the order they run: a focus stack's, then a stereo pair's
-#: (ingest, stereo, mesh).
+#: (ingest, stereo, mesh), a mosaic of pairs' (mosaic) and a terrain's (drape).
 STEPS: tuple[str, ...] = ("ingest", "shadow", "register", "parallax", "merge", "publish",
-                          "stereo", "mesh")
+                          "stereo", "mesh", "mosaic", "drape")
 #: The step whose completion makes a stack done: per stack kind.
-FINAL_STEPS: dict[str, str] = {"focus": "publish", "stereo": "mesh"}
+FINAL_STEPS: dict[str, str] = {"focus": "publish", "stereo": "mesh", "mosaic": "mosaic",
+                               "terrain": "drape"}
 #: Status values of one step.
 STEP_STATUSES: tuple[str, ...] = ("pending", "running", "done", "failed", "stale")
 
-Step = Literal["ingest", "shadow", "register", "parallax", "merge", "publish", "stereo", "mesh"]
+Step = Literal["ingest", "shadow", "register", "parallax", "merge", "publish", "stereo", "mesh",
+               "mosaic", "drape"]
 StepStatus = Literal["pending", "running", "done", "failed", "stale"]
 #: A stack's or a sol's overall status: the worst of its parts, see `StackSummary`.
 StackStatus = Literal["pending", "running", "done", "failed", "stale"]

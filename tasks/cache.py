@@ -57,6 +57,8 @@ ALGORITHM_MODULES: dict[str, tuple[str, str, str]] = {
     "compression": ("mitk_ops.compression", "ALGORITHM_VERSION", "compression-0"),
     "stereo": ("mitk_ops.stereo", "ALGORITHM_VERSION", "stereo-0"),
     "mesh": ("mitk_ops.mesh", "ALGORITHM_VERSION", "mesh-0"),
+    "mosaic": ("mitk_ops.mosaic", "ALGORITHM_VERSION", "mosaic-0"),
+    "drape": ("mitk_ops.drape", "ALGORITHM_VERSION", "drape-0"),
 }
 
 #: Task arguments that say where to write, not what to compute.

@@ -123,6 +123,9 @@ def jobs_from_stacks(
         reason = None
         if stack.kind == "stereo" and not three_d:
             reason = "stereo pairs are not processed: the 3-D branch is off (--no-3d)"
+        elif stack.kind == "mosaic" and stack.pairs and not three_d:
+            reason = ("mosaics of stereo pairs are not registered: the 3-D branch is off "
+                      "(--no-3d)")
         elif stack.kind == "single" and stack.rover is not None and stack.sol is not None:
             reason = ("one image of its sequence so far: held in the store, it joins its "
                       "stack when the other images arrive")
@@ -214,6 +217,20 @@ def hold_single(stack: SkippedStack, store: StoreSettings) -> list[str]:
     return written
 
 
+def _terrain_sols(folder: Path) -> set[tuple[str, int]]:
+    """(rover, sol) of the readable terrain JSONs of a downlink (`mitk_ops.terrain`)."""
+    from mitk_ops.terrain import read_terrain_descriptor, terrain_files
+
+    sols = set()
+    for path in terrain_files(folder)[0]:
+        try:
+            terrain = read_terrain_descriptor(path)
+        except BadInputError:
+            continue  # quarantined with its reason by tasks.drape.terrain_jobs
+        sols.add((terrain.rover, terrain.sol))
+    return sols
+
+
 @task(name="scan-inbox", persist_result=False, retries=len(STEP_RETRY_DELAYS_S),
       retry_delay_seconds=list(STEP_RETRY_DELAYS_S), retry_condition_fn=retry_if_transient)
 def scan_inbox(inbox: str, three_d: bool = True, store: StoreSettings | None = None) -> Downlink:
@@ -237,11 +254,25 @@ def scan_inbox(inbox: str, three_d: bool = True, store: StoreSettings | None = N
     stacks, quarantine = scan_downlink(folder)
     notes: list[str] = []
     grown: dict[str, int] = {}
-    sols = sorted({(s.rover, s.sol) for s in stacks if s.rover is not None and s.sol is not None})
+    sols = sorted({(s.rover, s.sol) for s in stacks if s.rover is not None and s.sol is not None}
+                  | (_terrain_sols(folder) if three_d else set()))
+    stored: list[StackRecord] = []
+    held: list[Any] = []
     if store is not None:  # joining regroups within a sol: the sols stay the same
-        joined = join_stored_stacks(stacks, stored_stacks(store, sols), held_products(store, sols))
+        stored, held = stored_stacks(store, sols), held_products(store, sols)
+        joined = join_stored_stacks(stacks, stored, held)
         stacks, grown = joined.stacks, joined.grown
         quarantine = sorted(quarantine + joined.quarantine, key=lambda q: q.path)
+    mosaics, terrains = [], []
+    if three_d:  # the 3-D branch's mosaics of stereo pairs and terrains (tasks.mosaic, .drape)
+        from tasks.drape import terrain_jobs
+        from tasks.mosaic import mosaic_jobs
+
+        mosaics = mosaic_jobs(stacks, store)
+        stacks = [s for s in stacks if not (s.kind == "mosaic" and s.pairs)]
+        records = [r for s in stacks + stored for r in s.records] + list(held)
+        terrains, rejected = terrain_jobs(folder, records)
+        quarantine = sorted(quarantine + rejected, key=lambda q: q.path)
     jobs, skipped = jobs_from_stacks(stacks, str(folder), three_d)
     for job in jobs:
         if job.stack_id in grown:
@@ -258,8 +289,8 @@ def scan_inbox(inbox: str, three_d: bool = True, store: StoreSettings | None = N
     )
     for note in notes:
         logger.info("%s", note)
-    return Downlink(inbox=str(folder), jobs=jobs, skipped=skipped, quarantine=quarantine,
-                    sols=sols, notes=notes, grown=grown)
+    return Downlink(inbox=str(folder), jobs=jobs, mosaics=mosaics, terrains=terrains,
+                    skipped=skipped, quarantine=quarantine, sols=sols, notes=notes, grown=grown)
 
 
 @step_task("ingest", run_name="ingest-{job.stack_id}")

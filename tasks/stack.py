@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import re
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -61,6 +62,8 @@ __all__ = [
     "remove_stale_temp_files",
     "artifact_key",
     "stack_table",
+    "StepRunner",
+    "run_locked",
 ]
 
 
@@ -123,7 +126,7 @@ def artifact_key(prefix: str, name: str) -> str:
     return f"{prefix}-{slug}"[:100].rstrip("-")
 
 
-class _Steps:
+class StepRunner:
     """Runs one stack's step tasks with the cache check, recording what each did."""
 
     def __init__(self, job: StackJob, store: StoreSettings, force: bool):
@@ -189,7 +192,7 @@ def _owner_finished(owner: str) -> bool:
     return state is not None and state.is_final()
 
 
-def hold_stack_lock(steps: _Steps, logger: Any) -> None:
+def hold_stack_lock(steps: StepRunner, logger: Any) -> None:
     """Take the stack's processing lock, waiting while another live run holds it.
 
     Two runs of one downlink at once (a retry beside a slow run, two operators) must not
@@ -242,7 +245,7 @@ def run_stack(
     StackOutcome
     """
     started = time.perf_counter()
-    steps = _Steps(job, store, force)
+    steps = StepRunner(job, store, force)
     logger = task_logger()
     hold_stack_lock(steps, logger)
     try:
@@ -251,7 +254,28 @@ def run_stack(
         steps.catalog.unlock_stack(job.stack_id, steps.lock_owner)
 
 
-def _process_locked(steps: _Steps, job: StackJob, store: StoreSettings,
+def run_locked(job: Any, store: StoreSettings, force: bool,
+               body: Callable[[StepRunner], None]) -> StackOutcome:
+    """Run `body` (which calls ``steps.run(...)`` for each step) under the stack's lock.
+
+    For jobs other than a stack of images (a mosaic, a terrain): `job` needs ``stack_id``,
+    ``rover``, ``sol`` and ``members``. Fails with `StackFailedError` like `run_stack`.
+    """
+    started = time.perf_counter()
+    steps = StepRunner(job, store, force)
+    logger = task_logger()
+    hold_stack_lock(steps, logger)
+    try:
+        try:
+            body(steps)
+        except Exception as exc:
+            _fail(steps, job, started, logger, exc)
+        return _finish(steps, job, started, logger)
+    finally:
+        steps.catalog.unlock_stack(job.stack_id, steps.lock_owner)
+
+
+def _process_locked(steps: StepRunner, job: StackJob, store: StoreSettings,
                     params: PipelineParameters, started: float, logger: Any) -> StackOutcome:
     stack_dir = StackPaths(store.root_path, job.rover, job.sol, job.stack_id).dir
     for path in remove_stale_temp_files(stack_dir):
@@ -303,7 +327,7 @@ def _process_locked(steps: _Steps, job: StackJob, store: StoreSettings,
     return _finish(steps, job, started, logger)
 
 
-def _fail(steps: _Steps, job: StackJob, started: float, logger: Any, exc: Exception) -> None:
+def _fail(steps: StepRunner, job: StackJob, started: float, logger: Any, exc: Exception) -> None:
     """Record the failure in the outcome and raise `StackFailedError`."""
     outcome = steps.outcome
     outcome.status = "failed"
@@ -316,7 +340,7 @@ def _fail(steps: _Steps, job: StackJob, started: float, logger: Any, exc: Except
     raise StackFailedError(message, outcome.model_dump_json()) from None
 
 
-def _finish(steps: _Steps, job: StackJob, started: float, logger: Any) -> StackOutcome:
+def _finish(steps: StepRunner, job: StackJob, started: float, logger: Any) -> StackOutcome:
     outcome = steps.outcome
     outcome.wall_s = time.perf_counter() - started
     computed = [s for s, mode in outcome.steps.items() if mode == "computed"]

@@ -41,17 +41,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run)
 
 
-def _mosaic_glb(meshes, poses, names) -> bytes:
-    import trimesh
-
-    scene = trimesh.Scene()
-    for mesh, pose, name in zip(meshes, poses, names, strict=True):
-        placed = mesh.copy()
-        placed.apply_transform(pose.transform)
-        scene.add_geometry(placed, node_name=name, geom_name=name)
-    return scene.export(file_type="glb")
-
-
 def run(args: argparse.Namespace) -> int:
     """Run ``mitk mesh-register``; BadInputError propagates (exit 2)."""
     import numpy as np
@@ -96,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
         "pairs": result.as_dict()["pairs"],
         "outputs": ["poses.json", "mosaic.glb"],
     }
-    files = {"mosaic.glb": _mosaic_glb(meshes, result.poses, names),
+    files = {"mosaic.glb": mo.mosaic_glb(meshes, [p.transform for p in result.poses], names),
              "poses.json": (json.dumps(document, indent=2) + "\n").encode()}
     write_outputs(args.out, files)
     flagged = [i for i, pose in enumerate(result.poses) if not pose.reliable]
