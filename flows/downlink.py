@@ -2,8 +2,9 @@
 
 ``downlink_flow(inbox, store)`` reads and sorts the inbox (`tasks.ingest.scan_inbox`), sets
 bad files aside under ``<store>/quarantine/`` with their reasons, and runs every focus stack
-through `tasks.stack.run_stack` on the flow's task runner (threads by default, Dask with
-``--runner``). One failing stack never stops the others; the run ends **Failed** when any
+and stereo pair through `tasks.stack.run_stack` on the flow's task runner (threads by default,
+Dask with ``--runner``), then every mosaic of stereo pairs (`tasks.mosaic`) and terrain
+(`tasks.drape`). One failing stack never stops the others; the run ends **Failed** when any
 stack failed, with every failure in its message, in the logs, in the ``downlink-summary``
 markdown artifact and in the catalog (step ``failed`` with the error).
 
@@ -410,8 +411,9 @@ def downlink_flow(
     force : bool
         Recompute every step even if its cached products are intact.
     three_d : bool
-        Run the 3-D branch (stereo pairs through the stereo and mesh steps into
-        ``<stack>/stereo/``); False reports them as skipped.
+        Run the 3-D branch: stereo pairs through the stereo and mesh steps into
+        ``<stack>/stereo/``, then mosaics of pairs through the mosaic step and terrains
+        through the drape step (`run_mosaics_and_terrains`); False reports them as skipped.
 
     Returns
     -------

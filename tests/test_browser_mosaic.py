@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import html
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -131,3 +132,51 @@ def test_sol_page_lists_the_mosaic_and_terrain(client):
     page = client.get(f"/rovers/{ROVER}/sols/{SOL}")
     assert page.status_code == 200
     assert MOSAIC in page.text and TERRAIN in page.text
+
+
+@pytest.mark.skipif(not Path("/usr/bin/chromium").exists(),
+                    reason="Debian chromium is not installed at /usr/bin/chromium")
+def test_mosaic_viewer_draws_both_meshes(tmp_path):
+    """In a real browser (three.js, vendored): the mosaic's GLB loads and fills the canvas."""
+    import socket
+    import threading
+    import time
+
+    import cv2
+    import uvicorn
+    from playwright.sync_api import sync_playwright
+
+    root = _store(tmp_path / "store")
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    server = uvicorn.Server(uvicorn.Config(create_app(root), log_level="warning"))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while not server.started:
+        assert time.monotonic() < deadline, "uvicorn did not start"
+        time.sleep(0.05)
+    url = f"http://127.0.0.1:{sock.getsockname()[1]}/rovers/{ROVER}/sols/{SOL}/stacks/{MOSAIC}"
+    args = ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+            "--ignore-gpu-blocklist", "--disable-background-networking", "--no-first-run"]
+    try:
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=args)
+            page = browser.new_page(viewport={"width": 1200, "height": 1000})
+            errors: list[str] = []
+            page.on("pageerror", lambda exc: errors.append(str(exc)))
+            page.goto(url)
+            page.wait_for_selector("#mesh-viewer[data-loaded]", timeout=30_000)
+            assert page.get_attribute("#mesh-viewer", "data-loaded") == "true", errors
+            shot = page.locator("#mesh-canvas").screenshot()
+            flagged = page.locator("#mosaic-meshes tr.flagged").inner_text()
+            browser.close()
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)
+    assert not errors, errors
+    assert "LOW CONFIDENCE" in flagged
+    pixels = cv2.imdecode(np.frombuffer(shot, np.uint8), cv2.IMREAD_GRAYSCALE).astype(float)
+    drawn = np.abs(pixels - 0x20) > 3  # the viewer's background is 0x202020
+    print(f"\nmosaic viewer: {drawn.mean():.1%} of the canvas drawn")
+    assert drawn.mean() > 0.2
