@@ -28,7 +28,7 @@ from mitk_ops.camera import CAHV
 from mitk_ops.errors import BadInputError
 
 # Bump when the results change for the same inputs (caches and the catalog key on it).
-ALGORITHM_VERSION = "drape-1.0"
+ALGORITHM_VERSION = "drape-1.1"
 BLEND_BAND = 0.15  # views within 15 % of the finest footprint are blended in
 BORDER_PX = 2.0  # vertices closer than this to an image edge are not textured by it
 FEATHER_PX = 24.0  # a non-best view's weight tapers to zero over this many pixels at its edge
@@ -331,12 +331,18 @@ class DrapeResult:
         return out
 
 
-def _chart_faces(scene: TerrainScene, best_view: np.ndarray, n_views: int) -> np.ndarray:
-    """View of each face: the most common finest view of its vertices (-1: none sees it)."""
+def _chart_faces(scene: TerrainScene, best_view: np.ndarray, visible: np.ndarray) -> np.ndarray:
+    """View of each face: among the views that see all three of its vertices, the most common
+    finest view of them; the most common one if no view sees all three (-1: none sees it).
+
+    A face's UVs are its vertices' pixels in its chart's view: a vertex that view does not see
+    (occluded, off the frame) would take whatever the view sees there instead.
+    """
     views = best_view[scene.faces]
-    counts = np.stack([(views == k).sum(axis=1) for k in range(n_views)], axis=1)
-    chart = np.argmax(counts, axis=1)
-    chart[counts.max(axis=1) == 0] = -1
+    counts = np.stack([(views == k).sum(axis=1) for k in range(visible.shape[1])], axis=1)
+    whole = visible[scene.faces].all(axis=1)
+    chart = np.argmax(counts + 4 * whole, axis=1)
+    chart[(counts.max(axis=1) == 0) & ~whole.any(axis=1)] = -1
     return chart
 
 
@@ -424,7 +430,7 @@ def drape(
     def samples_fn(points, normals):
         return sample_views(points, normals, images, cameras, depths, tolerance)
 
-    chart_of_face = _chart_faces(scene, best_view, len(images))
+    chart_of_face = _chart_faces(scene, best_view, samples.visible)
     charts, crops, sizes = [], [], []
     for k in range(len(images)):
         mine = chart_of_face == k

@@ -227,12 +227,12 @@ def test_mi_images_are_draped_on_the_terrain_against_truth(draped):
     assert draped["seen"].mean() > 0.3
     error = draped["error"]
     assert np.median(error) <= 0.01 and np.percentile(error, 95) <= 0.02
+    assert np.sqrt(np.mean(error ** 2)) <= 0.02
 
 
-@pytest.mark.xfail(strict=True, reason="the GLB's atlas gives ~2 % of the vertices seen by "
-                   "their chart's view the texture of a neighbour (chart edges, occlusion "
-                   "boundaries): RMS 2.6 %, max 53 % of the DN range (seed 3); the vertex "
-                   "colours themselves are within 0.2 % RMS, 1.1 % max")
+@pytest.mark.xfail(strict=True, reason="7 of the 3399 vertices, at the foot of the boulder "
+                   "where no view sees the ground, take their texture from next to NaN atlas "
+                   "pixels: max 53 % of the DN range (seed 3; p95 0.64 %); the vertex colours "
+                   "themselves are within 0.2 % RMS, 1.1 % max")
 def test_draped_glb_texture_within_2_percent_everywhere(draped):
-    error = draped["error"]
-    assert np.sqrt(np.mean(error ** 2)) <= 0.02 and error.max() <= 0.02
+    assert draped["error"].max() <= 0.02
