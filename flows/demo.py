@@ -24,15 +24,12 @@ from mitk_ops.pds_write import mi_like_camera_model, write_product
 from mitk_ops.simulate import SimulatedStack, simulate_stack
 
 __all__ = ["DEMO_SOLS", "DemoStack", "DemoDownlink", "write_demo_downlink",
-           "write_stereo_pair", "write_stereo_stack", "write_stereo_mosaic",
-           "write_terrain_scene", "PAIRS_SPOT_M", "run_demo"]
+           "write_stereo_pair", "write_stereo_stack", "run_demo"]
 
 #: First sol of each rover in the demo (real mission sols, so names and clocks are real).
 DEMO_SOLS = {"opportunity": 5104, "spirit": 710}
 _ROVERS = ("opportunity", "spirit")
 _SITE, _POSITION = 12, 34
-#: Where the simulated stereo pairs are put in the rover frame (their world origin), m.
-PAIRS_SPOT_M = np.array([0.9, 0.4, 0.2])
 
 
 @dataclass
@@ -257,7 +254,7 @@ def _write_mi_frames(folder: Path, frames, rover: str, sol: int, sequence_id: st
     the models moved to the pairs' spot of the rover frame; their paths, relative."""
     from mitk_ops.camera import CAHV
 
-    spot_m = PAIRS_SPOT_M
+    spot_m = np.array([0.9, 0.4, 0.2])  # the pairs' place in the rover frame
     members = []
     for k, (image, model, seconds) in enumerate(frames):
         rel = f"{rover}/sol{sol:04d}/{_file_name(rover, sol, seconds, sequence_id)}"
@@ -319,102 +316,3 @@ def run_demo(
     state = flow(inbox=str(inbox), store=str(store), return_state=True)
     settle_embedded_run(state)
     return demo, state
-
-
-def write_stereo_mosaic(
-    folder: str | Path,
-    sim: Any = None,
-    *,
-    stations: list[int] | None = None,
-    rover: str = "opportunity",
-    sol: int | None = None,
-    seed: int = 0,
-    overlap: tuple[float, float] = (0.5, 0.25),
-    binning: int = 4,
-    sequence_id: str = "p2952",
-):
-    """Write a simulated 2 x 2 mosaic of MI stereo pairs (`mitk_ops.simulate_stereo.
-    simulate_stereo_mosaic`) as PDS3 products, the arm's camera models in their labels.
-
-    Parameters
-    ----------
-    folder : str or Path
-    sim : SimulatedStereoMosaic, optional
-        Write these pairs (e.g. one pair of a mosaic whose others came earlier); default
-        simulate one from `seed`, `overlap` and `binning`.
-    stations : list of int, optional
-        Which stations to write (default all four); a station's clock is fixed by its index.
-
-    Returns
-    -------
-    members : list of str
-        The files written, relative to `folder`, station by station (left, right).
-    sim : SimulatedStereoMosaic
-        Its world frame is the rover frame minus `PAIRS_SPOT_M`.
-    """
-    from mitk_ops.simulate_stereo import simulate_stereo_mosaic
-
-    folder = Path(folder)
-    sol = DEMO_SOLS[rover] if sol is None else sol
-    if sim is None:
-        sim = simulate_stereo_mosaic(seed=seed, overlap=overlap, binning=binning)
-    stations = list(range(len(sim.pairs))) if stations is None else stations
-    frames = [(image, model, 52000 + 120 * k + 60 * side)
-              for k in stations
-              for side, (image, model) in enumerate(zip(sim.pairs[k], sim.reported_models[k],
-                                                        strict=True))]
-    return _write_mi_frames(folder, frames, rover, sol, sequence_id), sim
-
-
-def write_terrain_scene(
-    folder: str | Path,
-    camera: Any,
-    *,
-    rover: str = "opportunity",
-    sol: int | None = None,
-    seed: int = 0,
-    spacing_mm: float = 1.0,
-    sequence_id: str = "p2953",
-    position: int = _POSITION + 1,
-):
-    """Write a simulated terrain (`mitk_ops.simulate_drape.simulate_drape` where `camera`
-    looks) as a terrain product (``terrain.ply`` + ``terrain.terrain.json``, docs/mosaic.md)
-    and its four MI images as PDS3 products whose labels carry their CAHVOR models, all in
-    the rover frame of (site, `position`).
-
-    Returns
-    -------
-    members : list of str
-        The files written, relative to `folder`: the four images, the mesh, the JSON.
-    sim : SimulatedDrape
-    """
-    import json
-
-    import trimesh
-
-    from mitk_ops.simulate_drape import simulate_drape
-
-    folder = Path(folder)
-    sol = DEMO_SOLS[rover] if sol is None else sol
-    sim = simulate_drape(camera, seed=seed, spacing_mm=spacing_mm)
-    members = []
-    for k, (image, model) in enumerate(zip(sim.images, sim.cameras, strict=True)):
-        seconds = 53000 + 60 * k
-        stem = names.format_filename(rover=rover, camera="MI",
-                                     sclk=names.sclk_in_sol(rover, sol, seconds), site=_SITE,
-                                     position=position, sequence_id=sequence_id)
-        rel = f"{rover}/sol{sol:04d}/{stem}.IMG"
-        record = model.to_record(reference_frame="ROVER_FRAME",
-                                 reference_index=[_SITE, position, k, 0, 0])
-        write_product(folder / rel, np.asarray(image), rover=rover, sol=sol,
-                      sclk=names.sclk_in_sol(rover, sol, seconds), sequence_id=sequence_id,
-                      site=_SITE, position=position, idd_counter=k, camera_model=record)
-        members.append(rel)
-    mesh_rel = f"{rover}/sol{sol:04d}/terrain.ply"
-    (folder / mesh_rel).write_bytes(trimesh.Trimesh(sim.vertices, sim.faces, process=False)
-                                    .export(file_type="ply"))
-    descriptor = {"rover": rover, "sol": sol, "mesh": "terrain.ply", "camera": "NAVCAM",
-                  "reference_frame": "ROVER_FRAME", "reference_index": [_SITE, position]}
-    json_rel = f"{rover}/sol{sol:04d}/terrain.terrain.json"
-    (folder / json_rel).write_text(json.dumps(descriptor, indent=2) + "\n")
-    return members + [mesh_rel, json_rel], sim

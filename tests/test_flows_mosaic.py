@@ -1,10 +1,10 @@
 """The 3-D branch of the downlink flow, part 2: a mosaic of MI stereo pairs registered into one
 mesh mosaic, a pair arriving late joining it, and MI images draped on a terrain mesh.
 
-One simulated scene (`flows.demo.write_stereo_mosaic`, validation seed 7: the mosaic module
-was tuned on seeds 1-2): three pairs of a 2 x 2 mosaic in a first downlink, the fourth with a
-terrain (`flows.demo.write_terrain_scene`, the real MI model of tests/data/mer/, seed 3) in a
-second, the second again. Three flow runs through embedded Prefect, ~1-2 minutes: slow.
+One simulated scene (`mitk_ops.simulate_mosaic_downlink`, validation seed 7: the mosaic
+module was tuned on seeds 1-2): three pairs of a 2 x 2 mosaic in a first downlink, the fourth
+with a terrain (the real MI model of tests/data/mer/, seed 3) in a second, the second again.
+Three flow runs through embedded Prefect, ~2.5 minutes: slow.
 """
 
 from __future__ import annotations
@@ -15,8 +15,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flows.demo import PAIRS_SPOT_M, write_stereo_mosaic, write_terrain_scene
 from flows.downlink import downlink_flow
+from mitk_ops.simulate_mosaic_downlink import (
+    MOSAIC_SPOT_M,
+    write_stereo_mosaic,
+    write_terrain_scene,
+)
 from schemas.pipeline import RunReport
 from store.catalog import Catalog
 from store.layout import StackPaths
@@ -69,7 +73,7 @@ def _mosaic(report, kinds):
 def _store_coords(transform):
     """A 4x4 of the simulator's world made one of the store's (the rover frame)."""
     shift = np.eye(4)
-    shift[:3, 3] = PAIRS_SPOT_M
+    shift[:3, 3] = MOSAIC_SPOT_M
     return shift @ transform @ np.linalg.inv(shift)
 
 

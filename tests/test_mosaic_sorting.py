@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import pytest
 
-from flows.demo import write_stereo_mosaic
 from mitk_ops.pds import read_product
+from mitk_ops.simulate_mosaic_downlink import write_stereo_mosaic
 from mitk_ops.stacks import MOSAIC_SUFFIX, join_stored_stacks, scan_downlink
 
 
@@ -56,8 +56,8 @@ def test_images_at_other_standoffs_are_not_paired(tmp_path):
     positions) overlap but are no stereo pairs: they stay one mosaic of singles."""
     from pathlib import Path
 
-    from flows.demo import write_terrain_scene
     from mitk_ops.camera import from_record
+    from mitk_ops.simulate_mosaic_downlink import write_terrain_scene
 
     mi = Path(__file__).parent / "data" / "mer" / "1m581290805ilfd2fcp2907m2m1.img"
     _, record = read_product(mi)
