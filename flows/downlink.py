@@ -287,10 +287,9 @@ def run_mosaics_and_terrains(
                          f" at {outcome.failed_step}" if outcome.failed_step else "",
                          outcome.error)
         outcomes.append(outcome)
-        if job.kind == "mosaic":
-            for reason in outcome.flagged_images.values():
-                notes.append(f"mosaic {job.stack_id}: LOW CONFIDENCE {reason}")
-                logger.warning("mosaic %s: LOW CONFIDENCE %s", job.stack_id, reason)
+        for reason in outcome.flagged_meshes.values():
+            notes.append(f"mosaic {job.stack_id}: LOW CONFIDENCE {reason}")
+            logger.warning("mosaic %s: LOW CONFIDENCE %s", job.stack_id, reason)
     return outcomes, notes
 
 
@@ -322,6 +321,12 @@ def summary_markdown(report: RunReport, title: str) -> str:
             for s in flagged
             for index, reason in s.flagged_images.items()
         ]
+        lines.append("")
+    meshes = [s for s in report.stacks if s.flagged_meshes]
+    if meshes:
+        lines += ["## Low-confidence meshes (flagged in their mosaic)", ""]
+        lines += [f"- `{s.stack_id}` mesh {index}: {reason}"
+                  for s in meshes for index, reason in s.flagged_meshes.items()]
         lines.append("")
     if report.failed:
         lines += ["## Failed stacks", ""]

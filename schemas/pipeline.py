@@ -604,6 +604,10 @@ class StackOutcome(_Record):
     flagged_images: dict[int, str] = Field(
         default_factory=dict, description="images left out of the products: index -> reason"
     )
+    flagged_meshes: dict[int, str] = Field(
+        default_factory=dict,
+        description="a mosaic's meshes whose pose is not trusted (kept in the mosaic, "
+        "flagged), or pairs left out of it: index among its pairs -> reason")
     min_confidence: float | None = None
 
 

@@ -187,8 +187,8 @@ def register_mosaic(job: MosaicJob, members: list[MosaicMember], store: StoreSet
 def run_mosaic(job: MosaicJob, store: StoreSettings, force: bool = False) -> StackOutcome:
     """Record the mosaic in the catalog and run its mosaic step (after its pairs' meshes).
 
-    The outcome's ``flagged_images`` are the meshes (by index in `job.members`) whose pose is
-    not trusted, with their flags.
+    The outcome's ``flagged_meshes`` are the meshes (by index in `job.members`) whose pose is
+    not trusted, with their flags, and the pairs left out.
     """
     catalog = open_catalog(store)
     catalog.upsert_stack(job.stack_id, rover=job.rover, sol=job.sol,
@@ -199,10 +199,10 @@ def run_mosaic(job: MosaicJob, store: StoreSettings, force: bool = False) -> Sta
         products: MosaicProducts = steps.run("mosaic", register_mosaic, job=job,
                                              members=members, store=store, missing=missing)
         outcome = steps.outcome
-        outcome.flagged_images = {
+        outcome.flagged_meshes = {
             job.members.index(p.stack_id): f"mesh of pair {p.stack_id}: " + "; ".join(p.flags)
             for p in products.flagged}
-        outcome.flagged_images.update({
+        outcome.flagged_meshes.update({
             job.members.index(k): f"pair {k} left out: {v}" for k, v in products.missing.items()})
         outcome.min_confidence = min(p.confidence for p in products.meshes)
 

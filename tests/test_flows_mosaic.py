@@ -117,10 +117,16 @@ def test_three_pairs_make_a_mosaic_with_poses_near_the_truth(mosaic_runs):
         assert not entry["reliable"] or error < 5 * entry["uncertainty_um"] + 3
         assert entry["reliable"] == (not entry["flags"])
     # a flagged mesh is in the report, never silent
+    from flows.downlink import summary_markdown
+
+    summary = summary_markdown(report, "test")
     for index, entry in enumerate(poses["meshes"]):
         if not entry["reliable"]:
-            assert index in mosaic.flagged_images
-            assert any(entry["stack_id"] in note for note in report.notes)
+            assert index in mosaic.flagged_meshes
+            assert any(entry["stack_id"] in note and "LOW CONFIDENCE" in note
+                       for note in report.notes)
+            assert f"`{mosaic.stack_id}` mesh {index}: mesh of pair {entry['stack_id']}" in summary
+    assert not mosaic.flagged_images  # no image is left out of a mosaic
 
 
 def test_products_have_provenance_and_catalog_status(mosaic_runs):

@@ -297,6 +297,8 @@ def _print_report_body(report: Any, *, unchanged: bool = False) -> None:
             )
             for index, reason in s.flagged_images.items():
                 print(f"    FLAGGED image {index} left out of the products: {reason}")
+            for index, reason in s.flagged_meshes.items():
+                print(f"    LOW CONFIDENCE mesh {index} (flagged in the mosaic): {reason}")
         else:
             print(
                 f"  FAILED  {s.rover} sol {s.sol}  {s.stack_id}  at "
