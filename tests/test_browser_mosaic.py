@@ -5,7 +5,9 @@ CONFIDENCE (a store written as the mosaic and drape steps write it)."""
 from __future__ import annotations
 
 import html
+import json
 import re
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +15,6 @@ import pytest
 
 from browser.app import create_app
 from mitk_ops import mesh as meshing
-from mitk_ops import mosaic as mo
 from mitk_ops.camera import CAHV
 from schemas.provenance import Provenance
 from store.atomic import encode_json
@@ -26,17 +27,40 @@ PAIRS = ["opportunity-sol5104-mi-p2952-1", "opportunity-sol5104-mi-p2952-2"]
 MOSAIC = "opportunity-sol5104-mi-p2952-1-mosaic"
 TERRAIN = "opportunity-sol5104-terrain-site"
 
-pytestmark = pytest.mark.slow  # the store's meshes take Open3D's import, seconds
 
 
-def _store(root):
+def _triangle_glb() -> bytes:
+    """The smallest valid GLB: one triangle 70 mm in front of the camera (no trimesh import)."""
+    points = np.array([[0, 0, 0.07], [0.01, 0, 0.07], [0, 0.01, 0.07]], np.float32)
+    document = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}],
+                "nodes": [{"mesh": 0}], "meshes": [{"primitives": [{"attributes":
+                                                                    {"POSITION": 0}}]}],
+                "buffers": [{"byteLength": 36}],
+                "bufferViews": [{"buffer": 0, "byteOffset": 0, "byteLength": 36}],
+                "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3,
+                               "type": "VEC3", "min": points.min(axis=0).tolist(),
+                               "max": points.max(axis=0).tolist()}]}
+    text = json.dumps(document).encode()
+    text += b" " * (-len(text) % 4)
+    chunks = (struct.pack("<II", len(text), 0x4E4F534A) + text
+              + struct.pack("<II", 36, 0x004E4942) + points.tobytes())
+    return struct.pack("<III", 0x46546C67, 2, 12 + len(chunks)) + chunks
+
+
+def _store(root, real_meshes: bool = False):
+    """A store as the mosaic and drape steps leave it; `real_meshes`: a 62 x 62 px patch of
+    relief for each pair (trimesh), else one triangle."""
     camera = CAHV.from_pinhole([0, 0, 0], np.eye(3), 400.0, 400.0, 31.5, 31.5)
-    ys, xs = np.mgrid[0:64, 0:64].astype(float)
-    origins, rays = camera.backproject(np.column_stack([xs.ravel(), ys.ravel()]))
-    xyz = (origins + rays * (0.07 / rays[:, 2])[:, None]).reshape(64, 64, 3)
-    texture = np.full((64, 64), 128, np.uint8)
-    mesh = meshing.mesh_from_xyz(xyz.astype(np.float32), texture, camera, target_triangles=500)
-    glb = meshing.export_files(mesh)["mesh.glb"]
+    if real_meshes:
+        import trimesh
+
+        ys, xs = np.mgrid[0:32, 0:32].astype(float)
+        origins, rays = camera.backproject(np.column_stack([xs.ravel(), ys.ravel()]) * 2)
+        xyz = (origins + rays * (0.07 / rays[:, 2])[:, None]).reshape(32, 32, 3)
+        vertices, faces, _ = meshing.grid_triangles(xyz)
+        glb = trimesh.Trimesh(vertices, faces, process=False).export(file_type="glb")
+    else:
+        glb = _triangle_glb()
     catalog = Catalog(root)
     provenance = Provenance(algorithm_version="test")
     poses = []
@@ -60,9 +84,14 @@ def _store(root):
     store_product(paths, "mosaic/poses.json", encode_json({"fixed": 0, "meshes": poses,
                                                            "pairs": [], "missing": {}}),
                   kind="mosaic_poses", provenance=provenance, step="mosaic", catalog=catalog)
-    loaded = [meshing.load_glb(glb)] * 2
-    store_product(paths, "mosaic/mosaic.glb", mo.mosaic_glb(loaded, [np.eye(4)] * 2, PAIRS),
-                  kind="mosaic_glb", provenance=provenance, step="mosaic", catalog=catalog)
+    if real_meshes:
+        from mitk_ops import mosaic as mo
+
+        mosaic = mo.mosaic_glb([meshing.load_glb(glb)] * 2, [np.eye(4)] * 2, PAIRS)
+    else:
+        mosaic = glb
+    store_product(paths, "mosaic/mosaic.glb", mosaic, kind="mosaic_glb",
+                  provenance=provenance, step="mosaic", catalog=catalog)
     catalog.set_step(MOSAIC, "mosaic", "done")
     catalog.upsert_stack(TERRAIN, rover=ROVER, sol=SOL, n_images=1, members=["a.IMG"],
                          kind="terrain")
@@ -134,6 +163,7 @@ def test_sol_page_lists_the_mosaic_and_terrain(client):
     assert MOSAIC in page.text and TERRAIN in page.text
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path("/usr/bin/chromium").exists(),
                     reason="Debian chromium is not installed at /usr/bin/chromium")
 def test_mosaic_viewer_draws_both_meshes(tmp_path):
@@ -146,7 +176,7 @@ def test_mosaic_viewer_draws_both_meshes(tmp_path):
     import uvicorn
     from playwright.sync_api import sync_playwright
 
-    root = _store(tmp_path / "store")
+    root = _store(tmp_path / "store", real_meshes=True)
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
     server = uvicorn.Server(uvicorn.Config(create_app(root), log_level="warning"))
