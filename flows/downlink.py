@@ -2,8 +2,9 @@
 
 ``downlink_flow(inbox, store)`` reads and sorts the inbox (`tasks.ingest.scan_inbox`), sets
 bad files aside under ``<store>/quarantine/`` with their reasons, and runs every focus stack
-through `tasks.stack.run_stack` on the flow's task runner (threads by default, Dask with
-``--runner``). One failing stack never stops the others; the run ends **Failed** when any
+and stereo pair through `tasks.stack.run_stack` on the flow's task runner (threads by default,
+Dask with ``--runner``), then every mosaic of stereo pairs (`tasks.mosaic`) and terrain
+(`tasks.drape`). One failing stack never stops the others; the run ends **Failed** when any
 stack failed, with every failure in its message, in the logs, in the ``downlink-summary``
 markdown artifact and in the catalog (step ``failed`` with the error).
 
@@ -50,6 +51,7 @@ __all__ = [
     "store_settings",
     "quarantine_files",
     "run_stacks",
+    "run_mosaics_and_terrains",
     "finish_run",
     "summary_markdown",
     "downlink_flow",
@@ -253,6 +255,44 @@ def run_stacks(
     return [outcomes[k] for k in range(total)]
 
 
+def run_mosaics_and_terrains(
+    downlink: Downlink, store: StoreSettings, *, force: bool = False
+) -> tuple[list[StackOutcome], list[str]]:
+    """The 3-D branch after the stereo pairs: register each mosaic of pairs
+    (`tasks.mosaic.run_mosaic`) and drape each terrain (`tasks.drape.run_terrain`).
+
+    Returns
+    -------
+    outcomes : list of StackOutcome
+        Mosaics, then terrains, in the downlink's order.
+    notes : list of str
+        One per mesh of a mosaic whose pose is not trusted (never published silently).
+    """
+    from tasks.drape import run_terrain
+    from tasks.mosaic import run_mosaic
+
+    logger = get_run_logger()
+    jobs = [*downlink.mosaics, *downlink.terrains]
+    futures = [run_mosaic.submit(job, store, force) if job.kind == "mosaic"
+               else run_terrain.submit(job, store, force) for job in jobs]
+    outcomes, notes = [], []
+    for job, future in zip(jobs, futures, strict=True):
+        future.wait()
+        state = future.state
+        if state.is_completed():
+            outcome = future.result()
+        else:
+            outcome = _failed_outcome(job, state, store)
+            logger.error("%s %s failed%s: %s", job.kind, job.stack_id,
+                         f" at {outcome.failed_step}" if outcome.failed_step else "",
+                         outcome.error)
+        outcomes.append(outcome)
+        for reason in outcome.flagged_meshes.values():
+            notes.append(f"mosaic {job.stack_id}: LOW CONFIDENCE {reason}")
+            logger.warning("mosaic %s: LOW CONFIDENCE %s", job.stack_id, reason)
+    return outcomes, notes
+
+
 def summary_markdown(report: RunReport, title: str) -> str:
     """The run's markdown summary: stacks, failures, quarantined and skipped files."""
     lines = [f"# {title}", "", f"**{report.summary_line()}** in {report.wall_s:.1f} s", ""]
@@ -290,6 +330,12 @@ def summary_markdown(report: RunReport, title: str) -> str:
             for s in cautioned
             for index, reason in s.caution_images.items()
         ]
+        lines.append("")
+    meshes = [s for s in report.stacks if s.flagged_meshes]
+    if meshes:
+        lines += ["## Low-confidence meshes (flagged in their mosaic)", ""]
+        lines += [f"- `{s.stack_id}` mesh {index}: {reason}"
+                  for s in meshes for index, reason in s.flagged_meshes.items()]
         lines.append("")
     if report.failed:
         lines += ["## Failed stacks", ""]
@@ -379,8 +425,9 @@ def downlink_flow(
     force : bool
         Recompute every step even if its cached products are intact.
     three_d : bool
-        Run the 3-D branch (stereo pairs through the stereo and mesh steps into
-        ``<stack>/stereo/``); False reports them as skipped.
+        Run the 3-D branch: stereo pairs through the stereo and mesh steps into
+        ``<stack>/stereo/``, then mosaics of pairs through the mosaic step and terrains
+        through the drape step (`run_mosaics_and_terrains`); False reports them as skipped.
 
     Returns
     -------
@@ -400,6 +447,10 @@ def downlink_flow(
     report.stacks = run_stacks(downlink.jobs, settings,
                                PipelineParameters(shadow=shadow, three_d=three_d),
                                force=force, label="downlink")
+    if downlink.mosaics or downlink.terrains:  # the 3-D branch, after the pairs' meshes
+        outcomes, notes = run_mosaics_and_terrains(downlink, settings, force=force)
+        report.stacks += outcomes
+        report.notes += notes
     catalog = open_catalog(settings)
     for rover, sol in downlink.sols:
         catalog.record_sol(rover, sol)

@@ -7,7 +7,9 @@ clocks of Opportunity and Spirit, and a CAHVOR camera model per image whose cent
 along the axis A from image to image (with the simulated arm's lateral and pointing error), as
 the MI's focus stacks do, so that `mitk_ops.stacks` sorts them into focus stacks and reads the
 camera distances from the labels. One product has a corrupted label: it must be quarantined.
-`write_stereo_pair` and `write_stereo_stack` add MI stereo pairs (`mitk_ops.simulate_stereo`).
+`write_stereo_pair` and `write_stereo_stack` add MI stereo pairs (`mitk_ops.simulate_stereo`),
+`write_stereo_mosaic` a 2 x 2 mosaic of pairs, and `write_terrain_scene` a terrain mesh with
+the MI images that look at it (`mitk_ops.simulate_drape`, docs/mosaic.md).
 
 `write_synthetic_downlink` writes small products of random texture in every arrangement the
 sorter must tell apart (focus stacks, singles, stereo pairs, mosaics, Pancam, detached labels,
@@ -16,9 +18,11 @@ plain images) and every kind of bad file, with the truth to check the sorter aga
 
 from __future__ import annotations
 
+import json
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -30,12 +34,15 @@ from mitk_ops.simulate import SimulatedStack, simulate_stack
 
 __all__ = ["DEMO_SOLS", "DemoStack", "DemoDownlink", "write_demo_downlink", "write_stereo_pair",
            "write_stereo_stack", "SyntheticDownlink", "write_synthetic_downlink",
-           "mi_file_name", "corrupt_label"]
+           "write_stereo_mosaic", "write_terrain_scene", "PAIRS_SPOT_M", "mi_file_name",
+           "corrupt_label"]
 
 #: First sol of each rover in the demo (real mission sols, so names and clocks are real).
 DEMO_SOLS = {"opportunity": 5104, "spirit": 710}
 _ROVERS = ("opportunity", "spirit")
 _SITE, _POSITION = 12, 34
+#: Where the simulated stereo pairs' and mosaics' world origin is put in the rover frame, m.
+PAIRS_SPOT_M = np.array([0.9, 0.4, 0.2])
 
 
 @dataclass
@@ -76,9 +83,9 @@ class DemoDownlink:
 
 
 def mi_file_name(rover: str, sol: int, seconds: float, sequence_id: str, *,
-                 filter: str = "2", ext: str = ".IMG") -> str:
+                 filter: str = "2", ext: str = ".IMG", position: int | None = None) -> str:
     """The MER file name of an MI product taken `seconds` into `sol` at the simulated
-    downlinks' site and position.
+    downlinks' site and `position` (default theirs).
 
     Examples
     --------
@@ -90,7 +97,7 @@ def mi_file_name(rover: str, sol: int, seconds: float, sequence_id: str, *,
         camera="MI",
         sclk=names.sclk_in_sol(rover, sol, seconds),
         site=_SITE,
-        position=_POSITION,
+        position=_POSITION if position is None else position,
         sequence_id=sequence_id,
         filter=filter,
     )
@@ -234,7 +241,8 @@ def write_stereo_pair(
     folder = Path(folder)
     sol = DEMO_SOLS[rover] if sol is None else sol
     pair = simulate_stereo_pair(seed=seed, binning=binning)
-    frames = [(pair.left, pair.left_model, 50000), (pair.right, pair.right_model_arm, 50060)]
+    frames = [(pair.left, pair.left_model, 50000, 0),
+              (pair.right, pair.right_model_arm, 50060, 1)]
     return _write_mi_frames(folder, frames, rover, sol, sequence_id), pair
 
 
@@ -267,27 +275,29 @@ def write_stereo_stack(
     sim = simulate_stereo_stack(seed=seed, n_images=n_images, relief_mm=relief_mm,
                                 binning=binning)
     n = len(sim.stack)
-    frames = [(image, model, 50000 + 60 * (n - 1 - k))
+    frames = [(image, model, 50000 + 60 * (n - 1 - k), k)
               for k, (image, model) in enumerate(zip(sim.stack, sim.stack_models, strict=True))]
-    frames.append((sim.pair.right, sim.pair.right_model_arm, 50000 + 60 * n))
+    frames.append((sim.pair.right, sim.pair.right_model_arm, 50000 + 60 * n, n))
     return _write_mi_frames(folder, frames, rover, sol, sequence_id), sim
 
 
-def _write_mi_frames(folder: Path, frames, rover: str, sol: int, sequence_id: str) -> list[str]:
-    """Write (image, CAHV model in the simulator's frame, clock seconds) as PDS3 products with
-    the models moved to the pairs' spot of the rover frame; their paths, relative."""
-    from mitk_ops.camera import CAHV
-
-    spot_m = np.array([0.9, 0.4, 0.2])  # the pairs' place in the rover frame
+def _write_mi_frames(folder: Path, frames, rover: str, sol: int, sequence_id: str, *,
+                     position: int = _POSITION, spot_m=None) -> list[str]:
+    """Write (image, CAHV model in the simulator's frame, clock seconds, arm counter) as PDS3
+    products of (`_SITE`, `position`), the models moved by `spot_m` into the rover frame
+    (default `PAIRS_SPOT_M`); their paths, relative."""
+    spot_m = PAIRS_SPOT_M if spot_m is None else np.asarray(spot_m, float)
     members = []
-    for k, (image, model, seconds) in enumerate(frames):
-        rel = f"{rover}/sol{sol:04d}/{mi_file_name(rover, sol, seconds, sequence_id)}"
-        moved = CAHV(model.C + spot_m, model.A, model.H, model.V)
-        record = moved.to_record(reference_frame="ROVER_FRAME",
-                                 reference_index=[_SITE, _POSITION, k, 0, 0])
+    for image, model, seconds, counter in frames:
+        name = mi_file_name(rover, sol, seconds, sequence_id, position=position)
+        rel = f"{rover}/sol{sol:04d}/{name}"
+        record = model.to_record(reference_frame="ROVER_FRAME",
+                                 reference_index=[_SITE, position, counter, 0, 0])
+        record = record.model_copy(update={"C": (model.C + spot_m).tolist()})
         write_product(folder / rel, np.asarray(image), rover=rover, sol=sol,
                       sclk=names.sclk_in_sol(rover, sol, seconds), sequence_id=sequence_id,
-                      site=_SITE, position=_POSITION, idd_counter=k, camera_model=record)
+                      site=_SITE, position=position, idd_counter=counter,
+                      camera_model=record)
         members.append(rel)
     return members
 
@@ -595,3 +605,98 @@ def write_synthetic_downlink(
     (bad / "README.txt").write_text("notes from the downlink operator\n")
     truth.quarantined["bad/README.txt"] = "not an image"
     return truth
+
+
+def write_stereo_mosaic(
+    folder: str | Path,
+    sim: Any = None,
+    *,
+    stations: list[int] | None = None,
+    rover: str = "opportunity",
+    sol: int = 5104,
+    seed: int = 0,
+    overlap: tuple[float, float] = (0.5, 0.25),
+    binning: int = 4,
+    sequence_id: str = "p2952",
+):
+    """Write a simulated 2 x 2 mosaic of MI stereo pairs as PDS3 products, the arm's camera
+    models in their labels.
+
+    Parameters
+    ----------
+    folder : str or Path
+    sim : SimulatedStereoMosaic, optional
+        Write these pairs (e.g. one pair of a mosaic whose others came earlier); default
+        simulate one from `seed`, `overlap` and `binning`.
+    stations : list of int, optional
+        Which stations to write (default all four); a station's clock is fixed by its index,
+        so pairs written in separate downlinks sort as if they had come together.
+    rover, sol, sequence_id
+        Of the products.
+
+    Returns
+    -------
+    members : list of str
+        The files written, relative to `folder`, station by station (left, right).
+    sim : SimulatedStereoMosaic
+        Its world frame is the rover frame minus `PAIRS_SPOT_M`.
+    """
+    from mitk_ops.simulate_stereo import simulate_stereo_mosaic
+
+    folder = Path(folder)
+    if sim is None:
+        sim = simulate_stereo_mosaic(seed=seed, overlap=overlap, binning=binning)
+    stations = list(range(len(sim.pairs))) if stations is None else stations
+    frames = [(image, model, 52000 + 120 * k + 60 * side, 2 * k + side)
+              for k in stations
+              for side, (image, model) in enumerate(zip(sim.pairs[k], sim.reported_models[k],
+                                                        strict=True))]
+    return _write_mi_frames(folder, frames, rover, sol, sequence_id), sim
+
+
+def write_terrain_scene(
+    folder: str | Path,
+    camera: Any,
+    *,
+    rover: str = "opportunity",
+    sol: int = 5104,
+    seed: int = 0,
+    spacing_mm: float = 1.0,
+    sequence_id: str = "p2953",
+    position: int = _POSITION + 1,
+):
+    """Write a simulated terrain where `camera` looks as a terrain product (``terrain.ply`` +
+    ``terrain.terrain.json``, `mitk_ops.terrain`) and its four MI images as PDS3 products whose
+    labels carry their CAHVOR models, all in the rover frame of (the downlinks' site, `position`).
+
+    Parameters
+    ----------
+    folder : str or Path
+    camera : CAHV family
+        A real MI model (e.g. from a label of tests/data/mer/); its frame is the terrain's.
+    rover, sol, seed, spacing_mm, sequence_id, position
+
+    Returns
+    -------
+    members : list of str
+        The files written, relative to `folder`: the four images, the mesh, the JSON.
+    sim : SimulatedDrape
+    """
+    import trimesh
+
+    from mitk_ops.simulate_drape import simulate_drape
+
+    folder = Path(folder)
+    sim = simulate_drape(camera, seed=seed, spacing_mm=spacing_mm)
+    frames = [(image, model, 53000 + 60 * k, k)
+              for k, (image, model) in enumerate(zip(sim.images, sim.cameras, strict=True))]
+    members = _write_mi_frames(folder, frames, rover, sol, sequence_id, position=position,
+                               spot_m=np.zeros(3))
+    mesh_rel = f"{rover}/sol{sol:04d}/terrain.ply"
+    (folder / mesh_rel).write_bytes(trimesh.Trimesh(sim.vertices, sim.faces, process=False)
+                                    .export(file_type="ply"))
+    descriptor = {"rover": rover, "sol": sol, "mesh": "terrain.ply", "camera": "NAVCAM",
+                  "reference_frame": "ROVER_FRAME", "reference_index": [_SITE, position]}
+    json_rel = f"{rover}/sol{sol:04d}/terrain.terrain.json"
+    (folder / json_rel).write_text(json.dumps(descriptor, indent=2) + "\n")
+    return members + [mesh_rel, json_rel], sim
