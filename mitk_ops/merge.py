@@ -17,11 +17,14 @@ import numpy as np
 from mitk_ops.errors import BadInputError
 from mitk_ops.parallel import map_in_threads
 from mitk_ops.pyramid import sample_through_map
-from mitk_ops.sharpness import sharpness_in_reference
+from mitk_ops.sharpness import log_contrast, sharpness_in_reference
 
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "merge-1.1"
+ALGORITHM_VERSION = "merge-1.2"
+
+# A pixel whose merge weight is below this (the shadow boundary band) has no say in the depth.
+DEPTH_MIN_WEIGHT = 0.1
 
 
 @dataclass
@@ -148,6 +151,8 @@ def focal_section_merge(
     resampled = np.empty((n,) + shape, np.float32)
 
     ceiling = _highlight_ceiling(images[reference_index], highlight_percentile)
+    with_depth = camera_distances_mm is not None and focus_distance_mm is not None
+    contrast = np.empty((n,) + shape, np.float32) if with_depth else None
 
     def contest_entry(i: int) -> None:
         sharp = sharpness_in_reference(
@@ -158,14 +163,21 @@ def focal_section_merge(
             # the same ceiling on the rock for every image: in its own photometry
             ceiling_dn=None if ceiling is None else (ceiling - offsets[i]) / gains[i],
         )
-        if weights_ref is not None and weights_ref[i] is not None:
-            sharp = np.where(sharp >= 0, sharp * weights_ref[i], sharp)
-        seen = sharp >= 0
-        smoothed = cv2.GaussianBlur(np.log1p(np.maximum(sharp, 0)), (0, 0), decision_sigma_px)
-        log_sharpness[i] = np.where(seen, smoothed, -np.inf)
         resampled[i] = resample_to_reference(
             images[i], correspondence_maps[i], gains[i], offsets[i]
         )
+        weights = None if weights_ref is None else weights_ref[i]
+        if contrast is not None:
+            # depth: the focus alone decides, not the light; the weights' dim shadow pixels
+            # take part as they are, only the shadow boundary band is left out
+            contrast[i] = log_contrast(sharp, resampled[i])
+            if weights is not None:
+                contrast[i][weights < DEPTH_MIN_WEIGHT] = -np.inf
+        if weights is not None:
+            sharp = np.where(sharp >= 0, sharp * weights, sharp)
+        seen = sharp >= 0
+        smoothed = cv2.GaussianBlur(np.log1p(np.maximum(sharp, 0)), (0, 0), decision_sigma_px)
+        log_sharpness[i] = np.where(seen, smoothed, -np.inf)
 
     map_in_threads(contest_entry, list(range(n)))
     # pixels the reference alone sees keep the reference
@@ -183,9 +195,9 @@ def focal_section_merge(
     index = np.where(np.isfinite(cleaned_seen), cleaned, index).astype(np.uint8)
     merged = _blend(resampled, index, blend_sigma_px, reference_index)
     depth = depth_confidence = None
-    if camera_distances_mm is not None and focus_distance_mm is not None:
+    if contrast is not None:
         depth, depth_confidence = depth_from_focus(
-            log_sharpness,
+            contrast,
             camera_distances_mm,
             focus_distance_mm,
             reference_index,
@@ -254,7 +266,7 @@ def _blend(resampled: np.ndarray, index: np.ndarray, sigma_px: float, reference_
 
 
 def depth_from_focus(
-    log_sharpness: np.ndarray,
+    focus_measure: np.ndarray,
     camera_distances_mm: list[float],
     focus_distance_mm: float,
     reference_index: int = 0,
@@ -269,9 +281,11 @@ def depth_from_focus(
     A surface point in focus in image k lies `focus_distance_mm` from camera k, i.e. at
     ``d_ref - d_k + focus_distance_mm`` from the reference camera. Per pixel:
 
-    1. each image's log sharpness is averaged over `focus_sigma_px` (the focus curve of one
-       pixel is noise; the relief is smooth on that scale);
-    2. a parabola through the log sharpness of the best image and its stack neighbours
+    1. each image's focus measure (a log contrast, `mitk_ops.sharpness.log_contrast`: blind
+       to the light, so that a shadow, vignetting or an exposure change that dims one image
+       of a point does not move its depth) is averaged over `focus_sigma_px` (the focus
+       curve of one pixel is noise; the relief is smooth on that scale);
+    2. a parabola through the focus measure of the best image and its stack neighbours
        gives a fractional stack position (a Gaussian focus curve is a parabola in log), its
        curvature the confidence: how sharply the contest is decided;
     3. positions are averaged over `regularise_sigma_px` with that confidence as weight
@@ -284,15 +298,16 @@ def depth_from_focus(
 
     Parameters
     ----------
-    log_sharpness : (N, H, W) float32
-        Smoothed log sharpness per image (-inf where unseen).
+    focus_measure : (N, H, W) float32
+        Log focus measure per image, e.g. `mitk_ops.sharpness.log_contrast` (-inf where
+        unseen or not to be used).
     camera_distances_mm : list of float, length N
     focus_distance_mm : float
     reference_index : int
     focus_sigma_px, regularise_sigma_px : float
         Gaussian sigmas (reference pixels) of steps 1 and 3.
     min_contrast : float
-        Step 4's threshold on the spread of the log sharpness over the stack.
+        Step 4's threshold on the spread of the focus measure over the stack.
     min_reach : float
         Step 4's threshold on the Gaussian-weighted confidence around a pixel.
 
@@ -305,7 +320,7 @@ def depth_from_focus(
     """
     from mitk_ops.parallax import smooth_by_confidence
 
-    n = log_sharpness.shape[0]
+    n = focus_measure.shape[0]
     distances = np.asarray(camera_distances_mm, np.float64)
     if distances.shape != (n,):
         raise BadInputError(f"need {n} camera distances, got {distances.shape}")
@@ -313,10 +328,10 @@ def depth_from_focus(
     # neighbours in focus are neighbours in distance: work far to near whatever the input order
     order = np.argsort(distances)[::-1]
     distances = distances[order]
-    curves = np.empty(log_sharpness.shape, np.float32)
+    curves = np.empty(focus_measure.shape, np.float32)
     for j, i in enumerate(order):
-        seen = np.isfinite(log_sharpness[i]).astype(np.float32)
-        values = np.where(seen > 0, log_sharpness[i], 0.0).astype(np.float32)
+        seen = np.isfinite(focus_measure[i]).astype(np.float32)
+        values = np.where(seen > 0, focus_measure[i], 0.0).astype(np.float32)
         weight = cv2.GaussianBlur(seen, (0, 0), focus_sigma_px)
         mean = cv2.GaussianBlur(values, (0, 0), focus_sigma_px) / np.maximum(weight, 1e-6)
         curves[j] = np.where(seen > 0, mean, -np.inf)

@@ -91,3 +91,58 @@ def sharpness_in_reference(
         image = np.minimum(np.asarray(image, np.float32), np.float32(ceiling_dn))
     variation = local_variation(image, own_sigma) * np.float32(gain * gain)
     return sample_through_map(variation, correspondence_map, unseen=-1.0)
+
+
+def log_contrast(
+    sharpness: np.ndarray,
+    resampled: np.ndarray,
+    *,
+    mean_sigma_px: float = 3.0,
+    floor_dn: float = 1.0,
+    floor_dn2: float = 1.0,
+) -> np.ndarray:
+    """Log of the sharpness over the squared local mean brightness: a focus measure blind to
+    how brightly a point is lit.
+
+    A shadow, vignetting or an exposure change scales the signal by a factor ``a``: the local
+    variation (`sharpness_in_reference`) then scales by ``a^2`` and so does the squared local
+    mean, so their ratio is the texture's local contrast, which only the focus changes. The
+    plain sharpness of a point that one image sees in shadow or in a vignetted corner is a
+    fraction of its neighbours' in the stack whatever the focus; its ratio is not.
+
+    Parameters
+    ----------
+    sharpness : (H, W) float32
+        `sharpness_in_reference` of one image (DN^2, reference units; < 0 where unseen).
+    resampled : (H, W) float32
+        The same image in the reference grid and photometry (DN; NaN where unseen).
+    mean_sigma_px : float
+        Gaussian sigma (reference pixels) of the local mean brightness.
+    floor_dn : float
+        Smallest mean brightness used (DN), so that a black pixel does not divide by zero.
+    floor_dn2 : float
+        Added to the sharpness (DN^2; about the quantisation and read noise's variance): a
+        featureless patch has no contrast in any image, not one that differs by orders of
+        magnitude between images.
+
+    Returns
+    -------
+    log_contrast : (H, W) float32
+        ``log((S + floor_dn2) / mean^2)``; -inf where the image does not see the pixel.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> image = rng.normal(2000, 100, (64, 64)).astype(np.float32)
+    >>> dim = 0.3 * image
+    >>> a = log_contrast(local_variation(image), image)
+    >>> b = log_contrast(local_variation(dim), dim)
+    >>> bool(np.allclose(a[8:-8, 8:-8], b[8:-8, 8:-8], atol=0.01))
+    True
+    """
+    seen = (sharpness >= 0) & np.isfinite(resampled)
+    weight = cv2.GaussianBlur(seen.astype(np.float32), (0, 0), mean_sigma_px)
+    mean = cv2.GaussianBlur(np.where(seen, resampled, 0).astype(np.float32), (0, 0), mean_sigma_px)
+    mean = np.maximum(mean / np.maximum(weight, 1e-6), np.float32(floor_dn))
+    ratio = np.log((np.maximum(sharpness, 0) + np.float32(floor_dn2)) / (mean * mean))
+    return np.where(seen, ratio, -np.inf).astype(np.float32)

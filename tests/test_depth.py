@@ -1,0 +1,127 @@
+"""Depth from focus reads as topography: within a quarter step of the truth, no speckle, NaN
+where nothing is sharp, and blind to the light (no shadow imprint).
+
+The figures are measured on the zoo's *validation* split (`mitk_ops.zoo`) at the MI's full
+resolution; bench/bench_depth.py prints them for both splits.
+"""
+
+import cv2
+import numpy as np
+import pytest
+
+from bench.bench_depth import (
+    depth_figures,
+    imprint_ratios,
+    merge_with_true_maps,
+    shadowed_scenes,
+    simulate_shadowed_stack,
+)
+from mitk_ops.merge import focal_section_merge
+from mitk_ops.process import process_stack
+from mitk_ops.zoo import simulate_zoo_stack, zoo_scenes
+
+# the first rough stacks of the validation split (bench/bench_depth.py reports all 30 scenes)
+N_VALIDATION_SCENES = 12
+
+
+def _blurred_stack(texture, n=5, focus=2):
+    """Images of `texture` in best focus in image `focus`, the others blurred by their
+    distance from it; identity maps; 1 mm steps, 72 mm to 68 mm."""
+    distances = [72.0 - k for k in range(n)]
+    images = [cv2.GaussianBlur(texture, (0, 0), 0.3 + 0.8 * abs(k - focus)) for k in range(n)]
+    size = texture.shape[0]
+    identity = np.stack(np.meshgrid(np.arange(size), np.arange(size)), axis=-1).astype(np.float32)
+    return images, [identity] * n, distances
+
+
+def test_a_dimmed_image_does_not_move_the_depth():
+    # one image of the stack sees a part of the target in shadow (a third of the light) and
+    # another is vignetted: the depth stays where the focus puts it, not where the light is
+    rng = np.random.default_rng(7)
+    texture = cv2.GaussianBlur(rng.normal(2000, 400, (160, 160)).astype(np.float32), (0, 0), 0.7)
+    images, maps, distances = _blurred_stack(texture)
+    kwargs = dict(camera_distances_mm=distances, focus_distance_mm=70.0)
+    plain = focal_section_merge(images, maps, [1.0] * 5, [0.0] * 5, **kwargs)
+    dimmed = [image.copy() for image in images]
+    dimmed[2][:, 80:] *= 0.35  # the sharpest image, in shadow over half the frame
+    ys, xs = np.mgrid[0:160, 0:160]
+    dimmed[1] *= (1.0 - 0.4 * ((xs - 80.0) ** 2 + (ys - 80.0) ** 2) / (2 * 80.0**2)).astype(
+        np.float32
+    )
+    shadowed = focal_section_merge(dimmed, maps, [1.0] * 5, [0.0] * 5, **kwargs)
+    inner = np.s_[20:-20, 20:-20]
+    # the truth is 72 mm everywhere (image 2's focus plane); within 0.1 of the 1 mm step
+    assert np.nanmax(np.abs(plain.depth_mm[inner] - 72.0)) < 0.1
+    assert np.nanmax(np.abs(shadowed.depth_mm[inner] - 72.0)) < 0.1
+    assert np.isfinite(shadowed.depth_mm[inner]).all()
+
+
+def test_the_shadow_boundary_band_has_no_say_in_the_depth():
+    # a hard edge printed into one defocused image (a shadow boundary that the correction
+    # left): with zero weight on its band the depth there is its neighbours'
+    rng = np.random.default_rng(8)
+    texture = cv2.GaussianBlur(rng.normal(2000, 400, (160, 160)).astype(np.float32), (0, 0), 0.7)
+    images, maps, distances = _blurred_stack(texture)
+    images[4] = images[4].copy()
+    images[4][:, 80:] += 1500.0  # a step edge at x = 80 in the most blurred image
+    weights = [None] * 5
+    band = np.ones((160, 160), np.float32)
+    band[:, 72:89] = 0.0
+    weights[4] = band
+    kwargs = dict(camera_distances_mm=distances, focus_distance_mm=70.0)
+    merge = focal_section_merge(images, maps, [1.0] * 5, [0.0] * 5, weights_ref=weights, **kwargs)
+    assert np.nanmax(np.abs(merge.depth_mm[20:-20, 60:100] - 72.0)) < 0.15
+
+
+@pytest.fixture(scope="module")
+def validation_depth():
+    rows = []
+    for scene in zoo_scenes("validation", N_VALIDATION_SCENES * 2):
+        if scene.flat or len(rows) == N_VALIDATION_SCENES:
+            continue
+        stack = simulate_zoo_stack(scene, binning=1)
+        rows.append((scene.name, depth_figures(stack, merge_with_true_maps(stack).depth_mm)))
+    return rows
+
+
+@pytest.mark.slow
+def test_depth_error_on_validation_rough_stacks_is_within_a_quarter_step(validation_depth):
+    medians = [figures["median_step"] for _, figures in validation_depth]
+    assert len(medians) == N_VALIDATION_SCENES
+    assert np.median(medians) <= 0.25, validation_depth
+    # a stack of 1 mm steps inside the +-3 mm depth of field is the hardest: still within 0.4
+    assert max(medians) <= 0.4, validation_depth
+
+
+@pytest.mark.slow
+def test_depth_on_validation_rough_stacks_has_no_speckle_and_is_decided(validation_depth):
+    for name, figures in validation_depth:
+        assert figures["beyond_step"] < 0.01, (name, figures)
+        assert figures["decided"] > 0.9, (name, figures)
+
+
+@pytest.fixture(scope="module")
+def shadowed_validation():
+    rows = []
+    for scene in shadowed_scenes("validation", 4):
+        stack = simulate_shadowed_stack(scene, binning=1)
+        result = process_stack(
+            stack.images,
+            0,
+            camera_distances_mm=stack.camera_distances_mm,
+            focus_distance_mm=stack.focus_distance_mm,
+        )
+        rows.append((scene.name, imprint_ratios(stack, result.merge)))
+    return rows
+
+
+@pytest.mark.slow
+def test_shadowed_stacks_leave_no_imprint_in_the_depth_map(shadowed_validation):
+    ratios = [r["depth_ratio"] for _, r in shadowed_validation]
+    assert max(ratios) <= 1.2, shadowed_validation
+
+
+@pytest.mark.slow
+def test_shadowed_stacks_leave_no_imprint_in_the_winning_image_map(shadowed_validation):
+    ratios = [r["index_ratio"] for _, r in shadowed_validation]
+    assert max(ratios) <= 1.2, shadowed_validation
