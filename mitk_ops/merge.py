@@ -23,8 +23,12 @@ from mitk_ops.sharpness import log_contrast, sharpness_in_reference
 # catalog's "stale" status key on it.
 ALGORITHM_VERSION = "merge-1.2"
 
-# A pixel whose merge weight is below this (the shadow boundary band) has no say in the depth.
-DEPTH_MIN_WEIGHT = 0.1
+# A pixel whose merge weight is below this has no say in the depth: the shadow boundary band
+# (weight 0) always, a corrected shadow (amplified noise, residual error) while at least
+# DEPTH_MIN_IMAGES other images see the pixel lit.
+DEPTH_BAND_WEIGHT = 0.1
+DEPTH_LIT_WEIGHT = 0.9
+DEPTH_MIN_IMAGES = 3
 
 
 @dataclass
@@ -153,6 +157,7 @@ def focal_section_merge(
     ceiling = _highlight_ceiling(images[reference_index], highlight_percentile)
     with_depth = camera_distances_mm is not None and focus_distance_mm is not None
     contrast = np.empty((n,) + shape, np.float32) if with_depth else None
+    shadowed = np.zeros((n,) + shape, bool) if with_depth and weights_ref is not None else None
 
     def contest_entry(i: int) -> None:
         sharp = sharpness_in_reference(
@@ -172,7 +177,8 @@ def focal_section_merge(
             # take part as they are, only the shadow boundary band is left out
             contrast[i] = log_contrast(sharp, resampled[i])
             if weights is not None:
-                contrast[i][weights < DEPTH_MIN_WEIGHT] = -np.inf
+                contrast[i][weights < DEPTH_BAND_WEIGHT] = -np.inf
+                shadowed[i] = weights < DEPTH_LIT_WEIGHT
         if weights is not None:
             sharp = np.where(sharp >= 0, sharp * weights, sharp)
         seen = sharp >= 0
@@ -195,6 +201,8 @@ def focal_section_merge(
     index = np.where(np.isfinite(cleaned_seen), cleaned, index).astype(np.uint8)
     merged = _blend(resampled, index, blend_sigma_px, reference_index)
     depth = depth_confidence = None
+    if shadowed is not None:
+        _leave_out_shadowed(contrast, shadowed)
     if contrast is not None:
         depth, depth_confidence = depth_from_focus(
             contrast,
@@ -213,6 +221,16 @@ def focal_section_merge(
         sharpness_gain=gain,
         depth_confidence=depth_confidence,
     )
+
+
+def _leave_out_shadowed(contrast: np.ndarray, shadowed: np.ndarray) -> None:
+    """Set the focus measure of shadowed pixels to -inf (in place) where at least
+    `DEPTH_MIN_IMAGES` images see the pixel lit; elsewhere (a shadow in most of the stack)
+    the shadowed images keep their say: the measure is blind to the light, only noisier."""
+    lit = np.isfinite(contrast) & ~shadowed
+    enough = np.count_nonzero(lit, axis=0) >= min(DEPTH_MIN_IMAGES, contrast.shape[0])
+    for i in range(contrast.shape[0]):
+        contrast[i][shadowed[i] & enough] = -np.inf
 
 
 def _highlight_ceiling(reference: np.ndarray, percentile: float | None) -> float | None:
@@ -357,7 +375,9 @@ def depth_from_focus(
     else:
         position = k.astype(np.float32)
         with np.errstate(invalid="ignore"):
-            spread = np.nan_to_num(curves.max(axis=0) - curves.min(axis=0), posinf=0.0)
+            spread = np.nan_to_num(
+                curves.max(axis=0) - curves.min(axis=0), posinf=0.0, neginf=0.0
+            )
         strength = spread if n == 2 else np.ones(k.shape, np.float32)
     strength = np.clip(np.nan_to_num(strength, nan=0.0), 0.0, None).astype(np.float32)
     typical = float(np.median(strength[strength > 0])) if np.any(strength > 0) else 1.0
@@ -368,6 +388,7 @@ def depth_from_focus(
             np.max(curves, axis=0) - np.min(np.where(np.isfinite(curves), curves, np.inf), axis=0),
             nan=0.0,
             posinf=0.0,
+            neginf=0.0,  # no image sees the pixel (or may say): no spread, not -3e38
         )
     reach = cv2.GaussianBlur(confidence, (0, 0), regularise_sigma_px)
     spread_near = cv2.GaussianBlur(spread.astype(np.float32), (0, 0), regularise_sigma_px)

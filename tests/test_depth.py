@@ -125,3 +125,26 @@ def test_shadowed_stacks_leave_no_imprint_in_the_depth_map(shadowed_validation):
 def test_shadowed_stacks_leave_no_imprint_in_the_winning_image_map(shadowed_validation):
     ratios = [r["index_ratio"] for _, r in shadowed_validation]
     assert max(ratios) <= 1.2, shadowed_validation
+
+
+def test_a_shadow_in_every_image_keeps_its_depth():
+    # the arm's shadow falls on the same part of the target in every image (corrected, with
+    # the merge's shadow discount as weights): the depth there is still told, not NaN
+    rng = np.random.default_rng(9)
+    texture = cv2.GaussianBlur(rng.normal(2000, 400, (160, 160)).astype(np.float32), (0, 0), 0.7)
+    images, maps, distances = _blurred_stack(texture)
+    discount = np.ones((160, 160), np.float32)
+    discount[:, 60:] = 0.2
+    discount[:, 52:60] = 0.0  # the boundary band
+    merge = focal_section_merge(
+        images,
+        maps,
+        [1.0] * 5,
+        [0.0] * 5,
+        weights_ref=[discount] * 5,
+        camera_distances_mm=distances,
+        focus_distance_mm=70.0,
+    )
+    shade = merge.depth_mm[20:-20, 70:-20]
+    assert np.isfinite(shade).all()
+    assert np.max(np.abs(shade - 72.0)) < 0.1
