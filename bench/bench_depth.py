@@ -119,8 +119,9 @@ def imprint_ratios(stack: SimulatedStack, merge, band_px: float = 12.0) -> dict:
     -------
     dict
         ``depth_ratio``: mean depth error (steps) in `shadow_region` over the mean elsewhere;
-        ``index_ratio``: the same for ``|index - oracle index|`` (images); ``region``: the
-        region's share of the seen pixels.
+        ``index_ratio``: the same for ``|index - oracle index|`` (images); ``depth_in``,
+        ``depth_out``: the two mean depth errors (steps); ``region``: the region's share of
+        the seen pixels.
     """
     seen = seen_by_all(stack)
     region = shadow_region(stack, band_px) & seen
@@ -129,14 +130,17 @@ def imprint_ratios(stack: SimulatedStack, merge, band_px: float = 12.0) -> dict:
     _, oracle_index = oracle_merge(stack)
     index_error = np.abs(merge.index.astype(np.int64) - oracle_index.astype(np.int64))
 
-    def ratio(values, inside, outside):
-        a, b = values[inside], values[outside]
-        a, b = a[np.isfinite(a)], b[np.isfinite(b)]
-        return float(np.mean(a) / max(float(np.mean(b)), 1e-6))
+    def means(values):
+        a, b = values[region], values[elsewhere]
+        return float(np.mean(a[np.isfinite(a)])), float(np.mean(b[np.isfinite(b)]))
 
+    depth_in, depth_out = means(errors)
+    index_in, index_out = means(index_error.astype(np.float64))
     return {
-        "depth_ratio": ratio(errors, region, elsewhere),
-        "index_ratio": ratio(index_error.astype(np.float64), region, elsewhere),
+        "depth_ratio": depth_in / max(depth_out, 1e-6),
+        "index_ratio": index_in / max(index_out, 1e-6),
+        "depth_in": depth_in,
+        "depth_out": depth_out,
         "region": float(region.sum() / max(int(seen.sum()), 1)),
     }
 
@@ -214,7 +218,8 @@ def _shadow_part(args) -> None:
         index.append(ratios["index_ratio"])
         print(
             f"{scene.name:24s} shadowed {stack.parameters['shadow_images']} found {found}  "
-            f"region {ratios['region']:.2f}  depth ratio {ratios['depth_ratio']:.2f}  "
+            f"region {ratios['region']:.2f}  depth ratio {ratios['depth_ratio']:.2f} "
+            f"({ratios['depth_in']:.3f} / {ratios['depth_out']:.3f} step)  "
             f"index ratio {ratios['index_ratio']:.2f}  depth median "
             f"{figures['median_step']:.3f} step",
             flush=True,
