@@ -173,10 +173,10 @@ def focal_section_merge(
         )
         weights = None if weights_ref is None else weights_ref[i]
         if contrast is not None:
-            # depth: the focus alone decides, not the light; the weights' dim shadow pixels
-            # take part as they are, only the shadow boundary band is left out
-            # in the reference's photometry, where every image has the reference's black
-            # level (in their own, the offsets differ by as much as the focus changes S)
+            # depth: the focus alone decides, not the light (the merge's shadow discount is
+            # not applied; shadowed pixels are left out by `_leave_out_shadowed`). In the
+            # reference's photometry, where every image has the reference's black level (in
+            # their own, the offsets differ by as much as the focus changes S)
             contrast[i] = log_contrast(sharp, resampled[i])
             if weights is not None:
                 contrast[i][weights < DEPTH_BAND_WEIGHT] = -np.inf
