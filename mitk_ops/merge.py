@@ -17,11 +17,18 @@ import numpy as np
 from mitk_ops.errors import BadInputError
 from mitk_ops.parallel import map_in_threads
 from mitk_ops.pyramid import sample_through_map
-from mitk_ops.sharpness import sharpness_in_reference
+from mitk_ops.sharpness import log_contrast, sharpness_in_reference
 
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "merge-1.1"
+ALGORITHM_VERSION = "merge-1.2"
+
+# A pixel whose merge weight is below this has no say in the depth: the shadow boundary band
+# (weight 0) always, a corrected shadow (amplified noise, residual error) while at least
+# DEPTH_MIN_IMAGES other images see the pixel lit.
+DEPTH_BAND_WEIGHT = 0.1
+DEPTH_LIT_WEIGHT = 0.9
+DEPTH_MIN_IMAGES = 3
 
 
 @dataclass
@@ -148,6 +155,9 @@ def focal_section_merge(
     resampled = np.empty((n,) + shape, np.float32)
 
     ceiling = _highlight_ceiling(images[reference_index], highlight_percentile)
+    with_depth = camera_distances_mm is not None and focus_distance_mm is not None
+    contrast = np.empty((n,) + shape, np.float32) if with_depth else None
+    shadowed = np.zeros((n,) + shape, bool) if with_depth and weights_ref is not None else None
 
     def contest_entry(i: int) -> None:
         sharp = sharpness_in_reference(
@@ -158,14 +168,24 @@ def focal_section_merge(
             # the same ceiling on the rock for every image: in its own photometry
             ceiling_dn=None if ceiling is None else (ceiling - offsets[i]) / gains[i],
         )
-        if weights_ref is not None and weights_ref[i] is not None:
-            sharp = np.where(sharp >= 0, sharp * weights_ref[i], sharp)
-        seen = sharp >= 0
-        smoothed = cv2.GaussianBlur(np.log1p(np.maximum(sharp, 0)), (0, 0), decision_sigma_px)
-        log_sharpness[i] = np.where(seen, smoothed, -np.inf)
         resampled[i] = resample_to_reference(
             images[i], correspondence_maps[i], gains[i], offsets[i]
         )
+        weights = None if weights_ref is None else weights_ref[i]
+        if contrast is not None:
+            # depth: the focus alone decides, not the light (the merge's shadow discount is
+            # not applied; shadowed pixels are left out by `_leave_out_shadowed`). In the
+            # reference's photometry, where every image has the reference's black level (in
+            # their own, the offsets differ by as much as the focus changes S)
+            contrast[i] = log_contrast(sharp, resampled[i])
+            if weights is not None:
+                contrast[i][weights < DEPTH_BAND_WEIGHT] = -np.inf
+                shadowed[i] = weights < DEPTH_LIT_WEIGHT
+        if weights is not None:
+            sharp = np.where(sharp >= 0, sharp * weights, sharp)
+        seen = sharp >= 0
+        smoothed = cv2.GaussianBlur(np.log1p(np.maximum(sharp, 0)), (0, 0), decision_sigma_px)
+        log_sharpness[i] = np.where(seen, smoothed, -np.inf)
 
     map_in_threads(contest_entry, list(range(n)))
     # pixels the reference alone sees keep the reference
@@ -183,9 +203,11 @@ def focal_section_merge(
     index = np.where(np.isfinite(cleaned_seen), cleaned, index).astype(np.uint8)
     merged = _blend(resampled, index, blend_sigma_px, reference_index)
     depth = depth_confidence = None
-    if camera_distances_mm is not None and focus_distance_mm is not None:
+    if shadowed is not None:
+        _leave_out_shadowed(contrast, shadowed)
+    if contrast is not None:
         depth, depth_confidence = depth_from_focus(
-            log_sharpness,
+            contrast,
             camera_distances_mm,
             focus_distance_mm,
             reference_index,
@@ -201,6 +223,16 @@ def focal_section_merge(
         sharpness_gain=gain,
         depth_confidence=depth_confidence,
     )
+
+
+def _leave_out_shadowed(contrast: np.ndarray, shadowed: np.ndarray) -> None:
+    """Set the focus measure of shadowed pixels to -inf (in place) where at least
+    `DEPTH_MIN_IMAGES` images see the pixel lit; elsewhere (a shadow in most of the stack)
+    the shadowed images keep their say: the measure is blind to the light, only noisier."""
+    lit = np.isfinite(contrast) & ~shadowed
+    enough = np.count_nonzero(lit, axis=0) >= min(DEPTH_MIN_IMAGES, contrast.shape[0])
+    for i in range(contrast.shape[0]):
+        contrast[i][shadowed[i] & enough] = -np.inf
 
 
 def _highlight_ceiling(reference: np.ndarray, percentile: float | None) -> float | None:
@@ -254,7 +286,7 @@ def _blend(resampled: np.ndarray, index: np.ndarray, sigma_px: float, reference_
 
 
 def depth_from_focus(
-    log_sharpness: np.ndarray,
+    focus_measure: np.ndarray,
     camera_distances_mm: list[float],
     focus_distance_mm: float,
     reference_index: int = 0,
@@ -269,9 +301,11 @@ def depth_from_focus(
     A surface point in focus in image k lies `focus_distance_mm` from camera k, i.e. at
     ``d_ref - d_k + focus_distance_mm`` from the reference camera. Per pixel:
 
-    1. each image's log sharpness is averaged over `focus_sigma_px` (the focus curve of one
-       pixel is noise; the relief is smooth on that scale);
-    2. a parabola through the log sharpness of the best image and its stack neighbours
+    1. each image's focus measure (a log contrast, `mitk_ops.sharpness.log_contrast`: blind
+       to the light, so that a shadow, vignetting or an exposure change that dims one image
+       of a point does not move its depth) is averaged over `focus_sigma_px` (the focus
+       curve of one pixel is noise; the relief is smooth on that scale);
+    2. a parabola through the focus measure of the best image and its stack neighbours
        gives a fractional stack position (a Gaussian focus curve is a parabola in log), its
        curvature the confidence: how sharply the contest is decided;
     3. positions are averaged over `regularise_sigma_px` with that confidence as weight
@@ -284,15 +318,16 @@ def depth_from_focus(
 
     Parameters
     ----------
-    log_sharpness : (N, H, W) float32
-        Smoothed log sharpness per image (-inf where unseen).
+    focus_measure : (N, H, W) float32
+        Log focus measure per image, e.g. `mitk_ops.sharpness.log_contrast` (-inf where
+        unseen or not to be used).
     camera_distances_mm : list of float, length N
     focus_distance_mm : float
     reference_index : int
     focus_sigma_px, regularise_sigma_px : float
         Gaussian sigmas (reference pixels) of steps 1 and 3.
     min_contrast : float
-        Step 4's threshold on the spread of the log sharpness over the stack.
+        Step 4's threshold on the spread of the focus measure over the stack.
     min_reach : float
         Step 4's threshold on the Gaussian-weighted confidence around a pixel.
 
@@ -305,7 +340,7 @@ def depth_from_focus(
     """
     from mitk_ops.parallax import smooth_by_confidence
 
-    n = log_sharpness.shape[0]
+    n = focus_measure.shape[0]
     distances = np.asarray(camera_distances_mm, np.float64)
     if distances.shape != (n,):
         raise BadInputError(f"need {n} camera distances, got {distances.shape}")
@@ -313,10 +348,10 @@ def depth_from_focus(
     # neighbours in focus are neighbours in distance: work far to near whatever the input order
     order = np.argsort(distances)[::-1]
     distances = distances[order]
-    curves = np.empty(log_sharpness.shape, np.float32)
+    curves = np.empty(focus_measure.shape, np.float32)
     for j, i in enumerate(order):
-        seen = np.isfinite(log_sharpness[i]).astype(np.float32)
-        values = np.where(seen > 0, log_sharpness[i], 0.0).astype(np.float32)
+        seen = np.isfinite(focus_measure[i]).astype(np.float32)
+        values = np.where(seen > 0, focus_measure[i], 0.0).astype(np.float32)
         weight = cv2.GaussianBlur(seen, (0, 0), focus_sigma_px)
         mean = cv2.GaussianBlur(values, (0, 0), focus_sigma_px) / np.maximum(weight, 1e-6)
         curves[j] = np.where(seen > 0, mean, -np.inf)
@@ -342,7 +377,9 @@ def depth_from_focus(
     else:
         position = k.astype(np.float32)
         with np.errstate(invalid="ignore"):
-            spread = np.nan_to_num(curves.max(axis=0) - curves.min(axis=0), posinf=0.0)
+            spread = np.nan_to_num(
+                curves.max(axis=0) - curves.min(axis=0), posinf=0.0, neginf=0.0
+            )
         strength = spread if n == 2 else np.ones(k.shape, np.float32)
     strength = np.clip(np.nan_to_num(strength, nan=0.0), 0.0, None).astype(np.float32)
     typical = float(np.median(strength[strength > 0])) if np.any(strength > 0) else 1.0
@@ -353,6 +390,7 @@ def depth_from_focus(
             np.max(curves, axis=0) - np.min(np.where(np.isfinite(curves), curves, np.inf), axis=0),
             nan=0.0,
             posinf=0.0,
+            neginf=0.0,  # no image sees the pixel (or may say): no spread, not -3e38
         )
     reach = cv2.GaussianBlur(confidence, (0, 0), regularise_sigma_px)
     spread_near = cv2.GaussianBlur(spread.astype(np.float32), (0, 0), regularise_sigma_px)
