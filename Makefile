@@ -15,13 +15,17 @@ install: $(BIN)/mitk
 demo: install
 	$(BIN)/mitk demo --store mitk-demo-store
 
+# pytest-xdist: one worker per core (at most 4: each full-size worker peaks near 1.7 GB); a
+# module's tests stay on one worker, so its module-scoped fixtures are computed once
+PYTEST_PARALLEL := -n auto --maxprocesses 4 --dist loadscope
+
 test: install
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(PYTEST_PARALLEL)
 
 test-fast: install
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q $(PYTEST_PARALLEL) -m "not slow"
 
 bench: install
 	$(BIN)/python bench/bench_cli.py

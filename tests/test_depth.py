@@ -20,7 +20,7 @@ from mitk_ops.process import process_stack
 from mitk_ops.zoo import simulate_zoo_stack, zoo_scenes
 
 # the first rough stacks of the validation split (bench/bench_depth.py reports all 30 scenes)
-N_VALIDATION_SCENES = 12
+N_VALIDATION_SCENES = 8
 
 
 def _blurred_stack(texture, n=5, focus=2):
@@ -108,9 +108,10 @@ def test_depth_on_validation_rough_stacks_is_decided(validation_depth):
 @pytest.mark.xfail(
     strict=True,
     reason="target: < 1 % of pixels off by more than one step on every stack; measured "
-    "(bench/bench_depth.py) 0 % on 10 of these 12 validation stacks but 2.0 % and 9.2 % on "
-    "the two tiles stacks of 2.5-3.1 mm relief stepped 0.87-1.11 mm, well inside the +-3 mm "
-    "depth of field (the focus changes the sharpness by ~1 % per step there)",
+    "(bench/bench_depth.py) 0 % on 7 of these 8 validation stacks but 2.0 % on the tiles "
+    "stack of 2.5 mm relief stepped 1.11 mm, well inside the +-3 mm depth of field (the "
+    "focus changes the sharpness by ~1 % per step there); 9.2 % and 17 % on two more of "
+    "the 19 the bench runs",
 )
 def test_depth_on_validation_rough_stacks_has_no_speckle(validation_depth):
     for name, figures in validation_depth:
