@@ -21,7 +21,6 @@ from mitk_ops.files import sha256_file
 from schemas.pipeline import (
     DrapeImage,
     DrapeProducts,
-    SourceFile,
     StackOutcome,
     StoreSettings,
     TerrainJob,
@@ -41,21 +40,10 @@ from tasks.common import (
     step_task,
     task_logger,
 )
+from tasks.ingest import source_file
 from tasks.stack import run_locked
 
 __all__ = ["terrain_jobs", "drape_terrain", "run_terrain"]
-
-
-def _source(record: ProductRecord, name: str) -> SourceFile:
-    detached = record.label_path != record.path
-    return SourceFile(name=name, path=str(Path(record.path).resolve()), sha256=record.sha256,
-                      label_path=str(Path(record.label_path).resolve()) if detached else None,
-                      label_sha256=record.label_sha256 if detached else None,
-                      product_id=record.product_id, sclk=record.sclk)
-
-
-def _plain_source(path: Path) -> SourceFile:
-    return SourceFile(name=path.name, path=str(path.resolve()), sha256=sha256_file(path))
 
 
 def terrain_jobs(
@@ -93,11 +81,12 @@ def terrain_jobs(
                     and model is not None and record.sha256 not in seen
                     and frame_key(model.reference_frame, model.reference_index) == terrain.frame):
                 seen[record.sha256] = record
-        members = [_source(r, f"{k:02d}_{Path(r.path).name}")
+        members = [source_file(f"{k:02d}_{Path(r.path).name}", r.path, r)
                    for k, r in enumerate(seen.values())]
         jobs.append(TerrainJob(stack_id=terrain.terrain_id, rover=terrain.rover,
-                               sol=terrain.sol, descriptor=_plain_source(path),
-                               mesh=_plain_source(terrain.mesh), frame=terrain.frame,
+                               sol=terrain.sol, descriptor=source_file(path.name, path),
+                               mesh=source_file(Path(terrain.mesh).name, terrain.mesh),
+                               frame=terrain.frame,
                                camera=terrain.camera, members=members, source=str(folder)))
     return jobs, quarantine
 

@@ -29,7 +29,7 @@ from schemas.pipeline import (
     StackJob,
     StoreSettings,
 )
-from schemas.products import StackRecord
+from schemas.products import ProductRecord, StackRecord
 from schemas.provenance import InputRef, Provenance
 from store.atomic import encode_json, sha256_bytes
 from store.layout import StackPaths, held_dir, held_images
@@ -71,28 +71,29 @@ def _member_names(paths: list[str]) -> list[str]:
     return [f"{k:02d}_{name}" for k, name in enumerate(names)]
 
 
+def source_file(name: str, path: str | Path, record: ProductRecord | None = None) -> SourceFile:
+    """A member's `SourceFile`: from its parsed product `record` (its hash, and its detached
+    label's) when there is one, else hashed from `path` (a plain image or a mesh)."""
+    if record is None:
+        return SourceFile(name=name, path=str(Path(path).resolve()), sha256=sha256_file(path))
+    detached = record.label_path != record.path
+    return SourceFile(
+        name=name,
+        path=str(Path(record.path).resolve()),
+        sha256=record.sha256,
+        label_path=str(Path(record.label_path).resolve()) if detached else None,
+        label_sha256=record.label_sha256 if detached else None,
+        product_id=record.product_id,
+        sclk=record.sclk,
+    )
+
+
 def _source_files(stack: StackRecord) -> list[SourceFile]:
     names = _member_names(stack.members)
-    out = []
-    for k, (name, member) in enumerate(zip(names, stack.members, strict=True)):
-        record = stack.records[k] if k < len(stack.records) else None
-        if record is None:
-            out.append(SourceFile(name=name, path=str(Path(member).resolve()),
-                                  sha256=sha256_file(member)))
-            continue
-        detached = record.label_path != record.path
-        out.append(
-            SourceFile(
-                name=name,
-                path=str(Path(record.path).resolve()),
-                sha256=record.sha256,
-                label_path=str(Path(record.label_path).resolve()) if detached else None,
-                label_sha256=record.label_sha256 if detached else None,
-                product_id=record.product_id,
-                sclk=record.sclk,
-            )
-        )
-    return out
+    return [
+        source_file(name, member, stack.records[k] if k < len(stack.records) else None)
+        for k, (name, member) in enumerate(zip(names, stack.members, strict=True))
+    ]
 
 
 def jobs_from_stacks(
