@@ -28,7 +28,7 @@ from mitk_ops.camera import CAHV
 from mitk_ops.errors import BadInputError
 
 # Bump when the results change for the same inputs (caches and the catalog key on it).
-ALGORITHM_VERSION = "drape-1.1"
+ALGORITHM_VERSION = "drape-1.2"
 BLEND_BAND = 0.15  # views within 15 % of the finest footprint are blended in
 BORDER_PX = 2.0  # vertices closer than this to an image edge are not textured by it
 FEATHER_PX = 24.0  # a non-best view's weight tapers to zero over this many pixels at its edge
@@ -481,14 +481,53 @@ def drape(
                        uv_faces=uv_faces, charts=charts)
 
 
+def fill_chart_holes(atlas: np.ndarray, charts: Sequence[dict]) -> np.ndarray:
+    """The atlas with every NaN pixel of a chart set to its nearest seen pixel of that chart.
+
+    A vertex's UV may fall next to a chart pixel whose ray met no surface (the foot of an
+    occluder, a chart's edge): bilinear sampling would mix in the texture's blank value. The
+    fill stays within each chart, so no view's texture bleeds into another's; outside the
+    charts (the blank chart of unseen faces) the atlas stays NaN.
+
+    Parameters
+    ----------
+    atlas : (H, W) float array
+        DN, NaN where nothing (`DrapeResult.atlas`).
+    charts : sequence of dict
+        `DrapeResult.charts` (``offset``, ``size``).
+
+    Returns
+    -------
+    (H, W) float32 ndarray
+
+    Examples
+    --------
+    >>> atlas = np.array([[1.0, np.nan, 3.0, np.nan]], np.float32)
+    >>> fill_chart_holes(atlas, [{"offset": [0, 0], "size": [3, 1]}]).tolist()
+    [[1.0, 1.0, 3.0, nan]]
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    filled = np.array(atlas, np.float32)
+    for chart in charts:
+        (ox, oy), (w, h) = chart["offset"], chart["size"]
+        tile = filled[oy:oy + h, ox:ox + w]
+        holes = np.isnan(tile)
+        if holes.any() and not holes.all():
+            _, (iy, ix) = distance_transform_edt(holes, return_indices=True)
+            tile[holes] = tile[iy[holes], ix[holes]]
+    return filled
+
+
 def export_glb(result: DrapeResult, limits: tuple[float, float]) -> bytes:
-    """The draped terrain as GLB bytes (texture: the atlas stretched to 8 bits by `limits`)."""
+    """The draped terrain as GLB bytes (texture: the atlas, its charts' holes filled
+    (`fill_chart_holes`), stretched to 8 bits by `limits`)."""
     import trimesh
     from PIL import Image
 
     from mitk_ops.stereo import stretch_to_uint8
 
-    texture = stretch_to_uint8(result.atlas, limits)
+    texture = stretch_to_uint8(fill_chart_holes(result.atlas, result.charts), limits)
     visual = trimesh.visual.TextureVisuals(uv=result.uv,
                                            image=Image.fromarray(texture).convert("RGB"))
     mesh = trimesh.Trimesh(vertices=result.uv_vertices, faces=result.uv_faces, visual=visual,
