@@ -293,6 +293,15 @@ def run_mosaics_and_terrains(
     return outcomes, notes
 
 
+#: The summary's sections of what a stack kept with a flag or left out: (title, the
+#: `StackOutcome` field mapping an index to its reason, what the index counts).
+_FLAG_SECTIONS = (
+    ("Flagged images (left out of their stack's products)", "flagged_images", "image"),
+    ("Images merged with a caution (in the products, flagged)", "caution_images", "image"),
+    ("Low-confidence meshes (flagged in their mosaic)", "flagged_meshes", "mesh"),
+)
+
+
 def summary_markdown(report: RunReport, title: str) -> str:
     """The run's markdown summary: stacks, failures, quarantined and skipped files."""
     lines = [f"# {title}", "", f"**{report.summary_line()}** in {report.wall_s:.1f} s", ""]
@@ -313,30 +322,14 @@ def summary_markdown(report: RunReport, title: str) -> str:
                 f"**{s.status}** | {computed} | {gain} | {parallax} | {error} |"
             )
         lines.append("")
-    flagged = [s for s in report.stacks if s.flagged_images]
-    if flagged:
-        lines += ["## Flagged images (left out of their stack's products)", ""]
-        lines += [
-            f"- `{s.stack_id}` image {index}: {reason}"
-            for s in flagged
-            for index, reason in s.flagged_images.items()
+    for title, field, noun in _FLAG_SECTIONS:
+        rows = [
+            f"- `{s.stack_id}` {noun} {index}: {reason}"
+            for s in report.stacks
+            for index, reason in getattr(s, field).items()
         ]
-        lines.append("")
-    cautioned = [s for s in report.stacks if s.caution_images]
-    if cautioned:
-        lines += ["## Images merged with a caution (in the products, flagged)", ""]
-        lines += [
-            f"- `{s.stack_id}` image {index}: {reason}"
-            for s in cautioned
-            for index, reason in s.caution_images.items()
-        ]
-        lines.append("")
-    meshes = [s for s in report.stacks if s.flagged_meshes]
-    if meshes:
-        lines += ["## Low-confidence meshes (flagged in their mosaic)", ""]
-        lines += [f"- `{s.stack_id}` mesh {index}: {reason}"
-                  for s in meshes for index, reason in s.flagged_meshes.items()]
-        lines.append("")
+        if rows:
+            lines += [f"## {title}", "", *rows, ""]
     if report.failed:
         lines += ["## Failed stacks", ""]
         lines += [

@@ -60,6 +60,17 @@ def test_the_run_summary_lists_left_out_and_cautioned_images_apart():
     assert "`mi-5104-p2907` image 1: low texture: predicted 0.020 px" in text[caution:]
 
 
+def test_the_run_summary_lists_a_mosaics_low_confidence_meshes():
+    mosaic = StackOutcome(stack_id="mi-5104-p2952-mosaic", rover="opportunity", sol=5104,
+                          status="done", n_images=4,
+                          flagged_meshes={2: "predicted 9.1 um along the overlap"})
+    report = RunReport(flow="downlink", store="/store", stacks=[mosaic])
+    text = summary_markdown(report, "downlink")
+    section = text.index("## Low-confidence meshes")
+    assert "`mi-5104-p2952-mosaic` mesh 2: predicted 9.1 um along the overlap" in text[section:]
+    assert "## Flagged images" not in text and "merged with a caution" not in text
+
+
 def test_the_cli_report_prints_a_caution_line(capsys):
     print_unchanged(_report())
     out = capsys.readouterr().out
