@@ -49,6 +49,13 @@ _MAX_RATIO_SPREAD = 1.4
 # relief (coarser bands mix in the shading, which a shadow need not dim alike)
 _SCALES_PX = (1.0,)
 _QUANTILES = (25.0, 50.0, 75.0)
+# first-look verdicts that say the two modes may be the texture's, not the light's: worth a
+# look at texture scale (a contrast verdict is about two materials and stays final)
+_TEXTURE_REASONS = ("histogram:", "no lit region", "no dark region", "texture, not")
+# at texture scale the dark side's contrast ratio stays below this: an arm's shadow leaves
+# 0.2-0.6 of the light, while the smooth shading of relief, which a frame smoothed that much
+# also splits into two regions, dims by far less
+_MAX_TEXTURE_LOOK_RATIO = 0.7
 
 
 @dataclass(frozen=True)
@@ -129,6 +136,7 @@ def detect_shadow(
     thick_px: float = 12.0,
     ring_px: tuple[float, float] = (24.0, 80.0),
     smoothing_px: float = 8.0,
+    texture_px: tuple[float, ...] = (16.0, 24.0, 32.0),
 ) -> ShadowDetection:
     """Tell a cast shadow from a bimodal texture (see the module docstring for the tests).
 
@@ -151,6 +159,12 @@ def detect_shadow(
     smoothing_px : float
         Gaussian sigma (full-resolution px) of the second look at a histogram that is not
         bimodal on the binned frame (0: no second look).
+    texture_px : tuple of float
+        Gaussian sigmas (full-resolution px) of the looks at texture scale, in turn, when the
+        first look's modes are the texture's (bimodal grains: no region left once grains are
+        absorbed, a boundary too long, thin regions) or there are none; the first that passes
+        every test is the verdict, and its sigma is ``evidence["texture_px"]`` (empty: no
+        such look).
 
     Returns
     -------
@@ -167,11 +181,12 @@ def detect_shadow(
     coarse = _bin(image, b)
     coarse_valid = None if valid is None else _bin(valid, b) >= 1.0
     coarse_saturated = None if saturated is None else _bin(saturated, b) > 0.5
+    options = dict(
+        image=image, b=b, valid=coarse_valid, saturated=coarse_saturated,
+        smoothness=smoothness, min_region_fraction=min_region_fraction, thick_px=thick_px,
+        ring_px=ring_px,
+    )
     evidence: dict = {}
-
-    def verdict(reason: str, fit=None, mask=None) -> ShadowDetection:
-        return ShadowDetection(not reason, reason, fit, mask, b, evidence)
-
     fit = fit_histogram_mixture(coarse, coarse_valid)
     if not fit.is_bimodal and smoothing_px > 0:
         # texture as coarse as the binned pixels can hide a weak or small shadow's two modes:
@@ -179,22 +194,53 @@ def detect_shadow(
         coarse = cv2.GaussianBlur(coarse, (0, 0), smoothing_px / b)
         fit = fit_histogram_mixture(coarse, coarse_valid)
         evidence["smoothed_px"] = smoothing_px
-    if not fit.is_bimodal:
-        return verdict(f"histogram: {fit.reason}", fit)
-    mask = label_shadow(
-        coarse, fit, smoothness, valid=coarse_valid, saturated=coarse_saturated, binning=1
+    reason, mask, stats = (
+        _look(coarse, fit, **options) if fit.is_bimodal else (f"histogram: {fit.reason}", None, {})
     )
+    evidence.update(stats)
+    if not reason or not reason.startswith(_TEXTURE_REASONS):
+        return ShadowDetection(not reason, reason, fit, mask, b, evidence)
+    # The two modes (or none) were the texture's: grains or joints as large as the binned
+    # pixels. Averaged over more than a grain, a texture's local mean is about constant and a
+    # cast shadow's dimming is what remains, so the frame is looked at again smoothed at
+    # texture scales, coarsest last; each look passes every test above on its own labelling.
+    looks = []
+    for sigma in texture_px:
+        smoothed = cv2.GaussianBlur(_bin(image, b), (0, 0), sigma / b)
+        look_fit = fit_histogram_mixture(smoothed, coarse_valid)
+        if not look_fit.is_bimodal:
+            looks.append({"texture_px": sigma, "reason": f"histogram: {look_fit.reason}"})
+            continue
+        look_reason, look_mask, look_stats = _look(
+            smoothed, look_fit, **options, max_contrast_ratio=_MAX_TEXTURE_LOOK_RATIO
+        )
+        looks.append({"texture_px": sigma, "reason": look_reason, **look_stats})
+        if not look_reason:
+            first = {"reason": reason, **{k: evidence.pop(k) for k in stats}}
+            evidence.update(first_look=first, texture_looks=looks, **look_stats)
+            evidence["texture_px"] = sigma
+            return ShadowDetection(True, "", look_fit, look_mask, b, evidence)
+    evidence["texture_looks"] = looks
+    return ShadowDetection(False, reason, fit, mask, b, evidence)
+
+
+def _look(coarse, fit, *, image, b, valid, saturated, smoothness, min_region_fraction,
+          thick_px, ring_px, max_contrast_ratio=_MAX_CONTRAST_RATIO):
+    """The tests of the module docstring on one binned (and maybe smoothed) frame whose
+    histogram is bimodal: (reason or "", the labelling or None, the measured statistics)."""
+    evidence: dict = {}
+    mask = label_shadow(coarse, fit, smoothness, valid=valid, saturated=saturated, binning=1)
     min_area = int(min_region_fraction * mask.size)
     mask = absorb_small_regions(mask, min_area)
     fraction = float(mask.mean())
     evidence["dark_fraction"] = round(fraction, 4)
     if fraction * mask.size < min_area or (1 - fraction) * mask.size < min_area:
         side = "lit" if fraction > 0.5 else "dark"
-        return verdict(
+        return (
             f"no {side} region of at least {min_region_fraction:.0%} of the frame "
             "once grain-sized regions are absorbed",
-            fit,
             mask,
+            evidence,
         )
 
     sides = _boundary_sides(mask, b, max(image.shape))
@@ -205,27 +251,29 @@ def detect_shadow(
     )
     evidence.update(boundary_frame_sides=round(sides, 2), thick_share=round(thick, 3))
     if sides > _MAX_BOUNDARY_SIDES:
-        return verdict(
+        return (
             f"texture, not a cast shadow: the dark regions' boundary is {sides:.1f} "
             f"frame sides long (a cast shadow's is at most {_MAX_BOUNDARY_SIDES:g})",
-            fit,
             mask,
+            evidence,
         )
     if thick < _MIN_THICK_SHARE:
-        return verdict(
+        return (
             f"texture, not a cast shadow: only {thick:.0%} of the dark or lit area "
             f"is more than {thick_px:g} px from the boundary (thin joints, grains, "
             "veins)",
-            fit,
             mask,
+            evidence,
         )
 
-    usable = np.ones(mask.shape, bool) if coarse_valid is None else coarse_valid
+    usable = np.ones(mask.shape, bool) if valid is None else valid
     shadow_ring = usable & mask & (depth_in >= ring_px[0]) & (depth_in <= ring_px[1])
     lit_ring = usable & ~mask & (depth_out >= ring_px[0]) & (depth_out <= ring_px[1])
     if min(shadow_ring.sum(), lit_ring.sum()) < 50:
-        return verdict(
-            "too little texture beside the boundary to tell a shadow from a texture", fit, mask
+        return (
+            "too little texture beside the boundary to tell a shadow from a texture",
+            mask,
+            evidence,
         )
     ratios = _contrast_ratios(image, b, shadow_ring, lit_ring)
     median_ratio = max(r[1] for r in ratios)
@@ -235,19 +283,19 @@ def detect_shadow(
         contrast_ratio=round(median_ratio, 3),
         ratio_spread=round(spread, 3),
     )
-    if median_ratio >= _MAX_CONTRAST_RATIO:
-        return verdict(
+    if median_ratio >= max_contrast_ratio:
+        return (
             f"a darker material, not a shadow: the dark side has {median_ratio:.2f}x "
-            "the lit side's texture contrast (a shadow dims it)",
-            fit,
+            f"the lit side's texture contrast (a shadow dims it below {max_contrast_ratio:g}x)",
             mask,
+            evidence,
         )
     if spread > _MAX_RATIO_SPREAD:
-        return verdict(
+        return (
             f"a different texture, not a shadow: the dark side's contrast ratio "
             f"varies {spread:.2f}x between quiet and busy texture (a shadow dims "
             "all of it alike)",
-            fit,
             mask,
+            evidence,
         )
-    return verdict("", fit, mask)
+    return "", mask, evidence

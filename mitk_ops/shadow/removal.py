@@ -44,6 +44,17 @@ class ShadowResult:
     params: dict
 
 
+# the fitted matte's shadow overlaps the cut it was fitted from by at least this much (IoU);
+# below it, the outline fit is checked against the band matte
+MIN_CUT_AGREEMENT = 0.8
+
+
+def _overlap(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two masks (1 for two empty masks)."""
+    union = np.count_nonzero(a | b)
+    return float(np.count_nonzero(a & b) / union) if union else 1.0
+
+
 def default_label_binning(shape) -> int:
     """`remove_shadow`'s default `label_shadow` binning for a frame of `shape`: 2 for a full
     MI frame (768 px and more), 1 below."""
@@ -185,7 +196,12 @@ def remove_shadow(
     t0 = time.perf_counter()
     evidence_image = image
     fit = fit_histogram_mixture(image, valid)
-    if not fit.is_bimodal and "smoothed_px" in detection.evidence:
+    if "texture_px" in detection.evidence:
+        # the shadow was told from a bimodal texture only with the texture averaged out: the
+        # labelling sees the same smoothed frame (its modes are the light's, not the grains')
+        evidence_image = cv2.GaussianBlur(image, (0, 0), detection.evidence["texture_px"])
+        fit = fit_histogram_mixture(evidence_image, valid)
+    elif not fit.is_bimodal and "smoothed_px" in detection.evidence:
         # the detection needed a smoothed frame to see the two modes: so does the labelling
         # (the cut only seeds the boundary; the matte is fitted on the image itself)
         evidence_image = cv2.GaussianBlur(image, (0, 0), detection.evidence["smoothed_px"])
@@ -220,6 +236,22 @@ def remove_shadow(
         correction = correct_shadow(
             image, labels, valid=valid, window_px=window_px, matte_method=matte_method
         )
+        agreement = _overlap(correction.matte >= 0.5, labels)
+        if matte_method == "outline" and agreement < MIN_CUT_AGREEMENT:
+            # the outline fit left the cut it started from: on a high-contrast texture (bimodal
+            # grains) its lines can follow the texture's edges; the band matte, which keeps
+            # the cut's shape, is taken instead when it stays closer to the cut
+            band = correct_shadow(image, labels, valid=valid, window_px=window_px,
+                                  matte_method="band")
+            band_agreement = _overlap(band.matte >= 0.5, labels)
+            params["matte_fallback"] = {
+                "outline_cut_iou": round(agreement, 4),
+                "band_cut_iou": round(band_agreement, 4),
+                "used": "band" if band_agreement > agreement else "outline",
+            }
+            if band_agreement > agreement:
+                correction, agreement = band, band_agreement
+        params["labelling"]["matte_cut_iou"] = round(agreement, 4)
     except BadInputError as exc:
         return no_shadow(f"no shadow: {exc.problem}", fit)
     timings["correction"] = time.perf_counter() - t0
