@@ -7,7 +7,7 @@ scripts, notebooks and the ``mitk merge`` command.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -98,6 +98,10 @@ class StackResult:
     used : list of int
         The images the merge used (trusted registrations); the others have NaN maps and
         their reasons in ``registrations[i].flags``.
+    shadow_cautions : dict of int to str
+        Images of the merge with a region dimmed against the stack's other frames that the
+        shadow check did not correct (`mitk_ops.shadow.stack_check.dimmed_regions`): a
+        cast shadow left in the merge, with the measured figures.
     """
 
     registrations: list[Registration]
@@ -106,6 +110,7 @@ class StackResult:
     merge: MergeResult
     shadows: ShadowCompensation | None = None
     used: list[int] | None = None
+    shadow_cautions: dict[int, str] = field(default_factory=dict)
 
     @property
     def excluded(self) -> list[int]:
@@ -125,10 +130,16 @@ class StackResult:
 
     def cautions(self) -> dict[int, str]:
         """Images in the merge whose registration still carries a flag (e.g. a predicted
-        error above the precision target): index -> the flags."""
+        error above the precision target), or with a dimmed region the shadow check left
+        (`shadow_cautions`): index -> the flags."""
         excluded = set(self.excluded)
-        return {i: "; ".join(reg.flags) for i, reg in enumerate(self.registrations)
-                if i not in excluded and reg.flags}
+        out = {}
+        for i, reg in enumerate(self.registrations):
+            flags = [*reg.flags, *([self.shadow_cautions[i]] if i in self.shadow_cautions
+                                   else [])]
+            if i not in excluded and flags:
+                out[i] = "; ".join(flags)
+        return out
 
 
 def homography_maps(
@@ -355,6 +366,7 @@ def process_stack(
     )
     # only trusted registrations go on; an untrustworthy stack stops here with the reasons
     used = trusted_indices(registrations, reference_index, names)
+    shadow_cautions = unfound_shadows(images, registrations, used) if shadow else {}
     parallax_results = None
     if parallax:
         parallax_results = parallax_of_trusted(
@@ -383,7 +395,39 @@ def process_stack(
     )
     if progress is not None:
         progress("merged", 1, 1)
-    return StackResult(registrations, maps, parallax_results, merge, shadows, used)
+    return StackResult(
+        registrations, maps, parallax_results, merge, shadows, used, shadow_cautions
+    )
+
+
+def unfound_shadows(
+    images: list[np.ndarray], registrations: list[Registration], used: list[int]
+) -> dict[int, str]:
+    """Cast shadows the per-image check missed, seen against the stack's other frames.
+
+    Parameters
+    ----------
+    images : list of (H, W) arrays
+        In stack order, shadow-corrected where a shadow was found.
+    registrations : list of Registration
+    used : list of int
+        The trusted images; only they are compared (a failed registration compares nothing).
+
+    Returns
+    -------
+    dict of int to str
+        Image index -> the caution (`DimmedRegion.caution`), for images with a region dimmed
+        against the other frames.
+    """
+    from mitk_ops.shadow.stack_check import dimmed_regions
+
+    found = dimmed_regions(
+        [images[i] for i in used],
+        [registrations[i].homography_ref_to_img for i in used],
+        [registrations[i].gain for i in used],
+        [registrations[i].offset for i in used],
+    )
+    return {i: region.caution() for i, region in zip(used, found, strict=True) if region}
 
 
 def registered_images(
