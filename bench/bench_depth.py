@@ -13,7 +13,9 @@ alone, without the registration's errors).
 
 Part 2, shadowed stacks (`shadowed_scenes`: rough zoo scenes of the split with an arm shadow
 cast on a third of the images, the reference among them for some seeds): through
-`process_stack` with the shadow check, the shadow's imprint: the mean depth error (steps)
+`process_stack` with the shadow check, the images whose shadow was found (corrected) and
+those with a caution for a dimmed region left (`StackResult.shadow_cautions`), and the
+shadow's imprint: the mean depth error (steps)
 inside the shadow and its band (`shadow_region`) over the mean error elsewhere, and the same
 ratio for the winning-image map's distance (in images) from the oracle's. Target <= 1.2 for
 both.
@@ -212,12 +214,14 @@ def _shadow_part(args) -> None:
             focus_distance_mm=stack.focus_distance_mm,
         )
         found = [i for i, r in enumerate(result.shadows.results) if r.has_shadow]
+        cautioned = sorted(result.shadow_cautions)
         ratios = imprint_ratios(stack, result.merge)
         figures = depth_figures(stack, result.merge.depth_mm)
         depth.append(ratios["depth_ratio"])
         index.append(ratios["index_ratio"])
         print(
-            f"{scene.name:24s} shadowed {stack.parameters['shadow_images']} found {found}  "
+            f"{scene.name:24s} shadowed {stack.parameters['shadow_images']} found {found} "
+            f"cautioned {cautioned}  "
             f"region {ratios['region']:.2f}  depth ratio {ratios['depth_ratio']:.2f} "
             f"({ratios['depth_in']:.3f} / {ratios['depth_out']:.3f} step)  "
             f"index ratio {ratios['index_ratio']:.2f}  depth median "

@@ -70,7 +70,9 @@ from mitk_ops.shadow.removal import ShadowResult, default_label_binning, remove_
 #: corners, merges and prunings checked against the image, coarse first on full frames.
 #: 1.3: `detect_shadow` tells cast shadows from bimodal textures first (no false shadows on
 #: grains, joints, veins, darker materials; weak shadows found on a smoothed frame).
-ALGORITHM_VERSION = "shadow-1.3"
+#: 1.4: looks at texture scale find shadows on bimodal grains (labelled on the same smoothed
+#: frame); the band matte replaces an outline fit that leaves the cut.
+ALGORITHM_VERSION = "shadow-1.4"
 
 __all__ = [
     "ALGORITHM_VERSION",

@@ -6,7 +6,7 @@ target's albedo is the same in every frame once registered, and an arm's shadow 
 is absent, from one frame to the next. Averaged over more than a grain (so that focus and
 sub-pixel registration errors, which move texture but not its local mean, cancel), every
 frame registered on the reference is the same field up to the registration's gain and
-offset; a frame whose field is well below the brightest other frame's over a large, thick
+offset; a frame whose field is well below the frames' median over a large, thick
 region has light missing there.
 
 The check runs after registration, on the images the merge will use (shadow-corrected
@@ -36,23 +36,27 @@ class DimmedRegion:
     fraction : float
         The region's share of the reference pixels the frame sees.
     ratio : float
-        The frame's local mean over the brightest other frame's there (median over the region;
+        The frame's local mean over the median of all frames there (median over the region;
         1 = as bright).
     mask : (h, w) bool ndarray
         The region on the reference grid binned by `binning`.
+    compared : (h, w) bool ndarray
+        Where the frame was compared (seen by it and another frame, away from the frames'
+        borders by twice the smoothing).
     binning : int
     """
 
     fraction: float
     ratio: float
     mask: np.ndarray
+    compared: np.ndarray
     binning: int
 
     def caution(self) -> str:
         """The sentence a caller reports."""
         return (
-            f"possible cast shadow left uncorrected: {self.fraction:.0%} of the frame is "
-            f"{self.ratio:.2f}x as bright as in the stack's other frames"
+            f"possible cast shadow left uncorrected: {self.fraction:.0%} of the compared "
+            f"frame is {self.ratio:.2f}x as bright as in the stack's other frames"
         )
 
 
@@ -119,9 +123,9 @@ def dimmed_regions(
     coarse_px : int
         The frames are binned to about this many pixels across.
     max_ratio : float
-        A pixel is dimmed where the frame's local mean is below this fraction of the other
-        frame's (after the frame's overall ratio is divided out; an arm's shadow
-        leaves 0.2-0.5 of the light).
+        A pixel is dimmed where the frame's local mean is below this fraction of the frames'
+        median (after the frame's overall ratio is divided out; an arm's shadow leaves
+        0.2-0.5 of the light).
     min_region_fraction : float
         Smallest dimmed region reported (share of the seen frame).
     thick_px : float
@@ -151,16 +155,17 @@ def dimmed_regions(
     b = max(1, min(np.asarray(images[0]).shape) // coarse_px)
     means = _local_means(images, homographies, gains, offsets, b, texture_px / b)
     positive = np.where(means > 0, means, np.nan)
+    with warnings.catch_warnings():
+        # unseen pixels are NaN by design: all-NaN medians are expected there
+        warnings.simplefilter("ignore", RuntimeWarning)
+        # the median of all frames: a shadow in a minority of them, or an over-corrected frame,
+        # does not move it (of two frames it is their mean: a shadowed one is still well
+        # below it, a lit one above)
+        reference = np.nanmedian(positive, axis=0)
+    reference[np.isfinite(positive).sum(axis=0) < 2] = np.nan
     found: list[DimmedRegion | None] = []
     for k in range(n):
-        others = np.delete(positive, k, axis=0)
-        with warnings.catch_warnings():
-            # unseen pixels are NaN by design: all-NaN maxima are expected there
-            warnings.simplefilter("ignore", RuntimeWarning)
-            # the brightest other frame: a shadow only takes light away, and a median of
-            # two frames is their mean, half dimmed where one of them is shadowed
-            reference = np.nanmax(others, axis=0)
-            ratio = positive[k] / reference
+        ratio = positive[k] / reference
         seen = np.isfinite(ratio)
         if seen.sum() < 100:
             found.append(None)
@@ -180,11 +185,15 @@ def _largest_dimmed(ratio, seen, b, max_ratio, min_region_fraction, thick_px):
         return None
     largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     region = labels == largest
-    fraction = float(region.sum() / seen.sum())
-    if fraction < min_region_fraction:
+    if region.sum() < min_region_fraction * seen.sum():
         return None
     depth = cv2.distanceTransform(region.astype(np.uint8), cv2.DIST_L2, 5) * b
     if depth.max() < thick_px:
         return None
-    return DimmedRegion(fraction, float(np.median(ratio[region])), region, b)
+    level = float(np.median(ratio[region]))
+    # the smoothed step's midpoint is the shadow's edge (the threshold above lies outside it)
+    _, halves = cv2.connectedComponents((seen & (ratio < (1 + level) / 2)).astype(np.uint8),
+                                        connectivity=8)
+    region = np.isin(halves, np.unique(halves[region & (halves > 0)]))
+    return DimmedRegion(float(region.sum() / seen.sum()), level, region, seen, b)
 
