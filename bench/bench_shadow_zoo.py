@@ -57,17 +57,20 @@ def _detection(first: int, n_bimodal: int, n_shadows: int, size: int) -> None:
         times.append(dt)
         if det.has_shadow:
             false.append((seed, scene.description["texture"]))
-    found, on_rock, found_rock = 0, 0, 0
+    found, per_background = 0, {}
     for seed in range(first, first + n_shadows):
         scene = zoo_shadow_scene(seed, (size, size))
         det, dt = _timed(detect_shadow, scene.observed)
         times.append(dt)
         found += det.has_shadow
-        if scene.description["background"].startswith("rock"):
-            on_rock += 1
-            found_rock += det.has_shadow
+        background = "rock" if scene.description["background"].startswith("rock") else (
+            scene.description["background"])
+        counts = per_background.setdefault(background, [0, 0])
+        counts[0] += det.has_shadow
+        counts[1] += 1
     print(f"  bimodal shadow-free scenes: {len(false)} false shadows of {n_bimodal} {false}")
-    print(f"  shadowed scenes: found {found} of {n_shadows} (on rock {found_rock} of {on_rock})")
+    print(f"  shadowed scenes: found {found} of {n_shadows} (" + ", ".join(
+        f"on {name} {k} of {n}" for name, (k, n) in sorted(per_background.items())) + ")")
     print(f"  detect_shadow time per frame: median {statistics.median(times):.3f} s, "
           f"worst {max(times):.3f} s ({len(times)} frames)")
 
