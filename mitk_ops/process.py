@@ -19,6 +19,10 @@ from mitk_ops.pyramid import homography_grid, outside_image, sample_through_map
 from mitk_ops.register import Registration, check_stack, register_stack, trusted_indices
 
 SHADOWED_PIXEL_DISCOUNT = 0.8
+# a frame's own shadow mask and the region its stack shows dimmed overlap at least this much
+# (IoU), or the frame is corrected again from the stack's region (the stack's region is
+# binned and smoothed: 0.88-0.92 against the truth on the tuning stacks)
+MIN_STACK_AGREEMENT = 0.7
 
 
 @dataclass
@@ -51,7 +55,7 @@ def compensate_shadows(images: list[np.ndarray], *, workers: int | None = 1) -> 
     `workers` threads check images at once: one by default (a caller with its own thread
     budget, such as a pipeline task, keeps it); None for one per core (`process_stack`).
     """
-    from mitk_ops.shadow import boundary_weights, remove_shadow
+    from mitk_ops.shadow import remove_shadow
 
     found = map_in_threads(
         lambda i: remove_shadow(images[i]), list(range(len(images))), workers=workers
@@ -61,16 +65,20 @@ def compensate_shadows(images: list[np.ndarray], *, workers: int | None = 1) -> 
         np.asarray(r.corrected if r.has_shadow else image, np.float32)
         for r, image in zip(results, images, strict=True)
     ]
+    weights = [shadow_weights(r) for r in results]
+    return ShadowCompensation(corrected, weights, results)
+
+
+def shadow_weights(result) -> np.ndarray | None:
+    """The trust registration and merge give a `ShadowResult`'s pixels (None: no shadow)."""
+    from mitk_ops.shadow import boundary_weights
+
+    if not result.has_shadow:
+        return None
     # Corrected shadow pixels carry amplified noise (which looks like sharpness) and the
     # correction's residual error: they compete with a fifth of their weight, so a lit image
     # of the same point wins unless the shadowed one is much sharper.
-    weights = [
-        boundary_weights(r.matte) * (1.0 - SHADOWED_PIXEL_DISCOUNT * r.matte)
-        if r.has_shadow
-        else None
-        for r in results
-    ]
-    return ShadowCompensation(corrected, weights, results)
+    return boundary_weights(result.matte) * (1.0 - SHADOWED_PIXEL_DISCOUNT * result.matte)
 
 
 def weights_in_reference(weights: np.ndarray | None, correspondence_map: np.ndarray):
@@ -99,9 +107,9 @@ class StackResult:
         The images the merge used (trusted registrations); the others have NaN maps and
         their reasons in ``registrations[i].flags``.
     shadow_cautions : dict of int to str
-        Images of the merge with a region dimmed against the stack's other frames that the
-        shadow check did not correct (`mitk_ops.shadow.stack_check.dimmed_regions`): a
-        cast shadow left in the merge, with the measured figures.
+        Images of the merge with a region still dimmed against the stack's other frames once
+        corrected (`shadows_across_frames`): a cast shadow left in the merge, with the
+        measured figures.
     """
 
     registrations: list[Registration]
@@ -347,6 +355,7 @@ def process_stack(
     # refuse unusable images (one image, wrong sizes, flat, NaN) by name before any work
     names = check_stack(images, reference_index, names)
     shadows = None
+    raw = images
     weights: list[np.ndarray | None] = [None] * len(images)
     if shadow:
         # the check is independent per image: one per core
@@ -366,7 +375,13 @@ def process_stack(
     )
     # only trusted registrations go on; an untrustworthy stack stops here with the reasons
     used = trusted_indices(registrations, reference_index, names)
-    shadow_cautions = unfound_shadows(images, registrations, used) if shadow else {}
+    shadow_cautions = {}
+    if shadow:
+        # the frames against each other: shadows the per-image check missed or mislabelled
+        # are corrected from the stack's view, and what is still dimmed is a caution
+        shadow_cautions = shadows_across_frames(raw, shadows, registrations, used)
+        if shadows.any:
+            images, weights = shadows.images, shadows.weights
     parallax_results = None
     if parallax:
         parallax_results = parallax_of_trusted(
@@ -400,34 +415,69 @@ def process_stack(
     )
 
 
-def unfound_shadows(
-    images: list[np.ndarray], registrations: list[Registration], used: list[int]
+def shadows_across_frames(
+    raw: list[np.ndarray],
+    shadows: ShadowCompensation,
+    registrations: list[Registration],
+    used: list[int],
 ) -> dict[int, str]:
-    """Cast shadows the per-image check missed, seen against the stack's other frames.
+    """Cast shadows seen against the stack's other frames (`mitk_ops.shadow.stack_check`).
+
+    The trusted raw frames are compared after registration. A frame with a dimmed region
+    whose per-image check found no shadow, or a shadow that overlaps the region by less than
+    `MIN_STACK_AGREEMENT` (IoU, where compared), is corrected again from the region
+    (`remove_shadow` with the region as its labels; `shadows` is updated in place). The
+    corrected frames are then compared again: a region still dimmed is a caution.
 
     Parameters
     ----------
-    images : list of (H, W) arrays
-        In stack order, shadow-corrected where a shadow was found.
+    raw : list of (H, W) arrays
+        The stack's images as given, in stack order.
+    shadows : ShadowCompensation
+        The per-image check's outcome (updated in place).
     registrations : list of Registration
     used : list of int
-        The trusted images; only they are compared (a failed registration compares nothing).
+        The trusted images; only they are compared.
 
     Returns
     -------
     dict of int to str
-        Image index -> the caution (`DimmedRegion.caution`), for images with a region dimmed
-        against the other frames.
+        Image index -> the caution (`DimmedRegion.caution`).
     """
-    from mitk_ops.shadow.stack_check import dimmed_regions
+    from mitk_ops.shadow import remove_shadow
+    from mitk_ops.shadow.stack_check import dimmed_regions, region_in_image
 
-    found = dimmed_regions(
-        [images[i] for i in used],
-        [registrations[i].homography_ref_to_img for i in used],
-        [registrations[i].gain for i in used],
-        [registrations[i].offset for i in used],
-    )
-    return {i: region.caution() for i, region in zip(used, found, strict=True) if region}
+    homographies = [registrations[i].homography_ref_to_img for i in used]
+    gains = [registrations[i].gain for i in used]
+    offsets = [registrations[i].offset for i in used]
+    found = dimmed_regions([raw[i] for i in used], homographies, gains, offsets)
+    for i, region, homography in zip(used, found, homographies, strict=True):
+        if region is None:
+            continue
+        image = np.asarray(raw[i], np.float32)
+        labels, compared = region_in_image(region, homography, image.shape)
+        result = shadows.results[i]
+        agreement = _overlap(result.mask & compared, labels & compared)
+        if result.has_shadow and agreement >= MIN_STACK_AGREEMENT:
+            continue
+        redone = remove_shadow(image, labels=labels, labels_from=(
+            f"stack: {region.fraction:.0%} of the compared frame {region.ratio:.2f}x as "
+            f"bright as the other frames; the image's own check: "
+            + (f"a shadow overlapping it by IoU {agreement:.2f}" if result.has_shadow
+               else result.params.get("reason", "no shadow"))
+        ))
+        if not redone.has_shadow:
+            continue
+        shadows.results[i] = redone
+        shadows.images[i] = np.asarray(redone.corrected, np.float32)
+        shadows.weights[i] = shadow_weights(redone)
+    after = dimmed_regions([shadows.images[i] for i in used], homographies, gains, offsets)
+    return {i: region.caution() for i, region in zip(used, after, strict=True) if region}
+
+
+def _overlap(a: np.ndarray, b: np.ndarray) -> float:
+    union = np.count_nonzero(a | b)
+    return float(np.count_nonzero(a & b) / union) if union else 1.0
 
 
 def registered_images(

@@ -81,6 +81,30 @@ def test_a_shadow_the_single_image_check_misses_is_a_caution(monkeypatch):
     assert "possible cast shadow left uncorrected" in result.cautions()[1]
 
 
+def test_the_stack_corrects_a_shadow_the_single_image_check_misses(monkeypatch):
+    """The per-image check blinded, the region the stack's frames show dimmed is corrected
+    (`remove_shadow` with it as labels): mask IoU 0.98 against the truth when measured
+    (seeds 3 and 21: 0.93 and 0.85)."""
+    stack = grains_stack()
+    real = mitk_ops.shadow.remove_shadow
+
+    def blind_alone(image, **options):
+        if options.get("labels") is not None:
+            return real(image, **options)
+        image = np.asarray(image, np.float32)
+        zeros = np.zeros(image.shape, np.float32)
+        return ShadowResult(False, zeros.astype(bool), zeros, image.copy(),
+                            {"reason": "no shadow: blinded"})
+
+    monkeypatch.setattr(mitk_ops.shadow, "remove_shadow", blind_alone)
+    result = process_stack(stack.images, 0)
+    found = result.shadows.results
+    assert [r.has_shadow for r in found] == [False, True, False, False]
+    assert found[1].params["detection"]["labels_from"].startswith("stack: ")
+    assert _iou(found[1].mask, stack.shadow_mattes[1] >= 0.5) >= 0.9
+    assert result.cautions() == {}
+
+
 def test_dimmed_regions_finds_the_shadowed_frame_and_its_region():
     stack = grains_stack(shadowed=(2,), seed=3)
     found = dimmed_regions(stack.images, stack.homographies_ref_to_img, stack.gains,

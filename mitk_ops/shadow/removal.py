@@ -72,6 +72,8 @@ def remove_shadow(
     window_px: float = 32.0,
     label_binning: int | None = None,
     matte_method: str = "outline",
+    labels: np.ndarray | None = None,
+    labels_from: str = "",
 ) -> ShadowResult:
     """Detect the cast shadow, label it and correct it (all steps of this module).
 
@@ -100,6 +102,12 @@ def remove_shadow(
         `correct_shadow`'s: "outline" (a polygonal outline and a Gaussian penumbra, fitted)
         or "band" (no outline or profile model; better on curved outlines and penumbrae of
         other shapes or varying width, worse on the arm's straight edges, docs/shadow.md).
+    labels : (H, W) bool array, optional
+        The shadow already labelled (True), e.g. from the stack's other frames
+        (`mitk_ops.process.process_stack`): detection and labelling are skipped, and the
+        correction and matte are fitted from these labels.
+    labels_from : str
+        Where `labels` came from (kept in ``params["detection"]["labels_from"]``).
 
     Returns
     -------
@@ -180,50 +188,60 @@ def remove_shadow(
             params=params,
         )
 
-    t0 = time.perf_counter()
-    detection = detect_shadow(
-        image,
-        valid=valid,
-        saturated=saturated,
-        smoothness=smoothness,
-        min_region_fraction=min_region_fraction,
-    )
-    timings["detection"] = time.perf_counter() - t0
-    params["detection"] = detection.to_dict()
-    if not detection.has_shadow:
-        return no_shadow(f"no shadow: {detection.reason}", detection.mixture)
+    fit = None
+    if labels is None:
+        t0 = time.perf_counter()
+        detection = detect_shadow(
+            image,
+            valid=valid,
+            saturated=saturated,
+            smoothness=smoothness,
+            min_region_fraction=min_region_fraction,
+        )
+        timings["detection"] = time.perf_counter() - t0
+        params["detection"] = detection.to_dict()
+        if not detection.has_shadow:
+            return no_shadow(f"no shadow: {detection.reason}", detection.mixture)
 
-    t0 = time.perf_counter()
-    evidence_image = image
-    fit = fit_histogram_mixture(image, valid)
-    if "texture_px" in detection.evidence:
-        # the shadow was told from a bimodal texture only with the texture averaged out: the
-        # labelling sees the same smoothed frame (its modes are the light's, not the grains')
-        evidence_image = cv2.GaussianBlur(image, (0, 0), detection.evidence["texture_px"])
-        fit = fit_histogram_mixture(evidence_image, valid)
-    elif not fit.is_bimodal and "smoothed_px" in detection.evidence:
-        # the detection needed a smoothed frame to see the two modes: so does the labelling
-        # (the cut only seeds the boundary; the matte is fitted on the image itself)
-        evidence_image = cv2.GaussianBlur(image, (0, 0), detection.evidence["smoothed_px"])
-        fit = fit_histogram_mixture(evidence_image, valid)
-    timings["mixture"] = time.perf_counter() - t0
-    if not fit.is_bimodal:
-        return no_shadow(f"no shadow: {fit.reason}", fit)
+        t0 = time.perf_counter()
+        evidence_image = image
+        fit = fit_histogram_mixture(image, valid)
+        if "texture_px" in detection.evidence:
+            # the shadow was told from a bimodal texture only with the texture averaged out: the
+            # labelling sees the same smoothed frame (its modes are the light's, not the grains')
+            evidence_image = cv2.GaussianBlur(image, (0, 0), detection.evidence["texture_px"])
+            fit = fit_histogram_mixture(evidence_image, valid)
+        elif not fit.is_bimodal and "smoothed_px" in detection.evidence:
+            # the detection needed a smoothed frame to see the two modes: so does the labelling
+            # (the cut only seeds the boundary; the matte is fitted on the image itself)
+            evidence_image = cv2.GaussianBlur(image, (0, 0), detection.evidence["smoothed_px"])
+            fit = fit_histogram_mixture(evidence_image, valid)
+        timings["mixture"] = time.perf_counter() - t0
+        if not fit.is_bimodal:
+            return no_shadow(f"no shadow: {fit.reason}", fit)
 
-    t0 = time.perf_counter()
-    if label_binning is None:
-        label_binning = default_label_binning(image.shape)
-    params["parameters"]["label_binning"] = label_binning
-    labels = label_shadow(
-        evidence_image, fit, smoothness, valid=valid, saturated=saturated, binning=label_binning
-    )
-    min_area = int(min_region_fraction * image.size)
-    labels = absorb_small_regions(labels, min_area)
-    timings["labelling"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if label_binning is None:
+            label_binning = default_label_binning(image.shape)
+        params["parameters"]["label_binning"] = label_binning
+        labels = label_shadow(
+            evidence_image, fit, smoothness, valid=valid, saturated=saturated, binning=label_binning
+        )
+        min_area = int(min_region_fraction * image.size)
+        labels = absorb_small_regions(labels, min_area)
+        timings["labelling"] = time.perf_counter() - t0
+    else:
+        # labelled elsewhere (the stack's other frames): only the correction is fitted here
+        labels = np.asarray(labels, bool)
+        if labels.shape != image.shape:
+            raise BadInputError(f"labels {labels.shape} and image {image.shape} differ in shape")
+        min_area = int(min_region_fraction * image.size)
+        params["detection"] = {"has_shadow": True, "reason": "", "labels_from": labels_from}
+        params["parameters"]["label_binning"] = None
     shadow_fraction = float(labels.mean())
     params["labelling"] = {
         "smoothness": smoothness,
-        "binning": label_binning,
+        "binning": params["parameters"]["label_binning"],
         "cut_shadow_fraction": shadow_fraction,
         "min_region_px": min_area,
     }
@@ -265,7 +283,7 @@ def remove_shadow(
         has_shadow=True,
         reason="",
         shadow_fraction=float(mask.mean()),
-        mixture=fit.to_dict(),
+        mixture=None if fit is None else fit.to_dict(),
         correction=correction.to_dict(),
         timings_s={k: round(v, 4) for k, v in timings.items()},
     )

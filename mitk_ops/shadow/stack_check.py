@@ -9,9 +9,10 @@ frame registered on the reference is the same field up to the registration's gai
 offset; a frame whose field is well below the frames' median over a large, thick
 region has light missing there.
 
-The check runs after registration, on the images the merge will use (shadow-corrected
-where `detect_shadow` found a shadow): a region it finds is light the single-frame check
-missed, and is reported (`mitk_ops.process.StackResult.cautions`), not corrected.
+`mitk_ops.process.process_stack` runs the check after registration on the raw frames: a
+region that the frame's own check did not find (or found elsewhere) is corrected from the
+region (`remove_shadow` with it as labels); then on the corrected frames, where a region
+still dimmed is reported (`mitk_ops.process.StackResult.cautions`).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import numpy as np
 
 from mitk_ops.pyramid import homography_grid
 
-__all__ = ["DimmedRegion", "dimmed_regions"]
+__all__ = ["DimmedRegion", "dimmed_regions", "region_in_image"]
 
 
 @dataclass(frozen=True)
@@ -197,3 +198,41 @@ def _largest_dimmed(ratio, seen, b, max_ratio, min_region_fraction, thick_px):
     region = np.isin(halves, np.unique(halves[region & (halves > 0)]))
     return DimmedRegion(float(region.sum() / seen.sum()), level, region, seen, b)
 
+
+
+def region_in_image(
+    region: DimmedRegion, homography: np.ndarray, shape: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
+    """A region (and where it was compared) carried into a frame's own grid; beyond the
+    compared area the region is extended from its nearest compared pixel.
+
+    Parameters
+    ----------
+    region : DimmedRegion
+        On the binned reference grid.
+    homography : (3, 3) array
+        Reference -> image.
+    shape : (H, W)
+        The frame's shape.
+
+    Returns
+    -------
+    labels, compared : (H, W) bool ndarrays
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    h, w = shape
+    b = region.binning
+    # beyond the compared area (the frames' borders) the region goes on as at its nearest
+    # compared pixel: an arm's shadow reaches the frame's edge
+    _, (rows, cols) = distance_transform_edt(~region.compared, return_indices=True)
+    labels = region.mask[rows, cols]
+
+    def carried(values, border):
+        up = cv2.resize(values.astype(np.float32), (values.shape[1] * b, values.shape[0] * b),
+                        interpolation=cv2.INTER_LINEAR)
+        # warpPerspective sends the reference grid's pixel x to H x in the frame
+        return cv2.warpPerspective(up, np.asarray(homography, np.float64), (w, h),
+                                   flags=cv2.INTER_LINEAR, borderMode=border) >= 0.5
+
+    return carried(labels, cv2.BORDER_REPLICATE), carried(region.compared, cv2.BORDER_CONSTANT)
