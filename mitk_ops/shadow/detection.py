@@ -16,6 +16,13 @@ small, fixed fraction of the correction):
    (the 25th, 50th and 75th percentiles of the local band-pass energy give one ratio) at
    every fine scale. Two different materials give ratios that disagree.
 
+When the two modes are the texture's (light grains in a dark matrix: once grain-sized
+regions are absorbed nothing is left, or the regions are a network or thin) or there are
+none, the frame is looked at again smoothed at texture scales: averaged over more than a
+grain, the texture's local mean is about constant and a cast shadow's dimming remains. Each
+such look must pass every test, with a stronger dimming of the contrast than the first
+look's (the smooth shading of relief also splits a frame that smooth into two regions).
+
 A scene that fails any test is reported with ``has_shadow=False`` and the reason, with the
 measured statistics, so that a caller (and the product's JSON) can see why.
 
@@ -178,7 +185,7 @@ def detect_shadow(
     """
     image = np.asarray(image, np.float32)
     b = max(1, min(image.shape) // coarse_px)
-    coarse = _bin(image, b)
+    binned = coarse = _bin(image, b)
     coarse_valid = None if valid is None else _bin(valid, b) >= 1.0
     coarse_saturated = None if saturated is None else _bin(saturated, b) > 0.5
     options = dict(
@@ -206,7 +213,7 @@ def detect_shadow(
     # texture scales, coarsest last; each look passes every test above on its own labelling.
     looks = []
     for sigma in texture_px:
-        smoothed = cv2.GaussianBlur(_bin(image, b), (0, 0), sigma / b)
+        smoothed = cv2.GaussianBlur(binned, (0, 0), sigma / b)
         look_fit = fit_histogram_mixture(smoothed, coarse_valid)
         if not look_fit.is_bimodal:
             looks.append({"texture_px": sigma, "reason": f"histogram: {look_fit.reason}"})
