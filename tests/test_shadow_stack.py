@@ -132,7 +132,7 @@ VALIDATION_SHADOWS = range(100, 140)
 def test_zoo_shadows_on_grains_and_bricks_are_detected():
     """Validation shadows (512 px) on bimodal grains and bricks backgrounds, where the
     histogram's modes are the texture's: all found when measured (before the looks at texture
-    scale: none of the grains, one of the bricks)."""
+    scale: none of the 7)."""
     found = {}
     for seed in VALIDATION_SHADOWS:
         scene = zoo_shadow_scene(seed, (512, 512))

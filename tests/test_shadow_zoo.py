@@ -82,16 +82,17 @@ def test_real_and_simulated_arm_shadows_are_still_detected():
 
 @pytest.mark.slow
 def test_zoo_shadows_on_rock_are_detected():
-    """Validation shadows (512 px) on rock backgrounds: 29 of the 33 found when measured (at
-    1024 px 32 of 33, `bench/bench_shadow_zoo.py`); the misses are weak (transmission ~0.45)
-    or small shadows whose histogram has no second mode even smoothed. Bricks and grains
+    """Validation shadows (512 px) on rock backgrounds: 30 of the 33 found when measured (29
+    before the looks at texture scale; at 1024 px 32 of 33, `bench/bench_shadow_zoo.py`);
+    the misses are weak (transmission ~0.45) or small shadows whose histogram has no second
+    mode even smoothed. Bricks and grains
     backgrounds, where the histogram's modes are the texture's: tests/test_shadow_stack.py."""
     found = {}
     for seed in VALIDATION_SHADOWS:
         scene = zoo_shadow_scene(seed, (512, 512))
         if scene.description["background"].startswith("rock"):
             found[seed] = detect_shadow(scene.observed).has_shadow
-    assert len(found) == 33 and sum(found.values()) >= 29
+    assert len(found) == 33 and sum(found.values()) >= 30
 
 
 @pytest.mark.slow
