@@ -128,17 +128,34 @@ def shadowed_validation():
             camera_distances_mm=stack.camera_distances_mm,
             focus_distance_mm=stack.focus_distance_mm,
         )
-        rows.append((scene.name, imprint_ratios(stack, result.merge)))
+        figures = imprint_ratios(stack, result.merge)
+        figures.update(
+            shadowed=list(stack.parameters["shadow_images"]),
+            found=[i for i, r in enumerate(result.shadows.results) if r.has_shadow],
+            cautioned=sorted(result.shadow_cautions),
+        )
+        rows.append((scene.name, figures))
     return rows
+
+
+@pytest.mark.slow
+def test_shadowed_stacks_have_every_shadow_found_and_no_caution(shadowed_validation):
+    """Rock, grains, mosaic, dust and glint textures: the shadows found are the shadowed
+    images, none left to a caution (before the looks at texture scale and the stack's
+    comparison, the grains stack's two shadows and one of the mosaic's were missed)."""
+    for name, figures in shadowed_validation:
+        assert figures["found"] == figures["shadowed"], name
+        assert figures["cautioned"] == [], name
 
 
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
     reason="target <= 1.2; measured (bench/bench_depth.py --split validation --shadowed 6) "
-    "depth error in the shadow and its band over elsewhere 1.00-3.92, median 1.72: the "
-    "corrected shadow's amplified noise still moves the depth where fewer than three images "
-    "see it lit (rock: 0.057 vs 0.014 step), and the grains stack's shadows are not found",
+    "depth error in the shadow and its band over elsewhere 1.00-3.92, median 1.34 (1.72 "
+    "before the grains stack's shadows were found): the corrected shadow's amplified noise "
+    "still moves the depth where fewer than three images see it lit (rock: 0.057 vs 0.014 "
+    "step)",
 )
 def test_shadowed_stacks_leave_no_imprint_in_the_depth_map(shadowed_validation):
     ratios = [r["depth_ratio"] for _, r in shadowed_validation]
@@ -146,13 +163,10 @@ def test_shadowed_stacks_leave_no_imprint_in_the_depth_map(shadowed_validation):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="target <= 1.2; measured (bench/bench_depth.py --split validation --shadowed 6) "
-    "winning image's distance from the oracle's in the shadow and its band over elsewhere "
-    "0.00-1.32, median 1.03: 1.32 on the grains stack whose two shadows the check misses",
-)
 def test_shadowed_stacks_leave_no_imprint_in_the_winning_image_map(shadowed_validation):
+    """Measured (bench/bench_depth.py --split validation --shadowed 6): the winning image's
+    distance from the oracle's in the shadow and its band over elsewhere 0.00-1.07, median
+    0.96 (0.00-1.32 before the grains stack's two shadows were found)."""
     ratios = [r["index_ratio"] for _, r in shadowed_validation]
     assert max(ratios) <= 1.2, shadowed_validation
 
