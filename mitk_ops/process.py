@@ -20,8 +20,8 @@ from mitk_ops.register import Registration, check_stack, register_stack, trusted
 
 SHADOWED_PIXEL_DISCOUNT = 0.8
 # a frame's own shadow mask and the region its stack shows dimmed overlap at least this much
-# (IoU), or the frame is corrected again from the stack's region (the stack's region is
-# binned and smoothed: 0.88-0.92 against the truth on the tuning stacks)
+# (IoU), or the frame is corrected again from the stack's region (which is binned and
+# smoothed, so a few px off along its edge even where it is right)
 MIN_STACK_AGREEMENT = 0.7
 
 
