@@ -267,7 +267,8 @@ def _registration_quality(path: Path) -> list[dict[str, Any]]:
                 "name": Path(str(entry.get("path", ""))).name,
                 "confidence": entry.get("confidence"),
                 "trusted": entry.get("trusted", True),
-                "flags": "; ".join(entry.get("flags", [])),
+                "flags": "; ".join([*entry.get("flags", []),
+                                    *filter(None, [entry.get("shadow_caution")])]),
             }
         )
     return rows

@@ -471,8 +471,36 @@ def shadows_across_frames(
         shadows.results[i] = redone
         shadows.images[i] = np.asarray(redone.corrected, np.float32)
         shadows.weights[i] = shadow_weights(redone)
-    after = dimmed_regions([shadows.images[i] for i in used], homographies, gains, offsets)
-    return {i: region.caution() for i, region in zip(used, after, strict=True) if region}
+    return shadow_cautions(shadows.images, registrations, used)
+
+
+def shadow_cautions(
+    images: list[np.ndarray], registrations: list[Registration], used: list[int]
+) -> dict[int, str]:
+    """Frames of a registered stack with a region still dimmed against its other frames.
+
+    Parameters
+    ----------
+    images : list of (H, W) arrays
+        The images as registered (shadow-corrected where a shadow was found), stack order.
+    registrations : list of Registration
+    used : list of int
+        The trusted images; only they are compared.
+
+    Returns
+    -------
+    dict of int to str
+        Image index -> the caution (`mitk_ops.shadow.stack_check.DimmedRegion.caution`).
+    """
+    from mitk_ops.shadow.stack_check import dimmed_regions
+
+    if len(used) < 2:
+        return {}
+    regions = dimmed_regions([images[i] for i in used],
+                             [registrations[i].homography_ref_to_img for i in used],
+                             [registrations[i].gain for i in used],
+                             [registrations[i].offset for i in used])
+    return {i: region.caution() for i, region in zip(used, regions, strict=True) if region}
 
 
 def _overlap(a: np.ndarray, b: np.ndarray) -> float:

@@ -397,6 +397,9 @@ class ImageRegistration(_Record):
     confidence: float = Field(1.0, description="0..1; below the gate the image is left out")
     flags: list[str] = Field(default_factory=list, description="why it is doubtful")
     trusted: bool = True
+    shadow_caution: str | None = Field(
+        None, description="a region still dimmed against the stack's other registered frames "
+        "(a cast shadow the shadow step left): merged, with this caution")
 
 
 class RegistrationProducts(StepOutput):
@@ -423,8 +426,9 @@ class RegistrationProducts(StepOutput):
 
     @property
     def cautioned(self) -> list[ImageRegistration]:
-        """Images in the products whose registration still carries a flag."""
-        return [im for im in self.images if im.trusted and im.flags]
+        """Images in the products whose registration still carries a flag or a shadow
+        caution."""
+        return [im for im in self.images if im.trusted and (im.flags or im.shadow_caution)]
 
 
 class ParallaxImage(_Record):

@@ -46,6 +46,7 @@ def register_images(
     RegistrationError, BadInputError
         From `mitk_ops.register` (no overlap, flat image, diverged...): bad data, no retry.
     """
+    from mitk_ops.process import shadow_cautions
     from mitk_ops.register import register_stack, registration_document, trusted_indices
 
     threads = limit_threads()
@@ -62,6 +63,8 @@ def register_images(
         )
         # an untrustworthy stack fails here, naming every doubtful image and why
         used = trusted_indices(registrations, ref, [raw.source.name for raw in stack.raw])
+        # a cast shadow the shadow step missed shows against the other registered frames
+        cautions = shadow_cautions(images, registrations, used)
         inputs = [raw.data for raw in stack.raw] + [
             r for im in shadow.images for r in (im.corrected, im.weights) if r is not None
         ]
@@ -74,11 +77,14 @@ def register_images(
                 overlap=float(reg.overlap), converged=bool(reg.converged),
                 inlier_fraction=float(reg.inlier_fraction), ncc=float(reg.ncc),
                 confidence=float(reg.confidence), flags=list(reg.flags), trusted=i in used,
+                shadow_caution=cautions.get(i),
             )
             for i, reg in enumerate(registrations)
         ]
         document = registration_document([raw.data.path for raw in stack.raw], registrations,
                                          ref)
+        for i, caution in cautions.items():
+            document["images"][i]["shadow_caution"] = caution
         record, _ = store_product(paths, "registered/registration.json", encode_json(document),
                                   kind="registration", provenance=provenance,
                                   step="register", catalog=catalog)

@@ -317,7 +317,8 @@ def _process_locked(steps: StepRunner, job: StackJob, store: StoreSettings,
         {p.index: "; ".join(p.flags) for p in parallax.images if not p.trusted}
     )
     outcome.caution_images = {
-        im.index: "; ".join(im.flags) for im in registration.cautioned
+        im.index: "; ".join([*im.flags, *filter(None, [im.shadow_caution])])
+        for im in registration.cautioned
         if im.index not in outcome.flagged_images
     }
     for index, reason in outcome.flagged_images.items():

@@ -173,6 +173,40 @@ def test_shadow_step_corrects_only_the_shadowed_image(processed):
     assert "shadow_mask" in json.loads((paths.previews / "previews.json").read_text())["files"]
 
 
+def test_no_image_carries_a_shadow_caution_when_the_shadow_step_found_the_shadow(processed):
+    _demo, _store, _downlink, out = processed
+    assert [im.shadow_caution for s in out for im in s["registration"].images] == [None] * 8
+
+
+def test_a_shadow_the_shadow_step_misses_is_a_caution_of_the_register_step(
+    processed, tmp_path, monkeypatch
+):
+    # the per-image check blinded: the register step still sees image 1 dimmed against the
+    # stack's other registered frames, and says so in the record and registration.json
+    import mitk_ops.shadow
+    from mitk_ops.shadow import ShadowResult
+
+    def blind(image, **_):
+        image = np.asarray(image, np.float32)
+        zeros = np.zeros(image.shape, np.float32)
+        return ShadowResult(False, zeros.astype(bool), zeros, image.copy(),
+                            {"reason": "no shadow: blinded"})
+
+    monkeypatch.setattr(mitk_ops.shadow, "remove_shadow", blind)
+    _demo, _store, _downlink, out = processed
+    (stack,) = [s for s in out if s["shadow"].any_shadow]
+    store = store_settings(tmp_path / "store")
+    ingested = ingest_stack.fn(stack["job"], store)
+    shadow = detect_shadows.fn(ingested, store)
+    assert not shadow.any_shadow
+    registration = register_images.fn(ingested, shadow, store)
+    assert [im.index for im in registration.cautioned] == [1]
+    assert "possible cast shadow left uncorrected" in registration.images[1].shadow_caution
+    document = json.loads((store.root_path / registration.record.path).read_text())
+    assert "shadow_caution" in document["images"][1] and "shadow_caution" not in document[
+        "images"][0]
+
+
 def test_a_failing_step_is_failed_in_the_catalog_with_its_error(processed, tmp_path):
     _demo, _store, _downlink, out = processed
     store = store_settings(tmp_path / "store")
