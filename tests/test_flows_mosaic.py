@@ -240,9 +240,8 @@ def test_mi_images_are_draped_on_the_terrain_against_truth(draped):
     assert np.sqrt(np.mean(error ** 2)) <= 0.02
 
 
-@pytest.mark.xfail(strict=True, reason="the vertices at the foot of the boulder sample "
-                   "chart pixels (2 image pixels each) that straddle the boulder's occluding "
-                   "edge, mixing its texture with the ground's: max 13.8 % of the DN range "
-                   "(seed 3; median 0.20 %, p95 0.65 %, RMS 0.63 %)")
+@pytest.mark.xfail(strict=True, reason="max 13.8 % of the DN range, at the foot of the "
+                   "boulder (seed 3; median 0.20 %, p95 0.65 %, RMS 0.63 %); the same with "
+                   "atlas_step=1, so the chart's resolution is not the cause; not yet explained")
 def test_draped_glb_texture_within_2_percent_everywhere(draped):
     assert draped["error"].max() <= 0.02
