@@ -105,7 +105,6 @@ def drape_terrain(job: TerrainJob, store: StoreSettings) -> DrapeProducts:
     from mitk_ops.camera import from_record
     from mitk_ops.mesh import read_mesh_file
     from mitk_ops.pds import read_product
-    from mitk_ops.stereo import stretch_limits
 
     limit_threads()
     digest = step_digest("drape", {"job": job})
@@ -150,7 +149,7 @@ def drape_terrain(job: TerrainJob, store: StoreSettings) -> DrapeProducts:
         if textured == 0:
             raise BadInputError(f"no terrain vertex is seen by any of the {len(images)} MI "
                                 f"images of frame {job.frame}", job.mesh.path)
-        limits = stretch_limits(np.concatenate([im[::4, ::4].ravel() for im in images]))
+        limits = dr.texture_limits(result)
         per_image = [DrapeImage(name=m.name, **{**entry, "ground_resolution_m":
                                                  entry["ground_resolution_m"] or {}})
                      for m, entry in zip(job.members, result.per_image(), strict=True)]

@@ -168,7 +168,8 @@ def test_a_late_pair_joins_the_mosaic_and_only_the_mosaic_step_reruns(mosaic_run
 
 @pytest.mark.xfail(strict=True, reason="binned 4x4 stereo meshes (120 um pixels) disagree "
                    "with each other by 50-160 um where they overlap, placed by the truth: "
-                   "poses 138-280 um off (all flagged); 2x2-binned pairs 29-45 um (all flagged); "
+                   "poses 138-291 um off over runs (all flagged); 2x2-binned pairs 29-45 "
+                   "um (all flagged); "
                    "the mosaic module's own figure on simulated 8 um-noise meshes is 6-24 um")
 def test_late_mosaic_poses_within_the_mosaic_modules_figure(mosaic_runs):
     _state, report = mosaic_runs["second"]
@@ -240,8 +241,5 @@ def test_mi_images_are_draped_on_the_terrain_against_truth(draped):
     assert np.sqrt(np.mean(error ** 2)) <= 0.02
 
 
-@pytest.mark.xfail(strict=True, reason="max 13.8 % of the DN range, at the foot of the "
-                   "boulder (seed 3; median 0.20 %, p95 0.65 %, RMS 0.63 %); the same with "
-                   "atlas_step=1, so the chart's resolution is not the cause; not yet explained")
 def test_draped_glb_texture_within_2_percent_everywhere(draped):
     assert draped["error"].max() <= 0.02

@@ -57,7 +57,6 @@ def run(args: argparse.Namespace) -> int:
     from mitk_ops.camera import from_record
     from mitk_ops.files import sha256_file
     from mitk_ops.mesh import read_mesh_file
-    from mitk_ops.stereo import stretch_limits
 
     progress = StageProgress("drape", enabled=not args.quiet)
     if args.out.exists() and not args.out.is_dir():
@@ -83,8 +82,7 @@ def run(args: argparse.Namespace) -> int:
         raise BadInputError("no terrain vertex is seen by any image (are the terrain and the "
                             "camera models in one frame, in metres?)", args.terrain)
     progress("draped")
-    samples = np.concatenate([im[:: 4, :: 4].ravel() for im in images])
-    limits = stretch_limits(samples)
+    limits = dr.texture_limits(result)
     per_image = [{"path": str(p), **entry} for p, entry in zip(args.images, result.per_image(),
                                                                  strict=True)]
     document = {
