@@ -15,13 +15,26 @@ import cv2
 import numpy as np
 
 from mitk_ops.errors import BadInputError
+from mitk_ops.imageio import saturation_level
 from mitk_ops.parallel import map_in_threads
 from mitk_ops.pyramid import sample_through_map
 from mitk_ops.sharpness import log_contrast, sharpness_in_reference
 
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "merge-1.2"
+ALGORITHM_VERSION = "merge-1.3"
+
+# Photometry through the correspondence maps (`photometry_through_map`): the low-pass scale
+# (reference pixels), well past the largest defocus of a stack, and the factor the images are
+# reduced by before it (the fit needs only the low-passed values).
+PHOTOMETRY_SIGMA_PX = 32.0
+PHOTOMETRY_REDUCTION = 4
+# Prior spread of the fitted gain around the registration's (which defocus biases by ~1 %), and
+# of the gain field's coefficients around zero: where the low-passed scene has too little
+# contrast to separate gain from offset, the registration's gain stays and the offset fits the
+# mean brightness.
+PHOTOMETRY_GAIN_PRIOR = 0.01
+PHOTOMETRY_FIELD_PRIOR = 0.1
 
 # A pixel whose merge weight is below this has no say in the depth: the shadow boundary band
 # (weight 0) always, a corrected shadow (amplified noise, residual error) while at least
@@ -48,6 +61,8 @@ class MergeResult:
         Mean sharpness of the merge over the mean sharpness of the reference image alone.
     depth_confidence : (H, W) float32 or None
         0..1 beside `depth_mm` (`depth_from_focus`): how decided the focus contest is there.
+    photometry : list of Photometry or None
+        The photometry each image was merged with (`photometry_through_map`), stack order.
     """
 
     merged: np.ndarray
@@ -55,6 +70,143 @@ class MergeResult:
     depth_mm: np.ndarray | None
     sharpness_gain: float
     depth_confidence: np.ndarray | None = None
+    photometry: list[Photometry] | None = None
+
+
+@dataclass
+class Photometry:
+    """``I_ref(x) = gain(x) * I_img(M(x)) + offset`` of one image of a merge.
+
+    Attributes
+    ----------
+    gain : float
+        At the frame's centre.
+    offset : float
+        DN.
+    field : (5,) float64 or None
+        The gain's quadratic terms over the frame (`gain_over_frame`), None for one gain.
+    """
+
+    gain: float
+    offset: float
+    field: np.ndarray | None = None
+
+    def gain_over_frame(self, shape: tuple[int, int]) -> np.ndarray | float:
+        """The gain at every pixel of a frame of `shape` (the scalar when there is no field)."""
+        if self.field is None:
+            return self.gain
+        rows, cols = shape
+        xn = ((np.arange(cols, dtype=np.float32) - (cols - 1) / 2) / (cols / 2))[None, :]
+        yn = ((np.arange(rows, dtype=np.float32) - (rows - 1) / 2) / (rows / 2))[:, None]
+        a, b, c, d, e = (np.float32(v) for v in self.field)
+        return (np.float32(self.gain) + a * xn + b * yn + c * xn * xn + d * xn * yn
+                + e * yn * yn).astype(np.float32)
+
+
+def photometry_through_map(
+    reference: np.ndarray,
+    values: np.ndarray,
+    *,
+    gain: float = 1.0,
+    offset: float = 0.0,
+    trust: np.ndarray | None = None,
+    saturation_dn: float | None = None,
+    sigma_px: float = PHOTOMETRY_SIGMA_PX,
+) -> Photometry:
+    """The exposure of an image relative to the reference, fitted through its map.
+
+    The registration fits the gain and offset through the homography, on images that differ
+    in defocus and, on rough targets, in parallax: both attenuate the texture one image
+    explains of the other, and the fitted gain comes out low by up to ~1 % (the offset
+    compensating at the mean), which on bright texture costs more than the noise. Through the
+    correspondence map, on both images low-passed by `sigma_px` (well past the defocus, which
+    preserves the local mean), only the exposure remains. Where the local gain still varies
+    over the frame by more than `mitk_ops.register.EXPOSURE_FIELD_TOLERANCE` (vignetting fixed
+    to the camera: ``T(x) / T(M(x))``), it is a quadratic field over the frame, as in the
+    registration. A Cauchy IRLS with a weak prior at the registration's gain (and zero field)
+    keeps the fit well posed on scenes with little brightness variation at that scale.
+
+    Parameters
+    ----------
+    reference : (H, W) array
+        The reference image (DN).
+    values : (H, W) float32
+        The image sampled through its map on the reference grid, in its own DN (NaN unseen).
+    gain, offset : float
+        The registration's photometry: the start and the prior.
+    trust : (H, W) array, optional
+        Per-pixel trust in the reference grid (only pixels above 0.9 are fitted).
+    saturation_dn : float, optional
+        Pixels at or above it in either image are left out (clipped glints).
+    sigma_px : float
+        Low-pass scale, reference pixels.
+
+    Returns
+    -------
+    Photometry
+        The registration's own when fewer than 64 low-passed samples are usable.
+    """
+    from mitk_ops.register import CAUCHY_C, EXPOSURE_FIELD_TOLERANCE
+
+    reference = np.asarray(reference, np.float32)
+    valid = np.isfinite(values) & np.isfinite(reference)
+    if saturation_dn is not None:
+        valid &= (reference < saturation_dn) & (values < saturation_dn)
+    if trust is not None:
+        valid &= np.asarray(trust) > 0.9
+    mask = valid.astype(np.float32)
+    factor = PHOTOMETRY_REDUCTION
+
+    def reduced(a: np.ndarray) -> np.ndarray:
+        return cv2.resize(a, None, fx=1 / factor, fy=1 / factor, interpolation=cv2.INTER_AREA)
+
+    sigma = sigma_px / factor
+    weight = cv2.GaussianBlur(reduced(mask), (0, 0), sigma)
+    ok = weight > 0.5
+    if ok.sum() < 64:
+        return Photometry(gain, offset)
+
+    def low_passed(a: np.ndarray) -> np.ndarray:
+        blurred = cv2.GaussianBlur(reduced(np.where(valid, a, 0).astype(np.float32)), (0, 0), sigma)
+        return blurred[ok] / weight[ok]
+
+    ref_lp, img_lp = low_passed(reference), low_passed(values)
+    rows, cols = reference.shape
+    ys, xs = np.nonzero(ok)
+    # a reduced pixel j covers full pixels factor*j .. factor*j + factor - 1
+    xn = (factor * xs + (factor - 1) / 2 - (cols - 1) / 2) / (cols / 2)
+    yn = (factor * ys + (factor - 1) / 2 - (rows - 1) / 2) / (rows / 2)
+    x, y = img_lp.astype(np.float64), ref_lp.astype(np.float64)
+    correlated = 4 * np.pi * sigma**2
+
+    def solve(columns: list[np.ndarray], prior: np.ndarray, spread: np.ndarray):
+        design = np.stack(columns, 1)
+        theta = prior.copy()
+        for _ in range(8):
+            residual = y - design @ theta
+            scale = max(1.4826 * float(np.median(np.abs(residual - np.median(residual)))), 0.25)
+            w = 1.0 / (1.0 + (residual / (CAUCHY_C * scale)) ** 2)
+            # MAP: the prior weighs as much as its spread says against the residual scale,
+            # the samples counted by the independent ones among them (the low-pass
+            # correlates ~4 pi sigma^2 neighbours)
+            ridge = np.where(np.isfinite(spread), correlated * (scale / spread) ** 2, 0.0)
+            normal = (design * w[:, None]).T @ design + np.diag(ridge)
+            theta = np.linalg.solve(normal, (design * w[:, None]).T @ y + ridge * prior)
+        return theta, y - design @ theta
+
+    prior = np.array([gain, offset])
+    spreads = np.array([PHOTOMETRY_GAIN_PRIOR, np.inf])
+    theta, residual = solve([x, np.ones_like(x)], prior, spreads)
+    local = y / np.maximum(theta[0] * x + theta[1], 1e-6)
+    if float(np.percentile(np.abs(local - 1.0), 95)) < EXPOSURE_FIELD_TOLERANCE:
+        return Photometry(float(theta[0]), float(theta[1]))
+    basis = [xn, yn, xn * xn, xn * yn, yn * yn]
+    theta, _ = solve(
+        [x, np.ones_like(x)] + [x * b for b in basis],
+        np.concatenate([theta, np.zeros(5)]),
+        np.concatenate([spreads, np.full(5, PHOTOMETRY_FIELD_PRIOR)]),
+    )
+    return Photometry(float(theta[0]), float(theta[1]), theta[2:].astype(np.float64))
 
 
 def resample_to_reference(
@@ -116,6 +268,7 @@ def focal_section_merge(
     focus_distance_mm: float | None = None,
     weights_ref: list[np.ndarray | None] | None = None,
     highlight_percentile: float | None = 99.5,
+    refit_photometry: bool = True,
 ) -> MergeResult:
     """Merge a registered stack into one all-in-focus image.
 
@@ -143,6 +296,12 @@ def focal_section_merge(
     weights_ref : list of (H, W) arrays in 0..1 or None, optional
         Per-image trust in the reference grid (e.g. 0 on that image's shadow boundary); a
         pixel's sharpness is multiplied by it.
+    highlight_percentile : float or None
+        The contest is blind above this percentile of the reference's intensity.
+    refit_photometry : bool
+        Fit each image's exposure again through its correspondence map
+        (`photometry_through_map`), started from and held near `gains`, `offsets`; False
+        merges with `gains`, `offsets` as given.
 
     Returns
     -------
@@ -159,19 +318,41 @@ def focal_section_merge(
     contrast = np.empty((n,) + shape, np.float32) if with_depth else None
     shadowed = np.zeros((n,) + shape, bool) if with_depth and weights_ref is not None else None
 
+    photometry = [Photometry(float(g), float(o)) for g, o in zip(gains, offsets, strict=True)]
+    reference = gains[reference_index] * np.asarray(images[reference_index], np.float32) + (
+        offsets[reference_index]
+    )
+    reference_trust = None if weights_ref is None else weights_ref[reference_index]
+
     def contest_entry(i: int) -> None:
+        weights = None if weights_ref is None else weights_ref[i]
+        # bicubic: keeps the fine detail that the merge is for (bilinear would low-pass it)
+        values = sample_through_map(images[i], correspondence_maps[i], cv2.INTER_CUBIC)
+        if refit_photometry and i != reference_index:
+            trust = [w for w in (weights, reference_trust) if w is not None]
+            photometry[i] = photometry_through_map(
+                reference,
+                values,
+                gain=gains[i],
+                offset=offsets[i],
+                trust=np.minimum(*trust) if len(trust) == 2 else (trust[0] if trust else None),
+                saturation_dn=saturation_level(
+                    "auto", images[i], images[reference_index]
+                ),
+            )
+        gain, offset = photometry[i].gain, photometry[i].offset
+        gain_field = photometry[i].gain_over_frame(shape)
+        resampled[i] = (gain_field * values + offset).astype(np.float32)
         sharp = sharpness_in_reference(
             images[i],
             correspondence_maps[i],
-            gains[i],
+            gain,
             sharpness_sigma_px,
             # the same ceiling on the rock for every image: in its own photometry
-            ceiling_dn=None if ceiling is None else (ceiling - offsets[i]) / gains[i],
+            ceiling_dn=None if ceiling is None else (ceiling - offset) / gain,
         )
-        resampled[i] = resample_to_reference(
-            images[i], correspondence_maps[i], gains[i], offsets[i]
-        )
-        weights = None if weights_ref is None else weights_ref[i]
+        if photometry[i].field is not None:  # sharpness scales with the local gain squared
+            sharp = np.where(sharp >= 0, sharp * np.square(gain_field / np.float32(gain)), sharp)
         if contrast is not None:
             # depth: the focus alone decides, not the light (the merge's shadow discount is
             # not applied; shadowed pixels are left out by `_leave_out_shadowed`). In the
@@ -222,6 +403,7 @@ def focal_section_merge(
         depth_mm=depth,
         sharpness_gain=gain,
         depth_confidence=depth_confidence,
+        photometry=photometry,
     )
 
 
