@@ -263,6 +263,8 @@ def focal_section_merge(
     *,
     sharpness_sigma_px: float = 1.5,
     decision_sigma_px: float = 2.0,
+    wide_sigma_px: float | None = 4.0,
+    wide_tolerance: float = 0.1,
     blend_sigma_px: float = 1.0,
     camera_distances_mm: list[float] | None = None,
     focus_distance_mm: float | None = None,
@@ -286,6 +288,12 @@ def focal_section_merge(
     decision_sigma_px : float
         The log-sharpness maps are smoothed with this before the per-pixel contest, so that
         one noisy pixel does not flip the winner.
+    wide_sigma_px : float or None
+        A second sharpness window (reference pixels), wider than the defocus halo of an edge:
+        an image whose log-sharpness over it is more than `wide_tolerance` below the best
+        image's may not win the pixel (None: no such check).
+    wide_tolerance : float
+        Log units.
     blend_sigma_px : float
         Width of the soft transition between winners.
     camera_distances_mm : list of float, optional
@@ -311,6 +319,7 @@ def focal_section_merge(
     n = len(images)
     shape = np.asarray(images[reference_index]).shape
     log_sharpness = np.empty((n,) + shape, np.float32)
+    wide_sharpness = np.empty((n,) + shape, np.float32) if wide_sigma_px else None
     resampled = np.empty((n,) + shape, np.float32)
 
     ceiling = _highlight_ceiling(images[reference_index], highlight_percentile)
@@ -343,16 +352,30 @@ def focal_section_merge(
         gain, offset = photometry[i].gain, photometry[i].offset
         gain_field = photometry[i].gain_over_frame(shape)
         resampled[i] = (gain_field * values + offset).astype(np.float32)
-        sharp = sharpness_in_reference(
-            images[i],
-            correspondence_maps[i],
-            gain,
-            sharpness_sigma_px,
-            # the same ceiling on the rock for every image: in its own photometry
-            ceiling_dn=None if ceiling is None else (ceiling - offset) / gain,
-        )
-        if photometry[i].field is not None:  # sharpness scales with the local gain squared
-            sharp = np.where(sharp >= 0, sharp * np.square(gain_field / np.float32(gain)), sharp)
+
+        def measured(sigma_px: float) -> np.ndarray:
+            sharp = sharpness_in_reference(
+                images[i],
+                correspondence_maps[i],
+                gain,
+                sigma_px,
+                # the same ceiling on the rock for every image: in its own photometry
+                ceiling_dn=None if ceiling is None else (ceiling - offset) / gain,
+            )
+            if photometry[i].field is not None:  # sharpness scales with the local gain^2
+                relative = np.square(gain_field / np.float32(gain))
+                sharp = np.where(sharp >= 0, sharp * relative, sharp)
+            return sharp
+
+        def contest_value(sharp: np.ndarray) -> np.ndarray:
+            if weights is not None:
+                sharp = np.where(sharp >= 0, sharp * weights, sharp)
+            smoothed = cv2.GaussianBlur(np.log1p(np.maximum(sharp, 0)), (0, 0), decision_sigma_px)
+            return np.where(sharp >= 0, smoothed, -np.inf)
+
+        sharp = measured(sharpness_sigma_px)
+        if wide_sharpness is not None:
+            wide_sharpness[i] = contest_value(measured(wide_sigma_px))
         if contrast is not None:
             # depth: the focus alone decides, not the light (the merge's shadow discount is
             # not applied; shadowed pixels are left out by `_leave_out_shadowed`). In the
@@ -362,13 +385,18 @@ def focal_section_merge(
             if weights is not None:
                 contrast[i][weights < DEPTH_BAND_WEIGHT] = -np.inf
                 shadowed[i] = weights < DEPTH_LIT_WEIGHT
-        if weights is not None:
-            sharp = np.where(sharp >= 0, sharp * weights, sharp)
-        seen = sharp >= 0
-        smoothed = cv2.GaussianBlur(np.log1p(np.maximum(sharp, 0)), (0, 0), decision_sigma_px)
-        log_sharpness[i] = np.where(seen, smoothed, -np.inf)
+        log_sharpness[i] = contest_value(sharp)
 
     map_in_threads(contest_entry, list(range(n)))
+    if wide_sharpness is not None:
+        # Off a strong edge a defocused image's ramp raises its variance in a small window
+        # where the sharp images see a flat patch: it would win a band along every edge (a
+        # halo of the edge's blur). Over a window wider than the defocus, which holds the
+        # edge itself, blur only lowers the variance: an image that is not among the
+        # sharpest there may not win.
+        best_wide = np.max(wide_sharpness, axis=0)
+        log_sharpness[wide_sharpness < best_wide - wide_tolerance] = -np.inf
+        del wide_sharpness
     # pixels the reference alone sees keep the reference
     index = _argmax_over_images(log_sharpness)
     # A median over focus *ranks* drops isolated winners (noise) and keeps boundaries; ranks,

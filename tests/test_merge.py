@@ -204,3 +204,82 @@ def test_depth_from_focus_is_smooth_nan_where_nothing_is_sharp_and_has_a_confide
     assert merge.depth_confidence.shape == depth.shape
     assert merge.depth_confidence[70:90, 70:90].max() == 0.0
     assert np.median(merge.depth_confidence[textured]) > 0.5
+
+
+def _hard_merge(stack, photometries, index):
+    """The oracle's winners, through the true maps, in the given photometry (per image)."""
+    from mitk_ops.pyramid import sample_through_map
+
+    merged = np.zeros(index.shape, np.float32)
+    for i, (image, p) in enumerate(zip(stack.images, photometries, strict=True)):
+        values = sample_through_map(image, stack.correspondence_maps[i], cv2.INTER_CUBIC)
+        gain = p.gain_over_frame(index.shape)
+        merged = np.where(index == i, gain * values + p.offset, merged)
+    return merged
+
+
+def _values_through_true_map(stack, i):
+    from mitk_ops.pyramid import sample_through_map
+
+    return sample_through_map(stack.images[i], stack.correspondence_maps[i], cv2.INTER_CUBIC)
+
+
+@pytest.mark.slow
+def test_the_exposure_through_the_map_is_blind_to_defocus():
+    # woven, 12.5 mm of relief, 8 images (the tuning split) at the MI's resolution: through
+    # the homography the defocus left the registration's gain 0.6-1.3 % low (the merge lost
+    # 1.1 dB to it); started from a gain 1.2 % low, the fit through the map on a 32 px
+    # low-pass is within 0.5 % of the true gain (measured 0.14-0.47 % below)
+    from mitk_ops.merge import photometry_through_map
+
+    scene = zoo_scenes("tuning", 1, start=13)[0]
+    stack = simulate_zoo_stack(scene, binning=1)
+    for i in range(1, len(stack.images)):
+        values = _values_through_true_map(stack, i)
+        start = 0.988 * stack.gains[i]
+        offset = stack.offsets[i] + (stack.gains[i] - start) * float(np.nanmean(values))
+        p = photometry_through_map(stack.images[0], values, gain=start, offset=offset)
+        assert p.field is None
+        assert abs(p.gain / stack.gains[i] - 1) < 0.005, (i, p.gain, stack.gains[i])
+
+
+def test_the_exposure_through_the_map_follows_vignetting_with_a_gain_field():
+    # a flat stack with 40 % vignetting (the tuning split, 2 x 2 binned): one gain per image
+    # cannot follow vignetting that moves with the arm, not even the true one (the oracle's);
+    # through the map the exposure is fitted with a quadratic gain field (the oracle's
+    # winners: 52.7 dB with the field, 48.0 dB in the true scalar photometry)
+    from mitk_ops.merge import Photometry, photometry_through_map
+
+    scene = zoo_scenes("tuning", 1, start=157)[0]
+    assert scene.flat and scene.vignetting >= 0.4
+    stack = simulate_zoo_stack(scene, binning=2)
+    fitted = [Photometry(1.0, 0.0)]
+    for i in range(1, len(stack.images)):
+        p = photometry_through_map(
+            stack.images[0], _values_through_true_map(stack, i),
+            gain=stack.gains[i], offset=stack.offsets[i],
+        )
+        assert p.field is not None, i
+        fitted.append(p)
+    mask = seen_by_all(stack)
+    oracle, index = oracle_merge(stack)
+    ours = psnr(_hard_merge(stack, fitted, index), stack.sharp_reference, mask)
+    assert ours > psnr(oracle, stack.sharp_reference, mask) + 3
+
+
+@pytest.mark.slow
+def test_a_defocused_edge_halo_does_not_win_the_contest():
+    # tiles (11.2 mm of relief, 5 images, the tuning split) at the MI's resolution: off every
+    # grout edge the nearest image's defocused ramp had the larger variance in the 1.5 px
+    # window, won a band along the edges (4 % of the frame) and cost 2.9 dB; the wide
+    # window's check keeps the merge within 0.1 dB of the oracle, through the true maps
+    scene = zoo_scenes("tuning", 1, start=21)[0]
+    stack = simulate_zoo_stack(scene, binning=1)
+    mask = seen_by_all(stack)
+    oracle = psnr(oracle_merge(stack)[0], stack.sharp_reference, mask)
+    args = (stack.images, stack.correspondence_maps, stack.gains, stack.offsets)
+    kwargs = dict(camera_distances_mm=stack.camera_distances_mm, refit_photometry=False)
+    checked = psnr(focal_section_merge(*args, **kwargs).merged, stack.sharp_reference, mask)
+    unchecked = focal_section_merge(*args, wide_sigma_px=None, **kwargs).merged
+    assert checked >= oracle - 0.3, (checked, oracle)
+    assert checked > psnr(unchecked, stack.sharp_reference, mask) + 2.0
