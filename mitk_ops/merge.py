@@ -28,7 +28,7 @@ ALGORITHM_VERSION = "merge-1.3"
 # (reference pixels), well past the largest defocus of a stack, and the factor the images are
 # reduced by before it (the fit needs only the low-passed values).
 PHOTOMETRY_SIGMA_PX = 32.0
-PHOTOMETRY_REDUCTION = 4
+PHOTOMETRY_REDUCTION = 8
 # Prior spread of the fitted gain around the registration's (which defocus biases by ~1 %), and
 # of the gain field's coefficients around zero: where the low-passed scene has too little
 # contrast to separate gain from offset, the registration's gain stays and the offset fits the
@@ -289,9 +289,10 @@ def focal_section_merge(
         The log-sharpness maps are smoothed with this before the per-pixel contest, so that
         one noisy pixel does not flip the winner.
     wide_sigma_px : float or None
-        A second sharpness window (reference pixels), wider than the defocus halo of an edge:
-        an image whose log-sharpness over it is more than `wide_tolerance` below the best
-        image's may not win the pixel (None: no such check).
+        A second, wider window (reference pixels, Gaussian sigma) over which the sharpness is
+        averaged, wider than the defocus halo of an edge: an image whose log of it is more
+        than `wide_tolerance` below the best image's may not win the pixel (None: no such
+        check).
     wide_tolerance : float
         Log units.
     blend_sigma_px : float
@@ -353,29 +354,17 @@ def focal_section_merge(
         gain_field = photometry[i].gain_over_frame(shape)
         resampled[i] = (gain_field * values + offset).astype(np.float32)
 
-        def measured(sigma_px: float) -> np.ndarray:
-            sharp = sharpness_in_reference(
-                images[i],
-                correspondence_maps[i],
-                gain,
-                sigma_px,
-                # the same ceiling on the rock for every image: in its own photometry
-                ceiling_dn=None if ceiling is None else (ceiling - offset) / gain,
-            )
-            if photometry[i].field is not None:  # sharpness scales with the local gain^2
-                relative = np.square(gain_field / np.float32(gain))
-                sharp = np.where(sharp >= 0, sharp * relative, sharp)
-            return sharp
-
-        def contest_value(sharp: np.ndarray) -> np.ndarray:
-            if weights is not None:
-                sharp = np.where(sharp >= 0, sharp * weights, sharp)
-            smoothed = cv2.GaussianBlur(np.log1p(np.maximum(sharp, 0)), (0, 0), decision_sigma_px)
-            return np.where(sharp >= 0, smoothed, -np.inf)
-
-        sharp = measured(sharpness_sigma_px)
-        if wide_sharpness is not None:
-            wide_sharpness[i] = contest_value(measured(wide_sigma_px))
+        sharp = sharpness_in_reference(
+            images[i],
+            correspondence_maps[i],
+            gain,
+            sharpness_sigma_px,
+            # the same ceiling on the rock for every image: in its own photometry
+            ceiling_dn=None if ceiling is None else (ceiling - offset) / gain,
+        )
+        if photometry[i].field is not None:  # sharpness scales with the local gain squared
+            relative = np.square(gain_field / np.float32(gain))
+            sharp = np.where(sharp >= 0, sharp * relative, sharp)
         if contrast is not None:
             # depth: the focus alone decides, not the light (the merge's shadow discount is
             # not applied; shadowed pixels are left out by `_leave_out_shadowed`). In the
@@ -385,14 +374,27 @@ def focal_section_merge(
             if weights is not None:
                 contrast[i][weights < DEPTH_BAND_WEIGHT] = -np.inf
                 shadowed[i] = weights < DEPTH_LIT_WEIGHT
-        log_sharpness[i] = contest_value(sharp)
+        if weights is not None:
+            sharp = np.where(sharp >= 0, sharp * weights, sharp)
+        seen = sharp >= 0
+        energy = np.maximum(sharp, 0)
+        smoothed = cv2.GaussianBlur(np.log1p(energy), (0, 0), decision_sigma_px)
+        log_sharpness[i] = np.where(seen, smoothed, -np.inf)
+        if wide_sharpness is not None:
+            # the variation over the wide window: the narrow one's mean over the rest of it
+            # (normalised where the image does not see every pixel)
+            spread = float(np.sqrt(max(wide_sigma_px**2 - sharpness_sigma_px**2, 0.25)))
+            wide = cv2.GaussianBlur(energy, (0, 0), spread)
+            if not seen.all():
+                wide /= np.maximum(cv2.GaussianBlur(seen.astype(np.float32), (0, 0), spread), 1e-6)
+            wide_sharpness[i] = np.where(seen, np.log1p(wide), -np.inf)
 
     map_in_threads(contest_entry, list(range(n)))
     if wide_sharpness is not None:
         # Off a strong edge a defocused image's ramp raises its variance in a small window
         # where the sharp images see a flat patch: it would win a band along every edge (a
-        # halo of the edge's blur). Over a window wider than the defocus, which holds the
-        # edge itself, blur only lowers the variance: an image that is not among the
+        # halo of the edge's blur). Summed over a window wider than the defocus, which holds
+        # the edge itself, blur only lowers the variation: an image that is not among the
         # sharpest there may not win.
         best_wide = np.max(wide_sharpness, axis=0)
         log_sharpness[wide_sharpness < best_wide - wide_tolerance] = -np.inf

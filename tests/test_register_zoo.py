@@ -213,3 +213,38 @@ def test_confidence_separates_good_from_wrong_registrations():
             wrong.append(0.0)
     assert good and wrong
     assert max(wrong) < min(good), (wrong, good)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("start", [0, 7, 22])
+def test_full_resolution_stacks_merge_within_a_db_of_the_oracle(start):
+    # at the MI's 1024 x 1024 the registration's photometry (fitted through the homography,
+    # biased by the defocus) cost these validation stacks 1.4-1.7 dB against the oracle with
+    # maps and homographies in spec: bricks of 15 mm relief in 4 images (steps of ~6 mm, the
+    # depth of field +-3 mm), a flat stack with 40 % vignetting, laminated of 13.8 mm in 4.
+    # The merge's photometry through the maps brings them within spec (bench/bench_zoo.py
+    # --binning 1: 48.1 vs 48.9, 55.1 vs 50.3, 53.2 vs 53.2 dB)
+    scene = zoo_scenes("validation", 1, start=start)[0]
+    stack = simulate_zoo_stack(scene, binning=1)
+    result = process_stack(
+        stack.images, 0, shadow=False, camera_distances_mm=stack.camera_distances_mm
+    )
+    assert not flagged(result), scene.name
+    assert within_spec(scene, stack, result), scene.name
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="mosaic of 12.7 mm relief at full resolution: maps within spec (worst image's EPE "
+    "median 0.038 px) but their defocus-driven errors at the tesserae's edges cost 1.1 dB "
+    "(51.5 vs 52.6 dB), silently; nothing predicts a map's error yet (docs/registration.md)",
+)
+def test_a_full_resolution_high_relief_mosaic_is_within_spec_or_flagged():
+    scene = zoo_scenes("validation", 1, start=16)[0]
+    assert scene.category == "mosaic" and scene.relief_mm > 12
+    stack = simulate_zoo_stack(scene, binning=1)
+    result = process_stack(
+        stack.images, 0, shadow=False, camera_distances_mm=stack.camera_distances_mm
+    )
+    assert flagged(result) or within_spec(scene, stack, result)
