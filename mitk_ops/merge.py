@@ -35,6 +35,11 @@ PHOTOMETRY_REDUCTION = 8
 # mean brightness.
 PHOTOMETRY_GAIN_PRIOR = 0.01
 PHOTOMETRY_FIELD_PRIOR = 0.1
+# A refit that moves the image's brightness from the registration's photometry by more than
+# this fraction of the reference's mean (mean absolute change over the fitted samples) is not
+# an exposure correction (defocus bias: ~0.2 %, vignetting: 1-3 %) but a scene difference,
+# e.g. an undetected shadow over much of one image: the registration's photometry stays.
+PHOTOMETRY_MAX_CHANGE = 0.05
 
 # A pixel whose merge weight is below this has no say in the depth: the shadow boundary band
 # (weight 0) always, a corrected shadow (amplified noise, residual error) while at least
@@ -144,7 +149,9 @@ def photometry_through_map(
     Returns
     -------
     Photometry
-        The registration's own when fewer than 64 low-passed samples are usable.
+        The registration's own when fewer than 64 low-passed samples are usable, or when the
+        fit would change the image's brightness by more than `PHOTOMETRY_MAX_CHANGE` of the
+        reference's mean (a scene difference, not an exposure one).
     """
     from mitk_ops.register import CAUCHY_C, EXPOSURE_FIELD_TOLERANCE
 
@@ -197,15 +204,35 @@ def photometry_through_map(
     prior = np.array([gain, offset])
     spreads = np.array([PHOTOMETRY_GAIN_PRIOR, np.inf])
     theta, residual = solve([x, np.ones_like(x)], prior, spreads)
-    local = y / np.maximum(theta[0] * x + theta[1], 1e-6)
-    if float(np.percentile(np.abs(local - 1.0), 95)) < EXPOSURE_FIELD_TOLERANCE:
-        return Photometry(float(theta[0]), float(theta[1]))
+    registration = Photometry(gain, offset)
+
+    def plausible(model: np.ndarray) -> bool:
+        change = float(np.mean(np.abs(model - (gain * x + offset))))
+        return change <= PHOTOMETRY_MAX_CHANGE * max(float(np.mean(np.abs(y))), 1e-6)
+
+    if not plausible(theta[0] * x + theta[1]):
+        return registration
+    scalar = Photometry(float(theta[0]), float(theta[1]))
+
+    def departure(model: np.ndarray) -> float:
+        # the local gain's departure from the model, as in the registration's check
+        return float(np.percentile(np.abs(y / np.maximum(model, 1e-6) - 1.0), 95))
+
+    before = departure(theta[0] * x + theta[1])
+    if before < EXPOSURE_FIELD_TOLERANCE:
+        return scalar
     basis = [xn, yn, xn * xn, xn * yn, yn * yn]
+    columns = [x, np.ones_like(x)] + [x * b for b in basis]
     theta, _ = solve(
-        [x, np.ones_like(x)] + [x * b for b in basis],
+        columns,
         np.concatenate([theta, np.zeros(5)]),
         np.concatenate([spreads, np.full(5, PHOTOMETRY_FIELD_PRIOR)]),
     )
+    # vignetting is smooth: a field that leaves the local gain as uneven as it was is
+    # something else (an undetected shadow's edge, a changed scene), and the one gain stays
+    model = np.stack(columns, 1) @ theta
+    if departure(model) > 0.5 * before or not plausible(model):
+        return scalar
     return Photometry(float(theta[0]), float(theta[1]), theta[2:].astype(np.float64))
 
 
