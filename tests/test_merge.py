@@ -283,3 +283,24 @@ def test_a_defocused_edge_halo_does_not_win_the_contest():
     unchecked = focal_section_merge(*args, wide_sigma_px=None, **kwargs).merged
     assert checked >= oracle - 0.3, (checked, oracle)
     assert checked > psnr(unchecked, stack.sharp_reference, mask) + 2.0
+
+
+def test_an_undetected_shadow_is_not_taken_for_an_exposure():
+    # half of one image a third as bright (a shadow the check missed): no gain and offset
+    # relate the two, and the refit keeps the registration's photometry instead of
+    # splitting the difference; an exposure the registration's left 1 % low is corrected
+    from mitk_ops.merge import photometry_through_map
+
+    rng = np.random.default_rng(3)
+    # brightness varying on the scale of the fit's low-pass, which pins gain against offset
+    broad = cv2.GaussianBlur(rng.normal(0, 1, (512, 512)).astype(np.float32), (0, 0), 24)
+    reference = (2000 + 300 * broad / broad.std()).astype(np.float32)
+    shadowed = reference.copy()
+    shadowed[:, 256:] *= 0.35
+    p = photometry_through_map(reference, shadowed, gain=1.0, offset=0.0)
+    assert (p.gain, p.offset, p.field) == (1.0, 0.0, None)
+    exposed = (reference - 40.0) / 1.05  # the reference is 1.05 x this + 40 DN
+    start = 1.04  # right at the mean brightness, as the registration's bias leaves it
+    offset = 40.0 + (1.05 - start) * float(exposed.mean())
+    p = photometry_through_map(reference, exposed, gain=start, offset=offset)
+    assert abs(p.gain - 1.05) < 0.002 and abs(p.offset - 40.0) < 4 and p.field is None
