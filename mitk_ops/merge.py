@@ -347,7 +347,8 @@ def focal_section_merge(
     n = len(images)
     shape = np.asarray(images[reference_index]).shape
     log_sharpness = np.empty((n,) + shape, np.float32)
-    wide_sharpness = np.empty((n,) + shape, np.float32) if wide_sigma_px else None
+    # half precision is plenty for a comparison at `wide_tolerance` (log units ~0..20)
+    wide_sharpness = np.empty((n,) + shape, np.float16) if wide_sigma_px else None
     resampled = np.empty((n,) + shape, np.float32)
 
     ceiling = _highlight_ceiling(images[reference_index], highlight_percentile)
@@ -424,7 +425,7 @@ def focal_section_merge(
         # the edge itself, blur only lowers the variation: an image that is not among the
         # sharpest there may not win.
         best_wide = np.max(wide_sharpness, axis=0)
-        log_sharpness[wide_sharpness < best_wide - wide_tolerance] = -np.inf
+        log_sharpness[wide_sharpness < best_wide - np.float16(wide_tolerance)] = -np.inf
         del wide_sharpness
     # pixels the reference alone sees keep the reference
     index = _argmax_over_images(log_sharpness)
