@@ -272,7 +272,7 @@ def test_a_defocused_edge_halo_does_not_win_the_contest():
     # tiles (11.2 mm of relief, 5 images, the tuning split) at the MI's resolution: off every
     # grout edge the nearest image's defocused ramp had the larger variance in the 1.5 px
     # window, won a band along the edges (4 % of the frame) and cost 2.9 dB; the wide
-    # window's check keeps the merge within 0.1 dB of the oracle, through the true maps
+    # window's check keeps the merge within 0.3 dB of the oracle, through the true maps
     scene = zoo_scenes("tuning", 1, start=21)[0]
     stack = simulate_zoo_stack(scene, binning=1)
     mask = seen_by_all(stack)
