@@ -445,15 +445,12 @@ def shadows_across_frames(
         Image index -> the caution (`DimmedRegion.caution`).
     """
     from mitk_ops.shadow import remove_shadow
-    from mitk_ops.shadow.stack_check import dimmed_regions, region_in_image
+    from mitk_ops.shadow.stack_check import region_in_image
 
-    homographies = [registrations[i].homography_ref_to_img for i in used]
-    gains = [registrations[i].gain for i in used]
-    offsets = [registrations[i].offset for i in used]
-    found = dimmed_regions([raw[i] for i in used], homographies, gains, offsets)
-    for i, region, homography in zip(used, found, homographies, strict=True):
+    for i, region in zip(used, _dimmed(raw, registrations, used), strict=True):
         if region is None:
             continue
+        homography = registrations[i].homography_ref_to_img
         image = np.asarray(raw[i], np.float32)
         labels, compared = region_in_image(region, homography, image.shape)
         result = shadows.results[i]
@@ -492,15 +489,20 @@ def shadow_cautions(
     dict of int to str
         Image index -> the caution (`mitk_ops.shadow.stack_check.DimmedRegion.caution`).
     """
-    from mitk_ops.shadow.stack_check import dimmed_regions
-
     if len(used) < 2:
         return {}
-    regions = dimmed_regions([images[i] for i in used],
-                             [registrations[i].homography_ref_to_img for i in used],
-                             [registrations[i].gain for i in used],
-                             [registrations[i].offset for i in used])
+    regions = _dimmed(images, registrations, used)
     return {i: region.caution() for i, region in zip(used, regions, strict=True) if region}
+
+
+def _dimmed(images: list[np.ndarray], registrations: list[Registration], used: list[int]):
+    """`mitk_ops.shadow.stack_check.dimmed_regions` of the `used` images, in their order."""
+    from mitk_ops.shadow.stack_check import dimmed_regions
+
+    return dimmed_regions([images[i] for i in used],
+                          [registrations[i].homography_ref_to_img for i in used],
+                          [registrations[i].gain for i in used],
+                          [registrations[i].offset for i in used])
 
 
 def _overlap(a: np.ndarray, b: np.ndarray) -> float:
