@@ -20,12 +20,13 @@ from mitk_ops.mesh import grid_triangles
 from mitk_ops.mosaic import apply_transform
 from mitk_ops.simulate import MICamera, rotation_from_rotvec, sample_field
 from mitk_ops.simulate_stereo import MM
-from mitk_ops.textures import make_height_field, smooth_noise
+from mitk_ops.textures import make_height_field, make_named_texture, smooth_noise
 
 # Ground footprint of one MI stereo mesh (the overlap of a pair with a 15 mm baseline), mm.
 MESH_FOOTPRINT_MM = (15.0, 31.0)
 LAYOUTS = ("2x2", "loop")
 GRAIN_MM = 0.4  # correlation length of the grain-scale relief
+ALBEDO_SEED = 7  # the albedo draws from (seed, ALBEDO_SEED): the geometry stays as it was
 
 
 @dataclass
@@ -44,6 +45,9 @@ class SimulatedMosaic:
         Pairs of meshes whose footprints overlap by at least a tenth of a side.
     height : (H, W) float32
         The relief (mm) the meshes sample; `origin_mm` and `texel_mm` place it.
+    colors : list of (N,) float64
+        Each mesh's per-vertex albedo (0..1): the rock's albedo (fixed to the surface, on the
+        grid of `height`) at the vertex's true surface point, with the image's noise.
     origin_mm : (float, float)
     texel_mm : float
     base_distance_mm : float
@@ -58,6 +62,7 @@ class SimulatedMosaic:
     origin_mm: tuple
     texel_mm: float
     base_distance_mm: float
+    colors: list = field(default_factory=list)
     parameters: dict = field(default_factory=dict)
 
     def surface_points(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
@@ -124,6 +129,7 @@ def simulate_mesh_mosaic(
     scale_error: float = 0.0,
     relief_mm: float | None = None,
     grain_relief_mm: float = 0.0,
+    albedo_noise: float = 0.01,
 ) -> SimulatedMosaic:
     """Simulate a mosaic of MI stereo meshes of one rock, with the truth.
 
@@ -149,6 +155,8 @@ def simulate_mesh_mosaic(
         Standard deviation of a grain-scale relief (features about 0.4 mm wide: grains,
         pits) added to the cobble-scale relief of `make_height_field`; 0 for a smooth rock.
         The grains are what fixes a narrow overlap along itself.
+    albedo_noise : float
+        Standard deviation of the per-vertex albedo noise (image noise), albedo units.
 
     Returns
     -------
@@ -174,11 +182,15 @@ def simulate_mesh_mosaic(
     if grain_relief_mm > 0:
         height = height + grain_relief_mm * smooth_noise(shape, GRAIN_MM / texel_mm, rng)
     base_mm = MICamera().focus_distance_mm + 0.5 * relief_mm
+    # the albedo has its own generator so that adding it left every seed's geometry as it was
+    albedo_rng = np.random.default_rng([seed, ALBEDO_SEED])
+    albedo = make_named_texture("rock", shape, albedo_rng, texel_mm=texel_mm,
+                                pixel_mm=texel_mm)
     spacing_mm = float(np.sqrt(MESH_FOOTPRINT_MM[0] * MESH_FOOTPRINT_MM[1] / vertices_per_mesh))
     cols = int(round(MESH_FOOTPRINT_MM[0] / spacing_mm)) + 1
     rows = int(round(MESH_FOOTPRINT_MM[1] / spacing_mm)) + 1
 
-    meshes, clean, truths = [], [], []
+    meshes, clean, truths, colors = [], [], [], []
     for centre in centres:
         xs = np.linspace(centre[0] - half[0], centre[0] + half[0], cols)
         ys = np.linspace(centre[1] - half[1], centre[1] + half[1], rows)
@@ -194,6 +206,13 @@ def simulate_mesh_mosaic(
         meshes.append((vertices, faces))
         clean.append(apply_transform(reported, points))
         truths.append(np.linalg.inv(reported))
+        u = ((gx.ravel() - lo[0]) / texel_mm).astype(np.float32)
+        v = ((gy.ravel() - lo[1]) / texel_mm).astype(np.float32)
+        seen = np.concatenate([sample_field(albedo, u[k:k + 30000, None],
+                                            v[k:k + 30000, None]).ravel()
+                               for k in range(0, len(u), 30000)]).astype(np.float64)
+        seen = seen + albedo_noise * albedo_rng.standard_normal(len(seen))
+        colors.append(np.clip(seen, 0.0, 1.0))
     neighbours = [
         (i, j) for i in range(len(centres)) for j in range(i + 1, len(centres))
         if np.all(np.abs(centres[i] - centres[j]) < (1.0 - 0.1) * np.array(MESH_FOOTPRINT_MM))
@@ -202,10 +221,11 @@ def simulate_mesh_mosaic(
                       vertices_per_mesh=vertices_per_mesh, noise_um=noise_um,
                       arm_error_mm=arm_error_mm, arm_rotation_error_deg=arm_rotation_error_deg,
                       scale_error=scale_error, relief_mm=relief_mm,
-                      grain_relief_mm=grain_relief_mm)
+                      grain_relief_mm=grain_relief_mm, albedo_noise=albedo_noise)
     return SimulatedMosaic(meshes=meshes, clean_vertices=clean, true_transforms=truths,
                            neighbours=neighbours, height=height, origin_mm=tuple(lo),
-                           texel_mm=texel_mm, base_distance_mm=base_mm, parameters=parameters)
+                           texel_mm=texel_mm, base_distance_mm=base_mm, colors=colors,
+                           parameters=parameters)
 
 
 def terrain_mesh(
