@@ -4,8 +4,9 @@
 
 Mosaics: simulated 2 x 2 mosaics of MI meshes (25 % overlap, 8 um noise, 1 mm / 2 deg arm
 error; seed 1 was used while developing, 11 is a validation seed). For each it prints the
-median wall time of `register_meshes` on the four meshes (target: <= 20 s for ~100k vertices
-each on this 2-core machine) and, timed in the same run, of the peer: Open3D point-to-plane ICP
+median wall time of `register_meshes` on the four textured meshes (target: <= 20 s for ~100k
+vertices each on this 2-core machine), without their colours, and, timed in the same run, of
+the peer: Open3D point-to-plane ICP
 from the arm poses (each mesh onto the union of those placed before it, 2 mm correspondence
 distance), with the ratio; and each mesh's vertex RMS error vs truth for both (target <= 3 um),
 with mitk's confidence flags.
@@ -73,7 +74,8 @@ def bench_mosaic(seed, vertices, repeats):
 
     sim = simulate_mesh_mosaic(seed=seed, vertices_per_mesh=vertices)
     n_vertices = [len(v) for v, _ in sim.meshes]
-    t_mitk, result = timed(lambda: register_meshes(sim.meshes), repeats)
+    t_mitk, result = timed(lambda: register_meshes(sim.meshes, colors=sim.colors), repeats)
+    t_geometric, geometric = timed(lambda: register_meshes(sim.meshes), repeats)
     t_peer, peer = timed(lambda: open3d_icp_peer(sim.meshes), repeats)
 
     def errors(transforms):
@@ -82,15 +84,18 @@ def bench_mosaic(seed, vertices, repeats):
                 for i, t in enumerate(transforms)]
 
     mine = errors([p.transform for p in result.poses])
+    shapes_only = errors([p.transform for p in geometric.poses])
     theirs = errors(peer)
     print(f"mosaic seed {seed}: 4 meshes of {min(n_vertices)}-{max(n_vertices)} vertices")
     print(f"  mitk register_meshes {t_mitk:.1f} s (median of {repeats}), Open3D point-to-plane "
-          f"ICP from the arm poses {t_peer:.1f} s: ratio {t_mitk / t_peer:.1f}x")
+          f"ICP from the arm poses {t_peer:.1f} s: ratio {t_mitk / t_peer:.1f}x; without the "
+          f"colours {t_geometric:.1f} s")
     for i, pose in enumerate(result.poses):
         print(f"  mesh {i}: mitk {mine[i]:7.2f} um (predicted {pose.uncertainty_m * 1e6:5.2f}, "
-              f"{'confident' if pose.reliable else 'FLAGGED'}), Open3D ICP {theirs[i]:9.1f} um")
-    print(f"  worst mitk {max(mine):.2f} um (target <= 3), worst Open3D ICP "
-          f"{max(theirs):.1f} um")
+              f"{'confident' if pose.reliable else 'FLAGGED'}; without the colours "
+              f"{shapes_only[i]:6.2f}), Open3D ICP {theirs[i]:9.1f} um")
+    print(f"  worst mitk {max(mine):.2f} um (target <= 3; without the colours "
+          f"{max(shapes_only):.2f}), worst Open3D ICP {max(theirs):.1f} um")
 
 
 def first_view(samples):

@@ -54,7 +54,7 @@ from mitk_ops.errors import BadInputError
 from mitk_ops.simulate import rotation_from_rotvec
 
 # Bump when the results change for the same inputs (caches and the catalog key on it).
-ALGORITHM_VERSION = "mosaic-1.0"
+ALGORITHM_VERSION = "mosaic-1.1"
 # Correspondence thresholds of the coarse stage (on subsampled vertices), m.
 COARSE_THRESHOLDS_M = (3e-3, 1.5e-3, 0.7e-3)
 # Fine thresholds in units of the pair's noise (the last one stops at a few sigma).
@@ -64,6 +64,9 @@ DEFAULT_MAX_UNCERTAINTY_M = 1.5e-6
 MAX_CONDITION = 1e4  # scaled point-to-plane Hessian: beyond this the overlap is degenerate
 MIN_CORRESPONDENCES = 300
 MAX_NORMAL_ANGLE_DEG = 30.0
+COLOR_SMOOTHING = 1.0  # standard deviation of the vertex colours' smoothing, vertex spacings
+PHOTOMETRIC_ITERATIONS = 20
+MIN_COLOR_CORRELATION = 0.5
 
 
 def apply_transform(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -94,6 +97,11 @@ class MeshCloud:
         Median edge length.
     noise_m : float
         Estimated depth noise (scatter about local planes), m.
+    colors : (N,) float64 or None
+        Per-vertex albedo smoothed over about a vertex spacing (`smooth_vertex_colors`), or
+        None for an untextured mesh.
+    color_gradients : (N, 3) float64 or None
+        Gradient of `colors` in each vertex's tangent plane, per m.
     """
 
     points: np.ndarray
@@ -104,15 +112,13 @@ class MeshCloud:
     faces: np.ndarray
     face_normals: np.ndarray
     face_border: np.ndarray
+    colors: np.ndarray | None = None
+    color_gradients: np.ndarray | None = None
     _tree: object = None
     _scene: object = None
 
-    def closest_points(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Closest points ``(N, 3)`` on the triangles, their face indices ``(N,)`` and the
-        vertex normals interpolated there ``(N, 3)`` (smooth, unlike the noisy facets').
-
-        Open3D's `RaycastingScene` works in float32: coordinates are re-centred on the mesh.
-        """
+    def _closest(self, points: np.ndarray):
+        """Closest points on the triangles, their faces and barycentric ``(u, v)``."""
         import open3d as o3d
 
         centre = self.points.mean(axis=0)
@@ -125,9 +131,24 @@ class MeshCloud:
         closest = answer["points"].numpy().astype(np.float64) + centre
         face = answer["primitive_ids"].numpy().astype(np.int64)
         uv = answer["primitive_uvs"].numpy().astype(np.float64)
-        corner = self.normals[self.faces[face]]
-        normals = ((1.0 - uv.sum(axis=1))[:, None] * corner[:, 0] + uv[:, :1] * corner[:, 1]
-                   + uv[:, 1:] * corner[:, 2])
+        return closest, face, uv
+
+    def interpolate(self, values: np.ndarray, face: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        """Per-vertex `values` interpolated at barycentric `uv` in triangles `face`."""
+        corner = values[self.faces[face]]
+        w0 = 1.0 - uv.sum(axis=1)
+        if corner.ndim == 3:
+            return w0[:, None] * corner[:, 0] + uv[:, :1] * corner[:, 1] + uv[:, 1:] * corner[:, 2]
+        return w0 * corner[:, 0] + uv[:, 0] * corner[:, 1] + uv[:, 1] * corner[:, 2]
+
+    def closest_points(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Closest points ``(N, 3)`` on the triangles, their face indices ``(N,)`` and the
+        vertex normals interpolated there ``(N, 3)`` (smooth, unlike the noisy facets').
+
+        Open3D's `RaycastingScene` works in float32: coordinates are re-centred on the mesh.
+        """
+        closest, face, uv = self._closest(points)
+        normals = self.interpolate(self.normals, face, uv)
         normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
         return closest, face, normals
 
@@ -204,9 +225,37 @@ def smooth_vertex_normals(vertices: np.ndarray, faces: np.ndarray, passes: int =
     return normals
 
 
+def smooth_vertex_colors(points: np.ndarray, colors: np.ndarray, tree, sigma_m: float,
+                         k: int = 32) -> np.ndarray:
+    """Gaussian average (standard deviation `sigma_m`) of per-vertex `colors` over the `k`
+    nearest vertices.
+
+    Two meshes sample the albedo at different points; texture finer than their vertex spacing
+    aliases differently in each, and the average keeps the part both see alike.
+    """
+    distance, index = tree.query(points, k=k)
+    weight = np.exp(-0.5 * (distance / sigma_m) ** 2)
+    return np.sum(weight * colors[index], axis=1) / np.sum(weight, axis=1)
+
+
+def color_gradients(points: np.ndarray, normals: np.ndarray, colors: np.ndarray, tree,
+                    k: int = 16) -> np.ndarray:
+    """Least-squares gradient ``(N, 3)`` (per m) of `colors` in each vertex's tangent plane,
+    from its `k` nearest vertices."""
+    _, index = tree.query(points, k=k)
+    offset = points[index] - points[:, None, :]
+    offset -= np.einsum("nkj,nj->nk", offset, normals)[:, :, None] * normals[:, None, :]
+    change = colors[index] - colors[:, None]
+    normal_eq = np.einsum("nki,nkj->nij", offset, offset)
+    normal_eq += np.einsum("ni,nj->nij", normals, normals) * np.trace(
+        normal_eq, axis1=1, axis2=2)[:, None, None]  # pins the normal component to 0
+    rhs = np.einsum("nki,nk->ni", offset, change)
+    return np.linalg.solve(normal_eq + 1e-30 * np.eye(3), rhs[:, :, None])[:, :, 0]
+
+
 def prepare_mesh(
-    vertices: np.ndarray, faces: np.ndarray, *, border_band: float = 1.5, seed: int = 0,
-    normal_passes: int = 3,
+    vertices: np.ndarray, faces: np.ndarray, *, colors: np.ndarray | None = None,
+    border_band: float = 1.5, seed: int = 0, normal_passes: int = 3,
 ) -> MeshCloud:
     """Normals, border band and noise estimate of a mesh (see `MeshCloud`).
 
@@ -215,6 +264,9 @@ def prepare_mesh(
     vertices : (N, 3) float array
         m.
     faces : (M, 3) int array
+    colors : (N,) float array, optional
+        Per-vertex albedo (the image the mesh is textured with, at each vertex): photometric
+        refinement of the pairs that both have colours.
     border_band : float
         Width of the border band in median edge lengths.
     normal_passes : int
@@ -260,6 +312,10 @@ def prepare_mesh(
         mesh.border = np.isfinite(distance)
         mesh.face_border = mesh.border[faces].any(axis=1)
     mesh.noise_m = _noise_estimate(points, mesh.tree, np.random.default_rng(seed))
+    if colors is not None:
+        colors = np.asarray(colors, np.float64).reshape(len(points), -1).mean(axis=1)
+        mesh.colors = smooth_vertex_colors(points, colors, mesh.tree, COLOR_SMOOTHING * spacing)
+        mesh.color_gradients = color_gradients(points, normals, mesh.colors, mesh.tree)
     return mesh
 
 
@@ -432,7 +488,97 @@ def _icp(source, target, start, *, subset, similarity, noise):
         step = 4 if k > 20 else 2 if k > 6 else 1
         transform, state = _icp_stage(source, subset[::step], target, transform, threshold,
                                       similarity, reverse=reverse[::step])
+    if state is not None and source.colors is not None and target.colors is not None:
+        transform, state = _photometric_stage(source, subset, target, transform, threshold,
+                                              similarity, noise, reverse)
     return transform, state, threshold
+
+
+def _color_matches(source, subset, target, transform, threshold):
+    """Forward matches off both borders: moved source points, colour residuals (target's
+    colour at the closest point minus the source's) and the target's tangent colour
+    gradients there."""
+    subset = subset[~source.border[subset]]
+    moved = apply_transform(transform, source.points[subset])
+    closest, face, uv = target._closest(moved)
+    ok = (np.linalg.norm(moved - closest, axis=1) <= threshold) & ~target.face_border[face]
+    moved, face, uv, subset = moved[ok], face[ok], uv[ok], subset[ok]
+    normals = target.interpolate(target.normals, face, uv)
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
+    gradient = target.interpolate(target.color_gradients, face, uv)
+    gradient -= np.einsum("ij,ij->i", gradient, normals)[:, None] * normals
+    residual = target.interpolate(target.colors, face, uv) - source.colors[subset]
+    return moved, residual, gradient
+
+
+def _color_agreement(source, subset, target, transform, threshold) -> float:
+    """Correlation of the two meshes' colours over the overlap at `transform` (1 when there
+    are no colours): near 0 for a pose that matches the shapes but not the texture."""
+    if source.colors is None or target.colors is None:
+        return 1.0
+    subset = subset[~source.border[subset]]
+    moved = apply_transform(transform, source.points[subset])
+    closest, face, uv = target._closest(moved)
+    ok = (np.linalg.norm(moved - closest, axis=1) <= threshold) & ~target.face_border[face]
+    if ok.sum() < MIN_CORRESPONDENCES:
+        return 1.0  # too few to judge: the other checks decide
+    seen = target.interpolate(target.colors, face[ok], uv[ok])
+    return float(np.corrcoef(seen, source.colors[subset[ok]])[0, 1])
+
+
+def _photometric_stage(source, subset, target, transform, threshold, similarity, noise,
+                       reverse, iterations=PHOTOMETRIC_ITERATIONS):
+    """Joint point-to-plane and photometric ICP (Park, Zhou and Koltun's colour term: the
+    target's colour at the closest point, linearised along its tangent plane) from a
+    geometric result; returns the transform and the geometric state at it with the colour
+    term's rows appended (moved points, tangent gradients, weights), for `_summarise`.
+
+    Each term is weighted by its inverse variance: the geometric by the pair's noise, the
+    photometric by its residuals' robust spread, divided by the number of vertices a colour
+    average spans (their residuals are not independent).
+    """
+    sigma_g = max(noise, 1e-9)
+    share = 0.5 if reverse is not None and len(reverse) else 1.0  # as in `_summarise`
+    _, residual_c, _ = _color_matches(source, subset, target, transform, threshold)
+    if len(residual_c) < MIN_CORRESPONDENCES:
+        return transform, _icp_stage(source, subset, target, transform, threshold, similarity,
+                                     iterations=1, reverse=reverse)[1]
+    sigma_c = max(1.4826 * float(np.median(np.abs(residual_c - np.median(residual_c)))), 1e-6)
+    span = 2.0 * np.pi * COLOR_SMOOTHING ** 2
+    for _ in range(iterations):
+        moved, closest, normals, _ = _matches(source, subset, target, reverse, transform,
+                                              threshold)
+        moved_c, residual_c, gradient = _color_matches(source, subset, target, transform,
+                                                       threshold)
+        if len(moved) < 12 or len(moved_c) < 12:
+            break
+        residual = np.einsum("ij,ij->i", moved - closest, normals)
+        weight = share * _tukey(residual, threshold) / sigma_g ** 2
+        weight_c = _tukey(residual_c, 4.0 * sigma_c) / (span * sigma_c ** 2)
+        centre = np.average(moved, axis=0, weights=weight + 1e-30)
+        jac = _jacobian(moved, normals, centre, similarity)
+        jac_c = _jacobian(moved_c, gradient, centre, similarity)
+        hessian = (jac * weight[:, None]).T @ jac + (jac_c * weight_c[:, None]).T @ jac_c
+        gradient_sum = ((jac * weight[:, None]).T @ residual
+                        + (jac_c * weight_c[:, None]).T @ residual_c)
+        try:
+            delta = -np.linalg.solve(hessian + 1e-12 * np.trace(hessian) * np.eye(len(hessian)),
+                                     gradient_sum)
+        except np.linalg.LinAlgError:
+            break
+        transform = _increment(delta, centre) @ transform
+        if np.linalg.norm(delta[:3]) * 0.02 + np.linalg.norm(delta[3:6]) < 1e-3 * threshold:
+            break
+    # the information the colours add, at the result, with their spread re-estimated there:
+    # weights per colour unit^2, as the geometric term's are per m^2 once divided by sigma^2
+    moved_c, residual_c, gradient = _color_matches(source, subset, target, transform, threshold)
+    _, state = _icp_stage(source, subset, target, transform, threshold, similarity,
+                          iterations=1, reverse=reverse)
+    if state is None or len(moved_c) < MIN_CORRESPONDENCES:
+        return transform, state
+    sigma_c = max(1.4826 * float(np.median(np.abs(residual_c - np.median(residual_c)))), 1e-6)
+    weight_c = _tukey(residual_c, 4.0 * sigma_c) / (span * sigma_c ** 2)
+    return transform, state + ((moved_c, gradient, weight_c),)
 
 
 def _fpfh_start(source: MeshCloud, target: MeshCloud, start: np.ndarray, subset: np.ndarray,
@@ -474,7 +620,8 @@ def _summarise(source, target, transform, state, threshold, subset, similarity, 
     if state is None:
         return dict(rms=np.inf, n=0, fitness=0.0, information=np.zeros((6, 6)),
                     uncertainty=np.inf, condition=np.inf)
-    src, normals, moved, residual, weight, centre, both_ways = state
+    src, normals, moved, residual, weight, centre, both_ways = state[:7]
+    photometric = state[7] if len(state) > 7 else None
     inlier = weight > 0
     n = int(inlier.sum())
     rms = float(np.sqrt(np.sum(weight * residual ** 2) / max(weight.sum(), 1e-12)))
@@ -491,12 +638,16 @@ def _summarise(source, target, transform, state, threshold, subset, similarity, 
     share = 0.5 if both_ways else 1.0
     jac = _jacobian(moved, normals, centre, similarity)[:, :6]
     hessian = share * (jac * weight[:, None]).T @ jac
+    sigma = max(rms, noise)
+    if photometric is not None:  # in the geometric term's units (residual variance sigma^2)
+        moved_c, gradient_c, weight_c = photometric
+        jac_c = _jacobian(moved_c, gradient_c, centre, False)
+        hessian = hessian + sigma ** 2 * (jac_c * weight_c[:, None]).T @ jac_c
     radius = float(np.sqrt(np.mean(np.sum((moved[inlier] - centre) ** 2, axis=1)))) if n else 1.0
     scaling = np.r_[np.full(3, radius), np.ones(3)]
     scaled = hessian / np.outer(scaling, scaling)
     eig = np.linalg.eigvalsh(scaled)
     condition = float(eig[-1] / max(eig[0], eig[-1] * 1e-15))
-    sigma = max(rms, noise)
     try:
         covariance = sigma ** 2 * np.linalg.inv(hessian)
     except np.linalg.LinAlgError:
@@ -510,6 +661,9 @@ def _summarise(source, target, transform, state, threshold, subset, similarity, 
     # the information about the target's origin (Open3D's pose-graph convention)
     jac0 = _jacobian(moved, normals, np.zeros(3), False)
     information = share * (jac0 * weight[:, None]).T @ jac0
+    if photometric is not None:
+        jac0_c = _jacobian(moved_c, gradient_c, np.zeros(3), False)
+        information = information + sigma ** 2 * (jac0_c * weight_c[:, None]).T @ jac0_c
     return dict(rms=rms, n=n, fitness=fitness, information=information,
                 uncertainty=uncertainty, condition=condition)
 
@@ -623,6 +777,9 @@ def register_pair(
                      f"{noise * 1e6:.1f} um")
     if summary["condition"] > MAX_CONDITION:
         flags.append(f"degenerate overlap (condition {summary['condition']:.3g})")
+    agreement = _color_agreement(source, subset, target, transform, threshold)
+    if agreement < MIN_COLOR_CORRELATION:
+        flags.append(f"the colours disagree (correlation {agreement:.2f})")
     if max_uncertainty_m is not None and summary["uncertainty"] > max_uncertainty_m:
         flags.append(f"predicted error {summary['uncertainty'] * 1e6:.2f} um")
     scale = float(np.cbrt(np.linalg.det(transform[:3, :3])))
@@ -899,6 +1056,7 @@ def _candidate_pairs(clouds, poses, reach_m, min_overlap):
 def register_meshes(
     meshes: Sequence[tuple[np.ndarray, np.ndarray]],
     *,
+    colors: Sequence[np.ndarray | None] | None = None,
     initial: Sequence[np.ndarray] | None = None,
     fixed: int = 0,
     manual: dict[int, ManualTransform] | None = None,
@@ -914,6 +1072,10 @@ def register_meshes(
     meshes : sequence of (vertices (N, 3) float, faces (M, 3) int)
         Each in its own coordinates (an MI stereo mesh: the site frame through the arm's
         reported camera pose), m.
+    colors : sequence of (N,) float arrays or None, optional
+        Each mesh's per-vertex albedo (None for an untextured one): pairs that both have
+        colours are refined photometrically too, which fixes the pose along a smooth overlap
+        that the geometry leaves free.
     initial : sequence of (4, 4) float arrays, optional
         Start poses (mesh -> mosaic); identity (the arm poses already in the vertices) by
         default.
@@ -954,7 +1116,10 @@ def register_meshes(
     for i, entry in manual.items():
         poses[i] = entry.transform.copy()
     overridden = {i for i, entry in manual.items() if entry.mode == "override"}
-    clouds = [prepare_mesh(v, f, seed=i) for i, (v, f) in enumerate(meshes)]
+    colors = list(colors) if colors is not None else [None] * n
+    if len(colors) != n:
+        raise BadInputError(f"{len(colors)} colour arrays for {n} meshes")
+    clouds = [prepare_mesh(v, f, colors=colors[i], seed=i) for i, (v, f) in enumerate(meshes)]
     active = [i for i in range(n) if i not in overridden]
     candidates = [(s, t, rel) for s, t, rel in _candidate_pairs(clouds, poses, reach_m,
                                                                   min_overlap)

@@ -51,6 +51,30 @@ def test_pair_registers_from_a_far_arm_start():
     assert error < 30 * UM
 
 
+def test_texture_fixes_a_pair_along_its_overlap():
+    sim = simulate_mesh_mosaic(seed=11, vertices_per_mesh=8000)
+    truth = np.linalg.inv(sim.true_transforms[0]) @ sim.true_transforms[1]
+    errors, predicted = [], []
+    for colors in (None, sim.colors):
+        source, target = (mosaic.prepare_mesh(*sim.meshes[i], colors=None if colors is None
+                                              else colors[i]) for i in (1, 0))
+        result = mosaic.register_pair(source, target)
+        assert not result.flags
+        errors.append(vertex_rms_error(result.transform, truth, sim.clean_vertices[1]))
+        predicted.append(result.uncertainty_m)
+    assert errors[1] < errors[0] and predicted[1] < predicted[0]
+    assert errors[1] < max(3 * predicted[1], 5 * UM)
+
+
+def test_a_pose_the_colours_contradict_is_flagged():
+    sim = simulate_mesh_mosaic(seed=11, vertices_per_mesh=8000)
+    shuffled = np.random.default_rng(0).permutation(sim.colors[1])
+    source = mosaic.prepare_mesh(*sim.meshes[1], colors=shuffled)
+    target = mosaic.prepare_mesh(*sim.meshes[0], colors=sim.colors[0])
+    result = mosaic.register_pair(source, target)
+    assert any("colours disagree" in flag for flag in result.flags)
+
+
 def test_noise_estimate_matches_the_simulated_noise():
     sim = simulate_mesh_mosaic(seed=12, vertices_per_mesh=8000, noise_um=8.0)
     cloud = mosaic.prepare_mesh(*sim.meshes[0])
@@ -73,7 +97,7 @@ def mosaics_2x2():
     for seed in (11, 12, 13):
         sim = simulate_mesh_mosaic(seed=seed, layout="2x2", overlap=0.25,
                                    vertices_per_mesh=20000)
-        out[seed] = (sim, mosaic.register_meshes(sim.meshes))
+        out[seed] = (sim, mosaic.register_meshes(sim.meshes, colors=sim.colors))
     return out
 
 
@@ -87,9 +111,9 @@ def test_2x2_mosaic_never_confidently_wrong(mosaics_2x2):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="vertex RMS <= 3 um per mesh is not met at 25 % overlap "
-                   "on 20k-vertex meshes: measured 6.1-24.3 um on validation seeds 11-13 (each "
-                   "flagged: the propagated Hessian predicts 4.3-16.2 um); 1.6-8.6 um at 100k "
-                   "vertices (bench/bench_mosaic.py)")
+                   "on 20k-vertex textured meshes: worst mesh 2.6, 7.4 and 3.2 um on validation "
+                   "seeds 11-13 (each flagged: the geometric + photometric Hessian predicts "
+                   "2.7-5.4 um; geometry alone: 11.0, 24.3, 8.5 um)")
 def test_2x2_mosaic_within_3um(mosaics_2x2):
     errors = [e for sim, result in mosaics_2x2.values() for e in mesh_errors(sim, result)]
     assert max(errors) <= 3 * UM, f"worst {max(errors) / UM:.1f} um"
@@ -108,7 +132,7 @@ def loop_mosaics():
     out = []
     for seed in (21, 22, 23):
         sim = simulate_mesh_mosaic(seed=seed, layout="loop", vertices_per_mesh=8000)
-        out.append((sim, mosaic.register_meshes(sim.meshes)))
+        out.append((sim, mosaic.register_meshes(sim.meshes, colors=sim.colors)))
     return out
 
 
@@ -122,18 +146,19 @@ def test_loop_never_confidently_wrong(loop_mosaics):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="loop closure <= 5 um is not met on 10-mesh loops of "
-                   "8k-vertex meshes: measured 3.5, 12.3 and 18.8 um on validation seeds 21-23 "
-                   "(11.7 um on tuning seed 1)")
+                   "8k-vertex textured meshes: measured 6.6, 15.5 and 7.3 um on validation seeds "
+                   "21-23 (8.2 um on tuning seed 1; geometry alone: 3.5, 12.3, 18.8 um)")
 def test_loop_closure_within_5um(loop_mosaics):
     closures = [_loop_closure(sim, result) for sim, result in loop_mosaics]
     assert max(closures) <= 5 * UM, f"loop closures {[round(c / UM, 1) for c in closures]} um"
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("textured", [False, True])
 @pytest.mark.parametrize("seed", [31, 32])
-def test_15_percent_overlap_within_5um_or_flagged(seed):
+def test_15_percent_overlap_within_5um_or_flagged(seed, textured):
     sim = simulate_mesh_mosaic(seed=seed, overlap=0.15, vertices_per_mesh=12000)
-    result = mosaic.register_meshes(sim.meshes)
+    result = mosaic.register_meshes(sim.meshes, colors=sim.colors if textured else None)
     assert_never_confidently_wrong(sim, result, 5 * UM)
 
 
