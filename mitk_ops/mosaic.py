@@ -313,7 +313,10 @@ def prepare_mesh(
         mesh.face_border = mesh.border[faces].any(axis=1)
     mesh.noise_m = _noise_estimate(points, mesh.tree, np.random.default_rng(seed))
     if colors is not None:
-        colors = np.asarray(colors, np.float64).reshape(len(points), -1).mean(axis=1)
+        colors = np.asarray(colors, np.float64)
+        if len(colors) != len(points):
+            raise BadInputError(f"{len(colors)} vertex colours for {len(points)} vertices")
+        colors = colors.reshape(len(points), -1).mean(axis=1)  # RGB: the grey level
         mesh.colors = smooth_vertex_colors(points, colors, mesh.tree, COLOR_SMOOTHING * spacing)
         mesh.color_gradients = color_gradients(points, normals, mesh.colors, mesh.tree)
     return mesh
