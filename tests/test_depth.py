@@ -108,10 +108,10 @@ def test_depth_on_validation_rough_stacks_is_decided(validation_depth):
 @pytest.mark.xfail(
     strict=True,
     reason="target: < 1 % of pixels off by more than one step on every stack; measured "
-    "(bench/bench_depth.py) 0 % on 7 of these 8 validation stacks but 2.0 % on the tiles "
-    "stack of 2.5 mm relief stepped 1.11 mm, well inside the +-3 mm depth of field (the "
-    "focus changes the sharpness by ~1 % per step there); 9.2 % and 17 % on two more of "
-    "the 19 the bench runs",
+    "(bench/bench_depth.py, merge-1.3) 0 % on 7 of these 8 validation stacks but 1.9 % on "
+    "the tiles stack of 2.5 mm relief stepped 1.11 mm, well inside the +-3 mm depth of field "
+    "(the focus changes the sharpness by ~1 % per step there); 12.5 % on the other tiles "
+    "stack of the 19 the bench runs (3.1 mm relief, 0.87 mm steps)",
 )
 def test_depth_on_validation_rough_stacks_has_no_speckle(validation_depth):
     for name, figures in validation_depth:
@@ -153,9 +153,9 @@ def test_shadowed_stacks_have_every_shadow_found_and_no_caution(shadowed_validat
 @pytest.mark.xfail(
     strict=True,
     reason="target <= 1.2; measured (bench/bench_depth.py --split validation --shadowed 6) "
-    "depth error in the shadow and its band over elsewhere 1.00-3.92, median 1.34 (1.72 "
+    "depth error in the shadow and its band over elsewhere 1.00-3.76, median 1.34 (1.72 "
     "before the grains stack's shadows were found): the corrected shadow's amplified noise "
-    "still moves the depth where fewer than three images see it lit (rock: 0.057 vs 0.014 "
+    "still moves the depth where fewer than three images see it lit (rock: 0.057 vs 0.015 "
     "step)",
 )
 def test_shadowed_stacks_leave_no_imprint_in_the_depth_map(shadowed_validation):
