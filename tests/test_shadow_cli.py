@@ -104,3 +104,21 @@ def test_out_that_is_a_file_exits_2(shadowed_tiff, tmp_path, capsys):
     target.write_text("x")
     assert main(["shadow", str(path), "--out", str(target)]) == 2
     assert "not a folder" in capsys.readouterr().err
+
+
+def test_mitk_merge_names_each_image_whose_shadow_it_corrected(tmp_path, capsys):
+    from mitk_ops.simulate import simulate_stack
+
+    stack = simulate_stack(n_images=3, relief_mm=0.0, binning=4, seed=31, shadow_images=(1,),
+                           shadow_coverage=0.25)
+    paths = []
+    for i, image in enumerate(stack.images):
+        paths.append(str(tmp_path / f"image_{i}.tif"))
+        tifffile.imwrite(paths[-1], np.asarray(image, np.float32))
+    assert main(["merge", *paths, "--out", str(tmp_path / "merged.tif")]) == 0
+    err = capsys.readouterr().err
+    assert err.count("cast shadow corrected") == 1
+    line = next(x for x in err.splitlines() if "cast shadow corrected" in x)
+    assert "image_1.tif" in line
+    fraction = float(line.split("(")[1].split("%")[0]) / 100
+    assert abs(fraction - 0.25) < 0.08  # the simulated shadow's share of the frame

@@ -83,6 +83,10 @@ def run(args: argparse.Namespace) -> int:
         names=stack.names,
         progress=progress,
     )
+    if result.shadows is not None:
+        for name, found in zip(stack.names, result.shadows.results, strict=True):
+            if found.has_shadow:
+                progress(f"{name}: cast shadow corrected ({found.mask.mean():.0%} of the frame)")
     warn_untrusted(progress, stack.names, result.reasons(), "left out of the merge")
     warn_untrusted(progress, stack.names, result.cautions(), "merged with a caution")
     merged = to_uint16_dn(result.merge.merged, dn_ceiling(stack.images))
