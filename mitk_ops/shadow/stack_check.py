@@ -17,7 +17,6 @@ still dimmed is reported (`mitk_ops.process.StackResult.cautions`).
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import cv2
@@ -156,14 +155,13 @@ def dimmed_regions(
     b = max(1, min(np.asarray(images[0]).shape) // coarse_px)
     means = _local_means(images, homographies, gains, offsets, b, texture_px / b)
     positive = np.where(means > 0, means, np.nan)
-    with warnings.catch_warnings():
-        # unseen pixels are NaN by design: all-NaN medians are expected there
-        warnings.simplefilter("ignore", RuntimeWarning)
-        # the median of all frames: a shadow in a minority of them, or an over-corrected frame,
-        # does not move it (of two frames it is their mean: a shadowed one is still well
-        # below it, a lit one above)
-        reference = np.nanmedian(positive, axis=0)
-    reference[np.isfinite(positive).sum(axis=0) < 2] = np.nan
+    # the median of all frames where at least two see the pixel: a shadow in a minority of
+    # them, or an over-corrected frame, does not move it (of two frames it is their mean: a
+    # shadowed one is still well below it, a lit one above). Taken only there, so no all-NaN
+    # median warns (a warnings filter is not thread-safe: the pipeline runs stacks in threads)
+    compared = np.isfinite(positive).sum(axis=0) >= 2
+    reference = np.full(positive.shape[1:], np.nan)
+    reference[compared] = np.nanmedian(positive[:, compared], axis=0)
     found: list[DimmedRegion | None] = []
     for k in range(n):
         ratio = positive[k] / reference
