@@ -398,20 +398,18 @@ def _table_artifact(job, ingested, shadow, registration, parallax, merge, outcom
         f"{outcome.max_rms_dn:.2f} DN; steps "
         + ", ".join(f"{s} {m}" for s, m in outcome.steps.items())
     )
-    if outcome.caution_images:
-        description = (
-            f"**CAUTION: {len(outcome.caution_images)} image(s) merged with a flag** "
-            + "; ".join(f"image {i}: {r}" for i, r in outcome.caution_images.items())
-            + ". "
-            + description
-        )
-    if outcome.flagged_images:
-        description = (
-            f"**WARNING: {len(outcome.flagged_images)} image(s) left out of the products** "
-            + "; ".join(f"image {i}: {r}" for i, r in outcome.flagged_images.items())
-            + ". "
-            + description
-        )
+    # each prepended: the left-out images' warning comes first, then the cautions
+    for heading, what, images in (
+        ("CAUTION", "merged with a flag", outcome.caution_images),
+        ("WARNING", "left out of the products", outcome.flagged_images),
+    ):
+        if images:
+            description = (
+                f"**{heading}: {len(images)} image(s) {what}** "
+                + "; ".join(f"image {i}: {r}" for i, r in images.items())
+                + ". "
+                + description
+            )
     try:
         create_table_artifact(
             stack_table(ingested, shadow, registration, parallax),

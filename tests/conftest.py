@@ -103,3 +103,14 @@ def prefect_api(tmp_path_factory):
             prefect_test_harness(server_startup_timeout=60),
         ):
             yield
+
+
+def blinded_shadow_result(image):
+    """What a shadow check that sees nothing returns for `image` (`mitk_ops.shadow.
+    ShadowResult`: no shadow, the image unchanged), to stand in for `remove_shadow`."""
+    from mitk_ops.shadow import ShadowResult
+
+    image = np.asarray(image, np.float32)
+    zeros = np.zeros(image.shape, np.float32)
+    return ShadowResult(False, zeros.astype(bool), zeros, image.copy(),
+                        {"reason": "no shadow: blinded"})

@@ -17,11 +17,11 @@ import pytest
 import mitk_ops.shadow
 from mitk_ops.process import process_stack
 from mitk_ops.pyramid import sample_through_map
-from mitk_ops.shadow import ShadowResult
 from mitk_ops.shadow.detection import detect_shadow
 from mitk_ops.shadow.stack_check import dimmed_regions
 from mitk_ops.simulate import simulate_stack
 from mitk_ops.simulate_shadow import zoo_shadow_scene
+from tests.conftest import blinded_shadow_result
 
 
 @cache
@@ -70,10 +70,7 @@ def test_a_shadow_the_single_image_check_misses_is_a_caution(monkeypatch):
     stack = grains_stack()
 
     def blind(image, **_):
-        image = np.asarray(image, np.float32)
-        zeros = np.zeros(image.shape, np.float32)
-        return ShadowResult(False, zeros.astype(bool), zeros, image.copy(),
-                            {"reason": "no shadow: blinded"})
+        return blinded_shadow_result(image)
 
     monkeypatch.setattr(mitk_ops.shadow, "remove_shadow", blind)
     result = process_stack(stack.images, 0)
@@ -91,10 +88,7 @@ def test_the_stack_corrects_a_shadow_the_single_image_check_misses(monkeypatch):
     def blind_alone(image, **options):
         if options.get("labels") is not None:
             return real(image, **options)
-        image = np.asarray(image, np.float32)
-        zeros = np.zeros(image.shape, np.float32)
-        return ShadowResult(False, zeros.astype(bool), zeros, image.copy(),
-                            {"reason": "no shadow: blinded"})
+        return blinded_shadow_result(image)
 
     monkeypatch.setattr(mitk_ops.shadow, "remove_shadow", blind_alone)
     result = process_stack(stack.images, 0)

@@ -184,13 +184,10 @@ def test_a_shadow_the_shadow_step_misses_is_a_caution_of_the_register_step(
     # the per-image check blinded: the register step still sees image 1 dimmed against the
     # stack's other registered frames, and says so in the record and registration.json
     import mitk_ops.shadow
-    from mitk_ops.shadow import ShadowResult
+    from tests.conftest import blinded_shadow_result
 
     def blind(image, **_):
-        image = np.asarray(image, np.float32)
-        zeros = np.zeros(image.shape, np.float32)
-        return ShadowResult(False, zeros.astype(bool), zeros, image.copy(),
-                            {"reason": "no shadow: blinded"})
+        return blinded_shadow_result(image)
 
     monkeypatch.setattr(mitk_ops.shadow, "remove_shadow", blind)
     _demo, _store, _downlink, out = processed
