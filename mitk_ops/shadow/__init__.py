@@ -72,7 +72,9 @@ from mitk_ops.shadow.removal import ShadowResult, default_label_binning, remove_
 #: grains, joints, veins, darker materials; weak shadows found on a smoothed frame).
 #: 1.4: looks at texture scale find shadows on bimodal grains (labelled on the same smoothed
 #: frame); the band matte replaces an outline fit that leaves the cut.
-ALGORITHM_VERSION = "shadow-1.4"
+#: 1.5: the band matte's edge goes straight on out of the frame (no fit to the frame's border,
+#: the cut's edge by the border extrapolated from inside).
+ALGORITHM_VERSION = "shadow-1.5"
 
 __all__ = [
     "ALGORITHM_VERSION",

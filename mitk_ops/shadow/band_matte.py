@@ -102,8 +102,13 @@ class BandMatte:
 def _contour_coordinates(core: np.ndarray, min_length_px: float):
     """Per pixel, the contour id and arc length of the nearest point of `core`'s contours.
 
-    Returns ``(contour_id, arc_px, lengths)``; contour id -1 for pixels nearest to a contour
-    shorter than `min_length_px` (or none)."""
+    The frame's border is no edge: where the labelling reaches it, its contour is cut there
+    into open pieces (their points on the border dropped), so that pixels by the border take
+    the position and width of the edge that crosses it, not of a fit to the border itself.
+
+    Returns ``(contour_id, arc_px, lengths, closed)``; contour id -1 for pixels nearest to a
+    contour shorter than `min_length_px` (or none); `closed` per piece (False: cut by the
+    frame's border)."""
     contours, _ = cv2.findContours(core.astype(np.uint8), cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
     h, w = core.shape
     seeds = np.ones(core.shape, np.uint8)
@@ -111,9 +116,26 @@ def _contour_coordinates(core: np.ndarray, min_length_px: float):
     for c in contours:
         pts = c[:, 0, :]
         steps = np.hypot(*np.diff(np.vstack([pts, pts[:1]]), axis=0).T)
-        if steps.sum() >= min_length_px:
-            kept.append((pts, np.concatenate([[0.0], np.cumsum(steps)[:-1]]), steps.sum()))
+        if steps.sum() < min_length_px:
+            continue
+        on_border = (pts[:, 0] <= 0) | (pts[:, 0] >= w - 1) | (pts[:, 1] <= 0) | (
+            pts[:, 1] >= h - 1)
+        if not on_border.any():
+            kept.append((pts, np.concatenate([[0.0], np.cumsum(steps)[:-1]]), steps.sum(), True))
             seeds[pts[:, 1], pts[:, 0]] = 0
+            continue
+        # open pieces between the border's runs, starting just after one
+        start = int(np.argmax(on_border))
+        order = np.roll(np.arange(len(pts)), -start)
+        inner = ~on_border[order]
+        edges = np.diff(np.concatenate([[0], inner.astype(np.int8), [0]]))
+        for a, b in zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0], strict=True):
+            piece = pts[order[a:b]]
+            if len(piece) < 2 * _S_BIN_PX:
+                continue
+            arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(piece, axis=0).T))])
+            kept.append((piece, arc, float(arc[-1]) + 1.0, False))
+            seeds[piece[:, 1], piece[:, 0]] = 0
     if not kept:
         return None
     _, labels = cv2.distanceTransformWithLabels(
@@ -125,11 +147,12 @@ def _contour_coordinates(core: np.ndarray, min_length_px: float):
     lookup_arc = np.zeros(len(ys) + 1, np.float32)
     where = np.full((h, w), -1, np.int64)
     where[ys, xs] = np.arange(1, len(ys) + 1)
-    for k, (pts, arc, _) in enumerate(kept):
+    for k, (pts, arc, _, _) in enumerate(kept):
         idx = where[pts[:, 1], pts[:, 0]]
         lookup_id[idx] = k
         lookup_arc[idx] = arc
-    return lookup_id[labels], lookup_arc[labels], [length for _, _, length in kept]
+    return (lookup_id[labels], lookup_arc[labels], [piece[2] for piece in kept],
+            [piece[3] for piece in kept])
 
 
 def _smooth_light(corrected: np.ndarray, known: np.ndarray, sigma_px: float) -> np.ndarray:
@@ -224,16 +247,18 @@ def _profile_table(evidence, weight, d_centres, delta, width, *, derivative):
     return _normalised(table, delta, width)
 
 
-def _binned(values, flat, n_rows, n_d, sigma_rows, count=None):
-    """Sums of `values` per (row, d) bin smoothed along the rows (the contour is closed:
-    wrapping), divided by the smoothed counts; and those counts."""
+def _binned(values, flat, n_rows, n_d, sigma_rows, count=None, closed=True):
+    """Sums of `values` per (row, d) bin smoothed along the rows (wrapping on a closed
+    contour, with zeros beyond an open piece's ends), divided by the smoothed counts; and
+    those counts."""
     from scipy.ndimage import gaussian_filter1d
 
+    mode = "wrap" if closed else "constant"
     if count is None:
         count = np.bincount(flat, None, n_rows * n_d).reshape(n_rows, n_d).astype(np.float64)
-        count = gaussian_filter1d(count, sigma_rows, axis=0, mode="wrap")
+        count = gaussian_filter1d(count, sigma_rows, axis=0, mode=mode)
     total = np.bincount(flat, values, n_rows * n_d).reshape(n_rows, n_d)
-    total = gaussian_filter1d(total, sigma_rows, axis=0, mode="wrap")
+    total = gaussian_filter1d(total, sigma_rows, axis=0, mode=mode)
     return total / np.maximum(count, 1e-12), count
 
 
@@ -244,7 +269,7 @@ def _one_pass(image, distance, usable, gain, offset, band_px, along_px, delta_al
     coords = _contour_coordinates(core, 4 * along_px)
     if coords is None:
         return None
-    contour_id, arc, lengths = coords
+    contour_id, arc, lengths, closed = coords
     band = (np.abs(distance) <= band_px) & (contour_id >= 0)
     base = core.astype(np.float32)
     corrected = apply_correction(image, base, gain, offset)
@@ -278,14 +303,16 @@ def _one_pass(image, distance, usable, gain, offset, band_px, along_px, delta_al
         on = ids == k
         s_index = np.minimum((arcs[on] / _S_BIN_PX).astype(np.int64), n_s - 1)
         flat = s_index * n_d + d_index[on].astype(np.int64)
-        pieces.append((on, flat, n_s))
+        pieces.append((on, flat, n_s, closed[k]))
     a_typical = float(np.median(transmission[ys, xs]))
 
     def evidence(sigma_px):
         m_rows, g_rows, c_rows = [], [], []
-        for on, flat, n_s in pieces:
-            m, c = _binned(matte_evidence[on], flat, n_s, n_d, sigma_px / _S_BIN_PX)
-            g, _ = _binned(slope_evidence[on], flat, n_s, n_d, sigma_px / _S_BIN_PX, c)
+        for on, flat, n_s, is_closed in pieces:
+            m, c = _binned(matte_evidence[on], flat, n_s, n_d, sigma_px / _S_BIN_PX,
+                           closed=is_closed)
+            g, _ = _binned(slope_evidence[on], flat, n_s, n_d, sigma_px / _S_BIN_PX, c,
+                           closed=is_closed)
             m_rows.append(m)
             g_rows.append(g)
             c_rows.append(c)
@@ -321,12 +348,15 @@ def _one_pass(image, distance, usable, gain, offset, band_px, along_px, delta_al
     values = np.empty(len(by), np.float64)
     shifts = np.empty(len(by), np.float64)
     start = 0
-    for k, (_, _, n_s) in enumerate(pieces):
+    for k, (_, _, n_s, is_closed) in enumerate(pieces):
         on = ids_b == k
         s_pos = arcs_b[on] / _S_BIN_PX - 0.5
         s0 = np.floor(s_pos).astype(np.int64)
         fs = s_pos - s0
-        sa, sb = s0 % n_s, (s0 + 1) % n_s
+        if is_closed:
+            sa, sb = s0 % n_s, (s0 + 1) % n_s
+        else:
+            sa, sb = np.clip(s0, 0, n_s - 1), np.clip(s0 + 1, 0, n_s - 1)
         dk, wk = delta[start:start + n_s], width[start:start + n_s]
         edge = (1 - fs) * dk[sa] + fs * dk[sb]
         w_px = (1 - fs) * wk[sa] + fs * wk[sb]
@@ -350,6 +380,23 @@ def _grow(mask: np.ndarray, radius: float) -> np.ndarray:
     return distance <= radius
 
 
+def _extrapolated_to_border(distance: np.ndarray, margin: int, base: int = 4) -> np.ndarray:
+    """`distance` in the outer `margin` rows and columns extrapolated linearly from the ones
+    inside (its slope over `base` px): the labelling has no evidence by the frame's border
+    and bends its edge there, where the shadow's edge goes straight on out of the frame."""
+    h, w = distance.shape
+    if min(h, w) <= 2 * (margin + base):
+        return distance
+    d = distance.copy()
+    steps = np.arange(margin, 0, -1, dtype=np.float32)[:, None]  # rows 0 .. margin-1
+    for view in (d, d.T):  # top and bottom rows, then left and right columns
+        inner, deeper = view[margin], view[margin + base]
+        view[:margin] = inner + steps * (inner - deeper) / base
+        inner, deeper = view[-margin - 1], view[-margin - 1 - base]
+        view[-margin:] = inner + steps[::-1] * (inner - deeper) / base
+    return d
+
+
 def _open_close(mask: np.ndarray, radius: float) -> np.ndarray:
     """Opening then closing by a disk of `radius`: protrusions and gaps narrower than the
     disk removed, straight edges left where they are."""
@@ -371,6 +418,7 @@ def estimate_band_matte(
     passes: int = 2,
     open_close_px: float = 6.0,
     distance_smoothing_px: float = 4.0,
+    border_px: float = 8.0,
 ) -> BandMatte:
     """Estimate the shadow's matte in a band around the labelled boundary (module docstring).
 
@@ -435,8 +483,14 @@ def estimate_band_matte(
     if core.all() or not core.any():
         passes = 0
     distance = signed_distance(core, precise=False) if passes else None
+    if passes and border_px:
+        distance = _extrapolated_to_border(distance, int(border_px))
     if distance_smoothing_px and passes:
-        distance = cv2.GaussianBlur(distance, (0, 0), distance_smoothing_px)
+        # padded by point reflection (a straight edge goes on straight), not mirrored,
+        # which would turn the edge parallel to the frame's border where it leaves it
+        pad = int(np.ceil(3 * distance_smoothing_px))
+        padded = np.pad(distance, pad, mode="reflect", reflect_type="odd")
+        distance = cv2.GaussianBlur(padded, (0, 0), distance_smoothing_px)[pad:-pad, pad:-pad]
     for _ in range(max(0, passes)):
         estimate = _one_pass(image, distance, usable, gain, offset, float(band_px),
                              float(along_px), float(delta_along_px), table)
