@@ -119,6 +119,30 @@ def test_band_matte_recovers_a_soft_edge_without_an_outline_model():
     assert estimate.width_px[1] == pytest.approx(8.0, rel=0.2)
 
 
+def test_band_matte_edge_goes_straight_on_out_of_the_frame():
+    """A straight 8 px penumbra leaving the frame at a slant, no evidence in the 4 px border:
+    by the border (within 8 px of it) the matte is as good as elsewhere (0.006 on average
+    when measured; 0.037 before the contour was cut at the border and its distance
+    extrapolated there)."""
+    from scipy.special import ndtr
+
+    from mitk_ops.shadow.band_matte import estimate_band_matte
+    from mitk_ops.simulate_shadow import apply_shadow, textured_scene
+
+    n = 512
+    yy, xx = np.mgrid[:n, :n].astype(np.float32)
+    across = (yy - 200) * np.cos(0.4) - (xx - 256) * np.sin(0.4)
+    truth = ndtr(across / 8.0 * 2.563).astype(np.float32)  # 10-90 % width 8 px
+    image = apply_shadow(textured_scene((n, n), 2000.0, 1.0, seed=2), truth, 0.3)
+    to_border = np.minimum(np.minimum(yy, xx), np.minimum(n - 1 - yy, n - 1 - xx))
+    estimate = estimate_band_matte(image, truth >= 0.5, 1 / 0.3, 0.0, valid=to_border >= 4)
+    error = np.abs(estimate.matte - truth)
+    soft = (truth > 0.01) & (truth < 0.99)
+    by_border = error[soft & (to_border < 8)].mean()
+    elsewhere = error[soft & (to_border >= 8)].mean()
+    assert by_border < 0.01 and by_border < 1.5 * elsewhere
+
+
 def test_remove_shadow_with_the_band_matte():
     """The same scene through `remove_shadow`: the correction fitted, then the band matte
     with it; the matte within 0.006 on average (away from the frame's border, where the
