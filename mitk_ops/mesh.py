@@ -376,3 +376,66 @@ def read_mesh_file(path):
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise BadInputError("the file holds no triangle mesh", path)
     return loaded
+
+
+def vertex_grey_levels(mesh, *, footprint: float = 0.5) -> np.ndarray | None:
+    """Each vertex's grey level from a mesh's texture image (or its vertex colours).
+
+    A textured mesh's image is sampled at the vertices' UVs (bilinear) after a Gaussian blur
+    of `footprint` times the median edge length in texture pixels: a vertex's value is then an
+    average over its neighbourhood, not a point sample of texture much finer than the vertex
+    grid (which would alias differently in two meshes). Values keep the texture's 8-bit scale
+    and stretch (a mosaic's photometric term fits each pair's gain and offset).
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        As read (`read_mesh_file`): a `TextureVisuals` with UVs and an image, or per-vertex
+        colours.
+    footprint : float
+        Standard deviation of the blur, median edge lengths.
+
+    Returns
+    -------
+    (N,) float64 or None
+        None for a mesh without texture or vertex colours, or whose colours are all equal.
+
+    Examples
+    --------
+    >>> import trimesh
+    >>> gy, gx = np.mgrid[0:20, 0:20] * 1e-4
+    >>> v, f, _ = grid_triangles(np.dstack([gx, gy, np.full_like(gx, 0.07)]))
+    >>> plain = trimesh.Trimesh(v, f, process=False)
+    >>> vertex_grey_levels(plain) is None
+    True
+    >>> grey = np.tile(np.linspace(0, 255, 20), (20, 1)).astype(np.uint8)
+    >>> uv = np.column_stack([(v[:, 0] / 1e-4 + 0.5) / 20, 1 - (v[:, 1] / 1e-4 + 0.5) / 20])
+    >>> textured = to_trimesh(GridMesh(vertices=v, faces=f, uv=uv, texture=grey))
+    >>> float(vertex_grey_levels(textured, footprint=0)[5].round(1))  # column 5 of 20
+    67.0
+    """
+    from scipy.ndimage import gaussian_filter, map_coordinates
+
+    visual = getattr(mesh, "visual", None)
+    kind = getattr(visual, "kind", None)
+    values = None
+    if kind == "texture" and getattr(visual, "uv", None) is not None:
+        material = visual.material
+        image = getattr(material, "baseColorTexture", None)
+        if image is None:
+            image = getattr(material, "image", None)
+        if image is not None:
+            pixels = np.asarray(image.convert("RGB"), np.float64).mean(axis=2)
+            rows, cols = pixels.shape
+            uv = np.asarray(visual.uv, np.float64)
+            xy = np.column_stack([uv[:, 0] * cols - 0.5, (1.0 - uv[:, 1]) * rows - 0.5])
+            faces = np.asarray(mesh.faces)
+            edge_px = float(np.median(np.linalg.norm(xy[faces[:, 0]] - xy[faces[:, 1]], axis=1)))
+            if footprint * edge_px > 0.3:
+                pixels = gaussian_filter(pixels, footprint * edge_px, mode="nearest")
+            values = map_coordinates(pixels, [xy[:, 1], xy[:, 0]], order=1, mode="nearest")
+    elif kind == "vertex":
+        values = np.asarray(visual.vertex_colors, np.float64)[:, :3].mean(axis=1)
+    if values is None or len(values) != len(mesh.vertices) or np.ptp(values) == 0:
+        return None
+    return values

@@ -54,7 +54,7 @@ from mitk_ops.errors import BadInputError
 from mitk_ops.simulate import rotation_from_rotvec
 
 # Bump when the results change for the same inputs (caches and the catalog key on it).
-ALGORITHM_VERSION = "mosaic-1.1"
+ALGORITHM_VERSION = "mosaic-1.2"
 # Correspondence thresholds of the coarse stage (on subsampled vertices), m.
 COARSE_THRESHOLDS_M = (3e-3, 1.5e-3, 0.7e-3)
 # Fine thresholds in units of the pair's noise (the last one stops at a few sigma).
@@ -510,8 +510,29 @@ def _color_matches(source, subset, target, transform, threshold):
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
     gradient = target.interpolate(target.color_gradients, face, uv)
     gradient -= np.einsum("ij,ij->i", gradient, normals)[:, None] * normals
-    residual = target.interpolate(target.colors, face, uv) - source.colors[subset]
-    return moved, residual, gradient
+    return moved, target.interpolate(target.colors, face, uv), source.colors[subset], gradient
+
+
+def _color_transfer(seen: np.ndarray, own: np.ndarray) -> tuple[float, float]:
+    """Gain and offset taking the source's colours to the target's over matched points:
+    the two meshes' textures may carry different stretches (an 8-bit stretch per pair).
+
+    Matched moments (mean and standard deviation), not a regression: both sides are noisy,
+    and a regression's gain would shrink toward 0 by the source's noise. Recomputed over
+    the points within 4 robust sigmas of the fit, so that a few mismatches do not pull it.
+    """
+    keep = np.ones(len(seen), bool)
+    gain, offset = 1.0, 0.0
+    for _ in range(3):
+        spread = float(np.std(own[keep]))
+        if keep.sum() < 12 or spread <= 0:
+            return 1.0, 0.0
+        gain = float(np.std(seen[keep])) / spread
+        offset = float(np.mean(seen[keep]) - gain * np.mean(own[keep]))
+        residual = seen - (gain * own + offset)
+        mad = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))
+        keep = np.abs(residual) <= 4.0 * max(mad, 1e-12)
+    return gain, offset
 
 
 def _color_agreement(source, subset, target, transform, threshold) -> float:
@@ -529,6 +550,11 @@ def _color_agreement(source, subset, target, transform, threshold) -> float:
     return float(np.corrcoef(seen, source.colors[subset[ok]])[0, 1])
 
 
+def _robust_sigma(residual: np.ndarray) -> float:
+    """1.4826 x the median absolute deviation (a normal's sigma), floored above 0."""
+    return max(1.4826 * float(np.median(np.abs(residual - np.median(residual)))), 1e-12)
+
+
 def _photometric_stage(source, subset, target, transform, threshold, similarity, noise,
                        reverse, iterations=PHOTOMETRIC_ITERATIONS):
     """Joint point-to-plane and photometric ICP (Park, Zhou and Koltun's colour term: the
@@ -536,25 +562,30 @@ def _photometric_stage(source, subset, target, transform, threshold, similarity,
     geometric result; returns the transform and the geometric state at it with the colour
     term's rows appended (moved points, tangent gradients, weights), for `_summarise`.
 
-    Each term is weighted by its inverse variance: the geometric by the pair's noise, the
-    photometric by its residuals' robust spread, divided by the number of vertices a colour
-    average spans (their residuals are not independent).
+    The source's colours are first taken to the target's by a gain and offset fitted over
+    the overlap at each iteration (`_color_transfer`): each mesh's texture has its own
+    stretch. Each term is weighted by its inverse variance: the geometric by the pair's noise,
+    the photometric by its residuals' robust spread, divided by the number of vertices a
+    colour average spans (their residuals are not independent).
     """
     sigma_g = max(noise, 1e-9)
     share = 0.5 if reverse is not None and len(reverse) else 1.0  # as in `_summarise`
-    _, residual_c, _ = _color_matches(source, subset, target, transform, threshold)
-    if len(residual_c) < MIN_CORRESPONDENCES:
+    _, seen, own, _ = _color_matches(source, subset, target, transform, threshold)
+    if len(seen) < MIN_CORRESPONDENCES:
         return transform, _icp_stage(source, subset, target, transform, threshold, similarity,
                                      iterations=1, reverse=reverse)[1]
-    sigma_c = max(1.4826 * float(np.median(np.abs(residual_c - np.median(residual_c)))), 1e-6)
+    gain, offset = _color_transfer(seen, own)
+    sigma_c = _robust_sigma(seen - (gain * own + offset))
     span = 2.0 * np.pi * COLOR_SMOOTHING ** 2
     for _ in range(iterations):
         moved, closest, normals, _ = _matches(source, subset, target, reverse, transform,
                                               threshold)
-        moved_c, residual_c, gradient = _color_matches(source, subset, target, transform,
-                                                       threshold)
+        moved_c, seen, own, gradient = _color_matches(source, subset, target, transform,
+                                                      threshold)
         if len(moved) < 12 or len(moved_c) < 12:
             break
+        gain, offset = _color_transfer(seen, own)
+        residual_c = seen - (gain * own + offset)
         residual = np.einsum("ij,ij->i", moved - closest, normals)
         weight = share * _tukey(residual, threshold) / sigma_g ** 2
         weight_c = _tukey(residual_c, 4.0 * sigma_c) / (span * sigma_c ** 2)
@@ -574,12 +605,14 @@ def _photometric_stage(source, subset, target, transform, threshold, similarity,
             break
     # the information the colours add, at the result, with their spread re-estimated there:
     # weights per colour unit^2, as the geometric term's are per m^2 once divided by sigma^2
-    moved_c, residual_c, gradient = _color_matches(source, subset, target, transform, threshold)
+    moved_c, seen, own, gradient = _color_matches(source, subset, target, transform, threshold)
     _, state = _icp_stage(source, subset, target, transform, threshold, similarity,
                           iterations=1, reverse=reverse)
     if state is None or len(moved_c) < MIN_CORRESPONDENCES:
         return transform, state
-    sigma_c = max(1.4826 * float(np.median(np.abs(residual_c - np.median(residual_c)))), 1e-6)
+    gain, offset = _color_transfer(seen, own)
+    residual_c = seen - (gain * own + offset)
+    sigma_c = _robust_sigma(residual_c)
     weight_c = _tukey(residual_c, 4.0 * sigma_c) / (span * sigma_c ** 2)
     return transform, state + ((moved_c, gradient, weight_c),)
 
@@ -1005,6 +1038,76 @@ def _pose_graph(n, fixed, initial, edges, tree_edges, threshold_m):
     return [np.asarray(node.pose) for node in graph.nodes]
 
 
+def _rotvec(rotation: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis * angle, radians) of a 3x3 rotation."""
+    import cv2
+
+    rotvec, _ = cv2.Rodrigues(np.asarray(rotation, np.float64))
+    return rotvec.ravel()
+
+
+def _adjoint(transform: np.ndarray) -> np.ndarray:
+    """6x6 map of a (rotation, translation) twist about the origin through a rigid
+    `transform` ``A``: ``A exp(xi) A^-1 = exp(Ad xi)``."""
+    rotation, shift = transform[:3, :3], transform[:3, 3]
+    out = np.zeros((6, 6))
+    out[:3, :3] = out[3:, 3:] = rotation
+    out[3:, :3] = _skew_rows(shift[None])[0] @ rotation
+    return out
+
+
+def _refine_pose_graph(fixed: int, start: list[np.ndarray], edges: list[PairwiseResult],
+                       iterations: int = 10, robust_chi2: float = 50.0) -> list[np.ndarray]:
+    """Poses minimising the pairs' quadratic costs together (Gauss-Newton on SE(3)).
+
+    An edge ``s -> t`` measured ``T`` with information ``Lambda / sigma^2`` (about the target's
+    origin, `_summarise`) costs ``d^T Lambda d / sigma^2``, ``d`` the twist of
+    ``P_t^-1 P_s T^-1``: exactly what the pair's own least squares said about the relative
+    pose, in its own frame. Poses move by left twists in the mosaic frame (taken to the
+    target's by the adjoint); the fixed mesh stays. An edge whose cost stays far above its
+    degrees of freedom is down-weighted (Cauchy, scale `robust_chi2`): a pair that found
+    another minimum does not drag the rest; it is flagged by the residual check after.
+    """
+    poses = [np.asarray(p, np.float64).copy() for p in start]
+    nodes = sorted({i for e in edges for i in (e.source, e.target)} - {fixed})
+    if not nodes:
+        return poses
+    slot = {node: k for k, node in enumerate(nodes)}
+    for _ in range(iterations):
+        normal = np.zeros((6 * len(nodes), 6 * len(nodes)))
+        rhs = np.zeros(6 * len(nodes))
+        for e in edges:
+            info = e.information / max(e.rms_m, e.noise_m, 1e-12) ** 2
+            inverse_t = np.linalg.inv(poses[e.target])
+            misfit = inverse_t @ poses[e.source] @ np.linalg.inv(e.transform)
+            d = np.r_[_rotvec(misfit[:3, :3]), misfit[:3, 3]]
+            chi2 = float(d @ info @ d)
+            info = info / (1.0 + chi2 / robust_chi2)
+            ad = _adjoint(inverse_t)
+            for node, sign in ((e.source, 1.0), (e.target, -1.0)):
+                if node not in slot:
+                    continue
+                a = 6 * slot[node]
+                rhs[a:a + 6] -= sign * ad.T @ info @ d
+                for other, sign_o in ((e.source, 1.0), (e.target, -1.0)):
+                    if other in slot:
+                        b = 6 * slot[other]
+                        normal[a:a + 6, b:b + 6] += sign * sign_o * ad.T @ info @ ad
+        try:
+            step = np.linalg.solve(normal + 1e-12 * np.trace(normal) * np.eye(len(normal)), rhs)
+        except np.linalg.LinAlgError:
+            break
+        for node in nodes:
+            xi = step[6 * slot[node]:6 * slot[node] + 6]
+            update = np.eye(4)
+            update[:3, :3] = rotation_from_rotvec(xi[:3])
+            update[:3, 3] = xi[3:]
+            poses[node] = update @ poses[node]
+        if np.abs(step[3::6]).max(initial=0) < 1e-9 and np.abs(step[::6]).max(initial=0) < 1e-8:
+            break
+    return poses
+
+
 def _graph_uncertainty(fixed: int, nodes: list[int], edges: list[PairwiseResult],
                        points: list[np.ndarray]) -> list[float]:
     """Predicted RMS vertex error (m, 1 sigma) of each node's mesh relative to the fixed one.
@@ -1142,6 +1245,9 @@ def register_meshes(
     noise = max((e.noise_m for e in good), default=1e-5)
     if len(good) > len(parent):  # loops: the multiway optimisation
         optimised = _pose_graph(n, fixed, start, good, tree_ids, 4.0 * noise)
+        # Open3D's line processes set the loop edges aside when they disagree; its result
+        # then only starts the exact weighting of every edge's information
+        optimised = _refine_pose_graph(fixed, optimised, good)
     else:
         optimised = start
     residuals = {}

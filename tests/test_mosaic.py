@@ -3,7 +3,8 @@ small overlaps (within spec or flagged, never a confident wrong pose), similarit
 and the manual transforms file.
 
 Seeds 1 and 2 were used while developing; the targets are asserted on validation seeds
-11-13 (2 x 2), 21 (loop) and 31-32 (15 % overlap), never tuned on.
+11-13 (2 x 2), 21-23 (loop) and 31-32 (15 % overlap), never tuned on, with meshes as dense as
+the stereo step makes them (`PRODUCT_VERTICES`).
 """
 
 from __future__ import annotations
@@ -17,6 +18,9 @@ from mitk_ops.mosaic import apply_transform
 from mitk_ops.simulate_mosaic import simulate_mesh_mosaic, terrain_mesh, vertex_rms_error
 
 UM = 1e-6
+# The stereo step's mesh of a full-resolution MI pair: 50k triangles (the mesh module's
+# default), 25.4k vertices over 15.5 x 30.4 mm on a simulated 1024 x 1024 pair.
+PRODUCT_VERTICES = 25_000
 
 
 def mesh_errors(sim, result) -> list[float]:
@@ -66,6 +70,22 @@ def test_texture_fixes_a_pair_along_its_overlap():
     assert errors[1] < max(3 * predicted[1], 5 * UM)
 
 
+def test_a_texture_stretch_of_its_own_does_not_move_the_pair():
+    sim = simulate_mesh_mosaic(seed=11, vertices_per_mesh=8000)
+    truth = np.linalg.inv(sim.true_transforms[0]) @ sim.true_transforms[1]
+    target = mosaic.prepare_mesh(*sim.meshes[0], colors=sim.colors[0])
+    results = []
+    # the source's colours as another 8-bit stretch would give them
+    for colors in (sim.colors[1], np.round(np.clip(255 * (0.6 * sim.colors[1] + 0.3), 0, 255))):
+        source = mosaic.prepare_mesh(*sim.meshes[1], colors=colors)
+        results.append(mosaic.register_pair(source, target))
+    errors = [vertex_rms_error(r.transform, truth, sim.clean_vertices[1]) for r in results]
+    apart = vertex_rms_error(results[1].transform, results[0].transform, sim.clean_vertices[1])
+    assert not results[1].flags
+    assert apart < 0.2 * results[0].uncertainty_m
+    assert errors[1] < max(3 * results[1].uncertainty_m, 5 * UM)
+
+
 def test_a_pose_the_colours_contradict_is_flagged():
     sim = simulate_mesh_mosaic(seed=11, vertices_per_mesh=8000)
     shuffled = np.random.default_rng(0).permutation(sim.colors[1])
@@ -96,7 +116,7 @@ def mosaics_2x2():
     out = {}
     for seed in (11, 12, 13):
         sim = simulate_mesh_mosaic(seed=seed, layout="2x2", overlap=0.25,
-                                   vertices_per_mesh=20000)
+                                   vertices_per_mesh=PRODUCT_VERTICES)
         out[seed] = (sim, mosaic.register_meshes(sim.meshes, colors=sim.colors))
     return out
 
@@ -131,7 +151,7 @@ def _loop_closure(sim, result) -> float:
 def loop_mosaics():
     out = []
     for seed in (21, 22, 23):
-        sim = simulate_mesh_mosaic(seed=seed, layout="loop", vertices_per_mesh=8000)
+        sim = simulate_mesh_mosaic(seed=seed, layout="loop", vertices_per_mesh=PRODUCT_VERTICES)
         out.append((sim, mosaic.register_meshes(sim.meshes, colors=sim.colors)))
     return out
 
@@ -157,7 +177,7 @@ def test_loop_closure_within_5um(loop_mosaics):
 @pytest.mark.parametrize("textured", [False, True])
 @pytest.mark.parametrize("seed", [31, 32])
 def test_15_percent_overlap_within_5um_or_flagged(seed, textured):
-    sim = simulate_mesh_mosaic(seed=seed, overlap=0.15, vertices_per_mesh=12000)
+    sim = simulate_mesh_mosaic(seed=seed, overlap=0.15, vertices_per_mesh=PRODUCT_VERTICES)
     result = mosaic.register_meshes(sim.meshes, colors=sim.colors if textured else None)
     assert_never_confidently_wrong(sim, result, 5 * UM)
 

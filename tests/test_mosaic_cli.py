@@ -36,6 +36,38 @@ def run(*argv) -> int:
     return main([*map(str, argv), "--quiet"])
 
 
+def textured_glb(vertices, faces, colors, rows, cols, path):
+    """A grid mesh as a GLB textured like the stereo step's: one texture pixel per vertex,
+    the mesh's own 8-bit stretch (its colours' 0.5 and 99.5 percentiles to 0 and 255)."""
+    from mitk_ops.mesh import GridMesh, to_trimesh
+    from mitk_ops.stereo import stretch_to_uint8
+
+    image = stretch_to_uint8(colors.reshape(rows, cols))
+    r, c = np.divmod(np.arange(len(vertices)), cols)
+    uv = np.column_stack([(c + 0.5) / cols, 1.0 - (r + 0.5) / rows])
+    path.write_bytes(to_trimesh(GridMesh(vertices=vertices, faces=faces, uv=uv, texture=image))
+                     .export(file_type="glb"))
+    return path
+
+
+@pytest.fixture(scope="module")
+def textured_files(tmp_path_factory):
+    """Four simulated meshes at the stereo step's density (about 25k vertices, its 50k
+    triangles) as textured GLBs, each texture with its own 8-bit stretch (seed 14: neither
+    tuning nor validation of the mosaic module)."""
+    folder = tmp_path_factory.mktemp("textured")
+    n = 25000
+    sim = simulate_mesh_mosaic(seed=14, vertices_per_mesh=n)
+    spacing = np.sqrt(15.0 * 31.0 / n)  # the simulator's grid
+    cols, rows = int(round(15.0 / spacing)) + 1, int(round(31.0 / spacing)) + 1
+    paths = []
+    for i, ((vertices, faces), colors) in enumerate(zip(sim.meshes, sim.colors, strict=True)):
+        assert len(vertices) == rows * cols
+        paths.append(textured_glb(vertices, faces, colors, rows, cols,
+                                  folder / f"mesh{i}.glb"))
+    return paths, sim
+
+
 @pytest.mark.slow
 def test_mesh_register_writes_poses_and_mosaic(mesh_files, tmp_path, capsys):
     paths, sim = mesh_files
@@ -58,6 +90,34 @@ def test_mesh_register_writes_poses_and_mosaic(mesh_files, tmp_path, capsys):
     mosaic = trimesh.load(out / "mosaic.glb")
     assert len(mosaic.geometry) == 4
     assert "meshes registered" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_mesh_register_uses_the_textures(textured_files, tmp_path):
+    paths, sim = textured_files
+    worst, predicted = {}, {}
+    for mode in ("textured", "geometry"):
+        out = tmp_path / mode
+        extra = ["--geometry-only"] if mode == "geometry" else []
+        assert run("mesh-register", *paths, *extra, "--out", out) == 0
+        document = json.loads((out / "poses.json").read_text())
+        assert [m["textured"] for m in document["meshes"]] == [mode == "textured"] * 4
+        gauge = np.linalg.inv(sim.true_transforms[0])
+        errors = []
+        for i, entry in enumerate(document["meshes"]):
+            error = vertex_rms_error(np.array(entry["transform"]), sim.true_transforms[i],
+                                     sim.clean_vertices[i], gauge)
+            assert error < 5e-6 or not entry["reliable"]  # never confidently wrong
+            errors.append(error)
+        worst[mode] = max(errors)
+        predicted[mode] = np.array([m["uncertainty_um"] for m in document["meshes"][1:]])
+    print(f"\nmesh-register, seed 14, 25k vertices: worst mesh {worst['textured'] * 1e6:.2f} um "
+          f"textured (predicted {predicted['textured'].round(2)}), "
+          f"{worst['geometry'] * 1e6:.2f} um geometry only ({predicted['geometry'].round(2)})")
+    # the textures, each with its own stretch, add information to every overlap ...
+    assert np.all(predicted["textured"] < 0.7 * predicted["geometry"])
+    # ... and the poses are as right as the module's own figure at this density
+    assert worst["textured"] < 6e-6
 
 
 @pytest.mark.slow
