@@ -348,6 +348,9 @@ class PairwiseResult:
     method : str
         ``"icp"`` (from the start) or ``"fpfh+icp"``.
     flags : list of str
+    color_gain, color_offset : float or None
+        The photometric term's fit of the target's colours as ``gain * source + offset`` (the
+        two textures' stretches), None for a pair refined by its geometry alone.
     """
 
     source: int
@@ -363,6 +366,8 @@ class PairwiseResult:
     scale: float = 1.0
     method: str = "icp"
     flags: list = field(default_factory=list)
+    color_gain: float | None = None
+    color_offset: float | None = None
 
     @property
     def reliable(self) -> bool:
@@ -374,7 +379,8 @@ class PairwiseResult:
                 "noise_um": self.noise_m * 1e6, "correspondences": self.correspondences,
                 "fitness": self.fitness, "uncertainty_um": self.uncertainty_m * 1e6,
                 "condition": self.condition, "scale": self.scale, "method": self.method,
-                "flags": list(self.flags)}
+                "flags": list(self.flags), "color_gain": self.color_gain,
+                "color_offset": self.color_offset}
 
 
 def _tukey(residual: np.ndarray, c: float) -> np.ndarray:
@@ -498,9 +504,9 @@ def _icp(source, target, start, *, subset, similarity, noise):
 
 
 def _color_matches(source, subset, target, transform, threshold):
-    """Forward matches off both borders: moved source points, colour residuals (target's
-    colour at the closest point minus the source's) and the target's tangent colour
-    gradients there."""
+    """Forward matches off both borders: moved source points, the target's colour at the
+    closest point, the source's own colour, the target's tangent colour gradient there and
+    the colours of the closest face's corners ``(N, 3)``."""
     subset = subset[~source.border[subset]]
     moved = apply_transform(transform, source.points[subset])
     closest, face, uv = target._closest(moved)
@@ -510,16 +516,21 @@ def _color_matches(source, subset, target, transform, threshold):
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
     gradient = target.interpolate(target.color_gradients, face, uv)
     gradient -= np.einsum("ij,ij->i", gradient, normals)[:, None] * normals
-    return moved, target.interpolate(target.colors, face, uv), source.colors[subset], gradient
+    seen = target.interpolate(target.colors, face, uv)
+    return moved, seen, source.colors[subset], gradient, target.colors[target.faces[face]]
 
 
-def _color_transfer(seen: np.ndarray, own: np.ndarray) -> tuple[float, float]:
+def _color_transfer(seen: np.ndarray, own: np.ndarray, corners: np.ndarray
+                    ) -> tuple[float, float]:
     """Gain and offset taking the source's colours to the target's over matched points:
     the two meshes' textures may carry different stretches (an 8-bit stretch per pair).
 
     Matched moments (mean and standard deviation), not a regression: both sides are noisy,
-    and a regression's gain would shrink toward 0 by the source's noise. Recomputed over
-    the points within 4 robust sigmas of the fit, so that a few mismatches do not pull it.
+    and a regression's gain would shrink toward 0 by the source's noise. The target's
+    moments are those of its vertices' colours at the matched faces' corners (`corners`,
+    ``(N, 3)``), not of the colours interpolated between them, whose spread is less: both
+    sides are then vertex colours. Recomputed over the matches within 4 robust sigmas of the
+    fit, so that a few mismatches do not pull it.
     """
     keep = np.ones(len(seen), bool)
     gain, offset = 1.0, 0.0
@@ -527,8 +538,8 @@ def _color_transfer(seen: np.ndarray, own: np.ndarray) -> tuple[float, float]:
         spread = float(np.std(own[keep]))
         if keep.sum() < 12 or spread <= 0:
             return 1.0, 0.0
-        gain = float(np.std(seen[keep])) / spread
-        offset = float(np.mean(seen[keep]) - gain * np.mean(own[keep]))
+        gain = float(np.std(corners[keep])) / spread
+        offset = float(np.mean(corners[keep]) - gain * np.mean(own[keep]))
         residual = seen - (gain * own + offset)
         mad = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))
         keep = np.abs(residual) <= 4.0 * max(mad, 1e-12)
@@ -570,21 +581,21 @@ def _photometric_stage(source, subset, target, transform, threshold, similarity,
     """
     sigma_g = max(noise, 1e-9)
     share = 0.5 if reverse is not None and len(reverse) else 1.0  # as in `_summarise`
-    _, seen, own, _ = _color_matches(source, subset, target, transform, threshold)
+    _, seen, own, _, corners = _color_matches(source, subset, target, transform, threshold)
     if len(seen) < MIN_CORRESPONDENCES:
         return transform, _icp_stage(source, subset, target, transform, threshold, similarity,
                                      iterations=1, reverse=reverse)[1]
-    gain, offset = _color_transfer(seen, own)
+    gain, offset = _color_transfer(seen, own, corners)
     sigma_c = _robust_sigma(seen - (gain * own + offset))
     span = 2.0 * np.pi * COLOR_SMOOTHING ** 2
     for _ in range(iterations):
         moved, closest, normals, _ = _matches(source, subset, target, reverse, transform,
                                               threshold)
-        moved_c, seen, own, gradient = _color_matches(source, subset, target, transform,
-                                                      threshold)
+        moved_c, seen, own, gradient, corners = _color_matches(source, subset, target,
+                                                               transform, threshold)
         if len(moved) < 12 or len(moved_c) < 12:
             break
-        gain, offset = _color_transfer(seen, own)
+        gain, offset = _color_transfer(seen, own, corners)
         residual_c = seen - (gain * own + offset)
         residual = np.einsum("ij,ij->i", moved - closest, normals)
         weight = share * _tukey(residual, threshold) / sigma_g ** 2
@@ -605,16 +616,17 @@ def _photometric_stage(source, subset, target, transform, threshold, similarity,
             break
     # the information the colours add, at the result, with their spread re-estimated there:
     # weights per colour unit^2, as the geometric term's are per m^2 once divided by sigma^2
-    moved_c, seen, own, gradient = _color_matches(source, subset, target, transform, threshold)
+    moved_c, seen, own, gradient, corners = _color_matches(source, subset, target, transform,
+                                                           threshold)
     _, state = _icp_stage(source, subset, target, transform, threshold, similarity,
                           iterations=1, reverse=reverse)
     if state is None or len(moved_c) < MIN_CORRESPONDENCES:
         return transform, state
-    gain, offset = _color_transfer(seen, own)
+    gain, offset = _color_transfer(seen, own, corners)
     residual_c = seen - (gain * own + offset)
     sigma_c = _robust_sigma(residual_c)
     weight_c = _tukey(residual_c, 4.0 * sigma_c) / (span * sigma_c ** 2)
-    return transform, state + ((moved_c, gradient, weight_c),)
+    return transform, state + ((moved_c, gradient, weight_c, gain, offset),)
 
 
 def _fpfh_start(source: MeshCloud, target: MeshCloud, start: np.ndarray, subset: np.ndarray,
@@ -676,7 +688,7 @@ def _summarise(source, target, transform, state, threshold, subset, similarity, 
     hessian = share * (jac * weight[:, None]).T @ jac
     sigma = max(rms, noise)
     if photometric is not None:  # in the geometric term's units (residual variance sigma^2)
-        moved_c, gradient_c, weight_c = photometric
+        moved_c, gradient_c, weight_c = photometric[:3]
         jac_c = _jacobian(moved_c, gradient_c, centre, False)
         hessian = hessian + sigma ** 2 * (jac_c * weight_c[:, None]).T @ jac_c
     radius = float(np.sqrt(np.mean(np.sum((moved[inlier] - centre) ** 2, axis=1)))) if n else 1.0
@@ -700,8 +712,9 @@ def _summarise(source, target, transform, state, threshold, subset, similarity, 
     if photometric is not None:
         jac0_c = _jacobian(moved_c, gradient_c, np.zeros(3), False)
         information = information + sigma ** 2 * (jac0_c * weight_c[:, None]).T @ jac0_c
+    transfer = tuple(photometric[3:5]) if photometric is not None else None
     return dict(rms=rms, n=n, fitness=fitness, information=information,
-                uncertainty=uncertainty, condition=condition)
+                uncertainty=uncertainty, condition=condition, color_transfer=transfer)
 
 
 def _skew_rows(vectors: np.ndarray) -> np.ndarray:
@@ -819,9 +832,11 @@ def register_pair(
     if max_uncertainty_m is not None and summary["uncertainty"] > max_uncertainty_m:
         flags.append(f"predicted error {summary['uncertainty'] * 1e6:.2f} um")
     scale = float(np.cbrt(np.linalg.det(transform[:3, :3])))
+    gain, offset = summary.get("color_transfer") or (None, None)
     return PairwiseResult(indices[0], indices[1], transform, summary["information"],
                           summary["rms"], noise, summary["n"], summary["fitness"],
-                          summary["uncertainty"], summary["condition"], scale, method, flags)
+                          summary["uncertainty"], summary["condition"], scale, method, flags,
+                          color_gain=gain, color_offset=offset)
 
 
 # --- manual transforms ---------------------------------------------------------------------

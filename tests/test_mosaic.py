@@ -82,6 +82,10 @@ def test_a_texture_stretch_of_its_own_does_not_move_the_pair():
     errors = [vertex_rms_error(r.transform, truth, sim.clean_vertices[1]) for r in results]
     apart = vertex_rms_error(results[1].transform, results[0].transform, sim.clean_vertices[1])
     assert not results[1].flags
+    # target = gain * source + offset: the stretch undone
+    assert results[1].color_gain == pytest.approx(1 / (255 * 0.6), rel=0.03)
+    assert results[1].color_offset == pytest.approx(-0.5, abs=0.02)
+    assert results[0].color_gain == pytest.approx(1.0, rel=0.03)
     assert apart < 0.2 * results[0].uncertainty_m
     assert errors[1] < max(3 * results[1].uncertainty_m, 5 * UM)
 
