@@ -22,8 +22,9 @@ they overlap little. The registration:
    residual.
 4. Open3D's multiway pose graph [3]_ (Levenberg-Marquardt with line processes on the edges
    that close loops) when the overlaps form loops; a spanning tree from the fixed mesh starts
-   it. Each edge's disagreement with the optimised poses is checked against its predicted
-   uncertainty.
+   it, and a Gauss-Newton over all poses then weights every edge by its full information
+   (`_refine_pose_graph`). Each edge's disagreement with the optimised poses is checked
+   against its predicted uncertainty.
 5. MI-to-terrain: the same ICP with a seventh unknown, the scale (a similarity), since a
    stereo mesh's scale rests on the arm's baseline.
 
@@ -64,7 +65,7 @@ DEFAULT_MAX_UNCERTAINTY_M = 1.5e-6
 MAX_CONDITION = 1e4  # scaled point-to-plane Hessian: beyond this the overlap is degenerate
 MIN_CORRESPONDENCES = 300
 MAX_NORMAL_ANGLE_DEG = 30.0
-COLOR_SMOOTHING = 1.0  # standard deviation of the vertex colours' smoothing, vertex spacings
+COLOR_SMOOTHING = 0.7  # standard deviation of the vertex colours' smoothing, vertex spacings
 PHOTOMETRIC_ITERATIONS = 20
 MIN_COLOR_CORRELATION = 0.5
 

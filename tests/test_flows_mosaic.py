@@ -129,6 +129,31 @@ def test_three_pairs_make_a_mosaic_with_poses_near_the_truth(mosaic_runs):
     assert not mosaic.flagged_images  # no image is left out of a mosaic
 
 
+def test_the_mosaic_step_undoes_each_pairs_texture_stretch(mosaic_runs):
+    """The mosaic step registers the meshes with their textures' grey levels: each pair's
+    photometric fit is the two textures' 8-bit stretches (recorded with the meshes; the
+    simulated images share one photometry, so the stretches alone part them)."""
+    store, poses = mosaic_runs["store"], mosaic_runs["first_poses"]
+    stretch = []
+    for entry in poses["meshes"]:
+        mesh_dir = store / Path(entry["path"]).parent.parent
+        manifest = read_manifest(StackPaths(store, *_rover_sol(mesh_dir), mesh_dir.name))
+        record = next(e for p, e in manifest.products.items() if p.endswith("stereo/mesh.glb"))
+        stretch.append(record.provenance.parameters["texture_stretch_dn"])
+    assert poses["pairs"]
+    for pair in poses["pairs"]:
+        (lo_s, hi_s), (lo_t, hi_t) = stretch[pair["source"]], stretch[pair["target"]]
+        gain, offset = (hi_s - lo_s) / (hi_t - lo_t), 255 * (lo_s - lo_t) / (hi_t - lo_t)
+        print(f"pair {pair['source']}-{pair['target']}: gain {pair['color_gain']:.4f} "
+              f"(truth {gain:.4f}), offset {pair['color_offset']:.2f} (truth {offset:.2f})")
+        assert pair["color_gain"] == pytest.approx(gain, rel=0.05)
+        assert pair["color_offset"] == pytest.approx(offset, abs=5.0)
+
+
+def _rover_sol(stack_dir: Path) -> tuple[str, int]:
+    return stack_dir.parent.parent.name, int(stack_dir.parent.name.removeprefix("sol"))
+
+
 def test_products_have_provenance_and_catalog_status(mosaic_runs):
     _state, report = mosaic_runs["first"]
     kinds = _kinds(mosaic_runs["store"], report)

@@ -134,10 +134,6 @@ def test_2x2_mosaic_never_confidently_wrong(mosaics_2x2):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="vertex RMS <= 3 um per mesh is not met at 25 % overlap "
-                   "on 20k-vertex textured meshes: worst mesh 2.6, 7.4 and 3.2 um on validation "
-                   "seeds 11-13 (each flagged: the geometric + photometric Hessian predicts "
-                   "2.7-5.4 um; geometry alone: 11.0, 24.3, 8.5 um)")
 def test_2x2_mosaic_within_3um(mosaics_2x2):
     errors = [e for sim, result in mosaics_2x2.values() for e in mesh_errors(sim, result)]
     assert max(errors) <= 3 * UM, f"worst {max(errors) / UM:.1f} um"
@@ -169,9 +165,6 @@ def test_loop_never_confidently_wrong(loop_mosaics):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="loop closure <= 5 um is not met on 10-mesh loops of "
-                   "8k-vertex textured meshes: measured 6.6, 15.5 and 7.3 um on validation seeds "
-                   "21-23 (8.2 um on tuning seed 1; geometry alone: 3.5, 12.3, 18.8 um)")
 def test_loop_closure_within_5um(loop_mosaics):
     closures = [_loop_closure(sim, result) for sim, result in loop_mosaics]
     assert max(closures) <= 5 * UM, f"loop closures {[round(c / UM, 1) for c in closures]} um"
