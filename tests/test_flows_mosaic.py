@@ -193,8 +193,9 @@ def test_a_late_pair_joins_the_mosaic_and_only_the_mosaic_step_reruns(mosaic_run
 
 @pytest.mark.xfail(strict=True, reason="binned 4x4 stereo meshes (120 um pixels) disagree "
                    "with each other by 50-160 um where they overlap, placed by the truth: "
-                   "poses 138-291 um off over runs (all flagged); 2x2-binned pairs 29-45 "
-                   "um (all flagged); "
+                   "poses 128, 69, 118 um off with their textures (mosaic-1.2; 138-291 um "
+                   "by the geometry alone over runs), all flagged; 2x2-binned pairs 29-45 "
+                   "um by the geometry alone (all flagged); "
                    "the mosaic module's own figure on simulated 8 um-noise meshes is 6-24 um")
 def test_late_mosaic_poses_within_the_mosaic_modules_figure(mosaic_runs):
     _state, report = mosaic_runs["second"]
