@@ -388,12 +388,24 @@ def _tukey(residual: np.ndarray, c: float) -> np.ndarray:
     return np.where(np.abs(residual) < c, (1.0 - (residual / c) ** 2) ** 2, 0.0)
 
 
-def _correspondences(source: MeshCloud, subset: np.ndarray, target: MeshCloud,
-                     transform: np.ndarray, threshold: float):
-    """Accepted correspondences: source indices, closest points on the target's triangles,
-    their face normals and the moved source points (target coordinates)."""
+def _forward_query(source: MeshCloud, subset: np.ndarray, target: MeshCloud,
+                   transform: np.ndarray):
+    """The moved source vertices `subset` (target coordinates), their closest points on the
+    target's triangles, the faces and barycentric ``(u, v)`` there: one query that the
+    geometric and photometric matches of an iteration share."""
     moved = apply_transform(transform, source.points[subset])
-    closest, face, target_normals = target.closest_points(moved)
+    return (moved, *target._closest(moved))
+
+
+def _correspondences(source: MeshCloud, subset: np.ndarray, target: MeshCloud,
+                     transform: np.ndarray, threshold: float, query=None):
+    """Accepted correspondences: source indices, closest points on the target's triangles,
+    their face normals and the moved source points (target coordinates). `query`: the
+    `_forward_query` of `subset`, if made already."""
+    moved, closest, face, uv = (_forward_query(source, subset, target, transform)
+                                if query is None else query)
+    target_normals = target.interpolate(target.normals, face, uv)
+    target_normals /= np.maximum(np.linalg.norm(target_normals, axis=1, keepdims=True), 1e-30)
     ok = np.linalg.norm(moved - closest, axis=1) <= threshold
     ok &= ~target.face_border[face]
     normals = source.normals[subset] @ transform[:3, :3].T
@@ -423,7 +435,7 @@ def _increment(delta: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return step
 
 
-def _matches(source, subset, target, reverse, transform, threshold):
+def _matches(source, subset, target, reverse, transform, threshold, query=None):
     """Point-to-plane matches both ways, in target coordinates: points on the moved source,
     points on the target, unit normals, and the source vertex indices of the forward ones.
 
@@ -432,7 +444,7 @@ def _matches(source, subset, target, reverse, transform, threshold):
     overlap vertices count.
     """
     src, closest, normals, moved = _correspondences(source, subset, target, transform,
-                                                    threshold)
+                                                    threshold, query)
     if reverse is None or not len(reverse):
         return moved, closest, normals, src
     back = np.linalg.inv(transform)
@@ -504,13 +516,17 @@ def _icp(source, target, start, *, subset, similarity, noise):
     return transform, state, threshold
 
 
-def _color_matches(source, subset, target, transform, threshold):
+def _color_matches(source, subset, target, transform, threshold, query=None):
     """Forward matches off both borders: moved source points, the target's colour at the
     closest point, the source's own colour, the target's tangent colour gradient there and
-    the colours of the closest face's corners ``(N, 3)``."""
-    subset = subset[~source.border[subset]]
-    moved = apply_transform(transform, source.points[subset])
-    closest, face, uv = target._closest(moved)
+    the colours of the closest face's corners ``(N, 3)``. `query`: the `_forward_query` of
+    `subset`, if made already."""
+    inner = ~source.border[subset]
+    subset = subset[inner]
+    if query is None:
+        moved, closest, face, uv = _forward_query(source, subset, target, transform)
+    else:
+        moved, closest, face, uv = (a[inner] for a in query)
     ok = (np.linalg.norm(moved - closest, axis=1) <= threshold) & ~target.face_border[face]
     moved, face, uv, subset = moved[ok], face[ok], uv[ok], subset[ok]
     normals = target.interpolate(target.normals, face, uv)
@@ -590,10 +606,11 @@ def _photometric_stage(source, subset, target, transform, threshold, similarity,
     sigma_c = _robust_sigma(seen - (gain * own + offset))
     span = 2.0 * np.pi * COLOR_SMOOTHING ** 2
     for _ in range(iterations):
+        query = _forward_query(source, subset, target, transform)
         moved, closest, normals, _ = _matches(source, subset, target, reverse, transform,
-                                              threshold)
+                                              threshold, query)
         moved_c, seen, own, gradient, corners = _color_matches(source, subset, target,
-                                                               transform, threshold)
+                                                               transform, threshold, query)
         if len(moved) < 12 or len(moved_c) < 12:
             break
         gain, offset = _color_transfer(seen, own, corners)
