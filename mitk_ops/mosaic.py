@@ -22,8 +22,9 @@ they overlap little. The registration:
    residual.
 4. Open3D's multiway pose graph [3]_ (Levenberg-Marquardt with line processes on the edges
    that close loops) when the overlaps form loops; a spanning tree from the fixed mesh starts
-   it. Each edge's disagreement with the optimised poses is checked against its predicted
-   uncertainty.
+   it, and a Gauss-Newton over all poses then weights every edge by its full information
+   (`_refine_pose_graph`). Each edge's disagreement with the optimised poses is checked
+   against its predicted uncertainty.
 5. MI-to-terrain: the same ICP with a seventh unknown, the scale (a similarity), since a
    stereo mesh's scale rests on the arm's baseline.
 
@@ -54,7 +55,7 @@ from mitk_ops.errors import BadInputError
 from mitk_ops.simulate import rotation_from_rotvec
 
 # Bump when the results change for the same inputs (caches and the catalog key on it).
-ALGORITHM_VERSION = "mosaic-1.1"
+ALGORITHM_VERSION = "mosaic-1.2"
 # Correspondence thresholds of the coarse stage (on subsampled vertices), m.
 COARSE_THRESHOLDS_M = (3e-3, 1.5e-3, 0.7e-3)
 # Fine thresholds in units of the pair's noise (the last one stops at a few sigma).
@@ -64,7 +65,7 @@ DEFAULT_MAX_UNCERTAINTY_M = 1.5e-6
 MAX_CONDITION = 1e4  # scaled point-to-plane Hessian: beyond this the overlap is degenerate
 MIN_CORRESPONDENCES = 300
 MAX_NORMAL_ANGLE_DEG = 30.0
-COLOR_SMOOTHING = 1.0  # standard deviation of the vertex colours' smoothing, vertex spacings
+COLOR_SMOOTHING = 0.7  # standard deviation of the vertex colours' smoothing, vertex spacings
 PHOTOMETRIC_ITERATIONS = 20
 MIN_COLOR_CORRELATION = 0.5
 
@@ -348,6 +349,9 @@ class PairwiseResult:
     method : str
         ``"icp"`` (from the start) or ``"fpfh+icp"``.
     flags : list of str
+    color_gain, color_offset : float or None
+        The photometric term's fit of the target's colours as ``gain * source + offset`` (the
+        two textures' stretches), None for a pair refined by its geometry alone.
     """
 
     source: int
@@ -363,6 +367,8 @@ class PairwiseResult:
     scale: float = 1.0
     method: str = "icp"
     flags: list = field(default_factory=list)
+    color_gain: float | None = None
+    color_offset: float | None = None
 
     @property
     def reliable(self) -> bool:
@@ -374,19 +380,32 @@ class PairwiseResult:
                 "noise_um": self.noise_m * 1e6, "correspondences": self.correspondences,
                 "fitness": self.fitness, "uncertainty_um": self.uncertainty_m * 1e6,
                 "condition": self.condition, "scale": self.scale, "method": self.method,
-                "flags": list(self.flags)}
+                "flags": list(self.flags), "color_gain": self.color_gain,
+                "color_offset": self.color_offset}
 
 
 def _tukey(residual: np.ndarray, c: float) -> np.ndarray:
     return np.where(np.abs(residual) < c, (1.0 - (residual / c) ** 2) ** 2, 0.0)
 
 
-def _correspondences(source: MeshCloud, subset: np.ndarray, target: MeshCloud,
-                     transform: np.ndarray, threshold: float):
-    """Accepted correspondences: source indices, closest points on the target's triangles,
-    their face normals and the moved source points (target coordinates)."""
+def _forward_query(source: MeshCloud, subset: np.ndarray, target: MeshCloud,
+                   transform: np.ndarray):
+    """The moved source vertices `subset` (target coordinates), their closest points on the
+    target's triangles, the faces and barycentric ``(u, v)`` there: one query that the
+    geometric and photometric matches of an iteration share."""
     moved = apply_transform(transform, source.points[subset])
-    closest, face, target_normals = target.closest_points(moved)
+    return (moved, *target._closest(moved))
+
+
+def _correspondences(source: MeshCloud, subset: np.ndarray, target: MeshCloud,
+                     transform: np.ndarray, threshold: float, query=None):
+    """Accepted correspondences: source indices, closest points on the target's triangles,
+    their face normals and the moved source points (target coordinates). `query`: the
+    `_forward_query` of `subset`, if made already."""
+    moved, closest, face, uv = (_forward_query(source, subset, target, transform)
+                                if query is None else query)
+    target_normals = target.interpolate(target.normals, face, uv)
+    target_normals /= np.maximum(np.linalg.norm(target_normals, axis=1, keepdims=True), 1e-30)
     ok = np.linalg.norm(moved - closest, axis=1) <= threshold
     ok &= ~target.face_border[face]
     normals = source.normals[subset] @ transform[:3, :3].T
@@ -416,7 +435,7 @@ def _increment(delta: np.ndarray, centre: np.ndarray) -> np.ndarray:
     return step
 
 
-def _matches(source, subset, target, reverse, transform, threshold):
+def _matches(source, subset, target, reverse, transform, threshold, query=None):
     """Point-to-plane matches both ways, in target coordinates: points on the moved source,
     points on the target, unit normals, and the source vertex indices of the forward ones.
 
@@ -425,7 +444,7 @@ def _matches(source, subset, target, reverse, transform, threshold):
     overlap vertices count.
     """
     src, closest, normals, moved = _correspondences(source, subset, target, transform,
-                                                    threshold)
+                                                    threshold, query)
     if reverse is None or not len(reverse):
         return moved, closest, normals, src
     back = np.linalg.inv(transform)
@@ -497,21 +516,51 @@ def _icp(source, target, start, *, subset, similarity, noise):
     return transform, state, threshold
 
 
-def _color_matches(source, subset, target, transform, threshold):
-    """Forward matches off both borders: moved source points, colour residuals (target's
-    colour at the closest point minus the source's) and the target's tangent colour
-    gradients there."""
-    subset = subset[~source.border[subset]]
-    moved = apply_transform(transform, source.points[subset])
-    closest, face, uv = target._closest(moved)
+def _color_matches(source, subset, target, transform, threshold, query=None):
+    """Forward matches off both borders: moved source points, the target's colour at the
+    closest point, the source's own colour, the target's tangent colour gradient there and
+    the colours of the closest face's corners ``(N, 3)``. `query`: the `_forward_query` of
+    `subset`, if made already."""
+    inner = ~source.border[subset]
+    subset = subset[inner]
+    if query is None:
+        moved, closest, face, uv = _forward_query(source, subset, target, transform)
+    else:
+        moved, closest, face, uv = (a[inner] for a in query)
     ok = (np.linalg.norm(moved - closest, axis=1) <= threshold) & ~target.face_border[face]
     moved, face, uv, subset = moved[ok], face[ok], uv[ok], subset[ok]
     normals = target.interpolate(target.normals, face, uv)
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
     gradient = target.interpolate(target.color_gradients, face, uv)
     gradient -= np.einsum("ij,ij->i", gradient, normals)[:, None] * normals
-    residual = target.interpolate(target.colors, face, uv) - source.colors[subset]
-    return moved, residual, gradient
+    seen = target.interpolate(target.colors, face, uv)
+    return moved, seen, source.colors[subset], gradient, target.colors[target.faces[face]]
+
+
+def _color_transfer(seen: np.ndarray, own: np.ndarray, corners: np.ndarray
+                    ) -> tuple[float, float]:
+    """Gain and offset taking the source's colours to the target's over matched points:
+    the two meshes' textures may carry different stretches (an 8-bit stretch per pair).
+
+    Matched moments (mean and standard deviation), not a regression: both sides are noisy,
+    and a regression's gain would shrink toward 0 by the source's noise. The target's
+    moments are those of its vertices' colours at the matched faces' corners (`corners`,
+    ``(N, 3)``), not of the colours interpolated between them, whose spread is less: both
+    sides are then vertex colours. Recomputed over the matches within 4 robust sigmas of the
+    fit, so that a few mismatches do not pull it.
+    """
+    keep = np.ones(len(seen), bool)
+    gain, offset = 1.0, 0.0
+    for _ in range(3):
+        spread = float(np.std(own[keep]))
+        if keep.sum() < 12 or spread <= 0:
+            return 1.0, 0.0
+        gain = float(np.std(corners[keep])) / spread
+        offset = float(np.mean(corners[keep]) - gain * np.mean(own[keep]))
+        residual = seen - (gain * own + offset)
+        mad = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))
+        keep = np.abs(residual) <= 4.0 * max(mad, 1e-12)
+    return gain, offset
 
 
 def _color_agreement(source, subset, target, transform, threshold) -> float:
@@ -529,6 +578,11 @@ def _color_agreement(source, subset, target, transform, threshold) -> float:
     return float(np.corrcoef(seen, source.colors[subset[ok]])[0, 1])
 
 
+def _robust_sigma(residual: np.ndarray) -> float:
+    """1.4826 x the median absolute deviation (a normal's sigma), floored above 0."""
+    return max(1.4826 * float(np.median(np.abs(residual - np.median(residual)))), 1e-12)
+
+
 def _photometric_stage(source, subset, target, transform, threshold, similarity, noise,
                        reverse, iterations=PHOTOMETRIC_ITERATIONS):
     """Joint point-to-plane and photometric ICP (Park, Zhou and Koltun's colour term: the
@@ -536,25 +590,31 @@ def _photometric_stage(source, subset, target, transform, threshold, similarity,
     geometric result; returns the transform and the geometric state at it with the colour
     term's rows appended (moved points, tangent gradients, weights), for `_summarise`.
 
-    Each term is weighted by its inverse variance: the geometric by the pair's noise, the
-    photometric by its residuals' robust spread, divided by the number of vertices a colour
-    average spans (their residuals are not independent).
+    The source's colours are first taken to the target's by a gain and offset fitted over
+    the overlap at each iteration (`_color_transfer`): each mesh's texture has its own
+    stretch. Each term is weighted by its inverse variance: the geometric by the pair's noise,
+    the photometric by its residuals' robust spread, divided by the number of vertices a
+    colour average spans (their residuals are not independent).
     """
     sigma_g = max(noise, 1e-9)
     share = 0.5 if reverse is not None and len(reverse) else 1.0  # as in `_summarise`
-    _, residual_c, _ = _color_matches(source, subset, target, transform, threshold)
-    if len(residual_c) < MIN_CORRESPONDENCES:
+    _, seen, own, _, corners = _color_matches(source, subset, target, transform, threshold)
+    if len(seen) < MIN_CORRESPONDENCES:
         return transform, _icp_stage(source, subset, target, transform, threshold, similarity,
                                      iterations=1, reverse=reverse)[1]
-    sigma_c = max(1.4826 * float(np.median(np.abs(residual_c - np.median(residual_c)))), 1e-6)
+    gain, offset = _color_transfer(seen, own, corners)
+    sigma_c = _robust_sigma(seen - (gain * own + offset))
     span = 2.0 * np.pi * COLOR_SMOOTHING ** 2
     for _ in range(iterations):
+        query = _forward_query(source, subset, target, transform)
         moved, closest, normals, _ = _matches(source, subset, target, reverse, transform,
-                                              threshold)
-        moved_c, residual_c, gradient = _color_matches(source, subset, target, transform,
-                                                       threshold)
+                                              threshold, query)
+        moved_c, seen, own, gradient, corners = _color_matches(source, subset, target,
+                                                               transform, threshold, query)
         if len(moved) < 12 or len(moved_c) < 12:
             break
+        gain, offset = _color_transfer(seen, own, corners)
+        residual_c = seen - (gain * own + offset)
         residual = np.einsum("ij,ij->i", moved - closest, normals)
         weight = share * _tukey(residual, threshold) / sigma_g ** 2
         weight_c = _tukey(residual_c, 4.0 * sigma_c) / (span * sigma_c ** 2)
@@ -574,14 +634,17 @@ def _photometric_stage(source, subset, target, transform, threshold, similarity,
             break
     # the information the colours add, at the result, with their spread re-estimated there:
     # weights per colour unit^2, as the geometric term's are per m^2 once divided by sigma^2
-    moved_c, residual_c, gradient = _color_matches(source, subset, target, transform, threshold)
+    moved_c, seen, own, gradient, corners = _color_matches(source, subset, target, transform,
+                                                           threshold)
     _, state = _icp_stage(source, subset, target, transform, threshold, similarity,
                           iterations=1, reverse=reverse)
     if state is None or len(moved_c) < MIN_CORRESPONDENCES:
         return transform, state
-    sigma_c = max(1.4826 * float(np.median(np.abs(residual_c - np.median(residual_c)))), 1e-6)
+    gain, offset = _color_transfer(seen, own, corners)
+    residual_c = seen - (gain * own + offset)
+    sigma_c = _robust_sigma(residual_c)
     weight_c = _tukey(residual_c, 4.0 * sigma_c) / (span * sigma_c ** 2)
-    return transform, state + ((moved_c, gradient, weight_c),)
+    return transform, state + ((moved_c, gradient, weight_c, gain, offset),)
 
 
 def _fpfh_start(source: MeshCloud, target: MeshCloud, start: np.ndarray, subset: np.ndarray,
@@ -643,7 +706,7 @@ def _summarise(source, target, transform, state, threshold, subset, similarity, 
     hessian = share * (jac * weight[:, None]).T @ jac
     sigma = max(rms, noise)
     if photometric is not None:  # in the geometric term's units (residual variance sigma^2)
-        moved_c, gradient_c, weight_c = photometric
+        moved_c, gradient_c, weight_c = photometric[:3]
         jac_c = _jacobian(moved_c, gradient_c, centre, False)
         hessian = hessian + sigma ** 2 * (jac_c * weight_c[:, None]).T @ jac_c
     radius = float(np.sqrt(np.mean(np.sum((moved[inlier] - centre) ** 2, axis=1)))) if n else 1.0
@@ -667,8 +730,9 @@ def _summarise(source, target, transform, state, threshold, subset, similarity, 
     if photometric is not None:
         jac0_c = _jacobian(moved_c, gradient_c, np.zeros(3), False)
         information = information + sigma ** 2 * (jac0_c * weight_c[:, None]).T @ jac0_c
+    transfer = tuple(photometric[3:5]) if photometric is not None else None
     return dict(rms=rms, n=n, fitness=fitness, information=information,
-                uncertainty=uncertainty, condition=condition)
+                uncertainty=uncertainty, condition=condition, color_transfer=transfer)
 
 
 def _skew_rows(vectors: np.ndarray) -> np.ndarray:
@@ -786,9 +850,11 @@ def register_pair(
     if max_uncertainty_m is not None and summary["uncertainty"] > max_uncertainty_m:
         flags.append(f"predicted error {summary['uncertainty'] * 1e6:.2f} um")
     scale = float(np.cbrt(np.linalg.det(transform[:3, :3])))
+    gain, offset = summary.get("color_transfer") or (None, None)
     return PairwiseResult(indices[0], indices[1], transform, summary["information"],
                           summary["rms"], noise, summary["n"], summary["fitness"],
-                          summary["uncertainty"], summary["condition"], scale, method, flags)
+                          summary["uncertainty"], summary["condition"], scale, method, flags,
+                          color_gain=gain, color_offset=offset)
 
 
 # --- manual transforms ---------------------------------------------------------------------
@@ -1005,6 +1071,76 @@ def _pose_graph(n, fixed, initial, edges, tree_edges, threshold_m):
     return [np.asarray(node.pose) for node in graph.nodes]
 
 
+def _rotvec(rotation: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis * angle, radians) of a 3x3 rotation."""
+    import cv2
+
+    rotvec, _ = cv2.Rodrigues(np.asarray(rotation, np.float64))
+    return rotvec.ravel()
+
+
+def _adjoint(transform: np.ndarray) -> np.ndarray:
+    """6x6 map of a (rotation, translation) twist about the origin through a rigid
+    `transform` ``A``: ``A exp(xi) A^-1 = exp(Ad xi)``."""
+    rotation, shift = transform[:3, :3], transform[:3, 3]
+    out = np.zeros((6, 6))
+    out[:3, :3] = out[3:, 3:] = rotation
+    out[3:, :3] = _skew_rows(shift[None])[0] @ rotation
+    return out
+
+
+def _refine_pose_graph(fixed: int, start: list[np.ndarray], edges: list[PairwiseResult],
+                       iterations: int = 10, robust_chi2: float = 50.0) -> list[np.ndarray]:
+    """Poses minimising the pairs' quadratic costs together (Gauss-Newton on SE(3)).
+
+    An edge ``s -> t`` measured ``T`` with information ``Lambda / sigma^2`` (about the target's
+    origin, `_summarise`) costs ``d^T Lambda d / sigma^2``, ``d`` the twist of
+    ``P_t^-1 P_s T^-1``: exactly what the pair's own least squares said about the relative
+    pose, in its own frame. Poses move by left twists in the mosaic frame (taken to the
+    target's by the adjoint); the fixed mesh stays. An edge whose cost stays far above its
+    degrees of freedom is down-weighted (Cauchy, scale `robust_chi2`): a pair that found
+    another minimum does not drag the rest; it is flagged by the residual check after.
+    """
+    poses = [np.asarray(p, np.float64).copy() for p in start]
+    nodes = sorted({i for e in edges for i in (e.source, e.target)} - {fixed})
+    if not nodes:
+        return poses
+    slot = {node: k for k, node in enumerate(nodes)}
+    for _ in range(iterations):
+        normal = np.zeros((6 * len(nodes), 6 * len(nodes)))
+        rhs = np.zeros(6 * len(nodes))
+        for e in edges:
+            info = e.information / max(e.rms_m, e.noise_m, 1e-12) ** 2
+            inverse_t = np.linalg.inv(poses[e.target])
+            misfit = inverse_t @ poses[e.source] @ np.linalg.inv(e.transform)
+            d = np.r_[_rotvec(misfit[:3, :3]), misfit[:3, 3]]
+            chi2 = float(d @ info @ d)
+            info = info / (1.0 + chi2 / robust_chi2)
+            ad = _adjoint(inverse_t)
+            for node, sign in ((e.source, 1.0), (e.target, -1.0)):
+                if node not in slot:
+                    continue
+                a = 6 * slot[node]
+                rhs[a:a + 6] -= sign * ad.T @ info @ d
+                for other, sign_o in ((e.source, 1.0), (e.target, -1.0)):
+                    if other in slot:
+                        b = 6 * slot[other]
+                        normal[a:a + 6, b:b + 6] += sign * sign_o * ad.T @ info @ ad
+        try:
+            step = np.linalg.solve(normal + 1e-12 * np.trace(normal) * np.eye(len(normal)), rhs)
+        except np.linalg.LinAlgError:
+            break
+        for node in nodes:
+            xi = step[6 * slot[node]:6 * slot[node] + 6]
+            update = np.eye(4)
+            update[:3, :3] = rotation_from_rotvec(xi[:3])
+            update[:3, 3] = xi[3:]
+            poses[node] = update @ poses[node]
+        if np.abs(step[3::6]).max(initial=0) < 1e-9 and np.abs(step[::6]).max(initial=0) < 1e-8:
+            break
+    return poses
+
+
 def _graph_uncertainty(fixed: int, nodes: list[int], edges: list[PairwiseResult],
                        points: list[np.ndarray]) -> list[float]:
     """Predicted RMS vertex error (m, 1 sigma) of each node's mesh relative to the fixed one.
@@ -1142,6 +1278,9 @@ def register_meshes(
     noise = max((e.noise_m for e in good), default=1e-5)
     if len(good) > len(parent):  # loops: the multiway optimisation
         optimised = _pose_graph(n, fixed, start, good, tree_ids, 4.0 * noise)
+        # Open3D's line processes set the loop edges aside when they disagree; its result
+        # then only starts the exact weighting of every edge's information
+        optimised = _refine_pose_graph(fixed, optimised, good)
     else:
         optimised = start
     residuals = {}
