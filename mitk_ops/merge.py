@@ -22,7 +22,7 @@ from mitk_ops.sharpness import log_contrast, sharpness_in_reference
 
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "merge-1.3"
+ALGORITHM_VERSION = "merge-1.5"
 
 # Photometry through the correspondence maps (`photometry_through_map`): the low-pass scale
 # (reference pixels), well past the largest defocus of a stack, and the factor the images are
@@ -47,6 +47,17 @@ PHOTOMETRY_MAX_CHANGE = 0.05
 DEPTH_BAND_WEIGHT = 0.1
 DEPTH_LIT_WEIGHT = 0.9
 DEPTH_MIN_IMAGES = 3
+# Depth from focus fits its focus curve to every image whose camera is within this distance
+# (mm) of the best image's: the log contrast still changes measurably with the focus that far
+# out (the MI's depth of field is +-3 mm), and more images average the curve's noise. The best
+# image's two neighbours alone leave the vertex to the noise of three samples where the stack
+# steps well inside the depth of field (speckle). Chosen on the zoo's tuning split among 5, 6,
+# 8 and 10 mm (docs/merge.md).
+DEPTH_FIT_REACH_MM = 8.0
+# ... and whose focus measure is within this (log units) of the best image's: the top of the
+# curve, where a Gaussian focus curve is a parabola in log; a steep curve's tails are not
+# (nor an image whose measure a photometric error left in it moved): they keep out.
+DEPTH_FIT_DROP_LOG = 1.0
 
 
 @dataclass
@@ -496,6 +507,108 @@ def _argmax_over_images(values: np.ndarray) -> np.ndarray:
     return index
 
 
+def _focus_peak(
+    curves: np.ndarray, k: np.ndarray, distances: np.ndarray, reach_mm: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Camera distance of best focus per pixel and how sharply it is decided.
+
+    Least squares of ``y = c0 + c1 x + c2 x^2`` with ``x`` the camera distance from the best
+    image's (in mean stack steps) and ``y`` the focus measure, over the images within
+    `reach_mm` of the best that see the pixel and whose measure is within
+    `DEPTH_FIT_DROP_LOG` of its (the curve's top), always its stack neighbours; where that
+    fit is not concave (a flat-topped curve), over the best
+    image's stack neighbours alone. The vertex is kept within the
+    fitted images. Where the best image ends the stack the peak is undecided (it may lie beyond
+    the stack).
+
+    Parameters
+    ----------
+    curves : (N, H, W) float32
+        Smoothed log focus measure, far to near; -inf where unseen or without a say.
+    k : (H, W) intp
+        Index of the largest of `curves` per pixel.
+    distances : (N,) float64
+        Camera distances (mm), decreasing.
+    reach_mm : float
+
+    Returns
+    -------
+    camera_distance : (H, W) float64
+        mm.
+    strength : (H, W) float32
+        ``-2 c2`` (log units per step^2); 0 where undecided.
+    """
+    n = curves.shape[0]
+    # x in units of the mean step: the curvature then does not depend on the step's size
+    step = float(np.mean(np.abs(np.diff(distances))))
+    best = np.take_along_axis(curves, k[None], 0)[0].astype(np.float64)
+    x = ((distances[:, None, None] - distances[k][None]) / step).astype(np.float32)
+    neighbours = np.abs(np.arange(n)[:, None, None] - k[None]) <= 1
+    near_top = (np.abs(x) <= reach_mm / step) & (curves >= best - DEPTH_FIT_DROP_LOG)
+    wide_vertex, wide_c2 = _parabola_through(curves, best, x, near_top | neighbours)
+    narrow_vertex, narrow_c2 = _parabola_through(curves, best, x, neighbours)
+    wide = wide_c2 < 0
+    vertex = np.where(wide, wide_vertex, narrow_vertex)
+    c2 = np.where(wide, wide_c2, narrow_c2)
+    # an end image's lead over its neighbour says the peak may lie beyond the stack, not
+    # where: undecided, so that it takes its decided neighbourhood's depth (or none)
+    decided = (c2 < 0) & (k > 0) & (k < n - 1)
+    strength = np.where(decided, -2 * c2, 0.0)
+    vertex = np.where(decided, vertex, 0.0)
+    return distances[k] + step * vertex, strength.astype(np.float32)
+
+
+def _parabola_through(
+    curves: np.ndarray, best: np.ndarray, x: np.ndarray, include: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares parabola of `_focus_peak` through the images that `include` (N, H, W)
+    selects and that see the pixel, `x` (N, H, W) their distance from the best image (steps).
+
+    Returns
+    -------
+    vertex : (H, W) float64
+        Kept within the fitted x; 0 where not concave.
+    c2 : (H, W) float64
+        0 where fewer than three images take part.
+    """
+    sums = np.zeros((5,) + best.shape)  # sum of x^p, p = 0..4
+    moments = np.zeros((3,) + best.shape)  # sum of x^p y, p = 0..2
+    low = np.zeros(best.shape)
+    high = np.zeros(best.shape)
+    for j in range(curves.shape[0]):
+        use = include[j] & np.isfinite(curves[j])
+        xj = np.where(use, x[j], 0.0)
+        with np.errstate(invalid="ignore"):  # -inf - -inf where no image sees the pixel
+            y = np.where(use, curves[j] - best, 0.0)
+        power = use.astype(np.float64)
+        for p in range(5):
+            sums[p] += power
+            if p < 3:
+                moments[p] += power * y
+            power = power * xj
+        low = np.minimum(low, xj)
+        high = np.maximum(high, xj)
+    _, c1, c2 = _solve_parabola(sums, moments)
+    c2 = np.where(sums[0] >= 3, c2, 0.0)
+    concave = c2 < 0
+    vertex = np.clip(np.where(concave, -c1 / np.where(concave, 2 * c2, -1.0), 0.0), low, high)
+    return vertex, c2
+
+
+def _solve_parabola(sums: np.ndarray, moments: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``(c0, c1, c2)`` of the normal equations [[s0 s1 s2] [s1 s2 s3] [s2 s3 s4]] c = t per
+    pixel, by Cramer's rule; zeros where they are singular."""
+    s0, s1, s2, s3, s4 = sums
+    t0, t1, t2 = moments
+    det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
+    solvable = np.abs(det) > 1e-12
+    det = np.where(solvable, det, 1.0)
+    c0 = (t0 * (s2 * s4 - s3 * s3) - s1 * (t1 * s4 - s3 * t2) + s2 * (t1 * s3 - s2 * t2)) / det
+    c1 = (s0 * (t1 * s4 - s3 * t2) - t0 * (s1 * s4 - s3 * s2) + s2 * (s1 * t2 - t1 * s2)) / det
+    c2 = (s0 * (s2 * t2 - t1 * s3) - s1 * (s1 * t2 - t1 * s2) + t0 * (s1 * s3 - s2 * s2)) / det
+    return tuple(np.where(solvable, c, 0.0) for c in (c0, c1, c2))
+
+
 def _variation_of(image: np.ndarray) -> np.ndarray:
     from mitk_ops.sharpness import local_variation
 
@@ -535,6 +648,7 @@ def depth_from_focus(
     regularise_sigma_px: float = 10.0,
     min_contrast: float = 0.05,
     min_reach: float = 0.1,
+    fit_reach_mm: float = DEPTH_FIT_REACH_MM,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Depth (mm from the reference camera along its axis) of the sharpest focus per pixel.
 
@@ -545,9 +659,11 @@ def depth_from_focus(
        to the light, so that a shadow, vignetting or an exposure change that dims one image
        of a point does not move its depth) is averaged over `focus_sigma_px` (the focus
        curve of one pixel is noise; the relief is smooth on that scale);
-    2. a parabola through the focus measure of the best image and its stack neighbours
-       gives a fractional stack position (a Gaussian focus curve is a parabola in log), its
-       curvature the confidence: how sharply the contest is decided;
+    2. a parabola in camera distance, least-squares through the focus measure of every image
+       within `fit_reach_mm` of the best one (at least its stack neighbours), gives the
+       distance of best focus (a Gaussian focus curve is a parabola in log), its curvature
+       the confidence: how sharply the contest is decided. An image without a say at the
+       pixel (unseen, in shadow) leaves a gap the fit spans;
     3. positions are averaged over `regularise_sigma_px` with that confidence as weight
        (`mitk_ops.parallax.smooth_by_confidence`), so flat contests (low texture, a step
        well inside the depth of field) take their decided neighbourhood's depth instead of
@@ -570,6 +686,8 @@ def depth_from_focus(
         Step 4's threshold on the spread of the focus measure over the stack.
     min_reach : float
         Step 4's threshold on the Gaussian-weighted confidence around a pixel.
+    fit_reach_mm : float
+        Step 2's reach along the axis from the best image (mm).
 
     Returns
     -------
@@ -596,26 +714,10 @@ def depth_from_focus(
         mean = cv2.GaussianBlur(values, (0, 0), focus_sigma_px) / np.maximum(weight, 1e-6)
         curves[j] = np.where(seen > 0, mean, -np.inf)
     k = _argmax_over_images(curves).astype(np.intp)
-    rows, cols = np.indices(k.shape)
     if n >= 3:
-        kc = np.clip(k, 1, n - 2)
-        left, mid, right = (curves[kc + d, rows, cols] for d in (-1, 0, 1))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            denom = left - 2 * mid + right
-            decided = np.isfinite(denom) & (denom < 0)
-            offset = np.where(decided, 0.5 * (left - right) / denom, 0.0)
-        # at the ends of the stack the peak may lie beyond it: keep the end image, weighted
-        # by how much sharper it is than its neighbour
-        position = np.where(
-            (k >= 1) & (k <= n - 2), kc + np.clip(offset, -1.0, 1.0), k
-        ).astype(np.float32)
-        strength = np.where(decided, -denom, 0.0)
-        end = (k == 0) | (k == n - 1)
-        neighbour = curves[np.where(k == 0, 1, n - 2), rows, cols]
-        with np.errstate(invalid="ignore"):
-            strength = np.where(end, np.nan_to_num(mid - neighbour, posinf=0.0), strength)
+        camera_distance, strength = _focus_peak(curves, k, distances, fit_reach_mm)
     else:
-        position = k.astype(np.float32)
+        camera_distance = distances[k]
         with np.errstate(invalid="ignore"):
             spread = np.nan_to_num(
                 curves.max(axis=0) - curves.min(axis=0), posinf=0.0, neginf=0.0
@@ -624,7 +726,9 @@ def depth_from_focus(
     strength = np.clip(np.nan_to_num(strength, nan=0.0), 0.0, None).astype(np.float32)
     typical = float(np.median(strength[strength > 0])) if np.any(strength > 0) else 1.0
     confidence = np.clip(strength / max(typical, 1e-12), 0.0, 1.0).astype(np.float32)
-    smoothed = smooth_by_confidence(position[..., None], confidence, regularise_sigma_px)[..., 0]
+    # relative to the reference camera, so that float32 keeps the distances' fine digits
+    relative = (camera_distance - reference_distance).astype(np.float32)
+    smoothed = smooth_by_confidence(relative[..., None], confidence, regularise_sigma_px)[..., 0]
     with np.errstate(invalid="ignore"):
         spread = np.nan_to_num(
             np.max(curves, axis=0) - np.min(np.where(np.isfinite(curves), curves, np.inf), axis=0),
@@ -637,8 +741,8 @@ def depth_from_focus(
     # nothing decided within reach (a featureless patch), or no image sharper than another
     # anywhere near (a stack stepping well inside its depth of field)
     undecided = (reach < min_reach) | (spread_near < min_contrast)
-    camera_distance = np.interp(np.clip(smoothed, 0, n - 1), np.arange(n), distances)
-    depth = reference_distance - camera_distance + focus_distance_mm
+    depth = focus_distance_mm - np.clip(smoothed, distances[-1] - reference_distance,
+                                        distances[0] - reference_distance)
     depth = np.where(undecided, np.nan, depth)
     return depth.astype(np.float32), np.where(undecided, 0.0, np.clip(reach, 0, 1)).astype(
         np.float32

@@ -15,7 +15,7 @@ from bench.bench_depth import (
     shadowed_scenes,
     simulate_shadowed_stack,
 )
-from mitk_ops.merge import focal_section_merge
+from mitk_ops.merge import depth_from_focus, focal_section_merge
 from mitk_ops.process import process_stack
 from mitk_ops.zoo import simulate_zoo_stack, zoo_scenes
 
@@ -53,6 +53,26 @@ def test_a_dimmed_image_does_not_move_the_depth():
     assert np.nanmax(np.abs(plain.depth_mm[inner] - 72.0)) < 0.1
     assert np.nanmax(np.abs(shadowed.depth_mm[inner] - 72.0)) < 0.1
     assert np.isfinite(shadowed.depth_mm[inner]).all()
+
+
+def test_a_broad_focus_curve_is_read_from_its_whole_top_not_three_samples():
+    # a stack stepping 1 mm through a focus curve several mm wide, its measure noisy: the
+    # best image and its two neighbours alone leave the peak to the noise of three samples
+    # (0.27 mm off at worst here); the curve's top fitted over every image within reach is
+    # within 0.1 mm everywhere
+    rng = np.random.default_rng(3)
+    distances = [80.0 - k for k in range(9)]
+    peak_mm = 76.3  # camera distance of best focus
+    measure = np.stack(
+        [np.full((120, 120), -(((d - peak_mm) / 3.0) ** 2), np.float32) for d in distances]
+    )
+    measure += rng.normal(0, 0.6, measure.shape).astype(np.float32)
+    depth, confidence = depth_from_focus(measure, distances, 70.0, 0)
+    truth = distances[0] - peak_mm + 70.0
+    inner = np.s_[10:-10, 10:-10]
+    assert np.isfinite(depth[inner]).all()
+    assert np.max(np.abs(depth[inner] - truth)) < 0.1
+    assert np.median(confidence[inner]) > 0.5
 
 
 def test_the_shadow_boundary_band_has_no_say_in_the_depth():
@@ -105,14 +125,6 @@ def test_depth_on_validation_rough_stacks_is_decided(validation_depth):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="target: < 1 % of pixels off by more than one step on every stack; measured "
-    "(bench/bench_depth.py, merge-1.3) 0 % on 7 of these 8 validation stacks but 1.9 % on "
-    "the tiles stack of 2.5 mm relief stepped 1.11 mm, well inside the +-3 mm depth of field "
-    "(the focus changes the sharpness by ~1 % per step there); 12.5 % on the other tiles "
-    "stack of the 19 the bench runs (3.1 mm relief, 0.87 mm steps)",
-)
 def test_depth_on_validation_rough_stacks_has_no_speckle(validation_depth):
     for name, figures in validation_depth:
         assert figures["beyond_step"] < 0.01, (name, figures)
