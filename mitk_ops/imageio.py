@@ -292,7 +292,8 @@ def _field_counts(cmap: np.ndarray, prediction: np.ndarray) -> tuple[np.ndarray,
     """The parallax field in counts of 1/256 px, rounded: (H, W, 2) float32 (0 where unseen)
     and the (H, W) unseen mask; None if the field exceeds the int16 range. float32 is exact
     here: scaling by a power of two and rounding lose nothing a float64 detour would keep."""
-    unseen = ~np.isfinite(cmap).all(axis=-1)
+    # the two planes compared separately: numpy's reduction over a last axis of 2 is slow
+    unseen = ~(np.isfinite(cmap[..., 0]) & np.isfinite(cmap[..., 1]))
     counts = np.subtract(cmap, prediction, dtype=np.float32)
     counts *= np.float32(MAP_COUNTS_PER_PX)
     np.rint(counts, out=counts)
@@ -321,7 +322,12 @@ def _dequantise_field(counts: np.ndarray, prediction: np.ndarray) -> np.ndarray:
     return cmap
 
 
-def snap_correspondence_map(correspondence_map: np.ndarray, homography: np.ndarray) -> np.ndarray:
+def snap_correspondence_map(
+    correspondence_map: np.ndarray,
+    homography: np.ndarray,
+    *,
+    prediction: np.ndarray | None = None,
+) -> np.ndarray:
     """The map exactly as `encode_correspondence_map` stores it and `decode_...` reads it back.
 
     The parallax field (the map minus the homography's prediction) is rounded to 1/256 px;
@@ -335,6 +341,9 @@ def snap_correspondence_map(correspondence_map: np.ndarray, homography: np.ndarr
         ``(x, y)`` in the image of every reference pixel, NaN where unseen.
     homography : (3, 3) array
         The image's ``homography_ref_to_img``.
+    prediction : (H, W, 2) float32 ndarray, optional
+        The homography's own map (`mitk_ops.pyramid.homography_grid`), when the caller has
+        it: it is the same numbers, not computed again.
 
     Returns
     -------
@@ -351,7 +360,8 @@ def snap_correspondence_map(correspondence_map: np.ndarray, homography: np.ndarr
     True
     """
     cmap = np.asarray(correspondence_map, np.float32)
-    prediction = _map_prediction(homography, cmap.shape[:2])
+    if prediction is None:
+        prediction = _map_prediction(homography, cmap.shape[:2])
     field = _field_counts(cmap, prediction)
     if field is None:
         return cmap.copy()

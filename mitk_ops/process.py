@@ -200,16 +200,25 @@ def parallax_of_trusted(
         used.index(reference_index),
         **options,
     )
+    # per image and independent: on the threads, like the estimation itself
+    snapped = map_in_threads(
+        lambda k: _snapped(results[k], registrations[used[k]].homography_ref_to_img),
+        list(range(len(used))),
+        workers=options.get("workers"),
+    )
     full: list[ParallaxResult | None] = [None] * len(images)
     for k, i in enumerate(used):
-        full[i] = _snapped(results[k], registrations[i].homography_ref_to_img)
+        full[i] = snapped[k]
     return full
 
 
 def _snapped(result: ParallaxResult, homography: np.ndarray) -> ParallaxResult:
-    cmap = snap_correspondence_map(result.correspondence_map, homography)
+    # the homography's grid once, for the snapping and for the field
+    shape = result.correspondence_map.shape[:2]
+    prediction = homography_grid(np.asarray(homography, np.float64), shape)
+    cmap = snap_correspondence_map(result.correspondence_map, homography, prediction=prediction)
     result.correspondence_map = cmap
-    result.parallax = cmap - homography_grid(homography, cmap.shape[:2])
+    result.parallax = np.subtract(cmap, prediction, out=prediction)
     return result
 
 
