@@ -137,21 +137,31 @@ def correlate_3x3(
     # padded once for all nine shifts (edge replication)
     padded = cv2.copyMakeBorder(warped, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
     padded_valid = cv2.copyMakeBorder(valid_f, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+    everywhere = bool(valid.all())  # then the masks are ones: nothing to multiply by
     for k, (dx, dy) in enumerate(_SHIFTS):
         diff = reference - _shifted(warped, dx, dy, padded)
         diff *= diff
-        diff *= valid_f
-        diff *= _shifted(valid_f, dx, dy, padded_valid)
+        if not everywhere:
+            diff *= valid_f
+            diff *= _shifted(valid_f, dx, dy, padded_valid)
         cost = cv2.blur(diff, ksize)
-        if dx or dy:
-            # centre the window on the midpoints of the compared pixel pairs (x, x + d): the
-            # average of the windows at x and x - d. A window fixed on the reference's pixels
-            # sums different pixel pairs for +d and -d, and their difference (the squared
-            # texture gradient at the window's edges) biases the subpixel minimum even where
-            # the images agree exactly, by up to ~0.04 px on sharp periodic texture.
+        if not (dx or dy):
+            costs[k] = cost[::stride, ::stride]
+            continue
+        # centre the window on the midpoints of the compared pixel pairs (x, x + d): the
+        # average of the windows at x and x - d. A window fixed on the reference's pixels
+        # sums different pixel pairs for +d and -d, and their difference (the squared
+        # texture gradient at the window's edges) biases the subpixel minimum even where
+        # the images agree exactly, by up to ~0.04 px on sharp periodic texture.
+        if stride == 1:
             cost += _shifted(cost, -dx, -dy)
             cost *= 0.5
-        costs[k] = cost[::stride, ::stride]
+            costs[k] = cost
+        else:  # only where results are returned (the window at x - d, edges replicated)
+            rows = np.clip(np.arange(0, cost.shape[0], stride) - dy, 0, cost.shape[0] - 1)
+            cols = np.clip(np.arange(0, cost.shape[1], stride) - dx, 0, cost.shape[1] - 1)
+            np.add(cost[::stride, ::stride], cost[np.ix_(rows, cols)], out=costs[k])
+            costs[k] *= 0.5
     coeffs = np.tensordot(_FIT, costs, axes=1)  # (6, H, W)
     _, bx, by, axx, ayy, axy = coeffs
     # minimum of the quadratic: [[2axx, axy], [axy, 2ayy]] d = -[bx, by]
@@ -270,7 +280,7 @@ def _polynomial_fit(
     rhs = np.stack(
         [np.stack([moment(w, bx, by) for bx, by in basis], axis=-1) for w in weighted], axis=-1
     )
-    intercept = np.linalg.solve(normal, rhs)[..., 0, :]
+    intercept = _intercepts(normal, rhs)
     numerators = np.stack([rhs[..., 0, c] for c in range(len(weighted))], axis=-1)
     mean = numerators / np.maximum(s0, 1e-12)[..., None]
     out = np.where(ok[..., None], intercept, mean).astype(np.float32)
@@ -279,6 +289,28 @@ def _polynomial_fit(
     fill = _push_pull(numerators, s0)
     alpha = np.clip(s0 / min_weight, 0.0, 1.0)[..., None]
     return (alpha * out + (1 - alpha) * fill).astype(np.float32)
+
+
+def _intercepts(normal: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """First unknown of every pixel's system ``normal x = rhs``: (..., n, n), (..., n, C) ->
+    (..., C) float32.
+
+    Gaussian elimination of the unknowns n-1 .. 1, vectorised over the pixels (each step one
+    array operation over all of them), in float64; the systems are symmetric positive
+    definite (moments of a positive weight, ridged), so no pivoting is needed. Only the
+    intercept is wanted: no back substitution. Many times faster than a batched
+    `np.linalg.solve`, whose per-matrix overhead dominates on 6 x 6 systems.
+    """
+    n = normal.shape[-1]
+    a = np.moveaxis(normal, (-2, -1), (0, 1)).astype(np.float64, order="C")  # (n, n, ...)
+    b = np.moveaxis(rhs, (-2, -1), (0, 1)).astype(np.float64, order="C")  # (n, C, ...)
+    for k in range(n - 1, 0, -1):
+        inverse_pivot = 1.0 / a[k, k]
+        for i in range(k):
+            factor = a[i, k] * inverse_pivot
+            a[i, :k] -= factor * a[k, :k]
+            b[i] -= factor * b[k]
+    return np.moveaxis(b[0] / a[0, 0], 0, -1).astype(np.float32)
 
 
 def _push_pull(numerator: np.ndarray, weight: np.ndarray, min_weight: float = 0.2) -> np.ndarray:
