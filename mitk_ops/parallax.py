@@ -158,9 +158,9 @@ def correlate_3x3(
             cost *= 0.5
             costs[k] = cost
         else:  # only where results are returned (the window at x - d, edges replicated)
-            rows = np.clip(np.arange(0, cost.shape[0], stride) - dy, 0, cost.shape[0] - 1)
-            cols = np.clip(np.arange(0, cost.shape[1], stride) - dx, 0, cost.shape[1] - 1)
-            np.add(cost[::stride, ::stride], cost[np.ix_(rows, cols)], out=costs[k])
+            edged = cv2.copyMakeBorder(cost, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+            behind = edged[1 - dy :: stride, 1 - dx :: stride][: out_shape[0], : out_shape[1]]
+            np.add(cost[::stride, ::stride], behind, out=costs[k])
             costs[k] *= 0.5
     coeffs = np.tensordot(_FIT, costs, axes=1)  # (6, H, W)
     _, bx, by, axx, ayy, axy = coeffs
