@@ -18,7 +18,8 @@ size (lateral ~0.5 mm = ~17 px, rotation ~2 degrees, scale change ~20 % across a
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field
 
 import cv2
@@ -729,6 +730,27 @@ AMBIGUOUS_NCC = 0.6
 
 
 @dataclass
+class SharedReference:
+    """What registering a stack's images to one reference computes of the reference alone
+    (its noise, pyramids, contrast-normalised levels, lattice), computed once by whichever
+    image needs it first: images are registered in threads, each would otherwise repeat it.
+
+    Valid for one reference image and its weights only (`register_stack` makes one per
+    stack).
+    """
+
+    _values: dict = field(default_factory=dict, repr=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def get(self, key: Hashable, compute: Callable[[], object]):
+        """The value under `key`, from `compute()` on the first call."""
+        with self._lock:
+            if key not in self._values:
+                self._values[key] = compute()
+            return self._values[key]
+
+
+@dataclass
 class _Pyramids:
     """Everything one image pair's LM levels need, built once for all hypotheses."""
 
@@ -736,14 +758,18 @@ class _Pyramids:
     img: list[np.ndarray]
     weights_ref: list[np.ndarray] | None
     weights_img: list[np.ndarray] | None
-    ref_lcn: dict[int, np.ndarray] = field(default_factory=dict)
+    shared: SharedReference = field(default_factory=lambda: SharedReference())
+    # what identifies `ref` among the shared reference's pyramids
+    ref_key: Hashable = None
     img_lcn: dict[int, np.ndarray] = field(default_factory=dict)
 
     def lcn(self, level: int) -> tuple[np.ndarray, np.ndarray]:
-        if level not in self.ref_lcn:
-            self.ref_lcn[level] = local_contrast_normalise(self.ref[level])
+        ref_lcn = self.shared.get(
+            ("lcn", self.ref_key, level), lambda: local_contrast_normalise(self.ref[level])
+        )
+        if level not in self.img_lcn:
             self.img_lcn[level] = local_contrast_normalise(self.img[level])
-        return self.ref_lcn[level], self.img_lcn[level]
+        return ref_lcn, self.img_lcn[level]
 
     def weights(self, level: int) -> tuple[np.ndarray | None, np.ndarray | None]:
         return (
@@ -933,7 +959,11 @@ def _choose_start(
                 shift = np.array([[1, 0, sign * v[0]], [0, 1, sign * v[1]], [0, 0, 1.0]])
                 add(best_h @ shift, "lattice", selection_level)
 
-    lattice = [v * 2.0**selection_level for v in lattice_vectors(pyramids.ref[selection_level])]
+    found_lattice = pyramids.shared.get(
+        ("lattice", pyramids.ref_key, selection_level),
+        lambda: lattice_vectors(pyramids.ref[selection_level]),
+    )
+    lattice = [v * 2.0**selection_level for v in found_lattice]
     current = None
     if refined:
         evidence()
@@ -1005,6 +1035,7 @@ def register_image(
     initial_homography: np.ndarray | None = None,
     start_homographies: list[np.ndarray] | None = None,
     reference_features: ImageFeatures | SharedFeatures | None = None,
+    shared_reference: SharedReference | None = None,
     n_hypotheses: int = 4,
     always_features: bool = False,
     weights_ref: np.ndarray | None = None,
@@ -1034,6 +1065,9 @@ def register_image(
         Further hypotheses (e.g. a neighbour's solution or the camera models' prediction).
     reference_features : ImageFeatures or SharedFeatures, optional
         The reference's SIFT features on the feature level, when a stack shares them.
+    shared_reference : SharedReference, optional
+        The reference's own intermediate results, when a stack shares them (the same
+        `reference` and `weights_ref` for every call).
     n_hypotheses : int
         Phase-correlation peaks to try.
     always_features : bool
@@ -1073,33 +1107,48 @@ def register_image(
     RegistrationError
         No overlap, or the optimisation diverged.
     """
+    shared = SharedReference() if shared_reference is None else shared_reference
     reference = np.asarray(reference, np.float32)
     image = np.asarray(image, np.float32)
     if reference.shape != image.shape:
         raise BadInputError(f"{name} has shape {image.shape}, the reference {reference.shape}")
-    check_registrable(reference, "reference")
+    shared.get("checked", lambda: check_registrable(reference, "reference"))
     check_registrable(image, name)
     raw_reference, raw_image = reference, image
     level = saturation_level(saturation_dn, reference, image)
     if level is not None:
         # clipped plateaus carry no photometry: out, with a margin for the presmoothing
-        weights_ref = _unsaturated(reference, level, weights_ref)
+        given_weights_ref = weights_ref
+        weights_ref = shared.get(
+            ("unsaturated", level), lambda: _unsaturated(reference, level, given_weights_ref)
+        )
         weights_img = _unsaturated(image, level, weights_img)
     levels = n_levels or n_levels_for(reference.shape)
     noise = _NoiseModel(
-        estimate_noise_dn(raw_reference) ** 2,
+        shared.get("noise", lambda: estimate_noise_dn(raw_reference)) ** 2,
         estimate_noise_dn(raw_image) ** 2,
         max(presmooth_sigma_px, 0.0),
     )
+    ref_key = (presmooth_sigma_px, levels)
+
+    def reference_pyramid() -> list[np.ndarray]:
+        smooth = raw_reference
+        if presmooth_sigma_px > 0:
+            smooth = cv2.GaussianBlur(raw_reference, (0, 0), presmooth_sigma_px)
+        return gaussian_pyramid(smooth, levels)
+
+    ref_pyr = shared.get(("pyramid", ref_key), reference_pyramid)
     if presmooth_sigma_px > 0:
-        reference = cv2.GaussianBlur(reference, (0, 0), presmooth_sigma_px)
         image = cv2.GaussianBlur(image, (0, 0), presmooth_sigma_px)
-    ref_pyr = gaussian_pyramid(reference, levels)
     img_pyr = gaussian_pyramid(image, levels)
+    trust_ref = weights_ref
     w_pyr = (
         None
         if weights_ref is None
-        else gaussian_pyramid(np.asarray(weights_ref, np.float32), levels)
+        else shared.get(
+            ("weights", level, levels),
+            lambda: gaussian_pyramid(np.asarray(trust_ref, np.float32), levels),
+        )
     )
     w_img_pyr = (
         None
@@ -1108,7 +1157,7 @@ def register_image(
     )
 
     coarsest = levels - 1
-    pyramids = _Pyramids(ref_pyr, img_pyr, w_pyr, w_img_pyr)
+    pyramids = _Pyramids(ref_pyr, img_pyr, w_pyr, w_img_pyr, shared, ref_key)
     selection_level = max(min(homography_levels, coarsest + 1) - 1, 0)
     if initial_homography is not None:
         hypotheses = [StartHypothesis(np.asarray(initial_homography, np.float64), "given", 0.0)]
@@ -1224,7 +1273,10 @@ def register_image(
         valid0 *= (
             _warp(np.asarray(weights_img, np.float32), homography, raw_reference.shape)[0] > 0.9
         )
-    ref_photo = gaussian_pyramid(raw_reference, photo_level + 1)[photo_level]
+    ref_photo = shared.get(
+        ("photometry level", photo_level),
+        lambda: gaussian_pyramid(raw_reference, photo_level + 1)[photo_level],
+    )
     warped = gaussian_pyramid(warped0, photo_level + 1)[photo_level]
     valid = gaussian_pyramid(valid0, photo_level + 1)[photo_level] > 0.99
     if valid.sum() < 64:
@@ -1474,6 +1526,7 @@ def register_stack(
     results[reference_index] = Registration.identity()
     others = [i for i in range(n) if i != reference_index]
     options.setdefault("reference_features", SharedFeatures())
+    options.setdefault("shared_reference", SharedReference())
 
     def solve(i: int, **extra) -> Registration:
         try:
