@@ -29,7 +29,7 @@ from mitk_ops.pyramid import gaussian_pyramid, homography_grid, homography_to_le
 # costs at dx, dy in {-1, 0, 1}; rows of the pseudo-inverse applied to the 9 costs.
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "parallax-1.1"
+ALGORITHM_VERSION = "parallax-1.2"
 
 _SHIFTS = [(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
 _DESIGN = np.array([[1, dx, dy, dx * dx, dy * dy, dx * dy] for dx, dy in _SHIFTS], np.float64)
@@ -591,12 +591,15 @@ def warp_residual(
     *,
     sigma_px: float = 1.5,
     presmoothed: bool = False,
+    sample_step: int = 4,
 ) -> float:
     """Robust RMS (DN) of ``I_ref - (gain I_img(map) + offset)`` over the pixels the map sees.
 
     Both images are low-passed by `sigma_px` first, so that sensor noise and the finest
     defocus differences count less than misplaced texture. The scale is 1.4826 x the median
-    absolute residual, so a shadow or a dust grain cannot dominate it.
+    absolute residual, so a shadow or a dust grain cannot dominate it; its medians are taken
+    over every `sample_step`-th seen pixel (a scale needs far fewer than a million samples,
+    and the low-passed residuals of neighbours are correlated anyway).
 
     Parameters
     ----------
@@ -608,6 +611,8 @@ def warp_residual(
     presmoothed : bool
         The images are already low-passed by `sigma_px` (`lowpass_for_residual`; a stack
         blurs its reference once for all maps).
+    sample_step : int
+        Stride over the seen pixels (in raster order) of the samples of the medians.
 
     Returns
     -------
@@ -626,7 +631,7 @@ def warp_residual(
     mx = np.where(seen, correspondence_map[..., 0], -1).astype(np.float32)
     my = np.where(seen, correspondence_map[..., 1], -1).astype(np.float32)
     warped = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    residual = (ref - (gain * warped + offset))[seen]
+    residual = (ref - (gain * warped + offset))[seen][:: max(1, sample_step)]
     return float(1.4826 * np.median(np.abs(residual - np.median(residual))))
 
 
