@@ -49,7 +49,7 @@ from mitk_ops.register_start import (
 
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "register-2.2"
+ALGORITHM_VERSION = "register-2.3"
 
 CAUCHY_C = 2.385  # 95 % efficiency on Gaussian residuals
 MIN_TEXTURE_DN = 2.0  # below this standard deviation an image is "flat" for 12-bit MI data
@@ -671,8 +671,23 @@ def robust_line_fit(
     scale = 1.4826 * np.sqrt(median_sq[best])
     inliers = np.abs(y_all - (gain * x_all + offset)) < 2.5 * max(scale, 1e-6)
     if inliers.sum() >= 10:
-        gain, offset = (float(v) for v in np.polyfit(x_all[inliers], y_all[inliers], 1))
+        gain, offset = _least_squares_line(x_all[inliers], y_all[inliers], gain, offset)
     return gain, offset
+
+
+def _least_squares_line(
+    x: np.ndarray, y: np.ndarray, gain: float, offset: float
+) -> tuple[float, float]:
+    """Least-squares ``y ~= gain * x + offset`` in closed form, about the means (`gain`,
+    `offset` are kept when x does not vary). The same line as ``np.polyfit(x, y, 1)``, whose
+    SVD of the Vandermonde matrix costs ~100 times more on a frame's pixels."""
+    x_mean, y_mean = float(x.mean()), float(y.mean())
+    dx = x - x_mean
+    spread = float(np.dot(dx, dx))
+    if spread <= 0.0:
+        return gain, offset
+    slope = float(np.dot(dx, y - y_mean)) / spread
+    return slope, y_mean - slope * x_mean
 
 
 def photometric_fit(
