@@ -22,7 +22,7 @@ from mitk_ops.sharpness import log_contrast, sharpness_in_reference
 
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "merge-1.3"
+ALGORITHM_VERSION = "merge-1.4"
 
 # Photometry through the correspondence maps (`photometry_through_map`): the low-pass scale
 # (reference pixels), well past the largest defocus of a stack, and the factor the images are
@@ -406,7 +406,7 @@ def focal_section_merge(
             sharp = np.where(sharp >= 0, sharp * weights, sharp)
         seen = sharp >= 0
         energy = np.maximum(sharp, 0)
-        smoothed = cv2.GaussianBlur(np.log1p(energy), (0, 0), decision_sigma_px)
+        smoothed = cv2.GaussianBlur(_log_one_plus(energy), (0, 0), decision_sigma_px)
         log_sharpness[i] = np.where(seen, smoothed, -np.inf)
         if wide_sharpness is not None:
             # the variation over the wide window: the narrow one's mean over the rest of it
@@ -415,7 +415,7 @@ def focal_section_merge(
             wide = cv2.GaussianBlur(energy, (0, 0), spread)
             if not seen.all():
                 wide /= np.maximum(cv2.GaussianBlur(seen.astype(np.float32), (0, 0), spread), 1e-6)
-            wide_sharpness[i] = np.where(seen, np.log1p(wide), -np.inf)
+            wide_sharpness[i] = np.where(seen, _log_one_plus(wide), -np.inf)
 
     map_in_threads(contest_entry, list(range(n)))
     if wide_sharpness is not None:
@@ -463,6 +463,14 @@ def focal_section_merge(
         depth_confidence=depth_confidence,
         photometry=photometry,
     )
+
+
+def _log_one_plus(values: np.ndarray) -> np.ndarray:
+    """``log(1 + values)`` in float32 for values >= 0 (sharpness, DN^2): numpy's float32
+    `np.log1p` has no vectorised path and costs ten times its `np.log`; the precision it
+    keeps for values far below 1 does not matter to a contest between images."""
+    out = np.add(values, np.float32(1.0), dtype=np.float32)
+    return np.log(out, out=out)
 
 
 def _leave_out_shadowed(contrast: np.ndarray, shadowed: np.ndarray) -> None:

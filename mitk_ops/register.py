@@ -250,7 +250,11 @@ def _cauchy_cost(
 ) -> float:
     """Mean Cauchy loss over valid pixels, weighted by the caller's per-pixel trust: the same
     objective whose weighted Gauss-Newton step the LM takes."""
-    z = np.log1p((residual[valid] / (CAUCHY_C * scale)) ** 2)
+    # log(1 + z^2) through float32 np.log: numpy's float32 log1p has no vectorised path and
+    # costs ten times as much; below 1e-7 the terms it would keep do not move the mean
+    z = np.square(residual[valid] / np.float32(CAUCHY_C * scale))
+    z += np.float32(1.0)
+    np.log(z, out=z)
     if trust is None:
         return float(z.sum()) / max(int(valid.sum()), 1)
     t = trust[valid]
