@@ -424,8 +424,7 @@ def focal_section_merge(
         # halo of the edge's blur). Summed over a window wider than the defocus, which holds
         # the edge itself, blur only lowers the variation: an image that is not among the
         # sharpest there may not win.
-        best_wide = np.max(wide_sharpness, axis=0)
-        log_sharpness[wide_sharpness < best_wide - np.float16(wide_tolerance)] = -np.inf
+        _drop_below_best(log_sharpness, wide_sharpness, wide_tolerance)
         del wide_sharpness
     # pixels the reference alone sees keep the reference
     index = _argmax_over_images(log_sharpness)
@@ -463,6 +462,26 @@ def focal_section_merge(
         depth_confidence=depth_confidence,
         photometry=photometry,
     )
+
+
+def _drop_below_best(values: np.ndarray, wide: np.ndarray, tolerance: float) -> None:
+    """``values[wide < max(wide) - tolerance] = -inf`` (in place) for an (N, H, W) float16
+    `wide`, exactly as in float16 arithmetic (numpy computes it through float32 and rounds
+    the difference to float16), but one image plane at a time in float32: float16 array
+    arithmetic and reductions over the outer axis are several times slower."""
+    best = wide[0].astype(np.float32)
+    scratch = np.empty_like(best)  # one buffer for every conversion: no new pages per plane
+    for plane in wide[1:]:
+        np.copyto(scratch, plane)
+        np.maximum(best, scratch, out=best)
+    best -= np.float32(np.float16(tolerance))
+    threshold = best  # rounded to float16, as float16 arithmetic would
+    np.copyto(threshold, best.astype(np.float16))
+    below = np.empty(best.shape, bool)
+    for value, plane in zip(values, wide, strict=True):
+        np.copyto(scratch, plane)
+        np.less(scratch, threshold, out=below)
+        np.copyto(value, np.float32(-np.inf), where=below)
 
 
 def _log_one_plus(values: np.ndarray) -> np.ndarray:
