@@ -759,7 +759,8 @@ class SharedReference:
     """
 
     _values: dict = field(default_factory=dict, repr=False)
-    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    # re-entrant: a computation may itself ask for another shared value
+    _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
 
     def get(self, key: Hashable, compute: Callable[[], object]):
         """The value under `key`, from `compute()` on the first call."""
