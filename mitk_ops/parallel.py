@@ -4,7 +4,8 @@ OpenCV and NumPy release the GIL in the heavy calls, so images of one stack regi
 de-parallaxed on separate threads use the machine's cores without copying any array. While
 they run, the BLAS library is held to one thread: its own worker threads spin-wait between
 the small matrix products of the LM and would otherwise occupy the cores our threads need
-(measured on 2 cores: 2.9 s -> 1.9 s for register + parallax + merge of an MI stack).
+(measured on 2 cores: 2.9 s -> 1.9 s for register + parallax + merge of an MI stack). The
+same on one thread of ours (a pipeline task with a thread budget of one).
 """
 
 from __future__ import annotations
@@ -40,10 +41,13 @@ def map_in_threads(
     total = len(indices) if total is None else total
     results: dict[int, T] = {}
     if workers == 1 or len(indices) <= 1:
-        for count, i in enumerate(indices, start=1):
-            results[i] = function(i)
-            if progress is not None:
-                progress(already_done + count, total)
+        # one thread of ours: BLAS still held to one, its spinning workers cost more CPU than
+        # they save on our small products (register_stack on one thread: 2.7 s -> 1.6-1.9 s)
+        with threadpool_limits(limits=1, user_api="blas"):
+            for count, i in enumerate(indices, start=1):
+                results[i] = function(i)
+                if progress is not None:
+                    progress(already_done + count, total)
         return results
     with (
         threadpool_limits(limits=1, user_api="blas"),
