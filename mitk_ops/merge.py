@@ -417,7 +417,7 @@ def focal_section_merge(
             sharp = np.where(sharp >= 0, sharp * weights, sharp)
         seen = sharp >= 0
         energy = np.maximum(sharp, 0)
-        smoothed = cv2.GaussianBlur(np.log1p(energy), (0, 0), decision_sigma_px)
+        smoothed = cv2.GaussianBlur(_log_one_plus(energy), (0, 0), decision_sigma_px)
         log_sharpness[i] = np.where(seen, smoothed, -np.inf)
         if wide_sharpness is not None:
             # the variation over the wide window: the narrow one's mean over the rest of it
@@ -426,7 +426,7 @@ def focal_section_merge(
             wide = cv2.GaussianBlur(energy, (0, 0), spread)
             if not seen.all():
                 wide /= np.maximum(cv2.GaussianBlur(seen.astype(np.float32), (0, 0), spread), 1e-6)
-            wide_sharpness[i] = np.where(seen, np.log1p(wide), -np.inf)
+            wide_sharpness[i] = np.where(seen, _log_one_plus(wide), -np.inf)
 
     map_in_threads(contest_entry, list(range(n)))
     if wide_sharpness is not None:
@@ -435,8 +435,7 @@ def focal_section_merge(
         # halo of the edge's blur). Summed over a window wider than the defocus, which holds
         # the edge itself, blur only lowers the variation: an image that is not among the
         # sharpest there may not win.
-        best_wide = np.max(wide_sharpness, axis=0)
-        log_sharpness[wide_sharpness < best_wide - np.float16(wide_tolerance)] = -np.inf
+        _drop_below_best(log_sharpness, wide_sharpness, wide_tolerance)
         del wide_sharpness
     # pixels the reference alone sees keep the reference
     index = _argmax_over_images(log_sharpness)
@@ -474,6 +473,34 @@ def focal_section_merge(
         depth_confidence=depth_confidence,
         photometry=photometry,
     )
+
+
+def _drop_below_best(values: np.ndarray, wide: np.ndarray, tolerance: float) -> None:
+    """``values[wide < max(wide) - tolerance] = -inf`` (in place) for an (N, H, W) float16
+    `wide`, exactly as in float16 arithmetic (numpy computes it through float32 and rounds
+    the difference to float16), but one image plane at a time in float32: float16 array
+    arithmetic and reductions over the outer axis are several times slower."""
+    best = wide[0].astype(np.float32)
+    scratch = np.empty_like(best)  # one buffer for every conversion: no new pages per plane
+    for plane in wide[1:]:
+        np.copyto(scratch, plane)
+        np.maximum(best, scratch, out=best)
+    best -= np.float32(np.float16(tolerance))
+    threshold = best  # rounded to float16, as float16 arithmetic would
+    np.copyto(threshold, best.astype(np.float16))
+    below = np.empty(best.shape, bool)
+    for value, plane in zip(values, wide, strict=True):
+        np.copyto(scratch, plane)
+        np.less(scratch, threshold, out=below)
+        np.copyto(value, np.float32(-np.inf), where=below)
+
+
+def _log_one_plus(values: np.ndarray) -> np.ndarray:
+    """``log(1 + values)`` in float32 for values >= 0 (sharpness, DN^2): numpy's float32
+    `np.log1p` has no vectorised path and costs ten times its `np.log`; the precision it
+    keeps for values far below 1 does not matter to a contest between images."""
+    out = np.add(values, np.float32(1.0), dtype=np.float32)
+    return np.log(out, out=out)
 
 
 def _leave_out_shadowed(contrast: np.ndarray, shadowed: np.ndarray) -> None:

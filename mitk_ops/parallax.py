@@ -29,7 +29,7 @@ from mitk_ops.pyramid import gaussian_pyramid, homography_grid, homography_to_le
 # costs at dx, dy in {-1, 0, 1}; rows of the pseudo-inverse applied to the 9 costs.
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "parallax-1.1"
+ALGORITHM_VERSION = "parallax-1.2"
 
 _SHIFTS = [(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
 _DESIGN = np.array([[1, dx, dy, dx * dx, dy * dy, dx * dy] for dx, dy in _SHIFTS], np.float64)
@@ -137,21 +137,31 @@ def correlate_3x3(
     # padded once for all nine shifts (edge replication)
     padded = cv2.copyMakeBorder(warped, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
     padded_valid = cv2.copyMakeBorder(valid_f, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+    everywhere = bool(valid.all())  # then the masks are ones: nothing to multiply by
     for k, (dx, dy) in enumerate(_SHIFTS):
         diff = reference - _shifted(warped, dx, dy, padded)
         diff *= diff
-        diff *= valid_f
-        diff *= _shifted(valid_f, dx, dy, padded_valid)
+        if not everywhere:
+            diff *= valid_f
+            diff *= _shifted(valid_f, dx, dy, padded_valid)
         cost = cv2.blur(diff, ksize)
-        if dx or dy:
-            # centre the window on the midpoints of the compared pixel pairs (x, x + d): the
-            # average of the windows at x and x - d. A window fixed on the reference's pixels
-            # sums different pixel pairs for +d and -d, and their difference (the squared
-            # texture gradient at the window's edges) biases the subpixel minimum even where
-            # the images agree exactly, by up to ~0.04 px on sharp periodic texture.
+        if not (dx or dy):
+            costs[k] = cost[::stride, ::stride]
+            continue
+        # centre the window on the midpoints of the compared pixel pairs (x, x + d): the
+        # average of the windows at x and x - d. A window fixed on the reference's pixels
+        # sums different pixel pairs for +d and -d, and their difference (the squared
+        # texture gradient at the window's edges) biases the subpixel minimum even where
+        # the images agree exactly, by up to ~0.04 px on sharp periodic texture.
+        if stride == 1:
             cost += _shifted(cost, -dx, -dy)
             cost *= 0.5
-        costs[k] = cost[::stride, ::stride]
+            costs[k] = cost
+        else:  # only where results are returned (the window at x - d, edges replicated)
+            edged = cv2.copyMakeBorder(cost, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+            behind = edged[1 - dy :: stride, 1 - dx :: stride][: out_shape[0], : out_shape[1]]
+            np.add(cost[::stride, ::stride], behind, out=costs[k])
+            costs[k] *= 0.5
     coeffs = np.tensordot(_FIT, costs, axes=1)  # (6, H, W)
     _, bx, by, axx, ayy, axy = coeffs
     # minimum of the quadratic: [[2axx, axy], [axy, 2ayy]] d = -[bx, by]
@@ -270,7 +280,7 @@ def _polynomial_fit(
     rhs = np.stack(
         [np.stack([moment(w, bx, by) for bx, by in basis], axis=-1) for w in weighted], axis=-1
     )
-    intercept = np.linalg.solve(normal, rhs)[..., 0, :]
+    intercept = _intercepts(normal, rhs)
     numerators = np.stack([rhs[..., 0, c] for c in range(len(weighted))], axis=-1)
     mean = numerators / np.maximum(s0, 1e-12)[..., None]
     out = np.where(ok[..., None], intercept, mean).astype(np.float32)
@@ -279,6 +289,28 @@ def _polynomial_fit(
     fill = _push_pull(numerators, s0)
     alpha = np.clip(s0 / min_weight, 0.0, 1.0)[..., None]
     return (alpha * out + (1 - alpha) * fill).astype(np.float32)
+
+
+def _intercepts(normal: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """First unknown of every pixel's system ``normal x = rhs``: (..., n, n), (..., n, C) ->
+    (..., C) float32.
+
+    Gaussian elimination of the unknowns n-1 .. 1, vectorised over the pixels (each step one
+    array operation over all of them), in float64; the systems are symmetric positive
+    definite (moments of a positive weight, ridged), so no pivoting is needed. Only the
+    intercept is wanted: no back substitution. Many times faster than a batched
+    `np.linalg.solve`, whose per-matrix overhead dominates on 6 x 6 systems.
+    """
+    n = normal.shape[-1]
+    a = np.moveaxis(normal, (-2, -1), (0, 1)).astype(np.float64, order="C")  # (n, n, ...)
+    b = np.moveaxis(rhs, (-2, -1), (0, 1)).astype(np.float64, order="C")  # (n, C, ...)
+    for k in range(n - 1, 0, -1):
+        inverse_pivot = 1.0 / a[k, k]
+        for i in range(k):
+            factor = a[i, k] * inverse_pivot
+            a[i, :k] -= factor * a[k, :k]
+            b[i] -= factor * b[k]
+    return np.moveaxis(b[0] / a[0, 0], 0, -1).astype(np.float32)
 
 
 def _push_pull(numerator: np.ndarray, weight: np.ndarray, min_weight: float = 0.2) -> np.ndarray:
@@ -559,12 +591,15 @@ def warp_residual(
     *,
     sigma_px: float = 1.5,
     presmoothed: bool = False,
+    sample_step: int = 4,
 ) -> float:
     """Robust RMS (DN) of ``I_ref - (gain I_img(map) + offset)`` over the pixels the map sees.
 
     Both images are low-passed by `sigma_px` first, so that sensor noise and the finest
     defocus differences count less than misplaced texture. The scale is 1.4826 x the median
-    absolute residual, so a shadow or a dust grain cannot dominate it.
+    absolute residual, so a shadow or a dust grain cannot dominate it; its medians are taken
+    over every `sample_step`-th seen pixel (a scale needs far fewer than a million samples,
+    and the low-passed residuals of neighbours are correlated anyway).
 
     Parameters
     ----------
@@ -576,6 +611,8 @@ def warp_residual(
     presmoothed : bool
         The images are already low-passed by `sigma_px` (`lowpass_for_residual`; a stack
         blurs its reference once for all maps).
+    sample_step : int
+        Stride over the seen pixels (in raster order) of the samples of the medians.
 
     Returns
     -------
@@ -594,7 +631,7 @@ def warp_residual(
     mx = np.where(seen, correspondence_map[..., 0], -1).astype(np.float32)
     my = np.where(seen, correspondence_map[..., 1], -1).astype(np.float32)
     warped = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    residual = (ref - (gain * warped + offset))[seen]
+    residual = (ref - (gain * warped + offset))[seen][:: max(1, sample_step)]
     return float(1.4826 * np.median(np.abs(residual - np.median(residual))))
 
 
