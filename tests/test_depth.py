@@ -164,11 +164,11 @@ def test_shadowed_stacks_have_every_shadow_found_and_no_caution(shadowed_validat
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="target <= 1.2; measured (bench/bench_depth.py --split validation --shadowed 6) "
-    "depth error in the shadow and its band over elsewhere 1.00-3.76, median 1.34 (1.72 "
-    "before the grains stack's shadows were found): the corrected shadow's amplified noise "
-    "still moves the depth where fewer than three images see it lit (rock: 0.057 vs 0.015 "
-    "step)",
+    reason="target <= 1.2; measured (bench/bench_depth.py --split validation --shadowed 6, "
+    "merge-1.5, shadow-1.5) depth error in the shadow and its band over elsewhere 0.86-3.76, "
+    "median 1.26 (merge-1.3: median 1.34): the corrected shadow's amplified noise still moves "
+    "the depth where fewer than three images see it lit (rock: 0.057 vs 0.015 step, small "
+    "in absolute terms but four times the lit part's)",
 )
 def test_shadowed_stacks_leave_no_imprint_in_the_depth_map(shadowed_validation):
     ratios = [r["depth_ratio"] for _, r in shadowed_validation]
