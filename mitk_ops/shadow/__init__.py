@@ -74,7 +74,9 @@ from mitk_ops.shadow.removal import ShadowResult, default_label_binning, remove_
 #: frame); the band matte replaces an outline fit that leaves the cut.
 #: 1.5: the band matte's edge goes straight on out of the frame (no fit to the frame's border,
 #: the cut's edge by the border extrapolated from inside).
-ALGORITHM_VERSION = "shadow-1.5"
+#: 1.6: the band matte refined by closed-form matting of the shadow's ratio image where the
+#: texture is faint (`mitk_ops.shadow.matting`).
+ALGORITHM_VERSION = "shadow-1.6"
 
 __all__ = [
     "ALGORITHM_VERSION",

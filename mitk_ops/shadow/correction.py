@@ -12,6 +12,7 @@ from mitk_ops.errors import BadInputError
 from mitk_ops.shadow.band_matte import BandMatte, estimate_band_matte
 from mitk_ops.shadow.labelling import signed_distance
 from mitk_ops.shadow.matte import MatteFit, estimate_outline, refine_outline_matte
+from mitk_ops.shadow.matting import matting_refinement
 from mitk_ops.shadow.model import apply_correction
 
 # --------------------------------------------------------------------------- correction
@@ -43,6 +44,9 @@ class ShadowCorrection:
         Boundary windows that contributed to the maps.
     matte_fit : MatteFit or BandMatte
         The polygonal outline's fit, or the band matte's estimate (`MATTE_METHODS`).
+    matting : dict or None
+        With the band matte: whether closed-form matting refined it and the texture
+        statistic that decided (`mitk_ops.shadow.matting.matting_refinement`).
     """
 
     corrected: np.ndarray
@@ -56,6 +60,7 @@ class ShadowCorrection:
     band_px: float
     local_windows: int
     matte_fit: MatteFit | BandMatte
+    matting: dict | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -69,6 +74,7 @@ class ShadowCorrection:
             "offset_map_range_dn": [float(self.offset_map.min()), float(self.offset_map.max())],
             "model": "lit = (gain * observed + m * offset) / (gain - m * (gain - 1))",
             "matte": self.matte_fit.to_dict(),
+            **({"matting": self.matting} if self.matting is not None else {}),
         }
 
 
@@ -231,6 +237,7 @@ def correct_shadow(
     gain_map = np.full(image.shape, gain, np.float32)
     offset_map = np.full(image.shape, offset, np.float32)
     n_windows = 0
+    matting = None
     if local_px:
         block = max(8, int(local_px) // 4)
         reach = 2  # a window is 5 x 5 tiles, ~1.25 local_px across
@@ -255,7 +262,7 @@ def correct_shadow(
         matte_fit = estimate_band_matte(
             image, mask, gain_map, offset_map, valid=usable, band_px=_BAND_MATTE_PX
         )
-        matte = matte_fit.matte
+        matte, matting = matting_refinement(image, matte_fit.matte, gain_map, offset_map)
     elif refine_outline_fit:
         matte, matte_fit = refine_outline_matte(
             image, matte, matte_fit, polygons, gain_map, offset_map, usable, distance
@@ -274,6 +281,7 @@ def correct_shadow(
         band_px=float(band),
         local_windows=n_windows,
         matte_fit=matte_fit,
+        matting=matting,
     )
 
 

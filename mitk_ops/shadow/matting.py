@@ -1,0 +1,152 @@
+"""The band matte refined by closed-form matting of the shadow's ratio image.
+
+`mitk_ops.shadow.band_matte` places the edge from a model of the penumbra pooled along the
+edge; where the scene has little texture at the penumbra's scale, the image itself says
+more, pixel by pixel. Dividing the observed image by a smooth estimate of the light (the
+corrected image, blurred) leaves the shadow's transmission times the texture's relative
+contrast; where that contrast is small the ratio is locally a linear function of the matte,
+the local model of closed-form matting [1]_. The matte is solved as the minimiser of the
+matting Laplacian's energy in the penumbra (the band matte's 0.02-0.98 part, dilated),
+with the band matte's sure-lit and sure-shadow pixels beyond it as constraints.
+
+On a textured scene (grains, rock of high contrast) the ratio's texture is not the matte's
+and matting follows it: the refinement is made only where the ratio's fine-scale texture,
+in units of the shadow's step, is below `texture_limit`.
+
+References
+----------
+.. [1] Levin, A., Lischinski, D., Weiss, Y. "A closed-form solution to natural image
+   matting", IEEE TPAMI 30(2), 2008.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from mitk_ops.shadow.model import apply_correction
+
+__all__ = ["matting_refinement"]
+
+_TAIL = 0.02  # the band matte's tails below this count as known
+_MARGIN_PX = 4  # the unknown region reaches this far beyond the band matte's penumbra
+_CROP_PAD_PX = 8
+
+
+def _ratio_image(image, matte, gain_map, offset_map, light_px):
+    corrected = apply_correction(image, matte, gain_map, offset_map).astype(np.float64)
+    light = cv2.GaussianBlur(corrected, (0, 0), light_px, borderType=cv2.BORDER_REFLECT)
+    return image.astype(np.float64) / np.maximum(light, 1.0)
+
+
+def _matting_laplacian(values, unknown, epsilon):
+    from pymatting import cf_laplacian  # numba-compiled; imported when first needed
+
+    rgb = np.repeat(values[..., None], 3, axis=2)
+    return cf_laplacian(rgb, epsilon=epsilon, radius=1, is_known=~unknown)
+
+
+def _conjugate_gradient(system, rhs, start, *, rtol, max_iterations):
+    """Jacobi-preconditioned conjugate gradient (element-wise sums: no BLAS threads)."""
+    diagonal = system.diagonal()
+    inverse_diagonal = 1.0 / np.where(diagonal > 0, diagonal, 1.0)
+    x = start.copy()
+    r = rhs - system @ x
+    z = inverse_diagonal * r
+    p = z.copy()
+    rz = float(np.sum(r * z))
+    limit = rtol * float(np.sqrt(np.sum(rhs * rhs)))
+    for _ in range(max_iterations):
+        if float(np.sqrt(np.sum(r * r))) <= limit:
+            break
+        q = system @ p
+        step = rz / float(np.sum(p * q))
+        x += step * p
+        r -= step * q
+        z = inverse_diagonal * r
+        rz_next = float(np.sum(r * z))
+        p = z + (rz_next / rz) * p
+        rz = rz_next
+    return x
+
+
+def matting_refinement(
+    image: np.ndarray,
+    matte: np.ndarray,
+    gain_map: np.ndarray,
+    offset_map: np.ndarray,
+    *,
+    epsilon: float = 1e-5,
+    light_px: float = 16.0,
+    texture_limit: float = 0.03,
+    rtol: float = 1e-4,
+) -> tuple[np.ndarray, dict]:
+    """Refine a soft shadow matte by closed-form matting where the texture allows it.
+
+    Parameters
+    ----------
+    image : (H, W) ndarray
+        The observed image.
+    matte : (H, W) float ndarray
+        The matte to refine (0 lit .. 1 full shadow), e.g. the band matte.
+    gain_map, offset_map : (H, W) ndarray
+        The correction of fully shadowed pixels (`mitk_ops.shadow.correct_shadow`).
+    epsilon : float
+        The matting Laplacian's regulariser, on the ratio image scaled to 0..1 over the crop.
+    light_px : float
+        Smoothing of the corrected image that gives the light estimate.
+    texture_limit : float
+        Largest fine-scale texture of the ratio (RMS of its 2 px high-pass on the known lit
+        pixels, over the step between the lit and shadowed medians) matting is made on.
+    rtol : float
+        Relative tolerance of the conjugate-gradient solve (started from `matte`).
+
+    Returns
+    -------
+    matte : (H, W) float32 ndarray
+        The refined matte, or `matte` itself where no refinement was made.
+    info : dict
+        ``used`` (bool), ``texture`` (the measured statistic), ``unknown_px``.
+    """
+    matte = np.asarray(matte, np.float32)
+    unknown = (matte > _TAIL) & (matte < 1.0 - _TAIL)
+    if not unknown.any():
+        return matte, {"used": False, "texture": None, "unknown_px": 0}
+    side = 2 * _MARGIN_PX + 1
+    unknown = cv2.dilate(unknown.astype(np.uint8), np.ones((side, side), np.uint8)) > 0
+    ys, xs = np.nonzero(unknown)
+    h, w = matte.shape
+    crop = (
+        slice(max(int(ys.min()) - _CROP_PAD_PX, 0), min(int(ys.max()) + _CROP_PAD_PX + 1, h)),
+        slice(max(int(xs.min()) - _CROP_PAD_PX, 0), min(int(xs.max()) + _CROP_PAD_PX + 1, w)),
+    )
+    ratio = _ratio_image(image, matte, gain_map, offset_map, light_px)[crop]
+    lo, hi = float(ratio.min()), float(ratio.max())
+    values = (ratio - lo) / max(hi - lo, 1e-12)
+    unknown_c, matte_c = unknown[crop], matte[crop]
+    lit = ~unknown_c & (matte_c < 0.5)
+    shadow = ~unknown_c & (matte_c >= 0.5)
+    info = {"used": False, "texture": None, "unknown_px": int(unknown_c.sum())}
+    if lit.sum() < 100 or shadow.sum() < 100:
+        return matte, info
+    step = float(np.median(values[lit]) - np.median(values[shadow]))
+    fine = values - cv2.GaussianBlur(values, (0, 0), 2.0, borderType=cv2.BORDER_REFLECT)
+    texture = float(np.std(fine[lit]) / step) if step > 0 else float("inf")
+    info["texture"] = round(texture, 4)
+    if not texture < texture_limit:
+        return matte, info
+
+    laplacian = _matting_laplacian(values, unknown_c, epsilon)
+    flat_unknown = unknown_c.ravel()
+    known_alpha = (matte_c >= 0.5).ravel()[~flat_unknown].astype(np.float64)
+    rows = laplacian[flat_unknown]
+    system = rows[:, flat_unknown].tocsr()
+    rhs = -(rows[:, ~flat_unknown] @ known_alpha)
+    start = matte_c.ravel()[flat_unknown].astype(np.float64)
+    solution = _conjugate_gradient(system, rhs, start, rtol=rtol, max_iterations=500)
+    refined = matte.copy()
+    block = refined[crop]
+    block[unknown_c] = np.clip(solution, 0.0, 1.0)
+    refined[crop] = block
+    info["used"] = True
+    return refined, info
