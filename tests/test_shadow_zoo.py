@@ -187,7 +187,8 @@ def _zoo_ratios(seed: int):
 def test_the_band_matte_beats_the_outline_fit_on_the_zoo():
     """Validation scenes 100-111 (10 detected and corrected): band/far median 3.12 with the
     band matte, 5.34 with the polygonal outline fit when measured (shadow-1.5); on all 40
-    validation scenes (36 corrected) 2.71 and 5.47 (bench/bench_shadow_zoo.py --correct)."""
+    validation scenes (36 corrected) 2.87 and 5.47 with shadow-1.6 (2.71 and 5.47 with
+    shadow-1.5; bench/bench_shadow_zoo.py --correct)."""
     pairs = [r for r in map(_zoo_ratios, ZOO_CORRECTION_SEEDS) if r is not None]
     outline, band = (np.array(x) for x in zip(*pairs, strict=True))
     print(f"outline median {np.median(outline):.2f}, band median {np.median(band):.2f}")
@@ -198,12 +199,14 @@ def test_the_band_matte_beats_the_outline_fit_on_the_zoo():
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
     "target band/far <= 1.3 on every validation scene; measured with the band matte "
-    "(shadow-1.5) on seeds 100-139 (36 corrected): median 2.71, worst 9.06, 0 of 36 within "
-    "1.3 (outline fit: 5.47, 12.1; the true matte with the band run's correction 1.19, "
-    "worst 5.92). The matte is what is missing: on the rock and grains backgrounds most of "
-    "its error is pixels off by more than 0.2 (the edge wobbling 2-5 px, the cut's bays and "
-    "lobes, cut corners), and even around the true silhouette the band matte scores median "
-    "1.59, worst 4.11 on tuning; see docs/shadow.md"))
+    "(shadow-1.6, refined by matting where the texture is faint) on seeds 100-139 (36 "
+    "corrected): median 2.87, worst 9.06, 6 of 36 within 1.3 (shadow-1.5: 2.71, 9.06, 0 of "
+    "36; outline fit: 5.47, 12.1; the true matte with the band run's correction 1.19, worst "
+    "5.92). The matte is what is missing: on the rock and grains backgrounds, where matting "
+    "is not made, most of its error is pixels off by more than 0.2 (the edge wobbling 2-5 "
+    "px, the cut's bays and lobes, cut corners); on the faint 1/f^2 rock matting fixes most "
+    "scenes but moves wide asymmetric penumbrae (seeds 130, 131: 3.17, 3.94); see "
+    "docs/shadow.md"))
 def test_band_error_within_1_3_far_error_on_every_zoo_scene():
     ratios = [r[1] for r in map(_zoo_ratios, ZOO_CORRECTION_SEEDS) if r is not None]
     assert max(ratios) <= 1.3
