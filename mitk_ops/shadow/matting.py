@@ -6,8 +6,9 @@ more, pixel by pixel. Dividing the observed image by a smooth estimate of the li
 corrected image, blurred) leaves the shadow's transmission times the texture's relative
 contrast; where that contrast is small the ratio is locally a linear function of the matte,
 the local model of closed-form matting [1]_. The matte is solved as the minimiser of the
-matting Laplacian's energy in the penumbra (the band matte's 0.02-0.98 part, dilated),
-with the band matte's sure-lit and sure-shadow pixels beyond it as constraints.
+matting Laplacian's energy (computed here for a grey image) in the penumbra (the band
+matte's 0.02-0.98 part, dilated), with the band matte's sure-lit and sure-shadow pixels
+beyond it as constraints.
 
 On a textured scene (grains, rock of high contrast) the ratio's texture is not the matte's
 and matting follows it: the refinement is made only where the ratio's fine-scale texture,
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import scipy.sparse as sparse
 
 from mitk_ops.shadow.model import apply_correction
 
@@ -33,17 +35,49 @@ _MARGIN_PX = 4  # the unknown region reaches this far beyond the band matte's pe
 _CROP_PAD_PX = 8
 
 
-def _ratio_image(image, matte, gain_map, offset_map, light_px):
-    corrected = apply_correction(image, matte, gain_map, offset_map).astype(np.float64)
+def _ratio_image(image, matte, gain_map, offset_map, light_px, crop):
+    """The observed image over the blurred corrected image, in `crop` (computed on the crop
+    padded by the blur's reach, so that the light is the whole frame's there)."""
+    h, w = matte.shape
+    pad = int(np.ceil(3.0 * light_px))
+    (ys, xs) = crop
+    outer = (slice(max(ys.start - pad, 0), min(ys.stop + pad, h)),
+             slice(max(xs.start - pad, 0), min(xs.stop + pad, w)))
+    corrected = apply_correction(
+        image[outer], matte[outer], gain_map[outer], offset_map[outer]
+    ).astype(np.float64)
     light = cv2.GaussianBlur(corrected, (0, 0), light_px, borderType=cv2.BORDER_REFLECT)
-    return image.astype(np.float64) / np.maximum(light, 1.0)
+    inner = (slice(ys.start - outer[0].start, ys.stop - outer[0].start),
+             slice(xs.start - outer[1].start, xs.stop - outer[1].start))
+    return image[crop].astype(np.float64) / np.maximum(light[inner], 1.0)
 
 
 def _matting_laplacian(values, unknown, epsilon):
-    from pymatting import cf_laplacian  # numba-compiled; imported when first needed
+    """Levin et al.'s matting Laplacian of a grey image, 3x3 windows, CSR (H*W, H*W).
 
-    rgb = np.repeat(values[..., None], 3, axis=2)
-    return cf_laplacian(rgb, epsilon=epsilon, radius=1, is_known=~unknown)
+    Only the windows that hold an unknown pixel contribute (the rows of known pixels are
+    incomplete and not used). Per window ``k``, with ``c`` the pixels' values less the
+    window's mean and ``V`` the sum of ``c**2``: ``L_ij += delta_ij - (1 + 9 c_i c_j /
+    (V + epsilon / 3)) / 9``, the grey image's value three colour channels of it would give.
+    """
+    h, w = values.shape
+    box = cv2.boxFilter(values, -1, (3, 3), normalize=False, borderType=cv2.BORDER_REFLECT)
+    box2 = cv2.boxFilter(values * values, -1, (3, 3), normalize=False,
+                         borderType=cv2.BORDER_REFLECT)
+    mean = box / 9.0
+    spread = np.maximum(box2 - 9.0 * mean * mean, 0.0)
+    touches = cv2.dilate(unknown.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    touches[0], touches[-1], touches[:, 0], touches[:, -1] = False, False, False, False
+    cy, cx = np.nonzero(touches)
+    offsets = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
+    index = np.stack([(cy + dy) * w + (cx + dx) for dy, dx in offsets], axis=1)
+    centred = values.ravel()[index] - mean[cy, cx][:, None]
+    scale = 9.0 / (spread[cy, cx] + epsilon / 3.0)
+    pair = -(1.0 + centred[:, :, None] * centred[:, None, :] * scale[:, None, None]) / 9.0
+    pair += np.eye(9)[None]
+    rows = np.broadcast_to(index[:, :, None], pair.shape).ravel()
+    cols = np.broadcast_to(index[:, None, :], pair.shape).ravel()
+    return sparse.csr_matrix((pair.ravel(), (rows, cols)), shape=(h * w, h * w))
 
 
 def _conjugate_gradient(system, rhs, start, *, rtol, max_iterations):
@@ -120,7 +154,7 @@ def matting_refinement(
         slice(max(int(ys.min()) - _CROP_PAD_PX, 0), min(int(ys.max()) + _CROP_PAD_PX + 1, h)),
         slice(max(int(xs.min()) - _CROP_PAD_PX, 0), min(int(xs.max()) + _CROP_PAD_PX + 1, w)),
     )
-    ratio = _ratio_image(image, matte, gain_map, offset_map, light_px)[crop]
+    ratio = _ratio_image(image, matte, gain_map, offset_map, light_px, crop)
     lo, hi = float(ratio.min()), float(ratio.max())
     values = (ratio - lo) / max(hi - lo, 1e-12)
     unknown_c, matte_c = unknown[crop], matte[crop]
