@@ -57,44 +57,90 @@ class Line:
     kind: str  # "fitted" (to the image), "cut" (labelling + global offset), "border"
 
 
-def strip_pixels(p0, direction, normal, u_range, half_width, shape):
+def strip_pixels(p0, direction, normal, u_range, half_width, shape, window=None):
     """Pixels of the rectangle ``u in u_range, |v| <= half_width`` in the frame of a line
-    through `p0`: ``(ys, xs, u, v)`` or None."""
-    h, w = shape
-    corners = np.array(
-        [p0 + u * direction + s * half_width * normal for u in u_range for s in (-1.0, 1.0)]
-    )
-    x0, y0 = np.maximum(np.floor(corners.min(axis=0)).astype(int), 0)
+    through `p0`: ``(ys, xs, u, v)`` or None. `window` ``(y0, y1, x0, x1)`` (end excluded)
+    limits them to a part of the frame."""
+    wy0, wy1, wx0, wx1 = (0, shape[0], 0, shape[1]) if window is None else window
+    p0, direction, normal = (np.asarray(a, np.float64) for a in (p0, direction, normal))
+    # the rectangle's four corners, vectorised
+    along = np.repeat(np.asarray(u_range, np.float64), 2)[:, None] * direction
+    across = np.array([-1.0, 1.0, -1.0, 1.0])[:, None] * (half_width * normal)
+    corners = p0 + along + across
+    x0, y0 = np.floor(corners.min(axis=0)).astype(int)
     x1, y1 = np.ceil(corners.max(axis=0)).astype(int)
-    x1, y1 = min(x1, w - 1), min(y1, h - 1)
+    x0, y0 = max(x0, wx0), max(y0, wy0)
+    x1, y1 = min(x1, wx1 - 1), min(y1, wy1 - 1)
     if x1 < x0 or y1 < y0:
         return None
-    ys, xs = np.mgrid[y0 : y1 + 1, x0 : x1 + 1]
+    ys = np.arange(y0, y1 + 1)[:, None]
+    xs = np.arange(x0, x1 + 1)[None, :]
     rx, ry = xs - p0[0], ys - p0[1]
     u = rx * direction[0] + ry * direction[1]
     v = rx * normal[0] + ry * normal[1]
     keep = (u >= u_range[0]) & (u <= u_range[1]) & (np.abs(v) <= half_width)
-    return ys[keep], xs[keep], u[keep], v[keep]
+    ky, kx = np.nonzero(keep)
+    return ky + y0, kx + x0, u[keep], v[keep]
 
 
-def _render_coverage(polygons, shape) -> np.ndarray:
+def _edge_pixels(p0, direction, normal, u_end, window, chunk_px: float = 8.0):
+    """The pixels within 1 px of many segments at once, in no order and possibly repeated:
+    ``(ys, xs, segment, v)`` (v: signed distance along the segment's normal).
+
+    Segment ``j`` runs from ``p0[j] - 0.5 direction[j]`` to ``p0[j] + u_end[j] direction[j]``
+    (`strip_pixels`' rectangle with ``u_range = (-0.5, u_end)``, ``half_width = 1``). Each is
+    cut into pieces `chunk_px` long, each looked for in a small box of its own rather than
+    in the segment's bounding box, most of which a slanted segment misses.
+    """
+    wy0, wy1, wx0, wx1 = window
+    u0 = -0.5
+    counts = np.maximum(np.ceil((u_end - u0) / chunk_px).astype(int), 1)
+    line = np.repeat(np.arange(len(p0)), counts)
+    piece = np.arange(len(line)) - np.repeat(np.cumsum(counts) - counts, counts)
+    d, n, p = direction[line], normal[line], p0[line]
+    centres = p + (u0 + chunk_px * (piece + 0.5))[:, None] * d
+    half = 0.5 * chunk_px * np.abs(d) + np.abs(n)
+    size_x, size_y = (int(np.ceil(2.0 * half[:, k].max())) + 2 for k in (0, 1))
+    xs = np.floor(centres[:, 0] - half[:, 0]).astype(int)[:, None, None] + np.arange(size_x)
+    ys = np.floor(centres[:, 1] - half[:, 1]).astype(int)[:, None, None] + np.arange(size_y)[
+        :, None
+    ]
+    xs, ys = np.broadcast_arrays(xs, ys)
+    rx = xs - p[:, 0, None, None]
+    ry = ys - p[:, 1, None, None]
+    u = rx * d[:, 0, None, None] + ry * d[:, 1, None, None]
+    v = rx * n[:, 0, None, None] + ry * n[:, 1, None, None]
+    keep = (u >= u0) & (u <= u_end[line][:, None, None]) & (np.abs(v) <= 1.0)
+    keep &= (xs >= wx0) & (xs < wx1) & (ys >= wy0) & (ys < wy1)
+    return ys[keep], xs[keep], np.broadcast_to(line[:, None, None], keep.shape)[keep], v[keep]
+
+
+def _render_coverage(polygons, shape, window=None) -> np.ndarray:
     """Shadow coverage (float32 0..1) of the polygons, anti-aliased along their edges.
 
     `polygons` are ``(vertices, lines, sign, is_hole, area)``; line ``i`` runs from vertex
-    ``i`` to vertex ``i + 1``.
+    ``i`` to vertex ``i + 1``. `window` ``(y0, y1, x0, x1)``: only that part of the frame
+    (the same values as there in the whole frame's coverage).
     """
-    cover = np.zeros(shape, np.uint8)
+    wy0, wy1, wx0, wx1 = (0, shape[0], 0, shape[1]) if window is None else window
+    cover = np.zeros((wy1 - wy0, wx1 - wx0), np.uint8)
     scale = 1 << 4
+    # the window's origin, in the fixed-point coordinates cv2.fillPoly takes (an integer
+    # shift: the rasterisation is the whole frame's)
+    origin = np.array([wx0, wy0], np.int32) * scale
     # outer boundaries and holes, largest first, so that nested regions come out right
     for vertices, _lines, _sign, is_hole, _area in sorted(polygons, key=lambda p: -p[4]):
         cv2.fillPoly(
-            cover, [np.round(vertices * scale).astype(np.int32)], 0 if is_hole else 1, cv2.LINE_8, 4
+            cover,
+            [np.round(vertices * scale).astype(np.int32) - origin],
+            0 if is_hole else 1,
+            cv2.LINE_8,
+            4,
         )
     coverage = cover.astype(np.float32)
     # within a pixel of an edge, the covered fraction of the pixel is ~ 0.5 - v (v: signed
     # distance towards the light); cv2.fillPoly alone would round it to 0 or 1
-    nearest = np.full(shape, np.inf, np.float32)
-    fraction = np.zeros(shape, np.float32)
+    starts, directions, normals, ends = [], [], [], []
     for vertices, lines, sign, _is_hole, _area in polygons:
         k = len(vertices)
         for i in range(k):
@@ -103,18 +149,25 @@ def _render_coverage(polygons, shape) -> np.ndarray:
             if length < 1e-6 or lines[i].kind == "border":
                 continue
             direction = (p1 - p0) / length
-            normal = sign * np.array([-direction[1], direction[0]])
-            strip = strip_pixels(p0, direction, normal, (-0.5, length + 0.5), 1.0, shape)
-            if strip is None:
-                continue
-            ys, xs, _u, v = strip
-            closer = np.abs(v) < nearest[ys, xs]
-            ys, xs, v = ys[closer], xs[closer], v[closer]
-            nearest[ys, xs] = np.abs(v)
-            fraction[ys, xs] = np.clip(0.5 - v, 0.0, 1.0)
-    edge = np.isfinite(nearest)
-    coverage[edge] = fraction[edge]
+            starts.append(p0)
+            directions.append(direction)
+            normals.append(sign * np.array([-direction[1], direction[0]]))
+            ends.append(length + 0.5)
+    if not starts:
+        return coverage
+    ys, xs, line, v = _edge_pixels(
+        np.array(starts, np.float64), np.array(directions, np.float64),
+        np.array(normals, np.float64), np.array(ends), (wy0, wy1, wx0, wx1),
+    )
+    # each pixel takes the nearest line's fraction (the first of equally near ones)
+    pixel = (ys - wy0) * cover.shape[1] + (xs - wx0)
+    order = np.lexsort((line, np.abs(v), pixel))
+    pixel, v = pixel[order], v[order]
+    first = np.ones(len(pixel), bool)
+    first[1:] = pixel[1:] != pixel[:-1]
+    coverage.ravel()[pixel[first]] = np.clip(0.5 - v[first], 0.0, 1.0)
     return coverage
+
 
 
 def render_matte(polygons, shape, sigma_px: float) -> np.ndarray:
@@ -131,12 +184,43 @@ def render_matte(polygons, shape, sigma_px: float) -> np.ndarray:
     return blur_coverage(_render_coverage(polygons, shape), sigma_px)
 
 
+def _blur_reach(sigma_px: float) -> int:
+    """Pixels from which `blur_coverage`'s kernel reaches a pixel (OpenCV's float kernel
+    spans 4 sigma each side)."""
+    return int(np.ceil(4.0 * _render_sigma(sigma_px))) + 1
+
+
+def render_matte_near(polygons, shape, sigma_px: float, box) -> np.ndarray:
+    """`render_matte`, computed only around `box` ``(y0, y1, x0, x1)`` (end excluded).
+
+    Returns
+    -------
+    matte : (H, W) float32 ndarray
+        `render_matte`'s values within `box` and up to 1 px around it (enough for a 3 x 3
+        derivative there); arbitrary (zero) farther out.
+    """
+    reach = _blur_reach(sigma_px) + 1
+    h, w = shape
+    window = (max(box[0] - reach, 0), min(box[1] + reach, h),
+              max(box[2] - reach, 0), min(box[3] + reach, w))
+    matte = np.zeros(shape, np.float32)
+    matte[window[0] : window[1], window[2] : window[3]] = blur_coverage(
+        _render_coverage(polygons, shape, window), sigma_px
+    )
+    return matte
+
+
+def _render_sigma(sigma_px: float) -> float:
+    """The blur that turns the coverage into a matte whose observed profile has Gaussian
+    width `sigma_px`: the pixels' own footprint (a 1 px box, variance 1/12) taken out."""
+    return float(np.sqrt(max(sigma_px**2 - 1.0 / 12.0, 0.09)))
+
+
 def blur_coverage(coverage: np.ndarray, sigma_px: float) -> np.ndarray:
     """A shadow's sub-pixel coverage (float 0..1) blurred into a matte by a penumbra whose
     observed edge profile has Gaussian width `sigma_px` (see `render_matte`)."""
-    # the profile's width includes the pixels' own footprint (a 1 px box, variance 1/12),
-    # which the coverage already has
-    render_sigma = float(np.sqrt(max(sigma_px**2 - 1.0 / 12.0, 0.09)))
+    # the profile's width includes the pixels' own footprint, which the coverage already has
+    render_sigma = _render_sigma(sigma_px)
     matte = cv2.GaussianBlur(
         np.asarray(coverage, np.float32), (0, 0), render_sigma, borderType=cv2.BORDER_REFLECT
     )
@@ -401,6 +485,7 @@ class _Problem:
     # (chosen on 8 simulated scenes x 3 penumbrae: 0 keeps texture-fitted wiggles, 10 drops
     # real short edges)
     keep_px: float = 5.0
+    box: tuple | None = None  # (y0, y1, x0, x1), end excluded: the evidence's bounding box
 
     @classmethod
     def build(cls, image, matte, sigma, lit_dn, depth_dn, valid, lag_px, fit_sigma, max_move):
@@ -427,6 +512,7 @@ class _Problem:
             fit_sigma,
             max_move,
         )
+        problem.box = (int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1)
         residual = problem.residual(matte)
         problem.half_pairs = (abs(diff) * 0.5).tocsr()
         problem.attenuation = np.clip(problem.depth / np.maximum(problem.lit, 1.0), 0.0, 0.95)
@@ -466,7 +552,8 @@ class _Problem:
         return float(np.sum(np.log1p(residual**2 / (_CAUCHY_C**2 * v)) + 0.5 * _KAPPA * np.log(v)))
 
     def state(self, polygons, sigma) -> _State:
-        matte = render_matte(polygons, self.shape, sigma)
+        # only the evidence's pixels are looked at: the matte is rendered around them
+        matte = render_matte_near(polygons, self.shape, sigma, self.box)
         residual = self.residual(matte)
         return _State(polygons, sigma, matte, residual, self.loss(residual, matte))
 
@@ -493,8 +580,14 @@ class _Problem:
         )
         if self.fit_sigma:
             # a Gaussian blur solves the heat equation: d matte / d sigma = sigma * laplacian
-            laplacian = cv2.Laplacian(state.matte, cv2.CV_32F, borderType=cv2.BORDER_REFLECT)
-            d_sigma = state.sigma * laplacian[self.ys, self.xs].astype(np.float64)
+            # (taken on the evidence's box and 1 px around it, where the matte is rendered)
+            y0, y1, x0, x1 = self.box
+            y0, x0 = max(y0 - 1, 0), max(x0 - 1, 0)
+            y1, x1 = min(y1 + 1, self.shape[0]), min(x1 + 1, self.shape[1])
+            laplacian = cv2.Laplacian(
+                state.matte[y0:y1, x0:x1], cv2.CV_32F, borderType=cv2.BORDER_REFLECT
+            )
+            d_sigma = state.sigma * laplacian[self.ys - y0, self.xs - x0].astype(np.float64)
             jac = sp.hstack([jac, sp.csc_matrix((self.depth * d_sigma)[:, None])]).tocsc()
             jac_m = sp.hstack([jac_m, sp.csc_matrix(d_sigma[:, None])]).tocsc()
         return jac_m, (self.diff @ jac).tocsc()
@@ -753,7 +846,8 @@ def refine_outline(
         state, more = problem.gauss_newton(pruned, max_iterations)
         iterations += more
     ratio = 1.0 - (first - state.cost + state.simplification) / max(abs(first), 1e-12)
-    return OutlineFit(state.polygons, state.sigma, state.matte, iterations, ratio, removed)
+    matte = render_matte(state.polygons, shape, state.sigma)
+    return OutlineFit(state.polygons, state.sigma, matte, iterations, ratio, removed)
 
 
 def _scaled_polygons(polygons, factor: float, shift: float):
