@@ -190,24 +190,47 @@ def _blur_reach(sigma_px: float) -> int:
     return int(np.ceil(4.0 * _render_sigma(sigma_px))) + 1
 
 
-def render_matte_near(polygons, shape, sigma_px: float, box) -> np.ndarray:
-    """`render_matte`, computed only around `box` ``(y0, y1, x0, x1)`` (end excluded).
+def render_matte_near(polygons, shape, sigma_px: float, boxes) -> np.ndarray:
+    """`render_matte`, computed only around `boxes` ``(y0, y1, x0, x1)`` each (end excluded).
 
     Returns
     -------
     matte : (H, W) float32 ndarray
-        `render_matte`'s values within `box` and up to 1 px around it (enough for a 3 x 3
-        derivative there); arbitrary (zero) farther out.
+        `render_matte`'s values (up to float rounding) within the boxes and up to 1 px around
+        them (enough for a 3 x 3 derivative there); zero elsewhere.
     """
-    reach = _blur_reach(sigma_px) + 1
     h, w = shape
-    window = (max(box[0] - reach, 0), min(box[1] + reach, h),
-              max(box[2] - reach, 0), min(box[3] + reach, w))
+    boxes = np.asarray(boxes)
+    reach = _blur_reach(sigma_px) + 1
+
+    def grown(box, by):
+        return (max(box[0] - by, 0), min(box[1] + by, h), max(box[2] - by, 0), min(box[3] + by, w))
+
+    # the coverage once, on the boxes' bounding box and what the blur reaches from it
+    oy, y1, ox, x1 = grown((boxes[:, 0].min(), boxes[:, 1].max(), boxes[:, 2].min(),
+                            boxes[:, 3].max()), reach)
+    coverage = _render_coverage(polygons, shape, (oy, y1, ox, x1))
     matte = np.zeros(shape, np.float32)
-    matte[window[0] : window[1], window[2] : window[3]] = blur_coverage(
-        _render_coverage(polygons, shape, window), sigma_px
-    )
+    # blurred box by box (the outline's band is thin: its bounding box is mostly far from it)
+    for box in boxes:
+        wy0, wy1, wx0, wx1 = grown(box, reach)
+        blurred = blur_coverage(coverage[wy0 - oy : wy1 - oy, wx0 - ox : wx1 - ox], sigma_px)
+        iy0, iy1, ix0, ix1 = grown(box, 1)
+        matte[iy0:iy1, ix0:ix1] = blurred[iy0 - wy0 : iy1 - wy0, ix0 - wx0 : ix1 - wx0]
     return matte
+
+
+def _row_boxes(ys: np.ndarray, xs: np.ndarray, rows_px: int = 32) -> np.ndarray:
+    """Bounding boxes ``(y0, y1, x0, x1)`` (end excluded) of the pixels ``(ys, xs)`` (sorted
+    by row) in bands of `rows_px` rows."""
+    band = ys // rows_px
+    starts = np.flatnonzero(np.r_[True, band[1:] != band[:-1]])
+    return np.stack([
+        np.minimum.reduceat(ys, starts),
+        np.maximum.reduceat(ys, starts) + 1,
+        np.minimum.reduceat(xs, starts),
+        np.maximum.reduceat(xs, starts) + 1,
+    ], axis=1)
 
 
 def _render_sigma(sigma_px: float) -> float:
@@ -486,6 +509,7 @@ class _Problem:
     # real short edges)
     keep_px: float = 5.0
     box: tuple | None = None  # (y0, y1, x0, x1), end excluded: the evidence's bounding box
+    boxes: np.ndarray | None = None  # (n, 4): the evidence's, band of rows by band of rows
 
     @classmethod
     def build(cls, image, matte, sigma, lit_dn, depth_dn, valid, lag_px, fit_sigma, max_move):
@@ -513,6 +537,7 @@ class _Problem:
             max_move,
         )
         problem.box = (int(ys.min()), int(ys.max()) + 1, int(xs.min()), int(xs.max()) + 1)
+        problem.boxes = _row_boxes(ys, xs)
         residual = problem.residual(matte)
         problem.half_pairs = (abs(diff) * 0.5).tocsr()
         problem.attenuation = np.clip(problem.depth / np.maximum(problem.lit, 1.0), 0.0, 0.95)
@@ -553,7 +578,7 @@ class _Problem:
 
     def state(self, polygons, sigma) -> _State:
         # only the evidence's pixels are looked at: the matte is rendered around them
-        matte = render_matte_near(polygons, self.shape, sigma, self.box)
+        matte = render_matte_near(polygons, self.shape, sigma, self.boxes)
         residual = self.residual(matte)
         return _State(polygons, sigma, matte, residual, self.loss(residual, matte))
 
