@@ -207,11 +207,12 @@ def _gauss_newton(evidence, weight, d_centres, table, delta, width, band_px, *, 
             residual = evidence - f
             j_delta = df / w
             j_width = -df * u / w
-        a11 = (weight * j_delta * j_delta).sum(1)
-        a12 = (weight * j_delta * j_width).sum(1)
-        a22 = (weight * j_width * j_width).sum(1)
-        b1 = (weight * j_delta * residual).sum(1)
-        b2 = (weight * j_width * residual).sum(1)
+        w_delta, w_width = weight * j_delta, weight * j_width
+        a11 = (w_delta * j_delta).sum(1)
+        a12 = (w_delta * j_width).sum(1)
+        a22 = (w_width * j_width).sum(1)
+        b1 = (w_delta * residual).sum(1)
+        b2 = (w_width * residual).sum(1)
         damping = 1e-2 * (a11 + a22) + 1e-12
         a11, a22 = a11 + damping, a22 + damping
         if delta_only:
@@ -262,6 +263,16 @@ def _binned(values, flat, n_rows, n_d, sigma_rows, count=None, closed=True):
     return total / np.maximum(count, 1e-12), count
 
 
+def _central_differences(values: np.ndarray, ys: np.ndarray, xs: np.ndarray):
+    """``cv2.Sobel(values, cv2.CV_32F, 1, 0, ksize=1)`` and its ``(0, 1)`` twin (float32
+    values: the same numbers) at the pixels ``(ys, xs)`` only: the difference of the two
+    neighbours, reflected (101) at the frame's border, where it is 0."""
+    h, w = values.shape
+    right, left = np.where(xs + 1 < w, xs + 1, w - 2), np.where(xs > 0, xs - 1, 1)
+    below, above = np.where(ys + 1 < h, ys + 1, h - 2), np.where(ys > 0, ys - 1, 1)
+    return values[ys, right] - values[ys, left], values[below, xs] - values[above, xs]
+
+
 def _one_pass(image, distance, usable, gain, offset, band_px, along_px, delta_along_px, table):
     """One estimate around the zero level of `distance`: ``(matte, table, widths, contours,
     new_distance)``, or None when there is no contour long enough."""
@@ -283,14 +294,10 @@ def _one_pass(image, distance, usable, gain, offset, band_px, along_px, delta_al
     depth_ok = depth[ys, xs]
     matte_evidence = (light[ys, xs] - image[ys, xs]) / depth_ok
     # the derivative across the edge (towards the light) of the observed image
-    gx = cv2.Sobel(image, cv2.CV_32F, 1, 0, ksize=1)
-    gy = cv2.Sobel(image, cv2.CV_32F, 0, 1, ksize=1)
-    nx = cv2.Sobel(distance, cv2.CV_32F, 1, 0, ksize=1)
-    ny = cv2.Sobel(distance, cv2.CV_32F, 0, 1, ksize=1)
-    norm = np.maximum(np.hypot(nx[ys, xs], ny[ys, xs]), 1e-6)
-    slope_evidence = (
-        0.5 * (gx[ys, xs] * nx[ys, xs] + gy[ys, xs] * ny[ys, xs]) / norm / depth_ok
-    )
+    gx, gy = _central_differences(image, ys, xs)
+    nx, ny = _central_differences(distance, ys, xs)
+    norm = np.maximum(np.hypot(nx, ny), 1e-6)
+    slope_evidence = 0.5 * (gx * nx + gy * ny) / norm / depth_ok
 
     n_d = int(np.ceil(2 * band_px / _D_BIN_PX)) + 1
     d_centres = np.arange(n_d) * _D_BIN_PX - band_px
