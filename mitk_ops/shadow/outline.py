@@ -767,15 +767,21 @@ def _difference_operator(ys, xs, shape, lag: int) -> sp.csr_matrix:
 
 def _line_jacobian(line, u0, u1, xs, ys, sigma):
     """d matte / d (shift, rotation) of one line at the pixels near it: the penumbra's
-    Gaussian integrated along the segment (and weighted by the distance from its middle)."""
+    Gaussian integrated along the segment (and weighted by the distance from its middle).
+    The pixels ``(ys, xs)`` are sorted by row."""
     from scipy.special import ndtr
 
-    rx, ry = xs - line.point[0], ys - line.point[1]
+    reach = 4.0 * sigma + 1.0
+    # only the rows the segment's neighbourhood spans are looked at (1 px of slack)
+    corners = [line.point[1] + a * line.direction[1] + b * line.normal[1]
+               for a in (u0 - reach, u1 + reach) for b in (-reach, reach)]
+    lo, hi = np.searchsorted(ys, [min(corners) - 1.0, max(corners) + 1.0])
+    rx, ry = xs[lo:hi] - line.point[0], ys[lo:hi] - line.point[1]
     v = rx * line.normal[0] + ry * line.normal[1]
     u = rx * line.direction[0] + ry * line.direction[1]
-    reach = 4.0 * sigma + 1.0
-    idx = np.nonzero((np.abs(v) < reach) & (u > u0 - reach) & (u < u1 + reach))[0]
-    v, u = v[idx], u[idx]
+    near = np.nonzero((np.abs(v) < reach) & (u > u0 - reach) & (u < u1 + reach))[0]
+    v, u = v[near], u[near]
+    idx = near + lo
     across = np.exp(-0.5 * (v / sigma) ** 2) * (_INV_SQRT_2PI / sigma)
     t0, t1 = (u0 - u) / sigma, (u1 - u) / sigma
     along = ndtr(t1) - ndtr(t0)
