@@ -183,15 +183,16 @@ def test_merges_meet_the_core_accuracy(downlink):
     assert sum(g >= 8.0 for g in gains) >= 3  # the criterion was tested, not skipped
 
 
-def test_second_run_rewrites_nothing_and_takes_a_fraction_of_the_time(downlink):
+def test_second_run_recomputes_and_rewrites_nothing(downlink):
+    # how long the rerun takes is bench/bench_rerun.py's (a timed test fails on a loaded
+    # machine); what it must not do is compute or write anything
     report = downlink["report2"]
     assert downlink["state2"].is_completed()
     assert all(set(s.steps.values()) == {"cached"} for s in report.stacks)
     assert snapshot(downlink["store"]) == downlink["before"]
-    ratio = downlink["second_s"] / downlink["first_s"]
+    share = downlink["second_s"] / downlink["first_s"]
     print(f"idempotence: first {downlink['first_s']:.1f} s, second "
-          f"{downlink['second_s']:.2f} s ({100 * ratio:.1f} %)")
-    assert ratio <= 0.25  # the bench measures the <= 10 % target on more stacks
+          f"{downlink['second_s']:.2f} s ({100 * share:.1f} %)")
 
 
 def test_ui_artifacts_show_stacks_failures_and_progress(downlink):

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-import scipy.sparse as sparse
 
 from mitk_ops.shadow.model import apply_correction
 
@@ -60,6 +59,8 @@ def _matting_laplacian(values, unknown, epsilon):
     window's mean and ``V`` the sum of ``c**2``: ``L_ij += delta_ij - (1 + 9 c_i c_j /
     (V + epsilon / 3)) / 9``, the grey image's value three colour channels of it would give.
     """
+    # SciPy only where a matte is refined: the shadow check of every `mitk merge` does without
+    import scipy.sparse as sparse
     h, w = values.shape
     box = cv2.boxFilter(values, -1, (3, 3), normalize=False, borderType=cv2.BORDER_REFLECT)
     box2 = cv2.boxFilter(values * values, -1, (3, 3), normalize=False,
