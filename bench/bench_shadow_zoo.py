@@ -7,11 +7,13 @@ Scenes the correction was not designed on: tuning seeds ``0..N-1``, validation s
   on the shadowed ones (`zoo_shadow_scene`), and `detect_shadow`'s time per frame (median,
   worst);
 - correction (``--correct``): per detected shadow, band/far error ratio
-  (`boundary_error_ratio`, band half-width = the scene's widest penumbra), mask IoU and
-  time of `remove_shadow` with the polygonal outline fit (``matte_method="outline"``, the
-  default) and with the band matte (``"band"``, `estimate_band_matte`: no outline or
-  profile model), and the ratio of the true matte with the band run's correction maps
-  (the yardstick).
+  (`boundary_error_ratio`, band half-width = the scene's widest penumbra), mask IoU, the
+  corrected boundary's `seam_visibility` and time of `remove_shadow` by default
+  (``matte_method="auto"``: the outline fit, or the band matte where the outline fit's seam
+  shows), with the polygonal outline fit alone (``"outline"``) and with the band matte alone
+  (``"band"``, `estimate_band_matte`: no outline or profile model), and the ratio of the
+  true matte with the band run's correction maps (the yardstick); cautioned corrections
+  are counted.
 
     .venv/bin/python bench/bench_shadow_zoo.py [--bimodal 28] [--shadows 40] [--correct]
         [--set tuning|validation|both] [--no-detection]
@@ -76,50 +78,55 @@ def _detection(first: int, n_bimodal: int, n_shadows: int, size: int) -> None:
 
 
 def _correction(first: int, n_shadows: int, size: int) -> None:
+    methods = ("auto", "outline", "band")
     rows = []
     for seed in range(first, first + n_shadows):
         scene = zoo_shadow_scene(seed, (size, size))
-        outline, dt = _timed(remove_shadow, scene.observed)
-        if not outline.has_shadow:
-            continue
-        band, dt_band = _timed(lambda im: remove_shadow(im, matte_method="band"),
-                               scene.observed)
         width = scene.description["width_px"][1]
         truth = scene.matte >= 0.5
-        maps = band.params["correction"]
-        true_matte = float("nan")
-        if band.has_shadow:
-            # the true matte through the band run's correction (the same maps, re-fitted)
-            from mitk_ops.shadow.correction import correct_shadow
+        runs, band_mask = {}, None
+        for method in methods:
+            result, dt = _timed(lambda im, m=method: remove_shadow(im, matte_method=m),
+                                scene.observed)
+            if not result.has_shadow:
+                break
+            if method == "band":
+                band_mask = result.mask
+            runs[method] = (
+                boundary_error_ratio(scene.matte, scene.lit, result.corrected, width),
+                _iou(result.mask, truth), result.params["seam"]["visibility"] or float("nan"),
+                dt, result.params["seam"]["matte"], result.caution is not None,
+            )
+        if len(runs) < len(methods):
+            continue
+        # the true matte through the band run's correction (the same maps, re-fitted)
+        from mitk_ops.shadow.correction import correct_shadow
 
-            fitted = correct_shadow(scene.observed, band.mask, matte_method="band")
-            true_matte = boundary_error_ratio(scene.matte, scene.lit, apply_correction(
-                scene.observed, scene.matte, fitted.gain_map, fitted.offset_map), width)
-        rows.append((
-            seed,
-            boundary_error_ratio(scene.matte, scene.lit, outline.corrected, width),
-            _iou(outline.mask, truth), dt,
-            boundary_error_ratio(scene.matte, scene.lit, band.corrected, width)
-            if maps else float("nan"),
-            _iou(band.mask, truth), dt_band,
-            true_matte,
-        ))
-        print("   seed {} {:<8} {:<10} outline band/far {:6.2f} IoU {:.4f} {:5.2f} s | band "
-              "{:6.2f} IoU {:.4f} {:4.2f} s | true matte {:5.2f}".format(
-                  seed, scene.description["outline"], scene.description["profile"],
-                  *rows[-1][1:]), flush=True)
+        fitted = correct_shadow(scene.observed, band_mask, matte_method="band")
+        true_matte = boundary_error_ratio(scene.matte, scene.lit, apply_correction(
+            scene.observed, scene.matte, fitted.gain_map, fitted.offset_map), width)
+        rows.append((seed, runs, true_matte))
+        print(f"   seed {seed} {scene.description['outline']:<8} "
+              f"{scene.description['profile']:<10} {scene.description['background']:<10} "
+              + " | ".join(
+                  f"{m} {r[0]:6.2f} IoU {r[1]:.4f} seam {r[2]:5.1f} {r[3]:4.2f} s"
+                  + (f" ({r[4]})" if m == "auto" else "") + (" CAUTION" if r[5] else "")
+                  for m, r in runs.items())
+              + f" | true matte {true_matte:5.2f}", flush=True)
     if not rows:
         return
-    cols = list(zip(*rows, strict=True))
-    for name, ratio, iou, t in (("outline", cols[1], cols[2], cols[3]),
-                                ("band", cols[4], cols[5], cols[6])):
-        print(f"  {name}: band/far median {statistics.median(ratio):.2f} worst {max(ratio):.2f}"
-              f" (<= 1.3: {sum(r <= 1.3 for r in ratio)} of {len(ratio)}); IoU median "
-              f"{statistics.median(iou):.4f} worst {min(iou):.4f} (>= 0.98: "
-              f"{sum(i >= 0.98 for i in iou)}); time median {statistics.median(t):.2f} s "
-              f"worst {max(t):.2f} s")
-    print(f"  true matte, band run's correction: band/far median "
-          f"{statistics.median(cols[7]):.2f} worst {max(cols[7]):.2f}")
+    for method in methods:
+        ratio, iou, seam, t, used, cautioned = zip(*(r[1][method] for r in rows), strict=True)
+        print(f"  {method}: band/far median {statistics.median(ratio):.2f} worst "
+              f"{max(ratio):.2f} (<= 1.3: {sum(r <= 1.3 for r in ratio)} of {len(ratio)}); IoU "
+              f"median {statistics.median(iou):.4f} worst {min(iou):.4f} (>= 0.98: "
+              f"{sum(i >= 0.98 for i in iou)}); seam median {statistics.median(seam):.2f} "
+              f"worst {max(seam):.2f}; cautioned {sum(cautioned)}; time median "
+              f"{statistics.median(t):.2f} s worst {max(t):.2f} s"
+              + (f"; band matte taken on {used.count('band')}" if method == "auto" else ""))
+    true = [r[2] for r in rows]
+    print(f"  true matte, band run's correction: band/far median {statistics.median(true):.2f}"
+          f" worst {max(true):.2f}")
 
 
 def main() -> None:

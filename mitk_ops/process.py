@@ -451,7 +451,8 @@ def shadows_across_frames(
     Returns
     -------
     dict of int to str
-        Image index -> the caution (`DimmedRegion.caution`).
+        Image index -> the caution (`DimmedRegion.caution`, and the correction's own,
+        `ShadowResult.caution`, where its boundary still shows).
     """
     from mitk_ops.shadow import remove_shadow
     from mitk_ops.shadow.stack_check import region_in_image
@@ -477,7 +478,12 @@ def shadows_across_frames(
         shadows.results[i] = redone
         shadows.images[i] = np.asarray(redone.corrected, np.float32)
         shadows.weights[i] = shadow_weights(redone)
-    return shadow_cautions(shadows.images, registrations, used)
+    cautions = shadow_cautions(shadows.images, registrations, used)
+    for i in used:
+        own = shadows.results[i].caution
+        if own:
+            cautions[i] = "; ".join(filter(None, [cautions.get(i), own]))
+    return cautions
 
 
 def shadow_cautions(

@@ -364,6 +364,12 @@ class ShadowImage(_Record):
         "edge, low in corrected shadow (registration and merge trust)",
     )
     params: ProductRef | None = Field(None, description="shadow/shadow_<i>.json")
+    seam_visibility: float | None = Field(
+        None, description="how much the corrected boundary still shows: its profile residual "
+        "over the texture's own (`mitk_ops.shadow.seam_visibility`; about 1: hidden)")
+    caution: str | None = Field(
+        None, description="the corrected boundary still shows (`ShadowResult.caution`): kept, "
+        "with this said about it")
 
 
 class ShadowProducts(StepOutput):

@@ -65,6 +65,11 @@ def register_images(
         used = trusted_indices(registrations, ref, [raw.source.name for raw in stack.raw])
         # a cast shadow the shadow step missed shows against the other registered frames
         cautions = shadow_cautions(images, registrations, used)
+        # and a corrected boundary that still shows, as the shadow step found it
+        for im in shadow.images:
+            if im.caution and im.index in used:
+                cautions[im.index] = "; ".join(filter(None, [cautions.get(im.index),
+                                                             im.caution]))
         inputs = [raw.data for raw in stack.raw] + [
             r for im in shadow.images for r in (im.corrected, im.weights) if r is not None
         ]

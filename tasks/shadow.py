@@ -80,11 +80,14 @@ def detect_shadows(stack: IngestedStack, store: StoreSettings) -> ShadowProducts
                             np.asarray(weights, np.float32), "shadow_weights", "fraction"),
                 params=put(f"shadow/shadow_{i}.json", encode_json(_fitted(result.params)),
                            "shadow_params"),
+                seam_visibility=result.params.get("seam", {}).get("visibility"),
+                caution=result.caution,
             ))
         provenance = provenance_for("shadow", [r.data for r in stack.raw], {})
         summary = {
             "images": [im.model_dump(mode="json", include={"index", "has_shadow", "reason",
-                                                           "shadow_fraction"})
+                                                           "shadow_fraction", "seam_visibility",
+                                                           "caution"})
                        for im in images],
         }
         summary_ref, _ = store_product(paths, "shadow/shadow.json", encode_json(summary),

@@ -122,3 +122,22 @@ def test_mitk_merge_names_each_image_whose_shadow_it_corrected(tmp_path, capsys)
     assert "image_1.tif" in line
     fraction = float(line.split("(")[1].split("%")[0]) / 100
     assert abs(fraction - 0.25) < 0.08  # the simulated shadow's share of the frame
+
+
+@pytest.mark.slow
+def test_a_faint_texture_is_corrected_with_the_band_matte_and_says_how_well(tmp_path, capsys):
+    from mitk_ops.metrics import boundary_error_ratio
+    from mitk_ops.simulate_shadow import zoo_shadow_scene
+
+    scene = zoo_shadow_scene(6)  # 1/f^2 rock, smooth outline (tuning zoo)
+    path = tmp_path / "faint.tif"
+    write_tiff(path, scene.observed)
+    out = tmp_path / "out"
+    assert main(["shadow", str(path), "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "(band matte)" in captured.out and "CAUTION" not in captured.err
+    _mask, _matte, corrected, document = read_products(out)
+    assert document["seam"]["matte"] == "band"
+    assert document["seam"]["visibility"] < document["seam"]["outline_visibility"]
+    width = scene.description["width_px"][1]
+    assert boundary_error_ratio(scene.matte, scene.lit, corrected, width) <= 1.3

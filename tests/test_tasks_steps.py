@@ -204,6 +204,28 @@ def test_a_shadow_the_shadow_step_misses_is_a_caution_of_the_register_step(
         "images"][0]
 
 
+def test_a_corrected_boundary_that_still_shows_is_a_caution_of_the_stack(
+    processed, tmp_path, monkeypatch
+):
+    # every corrected boundary cautioned (the caution's threshold lowered to nothing): the
+    # shadow step records it with the seam's figure, the register step carries it on
+    import mitk_ops.shadow.removal
+
+    monkeypatch.setattr(mitk_ops.shadow.removal, "SEAM_CAUTION", 0.0)
+    _demo, _store, _downlink, out = processed
+    (stack,) = [s for s in out if s["shadow"].any_shadow]
+    store = store_settings(tmp_path / "store")
+    ingested = ingest_stack.fn(stack["job"], store)
+    shadow = detect_shadows.fn(ingested, store)
+    (record,) = [im for im in shadow.images if im.has_shadow]
+    assert record.seam_visibility > 0 and "still shows" in record.caution
+    summary = json.loads((store.root_path / shadow.summary.path).read_text())
+    assert summary["images"][record.index]["caution"] == record.caution
+    registration = register_images.fn(ingested, shadow, store)
+    assert record.caution in registration.images[record.index].shadow_caution
+    assert [im.index for im in registration.cautioned] == [record.index]
+
+
 def test_a_failing_step_is_failed_in_the_catalog_with_its_error(processed, tmp_path):
     _demo, _store, _downlink, out = processed
     store = store_settings(tmp_path / "store")

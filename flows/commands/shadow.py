@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -78,11 +79,16 @@ def run(args: argparse.Namespace) -> int:
     atomic_write_bytes(out / "shadow.json", (json.dumps(document, indent=2) + "\n").encode())
     if result.has_shadow:
         correction = result.params["correction"]
+        matte = correction["matte"]
+        # the outline fit's one Gaussian width, or the band matte's median 10-90 % width
+        width = matte.get("penumbra_10_90_px") or matte["width_10_50_90_px"][1]
         print(
             f"{args.image}: shadow over {result.params['shadow_fraction']:.1%} of the frame, "
             f"gain {correction['gain']:.3f}, offset {correction['offset_dn']:.1f} DN, "
-            f"penumbra {correction['matte']['penumbra_10_90_px']:.1f} px -> {out}"
+            f"penumbra {width:.1f} px ({result.params['seam']['matte']} matte) -> {out}"
         )
+        if result.caution:
+            print(f"CAUTION: {args.image}: {result.caution}", file=sys.stderr)
     else:
         print(f"{args.image}: {result.params['reason']} -> {out}")
     return 0

@@ -63,7 +63,14 @@ from mitk_ops.shadow.labelling import (
 from mitk_ops.shadow.matte import EdgeProfile, MatteFit, estimate_matte, fit_edge_profile
 from mitk_ops.shadow.mixture import MixtureFit, fit_histogram_mixture
 from mitk_ops.shadow.model import apply_correction
-from mitk_ops.shadow.removal import ShadowResult, default_label_binning, remove_shadow
+from mitk_ops.shadow.removal import (
+    REMOVAL_MATTE_METHODS,
+    SEAM_CAUTION,
+    ShadowResult,
+    default_label_binning,
+    remove_shadow,
+)
+from mitk_ops.shadow.seam import SEAM_VISIBLE, seam_visibility
 
 #: Products of another version are stale (backfill redoes them). 1.1: the whole outline
 #: fitted at once (`mitk_ops.shadow.outline`). 1.2: its lines pass through their rendered
@@ -76,11 +83,17 @@ from mitk_ops.shadow.removal import ShadowResult, default_label_binning, remove_
 #: the cut's edge by the border extrapolated from inside).
 #: 1.6: the band matte refined by closed-form matting of the shadow's ratio image where the
 #: texture is faint (`mitk_ops.shadow.matting`).
-ALGORITHM_VERSION = "shadow-1.6"
+#: 1.7: `remove_shadow` measures how much its corrected boundary still shows
+#: (`seam_visibility`), takes the band matte where the outline fit's seam shows, and
+#: cautions a boundary that still shows.
+ALGORITHM_VERSION = "shadow-1.7"
 
 __all__ = [
     "ALGORITHM_VERSION",
     "MATTE_METHODS",
+    "REMOVAL_MATTE_METHODS",
+    "SEAM_CAUTION",
+    "SEAM_VISIBLE",
     "BandMatte",
     "EdgeProfile",
     "MatteFit",
@@ -103,6 +116,7 @@ __all__ = [
     "label_shadow",
     "label_shadow_ml",
     "remove_shadow",
+    "seam_visibility",
     "shadow_data_cost",
     "signed_distance",
 ]

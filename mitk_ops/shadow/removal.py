@@ -14,6 +14,7 @@ from mitk_ops.shadow.correction import correct_shadow
 from mitk_ops.shadow.detection import detect_shadow
 from mitk_ops.shadow.labelling import FULL_FRAME_PX, absorb_small_regions, label_shadow
 from mitk_ops.shadow.mixture import MixtureFit, fit_histogram_mixture
+from mitk_ops.shadow.seam import SEAM_VISIBLE, seam_visibility
 
 # --------------------------------------------------------------------------- all of it
 
@@ -34,7 +35,11 @@ class ShadowResult:
     corrected : (H, W) float32 ndarray
         DN.
     params : dict
-        JSON-serialisable: mixture, labelling, correction, pixel classes, timings.
+        JSON-serialisable: mixture, labelling, correction, the seam's visibility
+        (``params["seam"]``), pixel classes, timings.
+    caution : str or None
+        Set when the corrected boundary still shows (`seam_visibility` above
+        `SEAM_CAUTION`): the correction is kept, with this said about it.
     """
 
     has_shadow: bool
@@ -42,6 +47,17 @@ class ShadowResult:
     matte: np.ndarray
     corrected: np.ndarray
     params: dict
+    caution: str | None = None
+
+
+# matte methods of `remove_shadow`: "auto" is the outline fit, or the band matte where the
+# outline fit's corrected boundary shows (`SEAM_VISIBLE`)
+REMOVAL_MATTE_METHODS = ("auto", "outline", "band")
+
+# a corrected boundary whose seam is still this many times the texture's profile fluctuation
+# (`seam_visibility`) is cautioned: above all the tuning zoo's corrections once the matte was
+# chosen (2.1-7.1, the band matte on faint textures, docs/shadow.md)
+SEAM_CAUTION = 10.0
 
 
 # the fitted matte's shadow overlaps the cut it was fitted from by at least this much (IoU);
@@ -71,7 +87,7 @@ def remove_shadow(
     min_region_fraction: float = 0.01,
     window_px: float = 32.0,
     label_binning: int | None = None,
-    matte_method: str = "outline",
+    matte_method: str = "auto",
     labels: np.ndarray | None = None,
     labels_from: str = "",
 ) -> ShadowResult:
@@ -99,9 +115,12 @@ def remove_shadow(
         frame), 1 below. The cut only seeds the boundary, which is refitted to sub-pixel
         precision on the full-resolution image.
     matte_method : str
-        `correct_shadow`'s: "outline" (a polygonal outline and a Gaussian penumbra, fitted)
-        or "band" (no outline or profile model; better on curved outlines and penumbrae of
-        other shapes or varying width, worse on the arm's straight edges, docs/shadow.md).
+        One of `REMOVAL_MATTE_METHODS`. "outline": a polygonal outline and a Gaussian
+        penumbra, fitted (best on the arm's straight edges); "band": no outline or profile
+        model (better on curved outlines and penumbrae of other shapes or varying width,
+        docs/shadow.md); "auto" (default): the outline fit, and the band matte instead where
+        the outline fit's corrected boundary still shows (`seam_visibility` above
+        `SEAM_VISIBLE`) and the band matte's shows less.
     labels : (H, W) bool array, optional
         The shadow already labelled (True), e.g. from the stack's other frames
         (`mitk_ops.process.process_stack`): detection and labelling are skipped, and the
@@ -133,6 +152,10 @@ def remove_shadow(
     True
     """
     t_start = time.perf_counter()
+    if matte_method not in REMOVAL_MATTE_METHODS:
+        raise ValueError(
+            f"unknown matte method {matte_method!r}; choose one of {REMOVAL_MATTE_METHODS}"
+        )
     image = np.asarray(image)
     if image.ndim != 2:
         raise BadInputError(f"expected a 2-D image, got shape {image.shape}")
@@ -250,12 +273,13 @@ def remove_shadow(
         return no_shadow(f"no shadow: no {side} region of at least {min_area} px", fit)
 
     t0 = time.perf_counter()
+    method = "outline" if matte_method == "auto" else matte_method
     try:
         correction = correct_shadow(
-            image, labels, valid=valid, window_px=window_px, matte_method=matte_method
+            image, labels, valid=valid, window_px=window_px, matte_method=method
         )
         agreement = _overlap(correction.matte >= 0.5, labels)
-        if matte_method == "outline" and agreement < MIN_CUT_AGREEMENT:
+        if method == "outline" and agreement < MIN_CUT_AGREEMENT:
             # the outline fit left the cut it started from: on a high-contrast texture (bimodal
             # grains) its lines can follow the texture's edges; the band matte, which keeps
             # the cut's shape, is taken instead when it stays closer to the cut
@@ -268,11 +292,34 @@ def remove_shadow(
                 "used": "band" if band_agreement > agreement else "outline",
             }
             if band_agreement > agreement:
-                correction, agreement = band, band_agreement
+                correction, agreement, method = band, band_agreement, "band"
+        visibility = seam_visibility(correction.corrected, correction.matte >= 0.5, valid=valid)
+        seam = {"matte": method, "visibility": _rounded(visibility)}
+        if matte_method == "auto" and method == "outline" and visibility > SEAM_VISIBLE:
+            # the polygon and its Gaussian penumbra do not fit this edge: the band matte,
+            # which assumes neither, is tried, and the boundary that shows less is kept
+            band = correct_shadow(image, labels, valid=valid, window_px=window_px,
+                                  matte_method="band")
+            band_visibility = seam_visibility(band.corrected, band.matte >= 0.5, valid=valid)
+            seam.update(outline_visibility=_rounded(visibility),
+                        band_visibility=_rounded(band_visibility))
+            if band_visibility < visibility:
+                correction, visibility, method = band, band_visibility, "band"
+                agreement = _overlap(correction.matte >= 0.5, labels)
+            seam.update(matte=method, visibility=_rounded(visibility))
+        params["seam"] = seam
         params["labelling"]["matte_cut_iou"] = round(agreement, 4)
     except BadInputError as exc:
         return no_shadow(f"no shadow: {exc.problem}", fit)
     timings["correction"] = time.perf_counter() - t0
+    caution = None
+    if visibility > SEAM_CAUTION:
+        caution = (
+            f"the corrected shadow boundary still shows: its profile residual is "
+            f"{visibility:.1f}x the texture's own ({method} matte; caution above "
+            f"{SEAM_CAUTION:g}x)"
+        )
+        params["seam"]["caution"] = caution
 
     corrected = correction.corrected
     if missing.any():
@@ -288,5 +335,11 @@ def remove_shadow(
         timings_s={k: round(v, 4) for k, v in timings.items()},
     )
     return ShadowResult(
-        has_shadow=True, mask=mask, matte=correction.matte, corrected=corrected, params=params
+        has_shadow=True, mask=mask, matte=correction.matte, corrected=corrected, params=params,
+        caution=caution,
     )
+
+
+def _rounded(value: float) -> float | None:
+    """A figure for the JSON record: 3 decimals, None for NaN (no usable profile)."""
+    return round(float(value), 3) if np.isfinite(value) else None
