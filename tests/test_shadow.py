@@ -417,7 +417,8 @@ def test_real_frame_corrected_halves_match(pair):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
     "the goal is the corrected halves' mean and texture contrast within 5 %; measured (outline "
-    "matte, the default) mean -3.4 / -6.3 / -3.6 % and contrast +3.9 / -9.7 / -6.6 % for the "
+    "matte, which the default keeps there: seam 0.80) mean -3.4 / -6.3 / -3.6 % and "
+    "contrast +3.9 / -9.7 / -6.6 % for the "
     "three window pairs (band matte: -4.1 / -4.0 / -6.7 % and +12.9 / +2.1 / +3.4 %); the "
     "rock's own variation between windows 115 px apart is not known (docs/shadow.md)"))
 def test_real_frame_corrected_halves_within_five_percent():
