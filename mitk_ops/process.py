@@ -480,10 +480,14 @@ def shadows_across_frames(
         shadows.weights[i] = shadow_weights(redone)
     cautions = shadow_cautions(shadows.images, registrations, used)
     for i in used:
-        own = shadows.results[i].caution
-        if own:
-            cautions[i] = "; ".join(filter(None, [cautions.get(i), own]))
+        add_caution(cautions, i, shadows.results[i].caution)
     return cautions
+
+
+def add_caution(cautions: dict[int, str], index: int, caution: str | None) -> None:
+    """Add `caution` (if any) to image `index`'s in `cautions`, after what it already has."""
+    if caution:
+        cautions[index] = "; ".join(filter(None, [cautions.get(index), caution]))
 
 
 def shadow_cautions(

@@ -46,7 +46,7 @@ def register_images(
     RegistrationError, BadInputError
         From `mitk_ops.register` (no overlap, flat image, diverged...): bad data, no retry.
     """
-    from mitk_ops.process import shadow_cautions
+    from mitk_ops.process import add_caution, shadow_cautions
     from mitk_ops.register import register_stack, registration_document, trusted_indices
 
     threads = limit_threads()
@@ -67,9 +67,8 @@ def register_images(
         cautions = shadow_cautions(images, registrations, used)
         # and a corrected boundary that still shows, as the shadow step found it
         for im in shadow.images:
-            if im.caution and im.index in used:
-                cautions[im.index] = "; ".join(filter(None, [cautions.get(im.index),
-                                                             im.caution]))
+            if im.index in used:
+                add_caution(cautions, im.index, im.caution)
         inputs = [raw.data for raw in stack.raw] + [
             r for im in shadow.images for r in (im.corrected, im.weights) if r is not None
         ]

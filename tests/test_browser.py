@@ -417,6 +417,32 @@ def test_images_left_out_of_the_products_are_listed_with_their_reasons(client, s
     assert 'id="flagged-images"' not in client.get(DONE).text
 
 
+def test_images_merged_with_a_caution_are_listed_with_it(client, store):
+    stack = next(s for s in store.stacks if s.stack_id == "opp-1234-a")
+    registered = stack.paths(store.root).registered
+    registered.mkdir(parents=True, exist_ok=True)
+    seam = ("the corrected shadow boundary still shows: its profile residual is 12.3x the "
+            "texture's own (band matte; caution above 10x)")
+    document = {
+        "reference": 0,
+        "images": [
+            {"path": "a.img", "confidence": 1.0, "trusted": True, "flags": []},
+            {"path": "b.img", "confidence": 0.93, "trusted": True, "flags": [],
+             "shadow_caution": seam},
+            {"path": "c.img", "confidence": 0.12, "trusted": False, "flags": ["doubtful"]},
+        ],
+    }
+    (registered / "registration.json").write_text(json.dumps(document))
+    html = client.get("/rovers/opportunity/sols/1234/stacks/opp-1234-a").text
+    block = re.search(r'<div class="alert[^"]*" id="cautioned-images".*?</div>', html, re.S)
+    assert block is not None
+    items = re.findall(r'<li class="cautioned-image" data-index="(\d+)">(.*?)</li>',
+                       block.group(0))
+    assert [i for i, _ in items] == ["1"]
+    assert "b.img" in items[0][1] and "12.3x" in items[0][1]
+    assert 'id="cautioned-images"' not in client.get(DONE).text
+
+
 # -- late images, held images, quarantine --------------------------------------------------
 @pytest.mark.slow
 def test_a_grown_stack_lists_its_versions_and_a_sol_its_held_images(tmp_path):

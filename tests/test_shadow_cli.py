@@ -124,6 +124,22 @@ def test_mitk_merge_names_each_image_whose_shadow_it_corrected(tmp_path, capsys)
     assert abs(fraction - 0.25) < 0.08  # the simulated shadow's share of the frame
 
 
+def test_a_boundary_that_still_shows_is_a_caution_on_stderr_and_in_the_record(
+    shadowed_tiff, tmp_path, capsys, monkeypatch
+):
+    import mitk_ops.shadow.removal
+
+    monkeypatch.setattr(mitk_ops.shadow.removal, "SEAM_CAUTION", 0.0)  # every boundary
+    path, _ = shadowed_tiff
+    out = tmp_path / "out"
+    assert main(["shadow", str(path), "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "shadow over" in captured.out and "matte)" in captured.out
+    assert captured.err.startswith(f"CAUTION: {path}: the corrected shadow boundary")
+    document = json.loads((out / "shadow.json").read_text())
+    assert document["seam"]["caution"] in captured.err
+
+
 @pytest.mark.slow
 def test_a_faint_texture_is_corrected_with_the_band_matte_and_says_how_well(tmp_path, capsys):
     from mitk_ops.metrics import boundary_error_ratio
@@ -138,6 +154,6 @@ def test_a_faint_texture_is_corrected_with_the_band_matte_and_says_how_well(tmp_
     assert "(band matte)" in captured.out and "CAUTION" not in captured.err
     _mask, _matte, corrected, document = read_products(out)
     assert document["seam"]["matte"] == "band"
-    assert document["seam"]["visibility"] < document["seam"]["outline_visibility"]
+    assert document["seam"]["visibility"] < 3.0
     width = scene.description["width_px"][1]
     assert boundary_error_ratio(scene.matte, scene.lit, corrected, width) <= 1.3

@@ -197,11 +197,12 @@ def test_the_band_matte_beats_the_outline_fit_on_the_zoo():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [104, 120, 138])
-def test_on_faint_validation_textures_the_default_leaves_less_seam_or_says_so(seed):
+@pytest.mark.parametrize("seed, cautioned", [(104, False), (120, True), (138, False)])
+def test_on_faint_validation_textures_the_default_leaves_less_seam_or_says_so(seed, cautioned):
     """Validation scenes on the faint 1/f^2 rock (shadow-1.7, measured once on all 40: the
     default took the band matte on 18 of 36 corrected, every one of them better than the
-    outline fit by band/far; 4 cautioned, 7.70, 8.24, 3.17 and 3.94, the worst of the 18)."""
+    outline fit by band/far; 4 cautioned, 7.70, 8.24, 3.94 and 3.17, four of the five worst
+    of the 18: 120 is the worst, 104 and 138 within 1.3)."""
     scene = zoo_shadow_scene(seed)
     width = scene.description["width_px"][1]
     auto = remove_shadow(scene.observed)
@@ -210,8 +211,8 @@ def test_on_faint_validation_textures_the_default_leaves_less_seam_or_says_so(se
     print(f"seed {seed}: default {ours:.2f} ({auto.params['seam']}), outline {theirs:.2f}")
     assert auto.params["seam"]["matte"] == "band"
     assert ours < 0.7 * theirs
-    # a boundary within the target is not cautioned; one far out of it is
-    assert (auto.caution is not None) == (ours > 2.0)
+    assert (auto.caution is not None) == cautioned
+    assert ours > 2.0 if cautioned else ours <= 1.3
 
 
 @pytest.mark.slow

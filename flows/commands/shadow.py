@@ -81,7 +81,8 @@ def run(args: argparse.Namespace) -> int:
         correction = result.params["correction"]
         matte = correction["matte"]
         # the outline fit's one Gaussian width, or the band matte's median 10-90 % width
-        width = matte.get("penumbra_10_90_px") or matte["width_10_50_90_px"][1]
+        width = (matte["width_10_50_90_px"][1] if result.params["seam"]["matte"] == "band"
+                 else matte["penumbra_10_90_px"])
         print(
             f"{args.image}: shadow over {result.params['shadow_fraction']:.1%} of the frame, "
             f"gain {correction['gain']:.3f}, offset {correction['offset_dn']:.1f} DN, "

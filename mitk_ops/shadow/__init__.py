@@ -65,12 +65,11 @@ from mitk_ops.shadow.mixture import MixtureFit, fit_histogram_mixture
 from mitk_ops.shadow.model import apply_correction
 from mitk_ops.shadow.removal import (
     REMOVAL_MATTE_METHODS,
-    SEAM_CAUTION,
     ShadowResult,
     default_label_binning,
     remove_shadow,
 )
-from mitk_ops.shadow.seam import SEAM_VISIBLE, seam_visibility
+from mitk_ops.shadow.seam import SEAM_CAUTION, SEAM_VISIBLE, seam_visibility
 
 #: Products of another version are stale (backfill redoes them). 1.1: the whole outline
 #: fitted at once (`mitk_ops.shadow.outline`). 1.2: its lines pass through their rendered

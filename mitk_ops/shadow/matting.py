@@ -27,7 +27,12 @@ import numpy as np
 
 from mitk_ops.shadow.model import apply_correction
 
-__all__ = ["matting_refinement"]
+__all__ = ["FAINT_TEXTURE", "fine_texture_contrast", "matting_refinement"]
+
+# Fine-scale texture (`fine_texture_contrast`) below which the scene counts as faint: matting
+# is made there, and `remove_shadow` goes to the band matte directly. On the tuning zoo
+# 0.004-0.007 on the 1/f^2 rock, 0.10-0.44 on the rock, bricks and grains backgrounds.
+FAINT_TEXTURE = 0.03
 
 _TAIL = 0.02  # the band matte's tails below this count as known
 _MARGIN_PX = 4  # the unknown region reaches this far beyond the band matte's penumbra
@@ -105,6 +110,34 @@ def _conjugate_gradient(system, rhs, start, *, rtol, max_iterations):
     return x
 
 
+def fine_texture_contrast(image: np.ndarray, lit: np.ndarray, shadow: np.ndarray) -> float:
+    """The lit side's fine-scale texture in units of the shadow's step.
+
+    The standard deviation of the image's 2 px high-pass (the image less its Gaussian blur
+    of sigma 2 px) over the `lit` pixels, divided by the difference of the `lit` and
+    `shadow` pixels' medians: small where the scene has little texture at the penumbra's
+    scale next to the shadow's step (`FAINT_TEXTURE`).
+
+    Parameters
+    ----------
+    image : (H, W) array
+        The observed image (or its shadow ratio), any units.
+    lit, shadow : (H, W) bool arrays
+        Pixels surely lit and surely in shadow.
+
+    Returns
+    -------
+    float
+        Infinite when the shadow is not darker than the light.
+    """
+    image = np.asarray(image)
+    if image.dtype != np.float64:
+        image = image.astype(np.float32)
+    step = float(np.median(image[lit]) - np.median(image[shadow]))
+    fine = image - cv2.GaussianBlur(image, (0, 0), 2.0, borderType=cv2.BORDER_REFLECT)
+    return float(np.std(fine[lit]) / step) if step > 0 else float("inf")
+
+
 def matting_refinement(
     image: np.ndarray,
     matte: np.ndarray,
@@ -113,7 +146,7 @@ def matting_refinement(
     *,
     epsilon: float = 1e-5,
     light_px: float = 16.0,
-    texture_limit: float = 0.03,
+    texture_limit: float = FAINT_TEXTURE,
     rtol: float = 1e-4,
 ) -> tuple[np.ndarray, dict]:
     """Refine a soft shadow matte by closed-form matting where the texture allows it.
@@ -164,9 +197,7 @@ def matting_refinement(
     info = {"used": False, "texture": None, "unknown_px": int(unknown_c.sum())}
     if lit.sum() < 100 or shadow.sum() < 100:
         return matte, info
-    step = float(np.median(values[lit]) - np.median(values[shadow]))
-    fine = values - cv2.GaussianBlur(values, (0, 0), 2.0, borderType=cv2.BORDER_REFLECT)
-    texture = float(np.std(fine[lit]) / step) if step > 0 else float("inf")
+    texture = fine_texture_contrast(values, lit, shadow)
     info["texture"] = round(texture, 4)
     if not texture < texture_limit:
         return matte, info

@@ -10,11 +10,12 @@ import numpy as np
 
 from mitk_ops.errors import BadInputError
 from mitk_ops.imageio import saturation_level
-from mitk_ops.shadow.correction import correct_shadow
+from mitk_ops.shadow.correction import ShadowCorrection, correct_shadow
 from mitk_ops.shadow.detection import detect_shadow
 from mitk_ops.shadow.labelling import FULL_FRAME_PX, absorb_small_regions, label_shadow
+from mitk_ops.shadow.matting import FAINT_TEXTURE, fine_texture_contrast
 from mitk_ops.shadow.mixture import MixtureFit, fit_histogram_mixture
-from mitk_ops.shadow.seam import SEAM_VISIBLE, seam_visibility
+from mitk_ops.shadow.seam import SEAM_CAUTION, SEAM_VISIBLE, seam_visibility
 
 # --------------------------------------------------------------------------- all of it
 
@@ -54,10 +55,6 @@ class ShadowResult:
 # outline fit's corrected boundary shows (`SEAM_VISIBLE`)
 REMOVAL_MATTE_METHODS = ("auto", "outline", "band")
 
-# a corrected boundary whose seam is still this many times the texture's profile fluctuation
-# (`seam_visibility`) is cautioned: above all the tuning zoo's corrections once the matte was
-# chosen (2.1-7.1, the band matte on faint textures, docs/shadow.md)
-SEAM_CAUTION = 10.0
 
 
 # the fitted matte's shadow overlaps the cut it was fitted from by at least this much (IoU);
@@ -120,7 +117,11 @@ def remove_shadow(
         model (better on curved outlines and penumbrae of other shapes or varying width,
         docs/shadow.md); "auto" (default): the outline fit, and the band matte instead where
         the outline fit's corrected boundary still shows (`seam_visibility` above
-        `SEAM_VISIBLE`) and the band matte's shows less.
+        `SEAM_VISIBLE`) and the band matte's shows less; on a faint texture
+        (`mitk_ops.shadow.matting.FAINT_TEXTURE`) the band matte directly (the outline fit
+        where the band matte cannot be fitted). Where the seam cannot be measured (NaN: a
+        shadow too small or too close to the frame's edge for its profiles) the first
+        choice stands, uncautioned.
     labels : (H, W) bool array, optional
         The shadow already labelled (True), e.g. from the stack's other frames
         (`mitk_ops.process.process_stack`): detection and labelling are skipped, and the
@@ -273,39 +274,65 @@ def remove_shadow(
         return no_shadow(f"no shadow: no {side} region of at least {min_area} px", fit)
 
     t0 = time.perf_counter()
-    method = "outline" if matte_method == "auto" else matte_method
+    method = matte_method
+    texture = None
+    if matte_method == "auto":
+        # on a faint texture the outline fit's seam showed on every tuning scene and the band
+        # matte's less (docs/shadow.md): it is not tried there
+        texture = _texture_beside_the_edge(image, labels, valid)
+        method = "band" if texture < FAINT_TEXTURE else "outline"
+
+    def band_matte() -> ShadowCorrection | None:
+        # a try of the band matte beside another: its rings start beyond its wider band, and
+        # a small or cornered shadow can leave too few pixels there
+        try:
+            return correct_shadow(image, labels, valid=valid, window_px=window_px,
+                                  matte_method="band")
+        except BadInputError:
+            return None
+
     try:
-        correction = correct_shadow(
-            image, labels, valid=valid, window_px=window_px, matte_method=method
-        )
+        band = correction = None
+        if matte_method == "auto" and method == "band":
+            band = correction = band_matte()
+            if correction is None:
+                method = "outline"
+        if correction is None:
+            correction = correct_shadow(
+                image, labels, valid=valid, window_px=window_px, matte_method=method
+            )
         agreement = _overlap(correction.matte >= 0.5, labels)
         if method == "outline" and agreement < MIN_CUT_AGREEMENT:
             # the outline fit left the cut it started from: on a high-contrast texture (bimodal
             # grains) its lines can follow the texture's edges; the band matte, which keeps
             # the cut's shape, is taken instead when it stays closer to the cut
-            band = correct_shadow(image, labels, valid=valid, window_px=window_px,
-                                  matte_method="band")
-            band_agreement = _overlap(band.matte >= 0.5, labels)
+            band = band_matte()
+            band_agreement = _overlap(band.matte >= 0.5, labels) if band else 0.0
             params["matte_fallback"] = {
                 "outline_cut_iou": round(agreement, 4),
-                "band_cut_iou": round(band_agreement, 4),
+                "band_cut_iou": round(band_agreement, 4) if band else None,
                 "used": "band" if band_agreement > agreement else "outline",
             }
             if band_agreement > agreement:
                 correction, agreement, method = band, band_agreement, "band"
         visibility = seam_visibility(correction.corrected, correction.matte >= 0.5, valid=valid)
         seam = {"matte": method, "visibility": _rounded(visibility)}
+        if texture is not None:
+            seam["texture"] = _rounded(texture)
         if matte_method == "auto" and method == "outline" and visibility > SEAM_VISIBLE:
             # the polygon and its Gaussian penumbra do not fit this edge: the band matte,
-            # which assumes neither, is tried, and the boundary that shows less is kept
-            band = correct_shadow(image, labels, valid=valid, window_px=window_px,
-                                  matte_method="band")
-            band_visibility = seam_visibility(band.corrected, band.matte >= 0.5, valid=valid)
+            # which assumes neither, is tried (or the cut check's reused), and the boundary
+            # that shows less is kept
+            band = band or band_matte()
+            band_visibility = (seam_visibility(band.corrected, band.matte >= 0.5, valid=valid)
+                               if band else float("nan"))
             seam.update(outline_visibility=_rounded(visibility),
                         band_visibility=_rounded(band_visibility))
             if band_visibility < visibility:
                 correction, visibility, method = band, band_visibility, "band"
                 agreement = _overlap(correction.matte >= 0.5, labels)
+                if "matte_fallback" in params:
+                    params["matte_fallback"]["used"] = "band"
             seam.update(matte=method, visibility=_rounded(visibility))
         params["seam"] = seam
         params["labelling"]["matte_cut_iou"] = round(agreement, 4)
@@ -338,6 +365,19 @@ def remove_shadow(
         has_shadow=True, mask=mask, matte=correction.matte, corrected=corrected, params=params,
         caution=caution,
     )
+
+
+def _texture_beside_the_edge(image: np.ndarray, labels: np.ndarray, valid: np.ndarray) -> float:
+    """`fine_texture_contrast` of the pixels 16-64 px either side of the cut's boundary."""
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (33, 33))
+    lit, shadow = (~labels).astype(np.uint8), labels.astype(np.uint8)
+    near_lit = cv2.dilate(shadow, kernel, iterations=4) > 0
+    near_shadow = cv2.dilate(lit, kernel, iterations=4) > 0
+    lit_side = (cv2.erode(lit, kernel) > 0) & near_lit & valid
+    shadow_side = (cv2.erode(shadow, kernel) > 0) & near_shadow & valid
+    if lit_side.sum() < 100 or shadow_side.sum() < 100:
+        return float("inf")
+    return fine_texture_contrast(image, lit_side, shadow_side)
 
 
 def _rounded(value: float) -> float | None:

@@ -14,13 +14,18 @@ import numpy as np
 
 from mitk_ops.shadow.labelling import signed_distance
 
-__all__ = ["SEAM_VISIBLE", "seam_visibility"]
+__all__ = ["SEAM_CAUTION", "SEAM_VISIBLE", "seam_visibility"]
 
 # A corrected boundary whose profile residual is over this many times the texture's is a
 # seam one can see (`seam_visibility`): `remove_shadow` then tries the band matte. On the
 # tuning zoo the outline fit's corrections read 0.8-1.9 on textured backgrounds and 6.4-87
 # on faint ones (docs/shadow.md).
 SEAM_VISIBLE = 3.0
+
+# A corrected boundary still this many times the texture's fluctuation is cautioned
+# (`ShadowResult.caution`): above all the tuning zoo's corrections once the matte was chosen
+# (2.1-7.1, the band matte on faint textures, docs/shadow.md).
+SEAM_CAUTION = 10.0
 
 
 def _edge_segments(mask: np.ndarray, block_px: int) -> tuple[np.ndarray, int]:
@@ -57,12 +62,11 @@ def _profile_residual(
     n_bins = int(round(2 * half_width_px / bin_px))
     bins = np.clip(((distance[ys, xs] - centre_px + half_width_px) / bin_px).astype(np.int64),
                    0, n_bins - 1)
-    n_blocks = n_segments
     key = segment[ys, xs].astype(np.int64) * n_bins + bins
     values = image[ys, xs].astype(np.float64)
-    size = n_blocks * n_bins
-    count = np.bincount(key, minlength=size).reshape(n_blocks, n_bins).astype(np.float64)
-    total = np.bincount(key, values, minlength=size).reshape(n_blocks, n_bins)
+    size = n_segments * n_bins
+    count = np.bincount(key, minlength=size).reshape(n_segments, n_bins).astype(np.float64)
+    total = np.bincount(key, values, minlength=size).reshape(n_segments, n_bins)
     # a bin needs a few pixels, a profile three quarters of its bins
     count = np.where(count >= 8, count, 0.0)
     usable = (count > 0).sum(axis=1) >= 0.75 * n_bins
@@ -92,8 +96,8 @@ def seam_visibility(
 ) -> float:
     """A corrected shadow boundary's profile residual over the texture's own (no truth needed).
 
-    Along every stretch of the boundary of `mask` (the pixels whose nearest boundary pixel
-    is in one `block_px` block), the corrected image is averaged
+    Along every stretch of the boundary of `mask` (its part in one `block_px` tile of the
+    frame, with the pixels nearest to it), the corrected image is averaged
     in bins of `bin_px` of signed distance within `half_width_px` of the boundary, and the
     profile's residual about its own straight line (the texture's trend) is taken; its RMS
     over the boundary is divided by the same figure about the curves ``3 * half_width_px``
@@ -133,6 +137,12 @@ def seam_visibility(
     >>> bool(seam_visibility(seamed, mask) > 3)
     True
     """
+    n_bins = 2 * half_width_px / bin_px
+    if n_bins < 3 or abs(n_bins - round(n_bins)) > 1e-9:
+        raise ValueError(
+            f"2 * half_width_px / bin_px must be a whole number of at least 3 bins, got "
+            f"{n_bins:g}"
+        )
     corrected = np.asarray(corrected, np.float64)
     mask = np.asarray(mask, bool)
     valid = np.ones(mask.shape, bool) if valid is None else np.asarray(valid, bool)
