@@ -31,7 +31,9 @@ __all__ = ["FAINT_TEXTURE", "fine_texture_contrast", "matting_refinement"]
 
 # Fine-scale texture (`fine_texture_contrast`) below which the scene counts as faint: matting
 # is made there, and `remove_shadow` goes to the band matte directly. On the tuning zoo
-# 0.004-0.007 on the 1/f^2 rock, 0.10-0.44 on the rock, bricks and grains backgrounds.
+# matting's statistic (the ratio image) 0.004-0.007 on the 1/f^2 rock, 0.10-0.44 on the rock,
+# bricks and grains backgrounds; `remove_shadow`'s (the image beside the cut's edge)
+# 0.004-0.007 and 0.097-0.55.
 FAINT_TEXTURE = 0.03
 
 _TAIL = 0.02  # the band matte's tails below this count as known
