@@ -33,7 +33,7 @@ __all__ = ["FAINT_TEXTURE", "fine_texture_contrast", "matting_refinement"]
 # is made there, and `remove_shadow` goes to the band matte directly. On the tuning zoo
 # matting's statistic (the ratio image) 0.004-0.007 on the 1/f^2 rock, 0.10-0.44 on the rock,
 # bricks and grains backgrounds; `remove_shadow`'s (the image beside the cut's edge)
-# 0.004-0.007 and 0.097-0.55.
+# 0.004-0.007 and 0.096-0.55.
 FAINT_TEXTURE = 0.03
 
 _TAIL = 0.02  # the band matte's tails below this count as known

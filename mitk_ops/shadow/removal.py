@@ -369,12 +369,11 @@ def remove_shadow(
 
 def _texture_beside_the_edge(image: np.ndarray, labels: np.ndarray, valid: np.ndarray) -> float:
     """`fine_texture_contrast` of the pixels 16-64 px either side of the cut's boundary."""
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (33, 33))
     lit, shadow = (~labels).astype(np.uint8), labels.astype(np.uint8)
-    near_lit = cv2.dilate(shadow, kernel, iterations=4) > 0
-    near_shadow = cv2.dilate(lit, kernel, iterations=4) > 0
-    lit_side = (cv2.erode(lit, kernel) > 0) & near_lit & valid
-    shadow_side = (cv2.erode(shadow, kernel) > 0) & near_shadow & valid
+    from_shadow = cv2.distanceTransform(lit, cv2.DIST_L2, 3)
+    from_light = cv2.distanceTransform(shadow, cv2.DIST_L2, 3)
+    lit_side = (from_shadow > 16) & (from_shadow <= 64) & valid
+    shadow_side = (from_light > 16) & (from_light <= 64) & valid
     if lit_side.sum() < 100 or shadow_side.sum() < 100:
         return float("inf")
     return fine_texture_contrast(image, lit_side, shadow_side)
