@@ -157,3 +157,27 @@ def test_a_faint_texture_is_corrected_with_the_band_matte_and_says_how_well(tmp_
     assert document["seam"]["visibility"] < 3.0
     width = scene.description["width_px"][1]
     assert boundary_error_ratio(scene.matte, scene.lit, corrected, width) <= 1.3
+
+
+@pytest.mark.slow
+def test_a_forced_outline_fit_on_a_faint_texture_is_cautioned(tmp_path, capsys):
+    from mitk_ops.simulate_shadow import zoo_shadow_scene
+
+    scene = zoo_shadow_scene(16)  # 1/f^2 rock (tuning zoo): the outline fit's seam shows
+    path = tmp_path / "faint.tif"
+    write_tiff(path, scene.observed)
+    out = tmp_path / "out"
+    assert main(["shadow", str(path), "--matte", "outline", "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "(outline matte)" in captured.out
+    assert captured.err.startswith(f"CAUTION: {path}: the corrected shadow boundary still shows")
+    document = json.loads((out / "shadow.json").read_text())
+    assert document["parameters"]["matte_method"] == "outline"
+    assert document["seam"]["visibility"] > 10
+
+
+def test_an_unknown_matte_is_refused_by_the_parser(shadowed_tiff, tmp_path):
+    path, _ = shadowed_tiff
+    with pytest.raises(SystemExit) as exit_info:
+        main(["shadow", str(path), "--matte", "closed-form", "--out", str(tmp_path / "o")])
+    assert exit_info.value.code == 2

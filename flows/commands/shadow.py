@@ -24,7 +24,7 @@ from mitk_ops import __version__
 from mitk_ops.errors import BadInputError
 from mitk_ops.files import atomic_write_bytes, sha256_file
 from mitk_ops.imageio import read_image, write_png, write_tiff
-from mitk_ops.shadow import remove_shadow
+from mitk_ops.shadow import REMOVAL_MATTE_METHODS, remove_shadow
 
 OUTPUTS = ("shadow_mask.png", "shadow_matte.tif", "corrected.tif", "shadow.json")
 
@@ -53,6 +53,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=4,
         help="outer rows/columns not used as evidence (MI edge columns; default 4)",
     )
+    parser.add_argument(
+        "--matte",
+        choices=REMOVAL_MATTE_METHODS,
+        default="auto",
+        help="auto (default): the band matte on faint textures or where the fitted outline's "
+        "corrected boundary shows, else the polygonal outline fit; outline or band: that one",
+    )
     parser.set_defaults(func=run)
 
 
@@ -64,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
     if args.smoothness < 0:
         raise BadInputError(f"--smoothness must be >= 0, got {args.smoothness}")
     image = read_image(args.image)
-    result = remove_shadow(image, smoothness=args.smoothness, border_px=args.border_px)
+    result = remove_shadow(image, smoothness=args.smoothness, border_px=args.border_px,
+                           matte_method=args.matte)
     document = {
         "input": {"path": str(args.image), "sha256": sha256_file(args.image)},
         "mitk_version": __version__,
