@@ -51,10 +51,9 @@ class ShadowResult:
     caution: str | None = None
 
 
-# matte methods of `remove_shadow`: "auto" is the outline fit, or the band matte where the
-# outline fit's corrected boundary shows (`SEAM_VISIBLE`)
+# matte methods of `remove_shadow`: "auto" is the band matte on a faint texture, else the
+# outline fit, or the band matte where the outline fit's corrected boundary shows
 REMOVAL_MATTE_METHODS = ("auto", "outline", "band")
-
 
 
 # the fitted matte's shadow overlaps the cut it was fitted from by at least this much (IoU);
