@@ -558,8 +558,7 @@ def _color_transfer(seen: np.ndarray, own: np.ndarray, corners: np.ndarray
         gain = float(np.std(corners[keep])) / spread
         offset = float(np.mean(corners[keep]) - gain * np.mean(own[keep]))
         residual = seen - (gain * own + offset)
-        mad = 1.4826 * float(np.median(np.abs(residual - np.median(residual))))
-        keep = np.abs(residual) <= 4.0 * max(mad, 1e-12)
+        keep = np.abs(residual) <= 4.0 * _robust_sigma(residual)
     return gain, offset
 
 
