@@ -53,13 +53,13 @@ def _profile_residual(
     centre_px: float,
     half_width_px: float,
     bin_px: float,
+    n_bins: int,
 ) -> float:
     """Mean squared residual (DN^2) of profiles across a curve, each profile (the image
     averaged in bins of signed distance about ``distance == centre_px``, along one stretch of
     the edge) less its own straight-line fit; NaN when no stretch has a usable profile."""
     selected = valid & (np.abs(distance - centre_px) < half_width_px)
     ys, xs = np.nonzero(selected)
-    n_bins = int(round(2 * half_width_px / bin_px))
     bins = np.clip(((distance[ys, xs] - centre_px + half_width_px) / bin_px).astype(np.int64),
                    0, n_bins - 1)
     key = segment[ys, xs].astype(np.int64) * n_bins + bins
@@ -137,13 +137,14 @@ def seam_visibility(
     >>> bool(seam_visibility(seamed, mask) > 3)
     True
     """
-    n_bins = 2 * half_width_px / bin_px
-    if n_bins < 3 or abs(n_bins - round(n_bins)) > 1e-9:
+    bins_across = 2 * half_width_px / bin_px
+    if bins_across < 3 or abs(bins_across - round(bins_across)) > 1e-9:
         raise ValueError(
             f"2 * half_width_px / bin_px must be a whole number of at least 3 bins, got "
-            f"{n_bins:g}"
+            f"{bins_across:g}"
         )
-    corrected = np.asarray(corrected, np.float64)
+    n_bins = int(round(bins_across))
+    corrected = np.asarray(corrected)  # its sampled pixels are taken to float64
     mask = np.asarray(mask, bool)
     valid = np.ones(mask.shape, bool) if valid is None else np.asarray(valid, bool)
     if mask.all() or not mask.any():
@@ -151,9 +152,10 @@ def seam_visibility(
     distance = signed_distance(mask, precise=False)
     segment, n_segments = _edge_segments(mask, block_px)
     args = (distance, segment, n_segments, valid)
-    seam = _profile_residual(corrected, *args, 0.0, half_width_px, bin_px)
+    profile = (half_width_px, bin_px, n_bins)
+    seam = _profile_residual(corrected, *args, 0.0, *profile)
     controls = [
-        _profile_residual(corrected, *args, side * 3 * half_width_px, half_width_px, bin_px)
+        _profile_residual(corrected, *args, side * 3 * half_width_px, *profile)
         for side in (1, -1)
     ]
     controls = [c for c in controls if np.isfinite(c) and c > 0]
