@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from mitk_ops.defocus import blur_stack, equalise_defocus, refine_relative_blur
 from mitk_ops.errors import BadInputError
 from mitk_ops.parallel import map_in_threads
 from mitk_ops.pyramid import gaussian_pyramid, homography_grid, homography_to_level, outside_image
@@ -29,7 +30,7 @@ from mitk_ops.pyramid import gaussian_pyramid, homography_grid, homography_to_le
 # costs at dx, dy in {-1, 0, 1}; rows of the pseudo-inverse applied to the 9 costs.
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "parallax-1.2"
+ALGORITHM_VERSION = "parallax-1.3"
 
 _SHIFTS = [(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
 _DESIGN = np.array([[1, dx, dy, dx * dx, dy * dy, dx * dy] for dx, dy in _SHIFTS], np.float64)
@@ -365,6 +366,7 @@ def estimate_parallax(
     weights_ref: np.ndarray | None = None,
     local_gain_sigma_px: float = 16.0,
     smoothing_order: int = 2,
+    defocus_equalisation: bool = True,
 ) -> ParallaxResult:
     """Dense correspondence map of `image` to `reference`, starting from a homography.
 
@@ -402,6 +404,12 @@ def estimate_parallax(
     local_gain_sigma_px : float
         Scale of the local exposure correction (`_local_gain`; 0 = none): vignetting that
         moves with the arm leaves an intensity gradient that would shift the windows.
+    defocus_equalisation : bool
+        On the finest level, compare the pair with the sharper side blurred to the other's
+        defocus (`mitk_ops.defocus`), its relative blur estimated from the pair and refined
+        at every iteration: between differently defocused images the window correlation is
+        biased at strong edges (tuning zoo at full resolution, 11-15 mm of relief: worst
+        image's map error 0.034-0.071 px -> 0.019-0.028 px).
 
     Returns
     -------
@@ -435,6 +443,8 @@ def estimate_parallax(
     # every level pixel, except on the finest level where every `fine_stride`-th one suffices
     # (p is smoothed over `smoothing_px` anyway) while the correlation still uses every pixel.
     field = np.zeros((1, 1, 2), np.float32)
+    reference_blurs: list[np.ndarray] | None = None
+    relative_blur = np.zeros((1, 1), np.float32)
     confidence_field = np.ones((1, 1), np.float32)
     iterations: list[int] = []
     update = np.inf
@@ -482,7 +492,25 @@ def estimate_parallax(
                         ref_l, warped, valid, max(2.0, local_gain_sigma_px / 2**level)
                     )
                 warped *= exposure
-            shift, curvature = correlate_3x3(ref_l, warped, valid, window, stride=stride)
+            compared_ref, compared_img = ref_l, warped
+            if defocus_equalisation and level == 0:
+                warped_blurs = blur_stack(warped)
+                if reference_blurs is None:  # the reference does not move: blurred once
+                    reference_blurs = blur_stack(ref_l)
+                    relative_blur = refine_relative_blur(
+                        ref_l, warped, valid, np.zeros(ref_l.shape, np.float32)
+                    )
+                compared_ref, compared_img = equalise_defocus(
+                    reference_blurs, warped_blurs, relative_blur
+                )
+                # refined on the pair as compared, for the next iteration (the estimate hardly
+                # depends on the hundredths of a pixel the map moves by)
+                relative_blur = refine_relative_blur(
+                    compared_ref, compared_img, valid, relative_blur
+                )
+            shift, curvature = correlate_3x3(
+                compared_ref, compared_img, valid, window, stride=stride
+            )
             confidence_field = _normalise_confidence(curvature)
             if w_pyr is not None:
                 confidence_field *= w_pyr[level][::stride, ::stride]
