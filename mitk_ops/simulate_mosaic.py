@@ -27,6 +27,8 @@ MESH_FOOTPRINT_MM = (15.0, 31.0)
 LAYOUTS = ("2x2", "loop")
 GRAIN_MM = 0.4  # correlation length of the grain-scale relief
 ALBEDO_SEED = 7  # the albedo draws from (seed, ALBEDO_SEED): the geometry stays as it was
+TEXTURE_SEED = 8  # the texture images' noise draws from (seed, TEXTURE_SEED): colours unchanged
+TEXTURE_MARGIN_PX = 8  # texture pixels beyond the mesh footprint on each side
 
 
 @dataclass
@@ -48,6 +50,13 @@ class SimulatedMosaic:
     colors : list of (N,) float64
         Each mesh's per-vertex albedo (0..1): the rock's albedo (fixed to the surface, on the
         grid of `height`) at the vertex's true surface point, with the image's noise.
+    textures : list of (image (H, W) float32, uv (N, 2) float64)
+        Each mesh's texture as a stereo product carries it: the image of its (left) camera,
+        cropped to the mesh, the rock's albedo seen through the camera's projection at about
+        30 µm per pixel with the image's noise, and each vertex's texture coordinates (glTF's:
+        ``u`` along the columns, ``v`` up from the bottom row, both 0..1), the projection of
+        its true surface point (depth noise along the ray does not move it). Empty when not
+        simulated (``textures=False``).
     origin_mm : (float, float)
     texel_mm : float
     base_distance_mm : float
@@ -63,6 +72,7 @@ class SimulatedMosaic:
     texel_mm: float
     base_distance_mm: float
     colors: list = field(default_factory=list)
+    textures: list = field(default_factory=list)
     parameters: dict = field(default_factory=dict)
 
     def surface_points(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
@@ -78,6 +88,74 @@ def _surface(height, origin_mm, texel_mm, base_mm, x_mm, y_mm) -> np.ndarray:
     z = np.concatenate([sample_field(height, u[k:k + 30000, None], v[k:k + 30000, None]).ravel()
                         for k in range(0, len(u), 30000)]).astype(np.float64)
     return np.column_stack([np.ravel(x_mm), np.ravel(y_mm), base_mm - z])
+
+
+def render_texture(
+    albedo: np.ndarray, height: np.ndarray, origin_mm: tuple[float, float], texel_mm: float,
+    base_mm: float,
+    camera_mm: np.ndarray, footprint_lo_mm: np.ndarray, footprint_hi_mm: np.ndarray,
+    rng: np.random.Generator, noise: float, iterations: int = 12,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The image a camera at `camera_mm` (looking along +Z, the MI's focal length and pixel)
+    takes of the rock, cropped to a footprint, and the pinhole projection it was taken with.
+
+    Each pixel's ray is intersected with the height field (fixed-point iteration on the ray's
+    depth: the slopes are small against the inverse of the ray angles) and takes the albedo
+    there (bilinear on the albedo grid) plus Gaussian noise of standard deviation `noise`.
+
+    Parameters
+    ----------
+    albedo, height : (H, W) float32
+        The rock's albedo and relief (mm) on one grid.
+    origin_mm : (float, float)
+        Site ``(x, y)`` of the grids' first texel, mm.
+    texel_mm : float
+        The grids' texel, mm.
+    base_mm : float
+        Depth (mm) of the relief's zero.
+    camera_mm : (3,) float array
+        The camera centre (site frame, mm; at ``Z = 0``).
+    footprint_lo_mm, footprint_hi_mm : (2,) float arrays
+        Corners of the site region the crop must cover, mm.
+    rng : numpy.random.Generator
+        For the noise.
+    noise : float
+        Standard deviation of each pixel's noise, albedo units.
+    iterations : int
+        Fixed-point iterations of the ray-surface intersection.
+
+    Returns
+    -------
+    image : (H, W) float32
+        Albedo, 0..1.
+    projection : (3,) float64
+        ``(focal_px, x0_px, y0_px)``: a point ``(X, Y, Z)`` (mm, site frame) is at pixel
+        ``x = x0 + focal (X - cx) / Z``, ``y = y0 + focal (Y - cy) / Z`` (pixel centres at
+        integers), ``(cx, cy)`` the camera's site position.
+    """
+    focal = 0.5 * (MICamera().fx + MICamera().fy)
+    depth = base_mm - float(height.mean())
+    # the crop: the footprint's corners at the rock's nearest and farthest depths, plus a
+    # margin
+    corners = np.array([focal * (corner - camera_mm[:2]) / z_mm
+                        for corner in (footprint_lo_mm, footprint_hi_mm)
+                        for z_mm in (base_mm - float(height.max()), base_mm)])
+    corner_lo, corner_hi = corners.min(axis=0), corners.max(axis=0)
+    x0, y0 = -np.floor(corner_lo) + TEXTURE_MARGIN_PX
+    cols = int(np.ceil(corner_hi[0] - corner_lo[0])) + 2 * TEXTURE_MARGIN_PX + 1
+    rows = int(np.ceil(corner_hi[1] - corner_lo[1])) + 2 * TEXTURE_MARGIN_PX + 1
+    ys, xs = np.mgrid[0:rows, 0:cols].astype(np.float64)
+    slope_x, slope_y = (xs - x0) / focal, (ys - y0) / focal  # ray direction per unit depth
+    z = np.full(xs.shape, depth)
+    for _ in range(iterations):
+        u = ((camera_mm[0] + slope_x * z - origin_mm[0]) / texel_mm).astype(np.float32)
+        v = ((camera_mm[1] + slope_y * z - origin_mm[1]) / texel_mm).astype(np.float32)
+        z = base_mm - sample_field(height, u, v).astype(np.float64)
+    u = ((camera_mm[0] + slope_x * z - origin_mm[0]) / texel_mm).astype(np.float32)
+    v = ((camera_mm[1] + slope_y * z - origin_mm[1]) / texel_mm).astype(np.float32)
+    image = sample_field(albedo, u, v).astype(np.float64)
+    image = image + noise * rng.standard_normal(image.shape)
+    return np.clip(image, 0.0, 1.0).astype(np.float32), np.array([focal, x0, y0])
 
 
 def layout_centres(layout: str, overlap: float) -> np.ndarray:
@@ -130,6 +208,7 @@ def simulate_mesh_mosaic(
     relief_mm: float | None = None,
     grain_relief_mm: float = 0.0,
     albedo_noise: float = 0.01,
+    textures: bool = True,
 ) -> SimulatedMosaic:
     """Simulate a mosaic of MI stereo meshes of one rock, with the truth.
 
@@ -156,7 +235,11 @@ def simulate_mesh_mosaic(
         pits) added to the cobble-scale relief of `make_height_field`; 0 for a smooth rock.
         The grains are what fixes a narrow overlap along itself.
     albedo_noise : float
-        Standard deviation of the per-vertex albedo noise (image noise), albedo units.
+        Standard deviation of the per-vertex albedo noise (image noise), albedo units; the
+        texture images' per-pixel noise too.
+    textures : bool
+        Also render each mesh's texture image and vertex UVs (`render_texture`;
+        ``SimulatedMosaic.textures``).
 
     Returns
     -------
@@ -190,7 +273,8 @@ def simulate_mesh_mosaic(
     cols = int(round(MESH_FOOTPRINT_MM[0] / spacing_mm)) + 1
     rows = int(round(MESH_FOOTPRINT_MM[1] / spacing_mm)) + 1
 
-    meshes, clean, truths, colors = [], [], [], []
+    texture_rng = np.random.default_rng([seed, TEXTURE_SEED])
+    meshes, clean, truths, colors, mesh_textures = [], [], [], [], []
     for centre in centres:
         xs = np.linspace(centre[0] - half[0], centre[0] + half[0], cols)
         ys = np.linspace(centre[1] - half[1], centre[1] + half[1], rows)
@@ -213,6 +297,17 @@ def simulate_mesh_mosaic(
                                for k in range(0, len(u), 30000)]).astype(np.float64)
         seen = seen + albedo_noise * albedo_rng.standard_normal(len(seen))
         colors.append(np.clip(seen, 0.0, 1.0))
+        if textures:
+            camera_mm = np.array([centre[0], centre[1], 0.0])
+            image, (focal, x0, y0) = render_texture(
+                albedo, height, tuple(lo), texel_mm, base_mm, camera_mm, centre - half,
+                centre + half, texture_rng, albedo_noise)
+            true_mm = points / MM
+            x = x0 + focal * (true_mm[:, 0] - camera_mm[0]) / true_mm[:, 2]
+            y = y0 + focal * (true_mm[:, 1] - camera_mm[1]) / true_mm[:, 2]
+            rows_px, cols_px = image.shape
+            uv = np.column_stack([(x + 0.5) / cols_px, 1.0 - (y + 0.5) / rows_px])
+            mesh_textures.append((image, uv))
     neighbours = [
         (i, j) for i in range(len(centres)) for j in range(i + 1, len(centres))
         if np.all(np.abs(centres[i] - centres[j]) < (1.0 - 0.1) * np.array(MESH_FOOTPRINT_MM))
@@ -221,11 +316,12 @@ def simulate_mesh_mosaic(
                       vertices_per_mesh=vertices_per_mesh, noise_um=noise_um,
                       arm_error_mm=arm_error_mm, arm_rotation_error_deg=arm_rotation_error_deg,
                       scale_error=scale_error, relief_mm=relief_mm,
-                      grain_relief_mm=grain_relief_mm, albedo_noise=albedo_noise)
+                      grain_relief_mm=grain_relief_mm, albedo_noise=albedo_noise,
+                      textures=textures)
     return SimulatedMosaic(meshes=meshes, clean_vertices=clean, true_transforms=truths,
                            neighbours=neighbours, height=height, origin_mm=tuple(lo),
                            texel_mm=texel_mm, base_distance_mm=base_mm, colors=colors,
-                           parameters=parameters)
+                           textures=mesh_textures, parameters=parameters)
 
 
 def terrain_mesh(
