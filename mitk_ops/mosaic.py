@@ -66,6 +66,8 @@ MAX_CONDITION = 1e4  # scaled point-to-plane Hessian: beyond this the overlap is
 MIN_CORRESPONDENCES = 300
 MAX_NORMAL_ANGLE_DEG = 30.0
 COLOR_SMOOTHING = 0.7  # standard deviation of the vertex colours' smoothing, vertex spacings
+# Standard deviation of the Gaussian blur of a texture image before it is sampled, its pixels
+TEXTURE_BLUR_PX = 1.0
 PHOTOMETRIC_ITERATIONS = 20
 MIN_COLOR_CORRELATION = 0.5
 
@@ -80,6 +82,129 @@ def apply_transform(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
     [[1.0, 0.0, 0.0]]
     """
     return points @ transform[:3, :3].T + transform[:3, 3]
+
+
+@dataclass
+class MeshTexture:
+    """A mesh's texture image prepared for the photometric term: blurred, with its gradient.
+
+    Attributes
+    ----------
+    image : (H, W) float64
+        Grey levels blurred by `blur_px` (Gaussian standard deviation, pixels).
+    gradient : (2, H, W) float64
+        ``d image / dx`` and ``d image / dy`` (columns, rows), per pixel.
+    vertex_xy : (N, 2) float64
+        Each vertex's pixel position ``(x, y)`` (column, row; pixel centres at integers).
+    vertex_values : (N,) float64
+        The blurred image at the vertices.
+    face_jacobians : (M, 3, 2) float64
+        Per face, the map from the image gradient (per pixel) to the gradient in the face's
+        plane (per m): the inverse of the face's 3-D to pixel map.
+    blur_px : float
+        The blur, pixels.
+    pixel_m : float
+        A pixel's size on the surface: the median edge in m over the median edge in pixels.
+    """
+
+    image: np.ndarray
+    gradient: np.ndarray
+    vertex_xy: np.ndarray
+    vertex_values: np.ndarray
+    face_jacobians: np.ndarray
+    blur_px: float
+    pixel_m: float
+
+    @property
+    def blur_m(self) -> float:
+        """The blur on the surface, m."""
+        return self.blur_px * self.pixel_m
+
+    def sample(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bilinear samples of the blurred image ``(N,)`` and its gradient ``(N, 2)`` (per
+        pixel) at pixel positions ``(N, 2)``."""
+        from scipy.ndimage import map_coordinates
+
+        where = [xy[:, 1], xy[:, 0]]
+        values = map_coordinates(self.image, where, order=1, mode="nearest")
+        gradient = np.column_stack([map_coordinates(g, where, order=1, mode="nearest")
+                                    for g in self.gradient])
+        return values, gradient
+
+
+def _texture_pixels(image: np.ndarray, uv: np.ndarray, n_vertices: int
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """A texture's grey levels ``(H, W)`` float64 (RGB: the channels' mean) and the vertices'
+    pixel positions ``(N, 2)`` ``(x, y)`` from glTF texture coordinates."""
+    pixels = np.asarray(image, np.float64)
+    if pixels.ndim == 3:
+        pixels = pixels[:, :, :3].mean(axis=2)
+    if pixels.ndim != 2 or min(pixels.shape) < 2:
+        raise BadInputError(f"a texture image must be (H, W) or (H, W, 3), not {pixels.shape}")
+    uv = np.asarray(uv, np.float64)
+    if uv.shape != (n_vertices, 2):
+        raise BadInputError(f"{uv.shape} texture coordinates for {n_vertices} vertices")
+    rows, cols = pixels.shape
+    return pixels, np.column_stack([uv[:, 0] * cols - 0.5, (1.0 - uv[:, 1]) * rows - 0.5])
+
+
+def prepare_texture(
+    points: np.ndarray, faces: np.ndarray, image: np.ndarray, uv: np.ndarray,
+    blur_px: float = TEXTURE_BLUR_PX,
+) -> MeshTexture:
+    """A mesh's texture image for the photometric term (see `MeshTexture`).
+
+    Parameters
+    ----------
+    points : (N, 3) float array
+        The mesh's vertices, m.
+    faces : (M, 3) int array
+    image : (H, W) or (H, W, 3) array
+        The texture (any scale: RGB is taken as its grey level, the mean of the channels).
+    uv : (N, 2) float array
+        Each vertex's texture coordinates, glTF's convention (as trimesh reads them): ``u``
+        0..1 left to right along the columns, ``v`` 0..1 from the bottom row up.
+    blur_px : float
+        Gaussian blur (standard deviation, pixels) before sampling: the two meshes' images
+        sample the albedo on pixel grids of their own, and a bilinear sample of an image
+        blurred by about a pixel no longer depends on where its grid falls.
+
+    Returns
+    -------
+    MeshTexture
+
+    Examples
+    --------
+    >>> from mitk_ops.mesh import grid_triangles
+    >>> gy, gx = np.mgrid[0:10, 0:10] * 1e-4
+    >>> v, f, _ = grid_triangles(np.dstack([gx, gy, np.full_like(gx, 0.07)]))
+    >>> image = np.tile(np.arange(50.0), (50, 1))  # a ramp along the columns, 1 per pixel
+    >>> uv = np.column_stack([(v[:, 0] / 1e-4 * 5 + 0.5) / 50, 1 - (v[:, 1] / 1e-4 * 5 + 0.5) / 50])
+    >>> texture = prepare_texture(v, f, image, uv, blur_px=0)
+    >>> texture.face_jacobians[0] @ [1.0, 0.0]  # 5 pixels per 0.1 mm: 5e4 per m along x
+    array([50000.,     0.,     0.])
+    """
+    from scipy.ndimage import gaussian_filter
+
+    pixels, xy = _texture_pixels(image, uv, len(points))
+    if blur_px > 0:
+        pixels = gaussian_filter(pixels, blur_px, mode="nearest")
+    gradient = np.stack(np.gradient(pixels)[::-1])  # (d/dx, d/dy)
+    # per face: p = P0 + E (a, b), xy = X0 + M (a, b); so on the face's plane
+    # grad_p = E (E^T E)^-1 M^T grad_xy
+    edges = points[faces[:, 1:]] - points[faces[:, :1]]  # (M, 2, 3): E^T
+    pixel_edges = xy[faces[:, 1:]] - xy[faces[:, :1]]  # (M, 2, 2): M^T
+    gram = np.einsum("mai,mbi->mab", edges, edges)
+    gram += 1e-30 * np.eye(2)  # degenerate faces: a zero gradient, not a failure
+    jacobians = np.einsum("mai,mab,mbc->mic", edges, np.linalg.inv(gram), pixel_edges)
+    edge_m = np.linalg.norm(edges[:, 0], axis=1)
+    edge_px = np.linalg.norm(pixel_edges[:, 0], axis=1)
+    pixel_m = float(np.median(edge_m) / max(np.median(edge_px), 1e-12))
+    texture = MeshTexture(image=pixels, gradient=gradient, vertex_xy=xy,
+                          vertex_values=np.zeros(len(points)), face_jacobians=jacobians,
+                          blur_px=float(blur_px), pixel_m=pixel_m)
+    texture.vertex_values = texture.sample(xy)[0]
+    return texture
 
 
 @dataclass
@@ -103,6 +228,9 @@ class MeshCloud:
         None for an untextured mesh.
     color_gradients : (N, 3) float64 or None
         Gradient of `colors` in each vertex's tangent plane, per m.
+    texture : MeshTexture or None
+        The mesh's texture image (`prepare_texture`): a pair of textured meshes samples it
+        at the closest point instead of interpolating `colors`.
     """
 
     points: np.ndarray
@@ -115,6 +243,7 @@ class MeshCloud:
     face_border: np.ndarray
     colors: np.ndarray | None = None
     color_gradients: np.ndarray | None = None
+    texture: MeshTexture | None = None
     _tree: object = None
     _scene: object = None
 
@@ -141,6 +270,13 @@ class MeshCloud:
         if corner.ndim == 3:
             return w0[:, None] * corner[:, 0] + uv[:, :1] * corner[:, 1] + uv[:, 1:] * corner[:, 2]
         return w0 * corner[:, 0] + uv[:, 0] * corner[:, 1] + uv[:, 1] * corner[:, 2]
+
+    def texture_at(self, face: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The blurred texture ``(N,)`` at barycentric `uv` in triangles `face` and its
+        gradient ``(N, 3)`` (per m) in each face's plane."""
+        xy = self.interpolate(self.texture.vertex_xy, face, uv)
+        values, gradient_xy = self.texture.sample(xy)
+        return values, np.einsum("nic,nc->ni", self.texture.face_jacobians[face], gradient_xy)
 
     def closest_points(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Closest points ``(N, 3)`` on the triangles, their face indices ``(N,)`` and the
@@ -256,7 +392,8 @@ def color_gradients(points: np.ndarray, normals: np.ndarray, colors: np.ndarray,
 
 def prepare_mesh(
     vertices: np.ndarray, faces: np.ndarray, *, colors: np.ndarray | None = None,
-    border_band: float = 1.5, seed: int = 0, normal_passes: int = 3,
+    texture: tuple[np.ndarray, np.ndarray] | None = None, border_band: float = 1.5,
+    seed: int = 0, normal_passes: int = 3,
 ) -> MeshCloud:
     """Normals, border band and noise estimate of a mesh (see `MeshCloud`).
 
@@ -268,6 +405,12 @@ def prepare_mesh(
     colors : (N,) float array, optional
         Per-vertex albedo (the image the mesh is textured with, at each vertex): photometric
         refinement of the pairs that both have colours.
+    texture : (image, uv), optional
+        The mesh's texture image ``(H, W)`` or ``(H, W, 3)`` and its vertices' texture
+        coordinates ``(N, 2)`` (glTF's convention; `prepare_texture`): pairs of textured
+        meshes sample the image itself in the photometric term. Without `colors`, the
+        vertex colours (for pairs with an untextured mesh, and the colours' agreement check)
+        are taken from it as `mitk_ops.mesh.vertex_grey_levels` does.
     border_band : float
         Width of the border band in median edge lengths.
     normal_passes : int
@@ -313,6 +456,16 @@ def prepare_mesh(
         mesh.border = np.isfinite(distance)
         mesh.face_border = mesh.border[faces].any(axis=1)
     mesh.noise_m = _noise_estimate(points, mesh.tree, np.random.default_rng(seed))
+    if texture is not None:
+        mesh.texture = prepare_texture(points, faces, *texture)
+        if colors is None:
+            from scipy.ndimage import gaussian_filter, map_coordinates
+
+            # the image blurred by half an edge, at the vertices (`vertex_grey_levels`)
+            pixels, xy = _texture_pixels(*texture, len(points))
+            pixels = gaussian_filter(pixels, 0.5 * spacing / mesh.texture.pixel_m,
+                                     mode="nearest")
+            colors = map_coordinates(pixels, [xy[:, 1], xy[:, 0]], order=1, mode="nearest")
     if colors is not None:
         colors = np.asarray(colors, np.float64)
         if len(colors) != len(points):
@@ -516,11 +669,13 @@ def _icp(source, target, start, *, subset, similarity, noise):
     return transform, state, threshold
 
 
-def _color_matches(source, subset, target, transform, threshold, query=None):
+def _color_matches(source, subset, target, transform, threshold, query=None, textured=False):
     """Forward matches off both borders: moved source points, the target's colour at the
     closest point, the source's own colour, the target's tangent colour gradient there and
-    the colours of the closest face's corners ``(N, 3)``. `query`: the `_forward_query` of
-    `subset`, if made already."""
+    the colours the target's moments are taken from (`_color_transfer`): its closest face's
+    corners ``(N, 3)``, or with `textured` (both meshes have a texture image: the target's
+    is sampled at the closest point, the source's at its vertices) the samples themselves
+    ``(N, 1)``. `query`: the `_forward_query` of `subset`, if made already."""
     inner = ~source.border[subset]
     subset = subset[inner]
     if query is None:
@@ -531,10 +686,16 @@ def _color_matches(source, subset, target, transform, threshold, query=None):
     moved, face, uv, subset = moved[ok], face[ok], uv[ok], subset[ok]
     normals = target.interpolate(target.normals, face, uv)
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-30)
-    gradient = target.interpolate(target.color_gradients, face, uv)
+    if textured:
+        # both are point samples of the same blurred albedo: alike in spread
+        seen, gradient = target.texture_at(face, uv)
+        own, corners = source.texture.vertex_values[subset], seen[:, None]
+    else:
+        gradient = target.interpolate(target.color_gradients, face, uv)
+        seen = target.interpolate(target.colors, face, uv)
+        own, corners = source.colors[subset], target.colors[target.faces[face]]
     gradient -= np.einsum("ij,ij->i", gradient, normals)[:, None] * normals
-    seen = target.interpolate(target.colors, face, uv)
-    return moved, seen, source.colors[subset], gradient, target.colors[target.faces[face]]
+    return moved, seen, own, gradient, corners
 
 
 def _color_transfer(seen: np.ndarray, own: np.ndarray, corners: np.ndarray
@@ -594,22 +755,36 @@ def _photometric_stage(source, subset, target, transform, threshold, similarity,
     stretch. Each term is weighted by its inverse variance: the geometric by the pair's noise,
     the photometric by its residuals' robust spread, divided by the number of vertices a
     colour average spans (their residuals are not independent).
+
+    When both meshes have a texture image (`MeshTexture`), the target's colour and its
+    gradient come from its image at the closest point (the face's texture coordinates
+    interpolated there; the gradient taken into the face's plane) and the source's from its
+    image at each vertex: both point samples of the same albedo blurred alike, finer than the
+    vertex grid, and not averages over each mesh's own vertices (which alias differently).
     """
     sigma_g = max(noise, 1e-9)
     share = 0.5 if reverse is not None and len(reverse) else 1.0  # as in `_summarise`
-    _, seen, own, _, corners = _color_matches(source, subset, target, transform, threshold)
+    textured = source.texture is not None and target.texture is not None
+    _, seen, own, _, corners = _color_matches(source, subset, target, transform, threshold,
+                                              textured=textured)
     if len(seen) < MIN_CORRESPONDENCES:
         return transform, _icp_stage(source, subset, target, transform, threshold, similarity,
                                      iterations=1, reverse=reverse)[1]
     gain, offset = _color_transfer(seen, own, corners)
     sigma_c = _robust_sigma(seen - (gain * own + offset))
-    span = 2.0 * np.pi * COLOR_SMOOTHING ** 2
+    if textured:
+        # vertices within a blur's reach of each other share its noise
+        blur_m = max(source.texture.blur_m, target.texture.blur_m)
+        span = max(1.0, 2.0 * np.pi * (blur_m / source.spacing_m) ** 2)
+    else:
+        span = 2.0 * np.pi * COLOR_SMOOTHING ** 2
     for _ in range(iterations):
         query = _forward_query(source, subset, target, transform)
         moved, closest, normals, _ = _matches(source, subset, target, reverse, transform,
                                               threshold, query)
         moved_c, seen, own, gradient, corners = _color_matches(source, subset, target,
-                                                               transform, threshold, query)
+                                                               transform, threshold, query,
+                                                               textured)
         if len(moved) < 12 or len(moved_c) < 12:
             break
         gain, offset = _color_transfer(seen, own, corners)
@@ -634,7 +809,7 @@ def _photometric_stage(source, subset, target, transform, threshold, similarity,
     # the information the colours add, at the result, with their spread re-estimated there:
     # weights per colour unit^2, as the geometric term's are per m^2 once divided by sigma^2
     moved_c, seen, own, gradient, corners = _color_matches(source, subset, target, transform,
-                                                           threshold)
+                                                           threshold, textured=textured)
     _, state = _icp_stage(source, subset, target, transform, threshold, similarity,
                           iterations=1, reverse=reverse)
     if state is None or len(moved_c) < MIN_CORRESPONDENCES:
@@ -1195,6 +1370,7 @@ def register_meshes(
     meshes: Sequence[tuple[np.ndarray, np.ndarray]],
     *,
     colors: Sequence[np.ndarray | None] | None = None,
+    textures: Sequence[tuple[np.ndarray, np.ndarray] | None] | None = None,
     initial: Sequence[np.ndarray] | None = None,
     fixed: int = 0,
     manual: dict[int, ManualTransform] | None = None,
@@ -1214,6 +1390,13 @@ def register_meshes(
         Each mesh's per-vertex albedo (None for an untextured one): pairs that both have
         colours are refined photometrically too, which fixes the pose along a smooth overlap
         that the geometry leaves free.
+    textures : sequence of (image, uv) or None, optional
+        Each mesh's texture image ``(H, W)`` or ``(H, W, 3)`` and its vertices' texture
+        coordinates ``(N, 2)`` (glTF's convention, as trimesh reads them), None for a mesh
+        without one (`prepare_texture`). A pair of textured meshes takes its photometric
+        term from the images (the target's sampled at each source vertex's closest point,
+        through the face's texture coordinates), which carry the albedo finer than the
+        vertex grid; a mesh with a texture and no `colors` gets its vertex colours from it.
     initial : sequence of (4, 4) float arrays, optional
         Start poses (mesh -> mosaic); identity (the arm poses already in the vertices) by
         default.
@@ -1257,7 +1440,11 @@ def register_meshes(
     colors = list(colors) if colors is not None else [None] * n
     if len(colors) != n:
         raise BadInputError(f"{len(colors)} colour arrays for {n} meshes")
-    clouds = [prepare_mesh(v, f, colors=colors[i], seed=i) for i, (v, f) in enumerate(meshes)]
+    textures = list(textures) if textures is not None else [None] * n
+    if len(textures) != n:
+        raise BadInputError(f"{len(textures)} textures for {n} meshes")
+    clouds = [prepare_mesh(v, f, colors=colors[i], texture=textures[i], seed=i)
+              for i, (v, f) in enumerate(meshes)]
     active = [i for i in range(n) if i not in overridden]
     candidates = [(s, t, rel) for s, t, rel in _candidate_pairs(clouds, poses, reach_m,
                                                                   min_overlap)

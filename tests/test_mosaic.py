@@ -90,6 +90,46 @@ def test_a_texture_stretch_of_its_own_does_not_move_the_pair():
     assert errors[1] < max(3 * results[1].uncertainty_m, 5 * UM)
 
 
+def test_simulated_texture_is_the_albedo_at_the_vertices():
+    from scipy.ndimage import map_coordinates
+
+    sim = simulate_mesh_mosaic(seed=11, vertices_per_mesh=8000)
+    for (image, uv), colors in zip(sim.textures, sim.colors, strict=True):
+        rows, cols = image.shape
+        x, y = uv[:, 0] * cols - 0.5, (1.0 - uv[:, 1]) * rows - 0.5
+        assert 0 < x.min() and x.max() < cols - 1 and 0 < y.min() and y.max() < rows - 1
+        seen = map_coordinates(image.astype(np.float64), [y, x], order=1)
+        # the same albedo at the same surface point, each with its own 1 % noise
+        assert np.std(seen - colors) < 0.02 < 0.1 < np.std(colors)
+
+
+def test_texture_images_fix_a_pair_better_than_vertex_colours():
+    sim = simulate_mesh_mosaic(seed=11, vertices_per_mesh=8000)
+    truth = np.linalg.inv(sim.true_transforms[0]) @ sim.true_transforms[1]
+    results = {}
+    for kind in ("colors", "textures", "stretched textures"):
+        source, target = (mosaic.prepare_mesh(
+            *sim.meshes[i], colors=sim.colors[i] if kind == "colors" else None,
+            texture=None if kind == "colors" else sim.textures[i]) for i in (1, 0))
+        if kind == "stretched textures":  # the source's image as another 8-bit stretch gives it
+            image, uv = sim.textures[1]
+            stretched = np.round(np.clip(255 * (0.6 * image + 0.3), 0, 255)).astype(np.uint8)
+            source = mosaic.prepare_mesh(*sim.meshes[1], texture=(stretched, uv))
+        results[kind] = mosaic.register_pair(source, target)
+    errors = {k: vertex_rms_error(r.transform, truth, sim.clean_vertices[1])
+              for k, r in results.items()}
+    textured = results["textures"]
+    assert not textured.flags and not results["stretched textures"].flags
+    assert errors["textures"] < errors["colors"]
+    assert textured.uncertainty_m < results["colors"].uncertainty_m
+    assert errors["textures"] < max(3 * textured.uncertainty_m, 2 * UM)
+    # target = gain * source + offset: the stretch undone, the pose where it was
+    assert results["stretched textures"].color_gain == pytest.approx(1 / (255 * 0.6), rel=0.03)
+    apart = vertex_rms_error(results["stretched textures"].transform, textured.transform,
+                             sim.clean_vertices[1])
+    assert apart < 0.2 * textured.uncertainty_m
+
+
 def test_a_pose_the_colours_contradict_is_flagged():
     sim = simulate_mesh_mosaic(seed=11, vertices_per_mesh=8000)
     shuffled = np.random.default_rng(0).permutation(sim.colors[1])
