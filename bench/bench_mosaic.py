@@ -4,12 +4,12 @@
 
 Mosaics: simulated 2 x 2 mosaics of MI meshes (25 % overlap, 8 um noise, 1 mm / 2 deg arm
 error; seed 1 was used while developing, 11 is a validation seed). For each it prints the
-median wall time of `register_meshes` on the four textured meshes (target: <= 20 s for ~100k
-vertices each on this 2-core machine), without their colours, and, timed in the same run, of
-the peer: Open3D point-to-plane ICP
+median wall time of `register_meshes` on the four meshes with their texture images (target:
+<= 20 s for ~100k vertices each on this 2-core machine), with per-vertex colours instead,
+without either, and, timed in the same run, of the peer: Open3D point-to-plane ICP
 from the arm poses (each mesh onto the union of those placed before it, 2 mm correspondence
-distance), with the ratio; and each mesh's vertex RMS error vs truth for both (target <= 3 um),
-with mitk's confidence flags.
+distance), with the ratio; and each mesh's vertex RMS error vs truth for each (target <= 3 um),
+with mitk's predicted error and confidence flags.
 
 Draping: a simulated terrain of about 200k vertices where the real MI CAHVOR model of
 tests/data/mer/ looks, four MI images from four arm positions (seeds 1-3). Prints the median
@@ -74,7 +74,8 @@ def bench_mosaic(seed, vertices, repeats):
 
     sim = simulate_mesh_mosaic(seed=seed, vertices_per_mesh=vertices)
     n_vertices = [len(v) for v, _ in sim.meshes]
-    t_mitk, result = timed(lambda: register_meshes(sim.meshes, colors=sim.colors), repeats)
+    t_mitk, result = timed(lambda: register_meshes(sim.meshes, textures=sim.textures), repeats)
+    t_colors, colored = timed(lambda: register_meshes(sim.meshes, colors=sim.colors), repeats)
     t_geometric, geometric = timed(lambda: register_meshes(sim.meshes), repeats)
     t_peer, peer = timed(lambda: open3d_icp_peer(sim.meshes), repeats)
 
@@ -84,18 +85,22 @@ def bench_mosaic(seed, vertices, repeats):
                 for i, t in enumerate(transforms)]
 
     mine = errors([p.transform for p in result.poses])
+    vertex_colors = errors([p.transform for p in colored.poses])
     shapes_only = errors([p.transform for p in geometric.poses])
     theirs = errors(peer)
     print(f"mosaic seed {seed}: 4 meshes of {min(n_vertices)}-{max(n_vertices)} vertices")
     print(f"  mitk register_meshes {t_mitk:.1f} s (median of {repeats}), Open3D point-to-plane "
-          f"ICP from the arm poses {t_peer:.1f} s: ratio {t_mitk / t_peer:.1f}x; without the "
-          f"colours {t_geometric:.1f} s")
+          f"ICP from the arm poses {t_peer:.1f} s: ratio {t_mitk / t_peer:.1f}x; with vertex "
+          f"colours instead of the textures {t_colors:.1f} s, by the geometry alone "
+          f"{t_geometric:.1f} s")
     for i, pose in enumerate(result.poses):
         print(f"  mesh {i}: mitk {mine[i]:7.2f} um (predicted {pose.uncertainty_m * 1e6:5.2f}, "
-              f"{'confident' if pose.reliable else 'FLAGGED'}; without the colours "
-              f"{shapes_only[i]:6.2f}), Open3D ICP {theirs[i]:9.1f} um")
-    print(f"  worst mitk {max(mine):.2f} um (target <= 3; without the colours "
-          f"{max(shapes_only):.2f}), worst Open3D ICP {max(theirs):.1f} um")
+              f"{'confident' if pose.reliable else 'FLAGGED'}; vertex colours "
+              f"{vertex_colors[i]:6.2f}, predicted {colored.poses[i].uncertainty_m * 1e6:5.2f}; "
+              f"geometry alone {shapes_only[i]:6.2f}), Open3D ICP {theirs[i]:9.1f} um")
+    print(f"  worst mitk {max(mine):.2f} um (target <= 3; vertex colours "
+          f"{max(vertex_colors):.2f}, geometry alone {max(shapes_only):.2f}), worst Open3D ICP "
+          f"{max(theirs):.1f} um")
 
 
 def first_view(samples):
