@@ -179,6 +179,17 @@ def test_2x2_mosaic_within_3um(mosaics_2x2):
     assert max(errors) <= 3 * UM, f"worst {max(errors) / UM:.1f} um"
 
 
+def test_2x2_mosaic_with_texture_images_within_3um():
+    # validation seed 13: the worst of 11-13 with vertex colours (2.8 um)
+    sim = simulate_mesh_mosaic(seed=13, layout="2x2", overlap=0.25,
+                               vertices_per_mesh=PRODUCT_VERTICES)
+    result = mosaic.register_meshes(sim.meshes, textures=sim.textures)
+    errors = assert_never_confidently_wrong(sim, result, 3 * UM)
+    assert max(errors) <= 3 * UM, f"worst {max(errors) / UM:.1f} um"
+    for pose, error in zip(result.poses[1:], errors[1:], strict=True):
+        assert error <= 3 * pose.uncertainty_m  # the prediction honest
+
+
 def _loop_closure(sim, result) -> float:
     """Error (m) of the closing pair's relative placement (last mesh vs first), vertex RMS."""
     last, first = len(sim.meshes) - 1, 0
