@@ -234,17 +234,15 @@ def test_full_resolution_stacks_merge_within_a_db_of_the_oracle(start):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="mosaic of 12.7 mm relief at full resolution: maps within spec (worst image's EPE "
-    "median 0.038 px) but their defocus-driven errors at the tesserae's edges cost 1.1 dB "
-    "(51.5 vs 52.6 dB), silently; nothing predicts a map's error yet (docs/registration.md)",
-)
-def test_a_full_resolution_high_relief_mosaic_is_within_spec_or_flagged():
+def test_a_full_resolution_high_relief_mosaic_is_within_spec():
+    # its maps' errors at the tesserae's edges (window correlation between differently
+    # defocused images, worst image's EPE median 0.038 px) cost it 1.1 dB against the oracle
+    # before the defocus equalisation (parallax-1.3): 51.5 vs 52.6 dB, silently
     scene = zoo_scenes("validation", 1, start=16)[0]
     assert scene.category == "mosaic" and scene.relief_mm > 12
     stack = simulate_zoo_stack(scene, binning=1)
     result = process_stack(
         stack.images, 0, shadow=False, camera_distances_mm=stack.camera_distances_mm
     )
-    assert flagged(result) or within_spec(scene, stack, result)
+    assert not flagged(result)
+    assert within_spec(scene, stack, result)
