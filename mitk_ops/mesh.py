@@ -130,10 +130,64 @@ def texture_coordinates(
 
     Pixel centre ``(x, y)`` maps to ``((x + 0.5) / W, 1 - (y + 0.5) / H)``.
     """
-    rows, cols = shape
-    pix = camera.project(vertices)
-    uv = np.column_stack([(pix[:, 0] + 0.5) / cols, 1.0 - (pix[:, 1] + 0.5) / rows])
+    uv = pixels_to_uv(camera.project(vertices), shape)
     return np.clip(np.nan_to_num(uv, nan=0.0), 0.0, 1.0)
+
+
+def pixels_to_uv(xy: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Texture coordinates of pixel positions in an image of `shape` (`uv_to_pixels` undone).
+
+    Parameters
+    ----------
+    xy : (N, 2) float array
+        Pixel positions ``(x, y)`` (column, row; integers at pixel centres, row 0 on top).
+    shape : tuple
+        The image's shape ``(H, W[, channels])``.
+
+    Returns
+    -------
+    (N, 2) float64
+        ``(u, v)``: ``u`` 0..1 from the left edge along the columns, ``v`` 0..1 from the
+        bottom edge up (glTF's convention as trimesh reads and writes it).
+
+    Examples
+    --------
+    >>> pixels_to_uv(np.array([[0.0, 0.0], [3.0, 1.0]]), (2, 4)).tolist()
+    [[0.125, 0.75], [0.875, 0.25]]
+    """
+    rows, cols = shape[:2]
+    xy = np.asarray(xy, np.float64)
+    return np.column_stack([(xy[:, 0] + 0.5) / cols, 1.0 - (xy[:, 1] + 0.5) / rows])
+
+
+def uv_to_pixels(uv: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Pixel positions of texture coordinates in an image of `shape`.
+
+    The one place mitk turns a mesh's UVs into image pixels: ``u`` runs along the columns
+    from the image's left edge, ``v`` up from its bottom edge (glTF's convention as trimesh
+    reads it), while image rows run down and integer positions are pixel centres
+    (docs/design.md).
+
+    Parameters
+    ----------
+    uv : (N, 2) float array
+        Texture coordinates, 0..1.
+    shape : tuple
+        The image's shape ``(H, W[, channels])``.
+
+    Returns
+    -------
+    (N, 2) float64
+        ``(x, y)`` = (column, row).
+
+    Examples
+    --------
+    >>> uv_to_pixels(np.array([[0.125, 0.75], [1.0, 0.0]]), (2, 4)).tolist()
+    [[0.0, 0.0], [3.5, 1.5]]
+    """
+    rows, cols = shape[:2]
+    uv = np.asarray(uv, np.float64)
+    return np.column_stack([uv[:, 0] * cols - 0.5, (1.0 - uv[:, 1]) * rows - 0.5])
 
 
 def merged_on_image_grid(
@@ -311,8 +365,9 @@ def export_files(mesh: GridMesh, stem: str = "mesh") -> dict[str, bytes]:
 def _vertex_colours(mesh: GridMesh) -> np.ndarray:
     """RGBA uint8 per vertex sampled from the texture at its UV."""
     rows, cols = mesh.texture.shape
-    x = np.clip(np.rint(mesh.uv[:, 0] * cols - 0.5), 0, cols - 1).astype(int)
-    y = np.clip(np.rint((1.0 - mesh.uv[:, 1]) * rows - 0.5), 0, rows - 1).astype(int)
+    xy = np.rint(uv_to_pixels(mesh.uv, mesh.texture.shape))
+    x = np.clip(xy[:, 0], 0, cols - 1).astype(int)
+    y = np.clip(xy[:, 1], 0, rows - 1).astype(int)
     grey = mesh.texture[y, x]
     return np.column_stack([grey, grey, grey, np.full_like(grey, 255)])
 
@@ -378,14 +433,63 @@ def read_mesh_file(path):
     return loaded
 
 
+def texture_image(mesh) -> tuple[np.ndarray, np.ndarray] | None:
+    """A mesh's texture image as grey levels and its vertices' texture coordinates.
+
+    The form `mitk_ops.mosaic.register_meshes` takes (``textures=``): the image as trimesh
+    reads it (row 0 on top), RGB made grey as the mean of its channels, on its own 8-bit
+    scale and stretch; the UVs as trimesh reads them (`uv_to_pixels` gives their pixels).
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        As read (`read_mesh_file`), e.g. a GLB's or OBJ's `TextureVisuals`.
+
+    Returns
+    -------
+    (image (H, W) float64, uv (N, 2) float64) or None
+        None for a mesh without a texture image and a UV per vertex (a PLY's vertex colours:
+        `vertex_grey_levels`), or whose image is one grey level.
+
+    Examples
+    --------
+    >>> import trimesh
+    >>> gy, gx = np.mgrid[0:20, 0:20] * 1e-4
+    >>> v, f, _ = grid_triangles(np.dstack([gx, gy, np.full_like(gx, 0.07)]))
+    >>> texture_image(trimesh.Trimesh(v, f, process=False)) is None
+    True
+    >>> grey = np.tile(np.arange(20, dtype=np.uint8), (10, 1))  # a ramp along the columns
+    >>> uv = pixels_to_uv(np.column_stack([v[:, 0] / 1e-4, v[:, 1] / 2e-4]), grey.shape)
+    >>> image, uv_read = texture_image(to_trimesh(GridMesh(vertices=v, faces=f, uv=uv,
+    ...                                                    texture=grey)))
+    >>> image.shape, float(image[3, 7]), np.allclose(uv_read, uv)
+    ((10, 20), 7.0, True)
+    """
+    visual = getattr(mesh, "visual", None)
+    if getattr(visual, "kind", None) != "texture" or getattr(visual, "uv", None) is None:
+        return None
+    material = visual.material
+    picture = getattr(material, "baseColorTexture", None)
+    if picture is None:
+        picture = getattr(material, "image", None)
+    uv = np.asarray(visual.uv, np.float64)
+    if picture is None or uv.shape != (len(mesh.vertices), 2):
+        return None
+    image = np.asarray(picture.convert("RGB"), np.float64).mean(axis=2)
+    if min(image.shape) < 2 or np.ptp(image) == 0:
+        return None
+    return image, uv
+
+
 def vertex_grey_levels(mesh, *, footprint: float = 0.5) -> np.ndarray | None:
     """Each vertex's grey level from a mesh's texture image (or its vertex colours).
 
-    A textured mesh's image is sampled at the vertices' UVs (bilinear) after a Gaussian blur
-    of `footprint` times the median edge length in texture pixels: a vertex's value is then an
-    average over its neighbourhood, not a point sample of texture much finer than the vertex
-    grid (which would alias differently in two meshes). Values keep the texture's 8-bit scale
-    and stretch (a mosaic's photometric term fits each pair's gain and offset).
+    A textured mesh's image (`texture_image`) is sampled at the vertices' UVs (bilinear)
+    after a Gaussian blur of `footprint` times the median edge length in texture pixels: a
+    vertex's value is then an average over its neighbourhood, not a point sample of texture
+    much finer than the vertex grid (which would alias differently in two meshes). Values
+    keep the texture's 8-bit scale and stretch (a mosaic's photometric term fits each pair's
+    gain and offset).
 
     Parameters
     ----------
@@ -417,24 +521,17 @@ def vertex_grey_levels(mesh, *, footprint: float = 0.5) -> np.ndarray | None:
     from scipy.ndimage import gaussian_filter, map_coordinates
 
     visual = getattr(mesh, "visual", None)
-    kind = getattr(visual, "kind", None)
     values = None
-    if kind == "texture" and getattr(visual, "uv", None) is not None:
-        material = visual.material
-        image = getattr(material, "baseColorTexture", None)
-        if image is None:
-            image = getattr(material, "image", None)
-        if image is not None:
-            pixels = np.asarray(image.convert("RGB"), np.float64).mean(axis=2)
-            rows, cols = pixels.shape
-            uv = np.asarray(visual.uv, np.float64)
-            xy = np.column_stack([uv[:, 0] * cols - 0.5, (1.0 - uv[:, 1]) * rows - 0.5])
-            faces = np.asarray(mesh.faces)
-            edge_px = float(np.median(np.linalg.norm(xy[faces[:, 0]] - xy[faces[:, 1]], axis=1)))
-            if footprint * edge_px > 0.3:
-                pixels = gaussian_filter(pixels, footprint * edge_px, mode="nearest")
-            values = map_coordinates(pixels, [xy[:, 1], xy[:, 0]], order=1, mode="nearest")
-    elif kind == "vertex":
+    texture = texture_image(mesh)
+    if texture is not None:
+        pixels, uv = texture
+        xy = uv_to_pixels(uv, pixels.shape)
+        faces = np.asarray(mesh.faces)
+        edge_px = float(np.median(np.linalg.norm(xy[faces[:, 0]] - xy[faces[:, 1]], axis=1)))
+        if footprint * edge_px > 0.3:
+            pixels = gaussian_filter(pixels, footprint * edge_px, mode="nearest")
+        values = map_coordinates(pixels, [xy[:, 1], xy[:, 0]], order=1, mode="nearest")
+    elif getattr(visual, "kind", None) == "vertex":
         values = np.asarray(visual.vertex_colors, np.float64)[:, :3].mean(axis=1)
     if values is None or len(values) != len(mesh.vertices) or np.ptp(values) == 0:
         return None

@@ -52,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from mitk_ops.errors import BadInputError
+from mitk_ops.mesh import uv_to_pixels
 from mitk_ops.simulate import rotation_from_rotvec
 
 # Bump when the results change for the same inputs (caches and the catalog key on it).
@@ -144,8 +145,7 @@ def _texture_pixels(image: np.ndarray, uv: np.ndarray, n_vertices: int
     uv = np.asarray(uv, np.float64)
     if uv.shape != (n_vertices, 2):
         raise BadInputError(f"{uv.shape} texture coordinates for {n_vertices} vertices")
-    rows, cols = pixels.shape
-    return pixels, np.column_stack([uv[:, 0] * cols - 0.5, (1.0 - uv[:, 1]) * rows - 0.5])
+    return pixels, uv_to_pixels(uv, pixels.shape)
 
 
 def prepare_texture(

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mitk_ops.mesh import grid_triangles
+from mitk_ops.mesh import grid_triangles, pixels_to_uv
 from mitk_ops.mosaic import apply_transform
 from mitk_ops.simulate import MICamera, rotation_from_rotvec, sample_field
 from mitk_ops.simulate_stereo import MM
@@ -305,8 +305,7 @@ def simulate_mesh_mosaic(
             true_mm = points / MM
             x = x0 + focal * (true_mm[:, 0] - camera_mm[0]) / true_mm[:, 2]
             y = y0 + focal * (true_mm[:, 1] - camera_mm[1]) / true_mm[:, 2]
-            rows_px, cols_px = image.shape
-            uv = np.column_stack([(x + 0.5) / cols_px, 1.0 - (y + 0.5) / rows_px])
+            uv = pixels_to_uv(np.column_stack([x, y]), image.shape)
             mesh_textures.append((image, uv))
     neighbours = [
         (i, j) for i in range(len(centres)) for j in range(i + 1, len(centres))
