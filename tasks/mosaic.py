@@ -2,8 +2,8 @@
 
 The sorter (`mitk_ops.stacks`) names a mosaic of stereo pairs in a ``mosaic`` stack; its pairs
 go through the stereo and mesh steps as stacks of their own (cached as always), then
-`run_mosaic` registers their meshes from the arm poses (their textures' grey levels at the
-vertices refine the overlaps photometrically): ``mosaic/poses.json`` (per mesh its
+`run_mosaic` registers their meshes from the arm poses (their texture images refine the
+overlaps photometrically): ``mosaic/poses.json`` (per mesh its
 4x4 transform to the frame of the first pair's mesh, confidence, predicted error, flags; the
 `mitk mesh-register` document with each mesh's pair ``stack_id``) and ``mosaic/mosaic.glb``
 (every mesh placed, one node per pair) in the mosaic's stack folder. A mesh whose pose is not
@@ -125,7 +125,7 @@ def register_mosaic(job: MosaicJob, members: list[MosaicMember], store: StoreSet
         Fewer than two members have a mesh (the step fails with the reasons).
     """
     from mitk_ops import mosaic as mo
-    from mitk_ops.mesh import read_mesh_file, vertex_grey_levels
+    from mitk_ops.mesh import read_mesh_file, texture_image, vertex_grey_levels
 
     limit_threads()
     missing = dict(missing or {})
@@ -141,9 +141,12 @@ def register_mosaic(job: MosaicJob, members: list[MosaicMember], store: StoreSet
         meshes = [read_mesh_file(store.root_path / m.mesh.path) for m in members]
         arrays = [(np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64))
                   for m in meshes]
-        # the meshes' textures (each with its pair's own 8-bit stretch) refine the overlaps
-        result = mo.register_meshes(arrays, colors=[vertex_grey_levels(m) for m in meshes],
-                                    fixed=0)
+        # the meshes' texture images (each with its pair's own 8-bit stretch) refine the
+        # overlaps; a mesh without one gives its vertex colours
+        textures = [texture_image(m) for m in meshes]
+        colors = [vertex_grey_levels(m) if t is None else None
+                  for m, t in zip(meshes, textures, strict=True)]
+        result = mo.register_meshes(arrays, colors=colors, textures=textures, fixed=0)
         poses = []
         for member, pose in zip(members, result.poses, strict=True):
             flags = list(pose.flags) + ([] if member.stereo_reliable else [UNRELIABLE_STEREO])

@@ -7,12 +7,12 @@ writes ``DIR/poses.json`` (``{"fixed": K, "meshes": [{"path", "transform", "conf
 "reliable", "flags", "uncertainty_um", "source"}], "pairs": [...]}`` in input order; a
 transform is the 4x4 from the mesh's coordinates to the mosaic frame, metres) and
 ``DIR/mosaic.glb`` (every mesh placed, textures kept, one node per input). A manual transforms
-YAML (`mitk_ops.mosaic.read_manual_transforms`) seeds or overrides poses. A textured mesh (a
-GLB's or OBJ's image, a PLY's vertex colours) gives each vertex its grey level
-(`mitk_ops.mesh.vertex_grey_levels`), and the pairs that both have one are refined
-photometrically too (each pair's gain and offset fitted: each texture has its own 8-bit
-stretch); ``--geometry-only`` leaves the textures out. Each mesh's entry says whether it was
-``textured``.
+YAML (`mitk_ops.mosaic.read_manual_transforms`) seeds or overrides poses. The pairs of
+textured meshes are refined photometrically too (each pair's gain and offset fitted: each
+texture has its own 8-bit stretch): a GLB's or OBJ's texture image is sampled itself
+(`mitk_ops.mesh.texture_image`), a PLY's vertex colours give each vertex its grey level
+(`mitk_ops.mesh.vertex_grey_levels`); ``--geometry-only`` leaves the textures out. Each mesh's
+entry says whether it was ``textured``.
 
 Everything is computed first and written to a temporary folder beside DIR, then moved in.
 """
@@ -43,8 +43,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--manual", type=Path, default=None, metavar="TRANSFORMS.yaml",
                         help="hand-given poses that seed or override the registration")
     parser.add_argument("--geometry-only", action="store_true",
-                        help="ignore the meshes' textures (by default a textured or coloured "
-                        "mesh's grey levels refine its overlaps photometrically)")
+                        help="ignore the meshes' textures (by default a mesh's texture image, "
+                        "or else its vertex colours, refines its overlaps photometrically)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     parser.set_defaults(func=run)
 
@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     from mitk_ops import __version__
     from mitk_ops import mosaic as mo
     from mitk_ops.files import sha256_file
-    from mitk_ops.mesh import read_mesh_file, vertex_grey_levels
+    from mitk_ops.mesh import read_mesh_file, texture_image, vertex_grey_levels
 
     progress = StageProgress("mesh-register", enabled=not args.quiet)
     if args.out.exists() and not args.out.is_dir():
@@ -76,9 +76,12 @@ def run(args: argparse.Namespace) -> int:
         if len(vertices) < 100 or not np.isfinite(vertices).all():
             raise BadInputError("mesh needs at least 100 finite vertices", path)
         arrays.append((vertices, np.asarray(mesh.faces, np.int64)))
-    colors = [None if args.geometry_only else vertex_grey_levels(mesh) for mesh in meshes]
-    result = mo.register_meshes(arrays, colors=colors, fixed=args.fixed, manual=manual,
-                                progress=progress.stage("pairs"))
+    # a texture image where the mesh has one (finer than its vertices), else vertex colours
+    textures = [None if args.geometry_only else texture_image(mesh) for mesh in meshes]
+    colors = [None if args.geometry_only or texture is not None else vertex_grey_levels(mesh)
+              for mesh, texture in zip(meshes, textures, strict=True)]
+    result = mo.register_meshes(arrays, colors=colors, textures=textures, fixed=args.fixed,
+                                manual=manual, progress=progress.stage("pairs"))
     progress("registered")
     document = {
         "fixed": args.fixed,
@@ -90,8 +93,10 @@ def run(args: argparse.Namespace) -> int:
         "parameters": {"fixed": args.fixed, "manual": str(args.manual) if args.manual else None,
                        "max_uncertainty_um": mo.DEFAULT_MAX_UNCERTAINTY_M * 1e6,
                        "geometry_only": args.geometry_only},
-        "meshes": [{"path": str(path), **pose.as_dict(), "textured": c is not None}
-                   for path, pose, c in zip(args.meshes, result.poses, colors, strict=True)],
+        "meshes": [{"path": str(path), **pose.as_dict(),
+                    "textured": texture is not None or color is not None}
+                   for path, pose, texture, color in zip(args.meshes, result.poses, textures,
+                                                         colors, strict=True)],
         "pairs": result.as_dict()["pairs"],
         "outputs": ["poses.json", "mosaic.glb"],
     }
