@@ -88,6 +88,29 @@ def test_exports_carry_the_texture(camera):
     assert len(ply.faces) == len(mesh.faces)
 
 
+def test_texture_image_reads_the_exports_texture_the_right_way_up(camera, tmp_path):
+    """`texture_image` gives a GLB's and an OBJ's image with its rows down and UVs whose
+    pixels (`uv_to_pixels`) are where each vertex projects; a PLY has vertex colours only."""
+    from scipy.ndimage import map_coordinates
+
+    xyz = plane_grid(camera)
+    ys, xs = np.mgrid[0:96, 0:128]
+    texture = np.rint(xs + 1.3 * ys).astype(np.uint8)  # a ramp along both axes: a flip shows
+    mesh = meshing.mesh_from_xyz(xyz, texture, camera, target_triangles=2000)
+    for name, data in meshing.export_files(mesh).items():
+        (tmp_path / name).write_bytes(data)
+    for name in ("mesh.glb", "mesh.obj"):
+        read = meshing.read_mesh_file(tmp_path / name)
+        image, uv = meshing.texture_image(read)
+        assert image.dtype == np.float64 and np.array_equal(image, texture)
+        xy = meshing.uv_to_pixels(uv, image.shape)
+        assert np.allclose(xy, camera.project(np.asarray(read.vertices)), atol=1e-3)
+        sampled = map_coordinates(image, [xy[:, 1], xy[:, 0]], order=1, mode="nearest")
+        assert np.allclose(sampled, xy[:, 0] + 1.3 * xy[:, 1], atol=0.5)  # the rounding
+    ply = meshing.read_mesh_file(tmp_path / "mesh.ply")
+    assert meshing.texture_image(ply) is None and meshing.vertex_grey_levels(ply) is not None
+
+
 @pytest.mark.slow
 def test_merged_texture_is_sharper_than_the_left_image():
     """A stereo pair whose left image is the middle of a 5-image focus stack over 14 mm of
