@@ -36,35 +36,28 @@ def run(*argv) -> int:
     return main([*map(str, argv), "--quiet"])
 
 
-def textured_glb(vertices, faces, colors, rows, cols, path):
-    """A grid mesh as a GLB textured like the stereo step's: one texture pixel per vertex,
-    the mesh's own 8-bit stretch (its colours' 0.5 and 99.5 percentiles to 0 and 255)."""
+def textured_glb(vertices, faces, image, uv, path):
+    """A mesh as a GLB textured like the stereo step's: its camera's image with its own 8-bit
+    stretch (the image's 0.5 and 99.5 percentiles to 0 and 255) and the vertices' UVs."""
     from mitk_ops.mesh import GridMesh, to_trimesh
     from mitk_ops.stereo import stretch_to_uint8
 
-    image = stretch_to_uint8(colors.reshape(rows, cols))
-    r, c = np.divmod(np.arange(len(vertices)), cols)
-    uv = np.column_stack([(c + 0.5) / cols, 1.0 - (r + 0.5) / rows])
-    path.write_bytes(to_trimesh(GridMesh(vertices=vertices, faces=faces, uv=uv, texture=image))
-                     .export(file_type="glb"))
+    mesh = GridMesh(vertices=vertices, faces=faces, uv=uv, texture=stretch_to_uint8(image))
+    path.write_bytes(to_trimesh(mesh).export(file_type="glb"))
     return path
 
 
 @pytest.fixture(scope="module")
 def textured_files(tmp_path_factory):
     """Four simulated meshes at the stereo step's density (about 25k vertices, its 50k
-    triangles) as textured GLBs, each texture with its own 8-bit stretch (seed 14: neither
-    tuning nor validation of the mosaic module)."""
+    triangles) as textured GLBs: each texture the simulator's image of the mesh's camera
+    (`render_texture`, about 5 pixels per vertex spacing) with its own 8-bit stretch (seed 14:
+    neither tuning nor validation of the mosaic module)."""
     folder = tmp_path_factory.mktemp("textured")
-    n = 25000
-    sim = simulate_mesh_mosaic(seed=14, vertices_per_mesh=n)
-    spacing = np.sqrt(15.0 * 31.0 / n)  # the simulator's grid
-    cols, rows = int(round(15.0 / spacing)) + 1, int(round(31.0 / spacing)) + 1
-    paths = []
-    for i, ((vertices, faces), colors) in enumerate(zip(sim.meshes, sim.colors, strict=True)):
-        assert len(vertices) == rows * cols
-        paths.append(textured_glb(vertices, faces, colors, rows, cols,
-                                  folder / f"mesh{i}.glb"))
+    sim = simulate_mesh_mosaic(seed=14, vertices_per_mesh=25000)
+    paths = [textured_glb(vertices, faces, image, uv, folder / f"mesh{i}.glb")
+             for i, ((vertices, faces), (image, uv))
+             in enumerate(zip(sim.meshes, sim.textures, strict=True))]
     return paths, sim
 
 
@@ -116,8 +109,8 @@ def test_mesh_register_uses_the_textures(textured_files, tmp_path):
           f"{worst['geometry'] * 1e6:.2f} um geometry only ({predicted['geometry'].round(2)})")
     # the textures, each with its own stretch, add information to every overlap ...
     assert np.all(predicted["textured"] < 0.7 * predicted["geometry"])
-    # ... and the poses are as right as the module's own figure at this density
-    assert worst["textured"] < 6e-6
+    # ... and the poses are within the mosaic target (3 um worst mesh)
+    assert worst["textured"] <= 3e-6
 
 
 @pytest.mark.slow
