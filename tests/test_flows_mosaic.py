@@ -193,7 +193,7 @@ def test_a_late_pair_joins_the_mosaic_and_only_the_mosaic_step_reruns(mosaic_run
 
 @pytest.mark.xfail(strict=True, reason="binned 4x4 stereo meshes (120 um pixels) disagree "
                    "with each other by 50-160 um where they overlap, placed by the truth: "
-                   "poses 128, 69, 118 um off with their textures (mosaic-1.2; 138-291 um "
+                   "poses 124, 63, 95 um off with their texture images (mosaic-1.3; 138-291 um "
                    "by the geometry alone over runs), all flagged; 2x2-binned pairs 29-45 "
                    "um by the geometry alone (all flagged); "
                    "the mosaic module's own figure on simulated 8 um-noise meshes is 6-24 um")
