@@ -367,6 +367,7 @@ def estimate_parallax(
     local_gain_sigma_px: float = 16.0,
     smoothing_order: int = 2,
     defocus_equalisation: bool = True,
+    reference_blur_stack: list[np.ndarray] | None = None,
 ) -> ParallaxResult:
     """Dense correspondence map of `image` to `reference`, starting from a homography.
 
@@ -410,6 +411,9 @@ def estimate_parallax(
         at every iteration: between differently defocused images the window correlation is
         biased at strong edges (tuning zoo at full resolution, 11-15 mm of relief: worst
         image's map error 0.034-0.071 px -> 0.019-0.028 px).
+    reference_blur_stack : list of (H, W) float32, optional
+        `mitk_ops.defocus.blur_stack` of `reference`, when the caller compares several images
+        with it (computed here otherwise).
 
     Returns
     -------
@@ -443,8 +447,8 @@ def estimate_parallax(
     # every level pixel, except on the finest level where every `fine_stride`-th one suffices
     # (p is smoothed over `smoothing_px` anyway) while the correlation still uses every pixel.
     field = np.zeros((1, 1, 2), np.float32)
-    reference_blurs: list[np.ndarray] | None = None
-    relative_blur = np.zeros((1, 1), np.float32)
+    relative_blur: np.ndarray | None = None
+    last_compared: tuple[np.ndarray, np.ndarray] = (np.empty(0), np.empty(0))
     confidence_field = np.ones((1, 1), np.float32)
     iterations: list[int] = []
     update = np.inf
@@ -494,20 +498,23 @@ def estimate_parallax(
                 warped *= exposure
             compared_ref, compared_img = ref_l, warped
             if defocus_equalisation and level == 0:
-                warped_blurs = blur_stack(warped)
-                if reference_blurs is None:  # the reference does not move: blurred once
-                    reference_blurs = blur_stack(ref_l)
+                if reference_blur_stack is None:  # the reference does not move: blurred once
+                    reference_blur_stack = blur_stack(ref_l)
+                if relative_blur is None:  # the first pass: from the pair as it is, refined
                     relative_blur = refine_relative_blur(
                         ref_l, warped, valid, np.zeros(ref_l.shape, np.float32)
                     )
+                    first = blur_stack(warped, max_variance_px2=float(-relative_blur.min()))
+                    last_compared = equalise_defocus(reference_blur_stack, first, relative_blur)
+                # refined on the pair last compared (the estimate hardly depends on the
+                # hundredths of a pixel the map has moved since)
+                relative_blur = refine_relative_blur(*last_compared, valid, relative_blur)
+                # the image is blurred only as far as it is the sharper anywhere
+                warped_blurs = blur_stack(warped, max_variance_px2=float(-relative_blur.min()))
                 compared_ref, compared_img = equalise_defocus(
-                    reference_blurs, warped_blurs, relative_blur
+                    reference_blur_stack, warped_blurs, relative_blur
                 )
-                # refined on the pair as compared, for the next iteration (the estimate hardly
-                # depends on the hundredths of a pixel the map moves by)
-                relative_blur = refine_relative_blur(
-                    compared_ref, compared_img, valid, relative_blur
-                )
+                last_compared = (compared_ref, compared_img)
             shift, curvature = correlate_3x3(
                 compared_ref, compared_img, valid, window, stride=stride
             )
@@ -729,6 +736,8 @@ def estimate_stack_parallax(
     """
     reference = np.asarray(images[reference_index], np.float32)
     reference_lowpass = lowpass_for_residual(reference)
+    if options.get("defocus_equalisation", True):  # one blur stack for every image's pairs
+        options.setdefault("reference_blur_stack", blur_stack(reference))
 
     def one(i: int) -> ParallaxResult:
         if i == reference_index:
