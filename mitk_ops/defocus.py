@@ -136,8 +136,9 @@ def refine_relative_blur(
         The updated estimate, within +-`BLUR_VARIANCES_PX2[-1]`: positive where `warped` is
         the blurrier (the reference the sharper).
     """
-    laplacian = cv2.Laplacian(reference, cv2.CV_32F) + cv2.Laplacian(warped, cv2.CV_32F)
-    laplacian *= 0.5 * valid
+    # the Laplacian of the pair's mean (it is linear: one filter for both)
+    laplacian = cv2.Laplacian(reference + warped, cv2.CV_32F, scale=0.5)
+    laplacian[~valid] = 0.0
     # r - w = (v_r - v_w) / 2 lap = -(relative / 2) lap, by least squares over the neighbourhood
     # (on a 4x smaller grid: the estimate is smooth over sigma_px)
     planes = [(reference - warped) * laplacian, laplacian * laplacian]
