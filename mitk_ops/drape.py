@@ -26,6 +26,7 @@ import numpy as np
 
 from mitk_ops.camera import CAHV
 from mitk_ops.errors import BadInputError
+from mitk_ops.mesh import pixels_to_uv
 
 # Bump when the results change for the same inputs (caches and the catalog key on it).
 ALGORITHM_VERSION = "drape-1.3"
@@ -466,12 +467,12 @@ def drape(
             ox, oy = chart["offset"]
             pix = np.nan_to_num(samples.pixels[used, k])
             # chart pixel i is image pixel x0 + i * step (centres)
-            ax = ox + (pix[:, 0] - x0) / atlas_step + 0.5
-            ay = oy + (pix[:, 1] - y0) / atlas_step + 0.5
-        else:
-            ax = np.full(len(used), blank[0] + 1.0)
-            ay = np.full(len(used), blank[1] + 1.0)
-        uv.append(np.column_stack([ax / width, 1.0 - ay / height]))
+            ax = ox + (pix[:, 0] - x0) / atlas_step
+            ay = oy + (pix[:, 1] - y0) / atlas_step
+        else:  # the blank chart's middle (the corner its 2 x 2 pixels share)
+            ax = np.full(len(used), blank[0] + 0.5)
+            ay = np.full(len(used), blank[1] + 0.5)
+        uv.append(pixels_to_uv(np.column_stack([ax, ay]), (height, width)))
         uv_vertices.append(scene.vertices[used])
         uv_faces[mine] = local.reshape(-1, 3) + count
         count += len(used)
