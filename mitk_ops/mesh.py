@@ -128,7 +128,8 @@ def texture_coordinates(
 ) -> np.ndarray:
     """UVs of vertices in an image of `shape` seen through `camera` (origin bottom-left).
 
-    Pixel centre ``(x, y)`` maps to ``((x + 0.5) / W, 1 - (y + 0.5) / H)``.
+    Each vertex's projection through `pixels_to_uv`, clipped to 0..1 (0 where it does not
+    project).
     """
     uv = pixels_to_uv(camera.project(vertices), shape)
     return np.clip(np.nan_to_num(uv, nan=0.0), 0.0, 1.0)
@@ -513,7 +514,7 @@ def vertex_grey_levels(mesh, *, footprint: float = 0.5) -> np.ndarray | None:
     >>> vertex_grey_levels(plain) is None
     True
     >>> grey = np.tile(np.linspace(0, 255, 20), (20, 1)).astype(np.uint8)
-    >>> uv = np.column_stack([(v[:, 0] / 1e-4 + 0.5) / 20, 1 - (v[:, 1] / 1e-4 + 0.5) / 20])
+    >>> uv = pixels_to_uv(v[:, :2] / 1e-4, grey.shape)  # vertex (i, j) at pixel (i, j)
     >>> textured = to_trimesh(GridMesh(vertices=v, faces=f, uv=uv, texture=grey))
     >>> float(vertex_grey_levels(textured, footprint=0)[5].round(1))  # column 5 of 20
     67.0

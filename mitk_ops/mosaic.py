@@ -175,11 +175,11 @@ def prepare_texture(
 
     Examples
     --------
-    >>> from mitk_ops.mesh import grid_triangles
+    >>> from mitk_ops.mesh import grid_triangles, pixels_to_uv
     >>> gy, gx = np.mgrid[0:10, 0:10] * 1e-4
     >>> v, f, _ = grid_triangles(np.dstack([gx, gy, np.full_like(gx, 0.07)]))
     >>> image = np.tile(np.arange(50.0), (50, 1))  # a ramp along the columns, 1 per pixel
-    >>> uv = np.column_stack([(v[:, 0] / 1e-4 * 5 + 0.5) / 50, 1 - (v[:, 1] / 1e-4 * 5 + 0.5) / 50])
+    >>> uv = pixels_to_uv(v[:, :2] / 1e-4 * 5, image.shape)  # vertex (i, j) at pixel (5i, 5j)
     >>> texture = prepare_texture(v, f, image, uv, blur_px=0)
     >>> texture.face_jacobians[0] @ [1.0, 0.0]  # 5 pixels per 0.1 mm: 5e4 per m along x
     array([50000.,     0.,     0.])
