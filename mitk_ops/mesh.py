@@ -434,12 +434,19 @@ def read_mesh_file(path):
     return loaded
 
 
+# Pillow's single-channel modes wider than 8 bits (16-bit PNGs, 32-bit integer or float):
+# converting them to RGB clips them at 255
+_WIDE_GREY_MODES = ("I;16", "I;16B", "I;16L", "I;16N", "I", "F")
+
+
 def texture_image(mesh) -> tuple[np.ndarray, np.ndarray] | None:
     """A mesh's texture image as grey levels and its vertices' texture coordinates.
 
     The form `mitk_ops.mosaic.register_meshes` takes (``textures=``): the image as trimesh
-    reads it (row 0 on top), RGB made grey as the mean of its channels, on its own 8-bit
-    scale and stretch; the UVs as trimesh reads them (`uv_to_pixels` gives their pixels).
+    reads it (row 0 on top), RGB made grey as the mean of its channels (alpha left out), on
+    its own scale and stretch (8 bits, or 16 for a 16-bit grey PNG: read as it is, not
+    through 8-bit RGB, which would saturate it); the UVs as trimesh reads them
+    (`uv_to_pixels` gives their pixels).
 
     Parameters
     ----------
@@ -476,7 +483,10 @@ def texture_image(mesh) -> tuple[np.ndarray, np.ndarray] | None:
     uv = np.asarray(visual.uv, np.float64)
     if picture is None or uv.shape != (len(mesh.vertices), 2):
         return None
-    image = np.asarray(picture.convert("RGB"), np.float64).mean(axis=2)
+    if picture.mode in _WIDE_GREY_MODES:
+        image = np.asarray(picture, np.float64)
+    else:
+        image = np.asarray(picture.convert("RGB"), np.float64).mean(axis=2)
     if min(image.shape) < 2 or np.ptp(image) == 0:
         return None
     return image, uv

@@ -111,6 +111,31 @@ def test_texture_image_reads_the_exports_texture_the_right_way_up(camera, tmp_pa
     assert meshing.texture_image(ply) is None and meshing.vertex_grey_levels(ply) is not None
 
 
+@pytest.mark.parametrize("mode", ["I;16", "RGBA"])
+def test_texture_image_of_a_16_bit_or_rgba_glb(mode, tmp_path):
+    """A 16-bit grey texture keeps its levels (Pillow's RGB conversion clips it at 255); an
+    RGBA one is the mean of its colour channels, its alpha left out."""
+    import trimesh
+    from PIL import Image
+
+    gy, gx = np.mgrid[0:20, 0:20] * 1e-4
+    v, f, _ = meshing.grid_triangles(np.dstack([gx, gy, np.full_like(gx, 0.07)]))
+    ramp = np.tile(np.arange(20), (10, 1))
+    if mode == "I;16":
+        levels = ramp * 3000.0
+        picture = Image.fromarray(levels.astype(np.uint16))
+    else:
+        levels = ramp * 8.0
+        rgb = np.dstack([ramp * 4, ramp * 8, ramp * 12]).astype(np.uint8)
+        picture = Image.fromarray(np.dstack([rgb, np.full(ramp.shape, 77, np.uint8)]), "RGBA")
+    uv = meshing.pixels_to_uv(np.column_stack([v[:, 0] / 1e-4, v[:, 1] / 2e-4]), ramp.shape)
+    visual = trimesh.visual.TextureVisuals(uv=uv, image=picture)
+    glb = tmp_path / "mesh.glb"
+    glb.write_bytes(trimesh.Trimesh(v, f, visual=visual, process=False).export(file_type="glb"))
+    image, _ = meshing.texture_image(meshing.read_mesh_file(glb))
+    assert np.array_equal(image, levels)
+
+
 @pytest.mark.slow
 def test_merged_texture_is_sharper_than_the_left_image():
     """A stereo pair whose left image is the middle of a 5-image focus stack over 14 mm of
