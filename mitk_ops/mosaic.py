@@ -135,13 +135,15 @@ class MeshTexture:
 
 def _texture_pixels(image: np.ndarray, uv: np.ndarray, n_vertices: int
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """A texture's grey levels ``(H, W)`` float64 (RGB: the channels' mean) and the vertices'
-    pixel positions ``(N, 2)`` ``(x, y)`` from glTF texture coordinates."""
+    """A texture's grey levels ``(H, W)`` float64 (RGB or RGBA: the colour channels' mean)
+    and the vertices' pixel positions ``(N, 2)`` ``(x, y)`` from glTF texture coordinates."""
     pixels = np.asarray(image, np.float64)
-    if pixels.ndim == 3:
+    if pixels.ndim == 3 and pixels.shape[2] in (3, 4):
         pixels = pixels[:, :, :3].mean(axis=2)
     if pixels.ndim != 2 or min(pixels.shape) < 2:
-        raise BadInputError(f"a texture image must be (H, W) or (H, W, 3), not {pixels.shape}")
+        # (H, W, 2), grey and alpha, is not taken as colours
+        raise BadInputError("a texture image must be (H, W), (H, W, 3) or (H, W, 4), not "
+                            f"{pixels.shape}")
     uv = np.asarray(uv, np.float64)
     if uv.shape != (n_vertices, 2):
         raise BadInputError(f"{uv.shape} texture coordinates for {n_vertices} vertices")
@@ -159,8 +161,9 @@ def prepare_texture(
     points : (N, 3) float array
         The mesh's vertices, m.
     faces : (M, 3) int array
-    image : (H, W) or (H, W, 3) array
-        The texture (any scale: RGB is taken as its grey level, the mean of the channels).
+    image : (H, W), (H, W, 3) or (H, W, 4) array
+        The texture (any scale: RGB or RGBA is taken as its grey level, the mean of the colour
+        channels; alpha is left out).
     uv : (N, 2) float array
         Each vertex's texture coordinates, glTF's convention (as trimesh reads them): ``u``
         0..1 left to right along the columns, ``v`` 0..1 from the bottom row up.
@@ -406,11 +409,11 @@ def prepare_mesh(
         Per-vertex albedo (the image the mesh is textured with, at each vertex): photometric
         refinement of the pairs that both have colours.
     texture : (image, uv), optional
-        The mesh's texture image ``(H, W)`` or ``(H, W, 3)`` and its vertices' texture
-        coordinates ``(N, 2)`` (glTF's convention; `prepare_texture`): pairs of textured
-        meshes sample the image itself in the photometric term. Without `colors`, the
-        vertex colours (for pairs with an untextured mesh, and the colours' agreement check)
-        are taken from it as `mitk_ops.mesh.vertex_grey_levels` does.
+        The mesh's texture image ``(H, W)``, ``(H, W, 3)`` or ``(H, W, 4)`` and its vertices'
+        texture coordinates ``(N, 2)`` (glTF's convention; `prepare_texture`): pairs of textured
+        meshes sample the image itself in the photometric term. Without `colors`, the vertex colours
+        (for pairs with an untextured mesh, and the colours' agreement check) are taken from it as
+        `mitk_ops.mesh.vertex_grey_levels` does.
     border_band : float
         Width of the border band in median edge lengths.
     normal_passes : int
@@ -1391,12 +1394,12 @@ def register_meshes(
         colours are refined photometrically too, which fixes the pose along a smooth overlap
         that the geometry leaves free.
     textures : sequence of (image, uv) or None, optional
-        Each mesh's texture image ``(H, W)`` or ``(H, W, 3)`` and its vertices' texture
-        coordinates ``(N, 2)`` (glTF's convention, as trimesh reads them), None for a mesh
-        without one (`prepare_texture`). A pair of textured meshes takes its photometric
-        term from the images (the target's sampled at each source vertex's closest point,
-        through the face's texture coordinates), which carry the albedo finer than the
-        vertex grid; a mesh with a texture and no `colors` gets its vertex colours from it.
+        Each mesh's texture image ``(H, W)``, ``(H, W, 3)`` or ``(H, W, 4)`` and its vertices'
+        texture coordinates ``(N, 2)`` (glTF's convention, as trimesh reads them), None for a mesh
+        without one (`prepare_texture`). A pair of textured meshes takes its photometric term from
+        the images (the target's sampled at each source vertex's closest point, through the face's
+        texture coordinates), which carry the albedo finer than the vertex grid; a mesh with a
+        texture and no `colors` gets its vertex colours from it.
     initial : sequence of (4, 4) float arrays, optional
         Start poses (mesh -> mosaic); identity (the arm poses already in the vertices) by
         default.

@@ -139,6 +139,22 @@ def test_a_pose_the_colours_contradict_is_flagged():
     assert any("colours disagree" in flag for flag in result.flags)
 
 
+def test_rgba_texture_is_its_colours_grey_and_grey_alpha_is_refused():
+    """An RGBA texture's alpha is left out of its grey level; an (H, W, 2) one (grey and
+    alpha) is not taken for colours (its mean would mix the alpha in)."""
+    from mitk_ops.mesh import grid_triangles, pixels_to_uv
+
+    gy, gx = np.mgrid[0:10, 0:10] * 1e-4
+    v, f, _ = grid_triangles(np.dstack([gx, gy, np.full_like(gx, 0.07)]))
+    grey = np.tile(np.arange(50.0), (50, 1))
+    uv = pixels_to_uv(v[:, :2] / 1e-4 * 5, grey.shape)
+    rgba = np.dstack([grey, grey, grey, np.full_like(grey, 255.0)])
+    assert np.array_equal(mosaic.prepare_texture(v, f, rgba, uv).image,
+                          mosaic.prepare_texture(v, f, grey, uv).image)
+    with pytest.raises(BadInputError, match="H, W, 4"):
+        mosaic.prepare_texture(v, f, rgba[:, :, 2:], uv)
+
+
 def test_noise_estimate_matches_the_simulated_noise():
     sim = simulate_mesh_mosaic(seed=12, vertices_per_mesh=8000, noise_um=8.0)
     cloud = mosaic.prepare_mesh(*sim.meshes[0])
