@@ -439,6 +439,89 @@ def read_mesh_file(path):
 _WIDE_GREY_MODES = ("I;16", "I;16B", "I;16L", "I;16N", "I", "F")
 
 
+def texture_grey_levels(image: np.ndarray) -> np.ndarray:
+    """A texture image's grey levels: the image itself, or RGB's mean (RGBA: alpha left out).
+
+    The one grey-level convention of the textures (`texture_image`, `texture_at_vertices` and
+    `mitk_ops.mosaic.prepare_texture`); the scale and stretch are kept.
+
+    Parameters
+    ----------
+    image : (H, W), (H, W, 3) or (H, W, 4) array
+        Any dtype and scale.
+
+    Returns
+    -------
+    (H, W) float64
+
+    Raises
+    ------
+    BadInputError
+        Any other shape; (H, W, 2), grey and alpha, is not taken as colours.
+
+    Examples
+    --------
+    >>> texture_grey_levels(np.array([[[30, 60, 90, 255]]], np.uint8)).tolist()
+    [[60.0]]
+    """
+    from mitk_ops.errors import BadInputError
+
+    pixels = np.asarray(image, np.float64)
+    if pixels.ndim == 3 and pixels.shape[2] in (3, 4):
+        pixels = pixels[:, :, :3].mean(axis=2)
+    if pixels.ndim != 2:
+        raise BadInputError("a texture image must be (H, W), (H, W, 3) or (H, W, 4), not "
+                            f"{pixels.shape}")
+    return pixels
+
+
+def texture_at_vertices(image: np.ndarray, uv: np.ndarray, faces: np.ndarray, *,
+                        footprint: float = 0.5) -> np.ndarray:
+    """Each vertex's grey level from a texture image, averaged over the vertex's footprint.
+
+    The image (`texture_grey_levels`) is blurred by a Gaussian of standard deviation
+    `footprint` times the median edge length in texture pixels (each face's first edge, as
+    the UVs place it), then sampled bilinearly at the vertices' UVs: a vertex's value is an
+    average over its neighbourhood, not a point sample of texture much finer than the vertex
+    grid (which would alias differently in two meshes). The width is measured in the image,
+    where the blur acts, from the UVs alone. Any width above 0 blurs (a sampled Gaussian of
+    a fraction of a pixel is all but the identity: no step where it starts).
+
+    Parameters
+    ----------
+    image : (H, W), (H, W, 3) or (H, W, 4) array
+        The texture, row 0 on top (as trimesh reads it), on any scale.
+    uv : (N, 2) float array
+        Each vertex's texture coordinates, glTF's convention (`uv_to_pixels`).
+    faces : (M, 3) int array
+    footprint : float
+        Standard deviation of the blur, median edge lengths.
+
+    Returns
+    -------
+    (N,) float64
+        On the image's scale (grey levels; RGB's mean).
+
+    Examples
+    --------
+    >>> gy, gx = np.mgrid[0:20, 0:20] * 1e-4
+    >>> v, f, _ = grid_triangles(np.dstack([gx, gy, np.full_like(gx, 0.07)]))
+    >>> ramp = np.tile(np.arange(40.0), (40, 1))  # 1 per pixel along the columns
+    >>> uv = pixels_to_uv(v[:, :2] / 1e-4 * 2, ramp.shape)  # vertex (i, j) at pixel (2i, 2j)
+    >>> float(texture_at_vertices(ramp, uv, f)[5])  # a blur keeps a ramp (away from edges)
+    10.0
+    """
+    from scipy.ndimage import gaussian_filter, map_coordinates
+
+    pixels = texture_grey_levels(image)
+    xy = uv_to_pixels(np.asarray(uv, np.float64), pixels.shape)
+    faces = np.asarray(faces)
+    edge_px = float(np.median(np.linalg.norm(xy[faces[:, 0]] - xy[faces[:, 1]], axis=1)))
+    if footprint * edge_px > 0:
+        pixels = gaussian_filter(pixels, footprint * edge_px, mode="nearest")
+    return map_coordinates(pixels, [xy[:, 1], xy[:, 0]], order=1, mode="nearest")
+
+
 def texture_image(mesh) -> tuple[np.ndarray, np.ndarray] | None:
     """A mesh's texture image as grey levels and its vertices' texture coordinates.
 
@@ -483,10 +566,9 @@ def texture_image(mesh) -> tuple[np.ndarray, np.ndarray] | None:
     uv = np.asarray(visual.uv, np.float64)
     if picture is None or uv.shape != (len(mesh.vertices), 2):
         return None
-    if picture.mode in _WIDE_GREY_MODES:
-        image = np.asarray(picture, np.float64)
-    else:
-        image = np.asarray(picture.convert("RGB"), np.float64).mean(axis=2)
+    # a wide grey image is read as it is; any other mode through RGB (palette, LA, CMYK, ...)
+    image = texture_grey_levels(np.asarray(
+        picture if picture.mode in _WIDE_GREY_MODES else picture.convert("RGB")))
     if min(image.shape) < 2 or np.ptp(image) == 0:
         return None
     return image, uv
@@ -495,12 +577,11 @@ def texture_image(mesh) -> tuple[np.ndarray, np.ndarray] | None:
 def vertex_grey_levels(mesh, *, footprint: float = 0.5) -> np.ndarray | None:
     """Each vertex's grey level from a mesh's texture image (or its vertex colours).
 
-    A textured mesh's image (`texture_image`) is sampled at the vertices' UVs (bilinear)
-    after a Gaussian blur of `footprint` times the median edge length in texture pixels: a
-    vertex's value is then an average over its neighbourhood, not a point sample of texture
-    much finer than the vertex grid (which would alias differently in two meshes). Values
-    keep the texture's 8-bit scale and stretch (a mosaic's photometric term fits each pair's
-    gain and offset).
+    A textured mesh's image (`texture_image`) is sampled at the vertices' UVs after a
+    Gaussian blur of `footprint` times the median edge length in texture pixels
+    (`texture_at_vertices`, as `mitk_ops.mosaic.prepare_mesh` takes a texture's vertex
+    colours). Values keep the texture's 8-bit scale and stretch (a mosaic's photometric term
+    fits each pair's gain and offset).
 
     Parameters
     ----------
@@ -529,19 +610,11 @@ def vertex_grey_levels(mesh, *, footprint: float = 0.5) -> np.ndarray | None:
     >>> float(vertex_grey_levels(textured, footprint=0)[5].round(1))  # column 5 of 20
     67.0
     """
-    from scipy.ndimage import gaussian_filter, map_coordinates
-
     visual = getattr(mesh, "visual", None)
     values = None
     texture = texture_image(mesh)
     if texture is not None:
-        pixels, uv = texture
-        xy = uv_to_pixels(uv, pixels.shape)
-        faces = np.asarray(mesh.faces)
-        edge_px = float(np.median(np.linalg.norm(xy[faces[:, 0]] - xy[faces[:, 1]], axis=1)))
-        if footprint * edge_px > 0.3:
-            pixels = gaussian_filter(pixels, footprint * edge_px, mode="nearest")
-        values = map_coordinates(pixels, [xy[:, 1], xy[:, 0]], order=1, mode="nearest")
+        values = texture_at_vertices(*texture, mesh.faces, footprint=footprint)
     elif getattr(visual, "kind", None) == "vertex":
         values = np.asarray(visual.vertex_colors, np.float64)[:, :3].mean(axis=1)
     if values is None or len(values) != len(mesh.vertices) or np.ptp(values) == 0:

@@ -136,6 +136,32 @@ def test_texture_image_of_a_16_bit_or_rgba_glb(mode, tmp_path):
     assert np.array_equal(image, levels)
 
 
+def test_texture_at_vertices_blurs_by_the_footprint_in_pixels_at_any_width():
+    """`texture_at_vertices` (the one home of a texture's vertex grey levels, for
+    `vertex_grey_levels` and `mitk_ops.mosaic.prepare_mesh`): the blur is `footprint` times
+    the median edge in texture pixels, and a width of a fraction of a pixel still blurs (no
+    step where a threshold would start it)."""
+    from scipy.ndimage import gaussian_filter, map_coordinates
+
+    gy, gx = np.mgrid[0:20, 0:20] * 1e-4
+    v, f, _ = meshing.grid_triangles(np.dstack([gx, gy, np.full_like(gx, 0.07)]))
+    image = np.random.default_rng(0).uniform(0, 255, (60, 60))
+    xy = v[:, :2] / 1e-4 * 3 + 1  # 3 pixels a side
+    uv = meshing.pixels_to_uv(xy, image.shape)
+    edge_px = np.median(np.linalg.norm(xy[f[:, 0]] - xy[f[:, 1]], axis=1))  # sides, diagonals
+    for footprint in (0.5, 0.07):  # 1.8 px and 0.25 px
+        blurred = gaussian_filter(image, footprint * edge_px, mode="nearest")
+        expected = map_coordinates(blurred, [xy[:, 1], xy[:, 0]], order=1, mode="nearest")
+        got = meshing.texture_at_vertices(image, uv, f, footprint=footprint)
+        assert np.allclose(got, expected, rtol=0, atol=1e-9)
+    sharp = meshing.texture_at_vertices(image, uv, f, footprint=0)
+    assert np.allclose(sharp, map_coordinates(image, [xy[:, 1], xy[:, 0]], order=1), atol=1e-9)
+    assert 0 < np.abs(got - sharp).max() < 0.05 * np.ptp(image)  # slightly, not a step
+    rgb = np.dstack([image, image + 10, image + 20])
+    assert np.allclose(meshing.texture_at_vertices(rgb, uv, f), 10 + meshing.texture_at_vertices(
+        image, uv, f))
+
+
 @pytest.mark.slow
 def test_merged_texture_is_sharper_than_the_left_image():
     """A stereo pair whose left image is the middle of a 5-image focus stack over 14 mm of
