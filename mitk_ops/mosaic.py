@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from mitk_ops.errors import BadInputError
-from mitk_ops.mesh import uv_to_pixels
+from mitk_ops.mesh import texture_at_vertices, texture_grey_levels, uv_to_pixels
 from mitk_ops.simulate import rotation_from_rotvec
 
 # Bump when the results change for the same inputs (caches and the catalog key on it).
@@ -133,17 +133,14 @@ class MeshTexture:
         return values, gradient
 
 
-def _texture_pixels(image: np.ndarray, uv: np.ndarray, n_vertices: int
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """A texture's grey levels ``(H, W)`` float64 (RGB or RGBA: the colour channels' mean)
-    and the vertices' pixel positions ``(N, 2)`` ``(x, y)`` from glTF texture coordinates."""
-    pixels = np.asarray(image, np.float64)
-    if pixels.ndim == 3 and pixels.shape[2] in (3, 4):
-        pixels = pixels[:, :, :3].mean(axis=2)
-    if pixels.ndim != 2 or min(pixels.shape) < 2:
-        # (H, W, 2), grey and alpha, is not taken as colours
-        raise BadInputError("a texture image must be (H, W), (H, W, 3) or (H, W, 4), not "
-                            f"{pixels.shape}")
+def _grey_image_and_vertex_xy(image: np.ndarray, uv: np.ndarray, n_vertices: int
+                              ) -> tuple[np.ndarray, np.ndarray]:
+    """A texture's grey levels ``(H, W)`` float64 (`mitk_ops.mesh.texture_grey_levels`) and
+    the vertices' pixel positions ``(N, 2)`` ``(x, y)`` from glTF texture coordinates, checked
+    (`BadInputError`)."""
+    pixels = texture_grey_levels(image)
+    if min(pixels.shape) < 2:
+        raise BadInputError(f"a texture image of {pixels.shape} pixels")
     uv = np.asarray(uv, np.float64)
     if uv.shape != (n_vertices, 2):
         raise BadInputError(f"{uv.shape} texture coordinates for {n_vertices} vertices")
@@ -189,7 +186,7 @@ def prepare_texture(
     """
     from scipy.ndimage import gaussian_filter
 
-    pixels, xy = _texture_pixels(image, uv, len(points))
+    pixels, xy = _grey_image_and_vertex_xy(image, uv, len(points))
     if blur_px > 0:
         pixels = gaussian_filter(pixels, blur_px, mode="nearest")
     gradient = np.stack(np.gradient(pixels)[::-1])  # (d/dx, d/dy)
@@ -412,8 +409,9 @@ def prepare_mesh(
         The mesh's texture image ``(H, W)``, ``(H, W, 3)`` or ``(H, W, 4)`` and its vertices'
         texture coordinates ``(N, 2)`` (glTF's convention; `prepare_texture`): pairs of textured
         meshes sample the image itself in the photometric term. Without `colors`, the vertex colours
-        (for pairs with an untextured mesh, and the colours' agreement check) are taken from it as
-        `mitk_ops.mesh.vertex_grey_levels` does.
+        (for pairs with an untextured mesh, and the colours' agreement check) are taken from it by
+        `mitk_ops.mesh.texture_at_vertices` (blurred by half a median edge, as
+        `mitk_ops.mesh.vertex_grey_levels` does).
     border_band : float
         Width of the border band in median edge lengths.
     normal_passes : int
@@ -462,13 +460,7 @@ def prepare_mesh(
     if texture is not None:
         mesh.texture = prepare_texture(points, faces, *texture)
         if colors is None:
-            from scipy.ndimage import gaussian_filter, map_coordinates
-
-            # the image blurred by half an edge, at the vertices (`vertex_grey_levels`)
-            pixels, xy = _texture_pixels(*texture, len(points))
-            pixels = gaussian_filter(pixels, 0.5 * spacing / mesh.texture.pixel_m,
-                                     mode="nearest")
-            colors = map_coordinates(pixels, [xy[:, 1], xy[:, 0]], order=1, mode="nearest")
+            colors = texture_at_vertices(*texture, faces, footprint=0.5)
     if colors is not None:
         colors = np.asarray(colors, np.float64)
         if len(colors) != len(points):
