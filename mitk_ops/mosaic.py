@@ -122,8 +122,21 @@ class MeshTexture:
         return self.blur_px * self.pixel_m
 
     def sample(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Bilinear samples of the blurred image ``(N,)`` and its gradient ``(N, 2)`` (per
-        pixel) at pixel positions ``(N, 2)``."""
+        """Bilinear samples of the blurred image and its gradient at pixel positions.
+
+        Parameters
+        ----------
+        xy : (N, 2) float array
+            Pixel positions ``(x, y)`` (column, row; pixel centres at integers, as
+            `vertex_xy`). Positions off the image take the nearest edge pixel's value.
+
+        Returns
+        -------
+        values : (N,) float64
+            The blurred image (`image`), on the texture's grey-level scale.
+        gradient : (N, 2) float64
+            ``(d image / dx, d image / dy)`` there, grey levels per pixel.
+        """
         from scipy.ndimage import map_coordinates
 
         where = [xy[:, 1], xy[:, 0]]
@@ -272,8 +285,27 @@ class MeshCloud:
         return w0 * corner[:, 0] + uv[:, 0] * corner[:, 1] + uv[:, 1] * corner[:, 2]
 
     def texture_at(self, face: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The blurred texture ``(N,)`` at barycentric `uv` in triangles `face` and its
-        gradient ``(N, 3)`` (per m) in each face's plane."""
+        """The blurred texture image at points on the mesh's faces, and its gradient there.
+
+        The points' pixel positions are their faces' vertex positions (`MeshTexture.vertex_xy`)
+        interpolated at the barycentric coordinates; the gradient per pixel is carried into
+        the face's plane by its `MeshTexture.face_jacobians`. Needs `texture`.
+
+        Parameters
+        ----------
+        face : (N,) int array
+            Face index of each point.
+        uv : (N, 2) float array
+            Barycentric coordinates in the face (weights of its second and third vertices,
+            as Open3D's ``primitive_uvs``; not texture coordinates).
+
+        Returns
+        -------
+        values : (N,) float64
+            The blurred image (`MeshTexture.image`), on the texture's grey-level scale.
+        gradient : (N, 3) float64
+            Its gradient in each face's plane, mesh coordinates, grey levels per m.
+        """
         xy = self.interpolate(self.texture.vertex_xy, face, uv)
         values, gradient_xy = self.texture.sample(xy)
         return values, np.einsum("nic,nc->ni", self.texture.face_jacobians[face], gradient_xy)
