@@ -52,7 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from mitk_ops.errors import BadInputError
-from mitk_ops.mesh import uv_to_pixels
+from mitk_ops.mesh import texture_at_vertices, texture_grey_levels, uv_to_pixels
 from mitk_ops.simulate import rotation_from_rotvec
 
 # Bump when the results change for the same inputs (caches and the catalog key on it).
@@ -122,8 +122,21 @@ class MeshTexture:
         return self.blur_px * self.pixel_m
 
     def sample(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Bilinear samples of the blurred image ``(N,)`` and its gradient ``(N, 2)`` (per
-        pixel) at pixel positions ``(N, 2)``."""
+        """Bilinear samples of the blurred image and its gradient at pixel positions.
+
+        Parameters
+        ----------
+        xy : (N, 2) float array
+            Pixel positions ``(x, y)`` (column, row; pixel centres at integers, as
+            `vertex_xy`). Positions off the image take the nearest edge pixel's value.
+
+        Returns
+        -------
+        values : (N,) float64
+            The blurred image (`image`), on the texture's grey-level scale.
+        gradient : (N, 2) float64
+            ``(d image / dx, d image / dy)`` there, grey levels per pixel.
+        """
         from scipy.ndimage import map_coordinates
 
         where = [xy[:, 1], xy[:, 0]]
@@ -133,15 +146,14 @@ class MeshTexture:
         return values, gradient
 
 
-def _texture_pixels(image: np.ndarray, uv: np.ndarray, n_vertices: int
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """A texture's grey levels ``(H, W)`` float64 (RGB: the channels' mean) and the vertices'
-    pixel positions ``(N, 2)`` ``(x, y)`` from glTF texture coordinates."""
-    pixels = np.asarray(image, np.float64)
-    if pixels.ndim == 3:
-        pixels = pixels[:, :, :3].mean(axis=2)
-    if pixels.ndim != 2 or min(pixels.shape) < 2:
-        raise BadInputError(f"a texture image must be (H, W) or (H, W, 3), not {pixels.shape}")
+def _grey_image_and_vertex_xy(image: np.ndarray, uv: np.ndarray, n_vertices: int
+                              ) -> tuple[np.ndarray, np.ndarray]:
+    """A texture's grey levels ``(H, W)`` float64 (`mitk_ops.mesh.texture_grey_levels`) and
+    the vertices' pixel positions ``(N, 2)`` ``(x, y)`` from glTF texture coordinates, checked
+    (`BadInputError`)."""
+    pixels = texture_grey_levels(image)
+    if min(pixels.shape) < 2:
+        raise BadInputError(f"a texture image of {pixels.shape} pixels")
     uv = np.asarray(uv, np.float64)
     if uv.shape != (n_vertices, 2):
         raise BadInputError(f"{uv.shape} texture coordinates for {n_vertices} vertices")
@@ -159,8 +171,9 @@ def prepare_texture(
     points : (N, 3) float array
         The mesh's vertices, m.
     faces : (M, 3) int array
-    image : (H, W) or (H, W, 3) array
-        The texture (any scale: RGB is taken as its grey level, the mean of the channels).
+    image : (H, W), (H, W, 3) or (H, W, 4) array
+        The texture (any scale: RGB or RGBA is taken as its grey level, the mean of the colour
+        channels; alpha is left out).
     uv : (N, 2) float array
         Each vertex's texture coordinates, glTF's convention (as trimesh reads them): ``u``
         0..1 left to right along the columns, ``v`` 0..1 from the bottom row up.
@@ -175,18 +188,18 @@ def prepare_texture(
 
     Examples
     --------
-    >>> from mitk_ops.mesh import grid_triangles
+    >>> from mitk_ops.mesh import grid_triangles, pixels_to_uv
     >>> gy, gx = np.mgrid[0:10, 0:10] * 1e-4
     >>> v, f, _ = grid_triangles(np.dstack([gx, gy, np.full_like(gx, 0.07)]))
     >>> image = np.tile(np.arange(50.0), (50, 1))  # a ramp along the columns, 1 per pixel
-    >>> uv = np.column_stack([(v[:, 0] / 1e-4 * 5 + 0.5) / 50, 1 - (v[:, 1] / 1e-4 * 5 + 0.5) / 50])
+    >>> uv = pixels_to_uv(v[:, :2] / 1e-4 * 5, image.shape)  # vertex (i, j) at pixel (5i, 5j)
     >>> texture = prepare_texture(v, f, image, uv, blur_px=0)
     >>> texture.face_jacobians[0] @ [1.0, 0.0]  # 5 pixels per 0.1 mm: 5e4 per m along x
     array([50000.,     0.,     0.])
     """
     from scipy.ndimage import gaussian_filter
 
-    pixels, xy = _texture_pixels(image, uv, len(points))
+    pixels, xy = _grey_image_and_vertex_xy(image, uv, len(points))
     if blur_px > 0:
         pixels = gaussian_filter(pixels, blur_px, mode="nearest")
     gradient = np.stack(np.gradient(pixels)[::-1])  # (d/dx, d/dy)
@@ -272,8 +285,27 @@ class MeshCloud:
         return w0 * corner[:, 0] + uv[:, 0] * corner[:, 1] + uv[:, 1] * corner[:, 2]
 
     def texture_at(self, face: np.ndarray, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The blurred texture ``(N,)`` at barycentric `uv` in triangles `face` and its
-        gradient ``(N, 3)`` (per m) in each face's plane."""
+        """The blurred texture image at points on the mesh's faces, and its gradient there.
+
+        The points' pixel positions are their faces' vertex positions (`MeshTexture.vertex_xy`)
+        interpolated at the barycentric coordinates; the gradient per pixel is carried into
+        the face's plane by its `MeshTexture.face_jacobians`. Needs `texture`.
+
+        Parameters
+        ----------
+        face : (N,) int array
+            Face index of each point.
+        uv : (N, 2) float array
+            Barycentric coordinates in the face (weights of its second and third vertices,
+            as Open3D's ``primitive_uvs``; not texture coordinates).
+
+        Returns
+        -------
+        values : (N,) float64
+            The blurred image (`MeshTexture.image`), on the texture's grey-level scale.
+        gradient : (N, 3) float64
+            Its gradient in each face's plane, mesh coordinates, grey levels per m.
+        """
         xy = self.interpolate(self.texture.vertex_xy, face, uv)
         values, gradient_xy = self.texture.sample(xy)
         return values, np.einsum("nic,nc->ni", self.texture.face_jacobians[face], gradient_xy)
@@ -406,11 +438,12 @@ def prepare_mesh(
         Per-vertex albedo (the image the mesh is textured with, at each vertex): photometric
         refinement of the pairs that both have colours.
     texture : (image, uv), optional
-        The mesh's texture image ``(H, W)`` or ``(H, W, 3)`` and its vertices' texture
-        coordinates ``(N, 2)`` (glTF's convention; `prepare_texture`): pairs of textured
-        meshes sample the image itself in the photometric term. Without `colors`, the
-        vertex colours (for pairs with an untextured mesh, and the colours' agreement check)
-        are taken from it as `mitk_ops.mesh.vertex_grey_levels` does.
+        The mesh's texture image ``(H, W)``, ``(H, W, 3)`` or ``(H, W, 4)`` and its vertices'
+        texture coordinates ``(N, 2)`` (glTF's convention; `prepare_texture`): pairs of textured
+        meshes sample the image itself in the photometric term. Without `colors`, the vertex colours
+        (for pairs with an untextured mesh, and the colours' agreement check) are taken from it by
+        `mitk_ops.mesh.texture_at_vertices` (blurred by half a median edge, as
+        `mitk_ops.mesh.vertex_grey_levels` does).
     border_band : float
         Width of the border band in median edge lengths.
     normal_passes : int
@@ -459,13 +492,7 @@ def prepare_mesh(
     if texture is not None:
         mesh.texture = prepare_texture(points, faces, *texture)
         if colors is None:
-            from scipy.ndimage import gaussian_filter, map_coordinates
-
-            # the image blurred by half an edge, at the vertices (`vertex_grey_levels`)
-            pixels, xy = _texture_pixels(*texture, len(points))
-            pixels = gaussian_filter(pixels, 0.5 * spacing / mesh.texture.pixel_m,
-                                     mode="nearest")
-            colors = map_coordinates(pixels, [xy[:, 1], xy[:, 0]], order=1, mode="nearest")
+            colors = texture_at_vertices(*texture, faces, footprint=0.5)
     if colors is not None:
         colors = np.asarray(colors, np.float64)
         if len(colors) != len(points):
@@ -1391,12 +1418,12 @@ def register_meshes(
         colours are refined photometrically too, which fixes the pose along a smooth overlap
         that the geometry leaves free.
     textures : sequence of (image, uv) or None, optional
-        Each mesh's texture image ``(H, W)`` or ``(H, W, 3)`` and its vertices' texture
-        coordinates ``(N, 2)`` (glTF's convention, as trimesh reads them), None for a mesh
-        without one (`prepare_texture`). A pair of textured meshes takes its photometric
-        term from the images (the target's sampled at each source vertex's closest point,
-        through the face's texture coordinates), which carry the albedo finer than the
-        vertex grid; a mesh with a texture and no `colors` gets its vertex colours from it.
+        Each mesh's texture image ``(H, W)``, ``(H, W, 3)`` or ``(H, W, 4)`` and its vertices'
+        texture coordinates ``(N, 2)`` (glTF's convention, as trimesh reads them), None for a mesh
+        without one (`prepare_texture`). A pair of textured meshes takes its photometric term from
+        the images (the target's sampled at each source vertex's closest point, through the face's
+        texture coordinates), which carry the albedo finer than the vertex grid; a mesh with a
+        texture and no `colors` gets its vertex colours from it.
     initial : sequence of (4, 4) float arrays, optional
         Start poses (mesh -> mosaic); identity (the arm poses already in the vertices) by
         default.
