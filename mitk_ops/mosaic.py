@@ -56,7 +56,7 @@ from mitk_ops.mesh import texture_at_vertices, texture_grey_levels, uv_to_pixels
 from mitk_ops.simulate import rotation_from_rotvec
 
 # Bump when the results change for the same inputs (caches and the catalog key on it).
-ALGORITHM_VERSION = "mosaic-1.3"
+ALGORITHM_VERSION = "mosaic-1.4"
 # Correspondence thresholds of the coarse stage (on subsampled vertices), m.
 COARSE_THRESHOLDS_M = (3e-3, 1.5e-3, 0.7e-3)
 # Fine thresholds in units of the pair's noise (the last one stops at a few sigma).
@@ -71,6 +71,12 @@ COLOR_SMOOTHING = 0.7  # standard deviation of the vertex colours' smoothing, ve
 TEXTURE_BLUR_PX = 1.0
 PHOTOMETRIC_ITERATIONS = 20
 MIN_COLOR_CORRELATION = 0.5
+# The joint pose of a textured pair may differ from its geometric fit only within the
+# geometry's covariance: beyond chi2 (6 dof) at this false-alarm probability the texture
+# disagrees with the geometry (`_texture_geometry_chi2`).
+TEXTURE_GEOMETRY_P = 1e-3
+TEXTURE_GEOMETRY_CHI2 = 22.46  # scipy.stats.chi2.isf(TEXTURE_GEOMETRY_P, 6)
+TEXTURE_CONFLICT = "texture and geometry disagree"
 
 
 def apply_transform(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -532,6 +538,15 @@ class PairwiseResult:
     color_gain, color_offset : float or None
         The photometric term's fit of the target's colours as ``gain * source + offset`` (the
         two textures' stretches), None for a pair refined by its geometry alone.
+    texture_chi2 : float or None
+        Mahalanobis distance of the joint (geometric + photometric) pose from the geometric
+        fit under the geometric covariance (`_texture_geometry_chi2`); None without colours.
+    texture_conflict : str or None
+        The flag (also in `flags`) when that distance exceeds ``TEXTURE_GEOMETRY_CHI2`` and the
+        colours still match at the geometric fit: the result is then the geometric fit, whose
+        covariance is still honest, and the pair stays `usable` in a pose graph. (When they
+        do not match there, the geometric fit is the doubtful one: the joint pose is kept,
+        flagged, and the pair is not `usable`.)
     """
 
     source: int
@@ -549,10 +564,17 @@ class PairwiseResult:
     flags: list = field(default_factory=list)
     color_gain: float | None = None
     color_offset: float | None = None
+    texture_chi2: float | None = None
+    texture_conflict: str | None = None
 
     @property
     def reliable(self) -> bool:
         return not self.flags
+
+    @property
+    def usable(self) -> bool:
+        """No flag but the texture's: the (geometric) pose and its information stand."""
+        return all(flag == self.texture_conflict for flag in self.flags)
 
     def as_dict(self) -> dict:
         return {"source": self.source, "target": self.target,
@@ -561,7 +583,7 @@ class PairwiseResult:
                 "fitness": self.fitness, "uncertainty_um": self.uncertainty_m * 1e6,
                 "condition": self.condition, "scale": self.scale, "method": self.method,
                 "flags": list(self.flags), "color_gain": self.color_gain,
-                "color_offset": self.color_offset}
+                "color_offset": self.color_offset, "texture_chi2": self.texture_chi2}
 
 
 def _tukey(residual: np.ndarray, c: float) -> np.ndarray:
@@ -673,7 +695,9 @@ def _overlap_subset(source: MeshCloud, target: MeshCloud, transform: np.ndarray,
 
 
 def _icp(source, target, start, *, subset, similarity, noise):
-    """Coarse-to-fine ICP from `start`; returns (transform, final state, final threshold)."""
+    """Coarse-to-fine ICP from `start`; returns (transform, final state, final threshold,
+    geometric), `geometric` the geometric fit's (transform, state) that the photometric stage
+    started from (None when there was none: the result is the geometric fit)."""
     transform = start
     coarse = subset[:: max(1, len(subset) // 4000)]
     for threshold in COARSE_THRESHOLDS_M:
@@ -690,10 +714,13 @@ def _icp(source, target, start, *, subset, similarity, noise):
         step = 4 if k > 20 else 2 if k > 6 else 1
         transform, state = _icp_stage(source, subset[::step], target, transform, threshold,
                                       similarity, reverse=reverse[::step])
+    geometric = None
     if state is not None and source.colors is not None and target.colors is not None:
+        # the geometric state at the last threshold holds every overlap vertex (step 1)
+        geometric = (transform, state)
         transform, state = _photometric_stage(source, subset, target, transform, threshold,
                                               similarity, noise, reverse)
-    return transform, state, threshold
+    return transform, state, threshold, geometric
 
 
 def _color_matches(source, subset, target, transform, threshold, query=None, textured=False):
@@ -933,7 +960,8 @@ def _summarise(source, target, transform, state, threshold, subset, similarity, 
         information = information + sigma ** 2 * (jac0_c * weight_c[:, None]).T @ jac0_c
     transfer = tuple(photometric[3:5]) if photometric is not None else None
     return dict(rms=rms, n=n, fitness=fitness, information=information,
-                uncertainty=uncertainty, condition=condition, color_transfer=transfer)
+                uncertainty=uncertainty, condition=condition, color_transfer=transfer,
+                hessian=hessian, centre=centre, sigma=sigma)
 
 
 def _skew_rows(vectors: np.ndarray) -> np.ndarray:
@@ -954,6 +982,26 @@ def _vertex_distance(a: np.ndarray, b: np.ndarray, points: np.ndarray) -> float:
     """RMS distance (m) between `points` moved by transforms `a` and `b`."""
     return float(np.sqrt(np.mean(np.sum((apply_transform(a, points)
                                          - apply_transform(b, points)) ** 2, axis=1))))
+
+
+def _texture_geometry_chi2(joint: np.ndarray, geometric: np.ndarray, summary: dict) -> float:
+    """Mahalanobis distance ``d^T H d / sigma^2`` of the joint (geometric + photometric) pose
+    from the geometric one under the geometric fit's covariance ``sigma^2 H^-1``.
+
+    ``d`` is the rigid twist (rotation vector, translation) of ``joint geometric^-1`` about the
+    geometric fit's centre, where `summary` (the geometric fit's `_summarise`) holds ``H``.
+    With textures that fit their meshes, the joint pose is the geometric one refined within
+    what the geometry allows: ``d`` has the covariance ``sigma^2 (H^-1 - H_joint^-1)``, smaller
+    than ``sigma^2 H^-1``, so the distance is stochastically below chi2 over 6 dof. A scale
+    (a similarity) is left out of ``d``: the rigid part is tested at the scale found.
+    """
+    step = joint @ np.linalg.inv(geometric)  # target coordinates
+    linear = step[:3, :3] / np.cbrt(max(np.linalg.det(step[:3, :3]), 1e-30))
+    centre = summary["centre"]
+    # the step as x -> R (x - c) + c + t (`_increment`'s convention, the Hessian's)
+    shift = step[:3, :3] @ centre + step[:3, 3] - centre
+    d = np.r_[_rotvec(linear), shift]
+    return float(d @ summary["hessian"] @ d / summary["sigma"] ** 2)
 
 
 def register_pair(
@@ -1009,19 +1057,29 @@ def register_pair(
     if len(subset) < MIN_CORRESPONDENCES:
         return PairwiseResult(indices[0], indices[1], start, np.zeros((6, 6)), np.inf, noise, 0,
                               0.0, np.inf, np.inf, flags=["no overlap at the start"])
+
+    def summarised(transform, state, geometric):
+        """A candidate's summary, and its geometric fit's (transform, summary) or None."""
+        summary = _summarise(source, target, transform, state, threshold, subset, similarity,
+                             noise)
+        if geometric is not None:
+            geometric = (geometric[0], _summarise(source, target, *geometric, threshold, subset,
+                                                  similarity, noise))
+        return summary, geometric
+
     candidates = []
-    transform, state, threshold = _icp(source, target, start, subset=subset,
-                                       similarity=similarity, noise=noise)
-    summary = _summarise(source, target, transform, state, threshold, subset, similarity, noise)
-    candidates.append(("icp", transform, summary))
+    transform, state, threshold, geometric = _icp(source, target, start, subset=subset,
+                                                  similarity=similarity, noise=noise)
+    summary, geometric = summarised(transform, state, geometric)
+    candidates.append(("icp", transform, summary, geometric))
     if summary["fitness"] < 0.6 or summary["rms"] > 1.5 * noise:
         global_start = _fpfh_start(source, target, start, subset, seed)
         if global_start is not None:
-            transform2, state2, _ = _icp(source, target, global_start, subset=subset,
-                                         similarity=similarity, noise=noise)
-            summary2 = _summarise(source, target, transform2, state2, threshold, subset,
-                                  similarity, noise)
-            candidates.append(("fpfh+icp", transform2, summary2))
+            transform2, state2, _, geometric2 = _icp(source, target, global_start,
+                                                     subset=subset, similarity=similarity,
+                                                     noise=noise)
+            summary2, geometric2 = summarised(transform2, state2, geometric2)
+            candidates.append(("fpfh+icp", transform2, summary2, geometric2))
             # two fits of similar quality far apart: the overlap does not decide the pose
             apart = _vertex_distance(transform, transform2, source.points[subset])
             similar = abs(summary2["n"] - summary["n"]) < 0.1 * max(summary["n"], summary2["n"])
@@ -1036,8 +1094,32 @@ def register_pair(
         moved = min(_vertex_distance(c[1], start, source.points[subset]) for c in candidates)
         flags.append(f"every fit moves the mesh {moved * 1e3:.1f} mm from its start, beyond "
                      f"the start's {budget * 1e3:.0f} mm error budget")
-    method, transform, summary = max(plausible or candidates,
-                                     key=lambda c: (c[2]["n"], -c[2]["rms"]))
+    method, transform, summary, geometric = max(plausible or candidates,
+                                                key=lambda c: (c[2]["n"], -c[2]["rms"]))
+    texture_chi2, texture_conflict = None, None
+    if geometric is not None and summary["n"] and geometric[1]["n"]:
+        texture_chi2 = _texture_geometry_chi2(transform, geometric[0], geometric[1])
+        if texture_chi2 > TEXTURE_GEOMETRY_CHI2:
+            # the texture pulled the pose where the geometry does not allow it
+            apart = _vertex_distance(transform, geometric[0], source.points[subset])
+            conflict = (f"{TEXTURE_CONFLICT}: the joint pose is {apart * 1e6:.1f} um from the "
+                        f"geometric one, chi2 {texture_chi2:.0f} over 6 dof under the "
+                        f"geometry's covariance (> {TEXTURE_GEOMETRY_CHI2:.1f}, p = "
+                        f"{TEXTURE_GEOMETRY_P:g})")
+            at_geometric = _color_agreement(source, subset, target, geometric[0], threshold)
+            if at_geometric >= MIN_COLOR_CORRELATION:
+                # the colours match at the geometric fit too: a texture that does not fit its
+                # mesh slid the pose within its albedo; that pull is no measurement, the
+                # geometric fit is, with its own (larger) covariance
+                texture_conflict = (f"{conflict}; the geometric pose is kept (predicted error "
+                                    f"{geometric[1]['uncertainty'] * 1e6:.2f} um)")
+                flags.append(texture_conflict)
+                transform, summary = geometric[0], geometric[1]
+            else:
+                # the colours do not match at the geometric fit: it is the doubtful one (a
+                # false minimum the texture led out of); neither covariance is to be trusted
+                flags.append(f"{conflict}; the colours do not match at the geometric fit "
+                             f"(correlation {at_geometric:.2f}): the joint pose is kept")
     if summary["n"] < MIN_CORRESPONDENCES:
         flags.append(f"only {summary['n']} correspondences")
     if summary["rms"] > 1.5 * noise:
@@ -1055,7 +1137,8 @@ def register_pair(
     return PairwiseResult(indices[0], indices[1], transform, summary["information"],
                           summary["rms"], noise, summary["n"], summary["fitness"],
                           summary["uncertainty"], summary["condition"], scale, method, flags,
-                          color_gain=gain, color_offset=offset)
+                          color_gain=gain, color_offset=offset, texture_chi2=texture_chi2,
+                          texture_conflict=texture_conflict)
 
 
 # --- manual transforms ---------------------------------------------------------------------
@@ -1483,7 +1566,9 @@ def register_meshes(
         edges.append(result)
         if progress is not None:
             progress(k + 1, len(candidates))
-    good = [e for e in edges if e.reliable]
+    # a pair flagged only for its texture holds its geometric fit and information: an honest
+    # measurement the graph may use (its meshes' poses are flagged below)
+    good = [e for e in edges if e.usable]
     parent, _ = _spanning_tree(n, fixed, good)
     chained = _chain_poses(n, fixed, parent, poses)
     start = [chained.get(i, poses[i]) for i in range(n)]
@@ -1522,6 +1607,11 @@ def register_meshes(
                                          "arm (unregistered)"))
             continue
         uncertainty = float(vertex_uncertainty[i])
+        # either mesh's texture may be the one that does not fit: both poses are flagged, and
+        # the other pairs of the one at fault are as suspect as this one (a pair flagged for
+        # more is out of the graph, and its flags are the pair's own)
+        flags += [f"pair {e.source}-{e.target}: {e.texture_conflict}" for e in mine
+                  if e.texture_conflict and e.usable]
         for e in mine:
             r = residuals.get((e.source, e.target))
             if r is not None and r > max(3.0 * e.uncertainty_m, 0.5 * max_uncertainty_m):
