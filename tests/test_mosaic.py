@@ -139,6 +139,56 @@ def test_a_pose_the_colours_contradict_is_flagged():
     assert any("colours disagree" in flag for flag in result.flags)
 
 
+def _half_size_texture(texture):
+    """A texture image halved as ``cv2.resize(fx=0.5)`` halves it, its UVs kept: on an odd
+    size (1087 rows) the image scale is 0.5 but the UVs' is 544/1087, so the texture slides
+    over its mesh by up to half a pixel (about 30 um on the rock) from one edge to the other."""
+    import cv2
+
+    image, uv = texture
+    assert image.shape[0] % 2 == 1  # the odd size the mismatch needs
+    return cv2.resize(image, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA), uv
+
+
+def test_a_texture_that_does_not_fit_its_mesh_is_flagged_and_left_out():
+    """The joint pose, pulled tens of um by a texture whose UVs do not fit its image, is far
+    outside the geometric fit's covariance: the pair is flagged and keeps its geometric pose,
+    whose prediction is honest (the joint one claimed about 1.5 um)."""
+    sim = simulate_mesh_mosaic(seed=11, vertices_per_mesh=PRODUCT_VERTICES)
+    truth = np.linalg.inv(sim.true_transforms[0]) @ sim.true_transforms[1]
+    source = mosaic.prepare_mesh(*sim.meshes[1], texture=sim.textures[1])
+    target = mosaic.prepare_mesh(*sim.meshes[0], texture=_half_size_texture(sim.textures[0]))
+    result = mosaic.register_pair(source, target)
+    assert result.texture_chi2 > mosaic.TEXTURE_GEOMETRY_CHI2
+    assert any(flag.startswith(mosaic.TEXTURE_CONFLICT) for flag in result.flags)
+    assert not result.reliable and result.usable and result.color_gain is None
+    error = vertex_rms_error(result.transform, truth, sim.clean_vertices[1])
+    assert error < 3 * result.uncertainty_m  # not confidently wrong
+    # in a mosaic both meshes' poses carry the flag, the pair its geometric pose
+    mosaic_result = mosaic.register_meshes(
+        sim.meshes[:2], textures=[_half_size_texture(sim.textures[0]), sim.textures[1]])
+    pose = mosaic_result.poses[1]
+    assert not pose.reliable and pose.source == "registered"
+    assert any(mosaic.TEXTURE_CONFLICT in flag for flag in pose.flags)
+    assert mesh_errors(sim, mosaic_result)[1] < 3 * pose.uncertainty_m
+    pair = mosaic_result.as_dict()["pairs"][0]
+    assert pair["texture_chi2"] > mosaic.TEXTURE_GEOMETRY_CHI2 and pair["flags"]
+
+
+def test_textures_that_fit_their_meshes_agree_with_the_geometry():
+    """Validation seed 11's pair with its own textures: the joint pose is within the geometric
+    covariance (chi2 well under the threshold), nothing flagged."""
+    from scipy.stats import chi2
+
+    sim = simulate_mesh_mosaic(seed=11, vertices_per_mesh=PRODUCT_VERTICES)
+    source, target = (mosaic.prepare_mesh(*sim.meshes[i], texture=sim.textures[i])
+                      for i in (1, 0))
+    result = mosaic.register_pair(source, target)
+    assert result.texture_chi2 < mosaic.TEXTURE_GEOMETRY_CHI2 and not result.flags
+    assert mosaic.TEXTURE_GEOMETRY_CHI2 == pytest.approx(
+        chi2.isf(mosaic.TEXTURE_GEOMETRY_P, 6), abs=0.01)
+
+
 def test_rgba_texture_is_its_colours_grey_and_grey_alpha_is_refused():
     """An RGBA texture's alpha is left out of its grey level; an (H, W, 2) one (grey and
     alpha) is not taken for colours (its mean would mix the alpha in)."""
