@@ -98,6 +98,13 @@ def bench_mosaic(seed, vertices, repeats):
               f"{'confident' if pose.reliable else 'FLAGGED'}; vertex colours "
               f"{vertex_colors[i]:6.2f}, predicted {colored.poses[i].uncertainty_m * 1e6:5.2f}; "
               f"geometry alone {shapes_only[i]:6.2f}), Open3D ICP {theirs[i]:9.1f} um")
+    for i, pose in enumerate(result.poses):
+        if pose.flags:
+            print(f"  mesh {i} flagged: {'; '.join(pose.flags)}")
+    # each textured pair's joint pose against its geometric fit (flagged above 22.5, 6 dof)
+    print("  texture vs geometry chi2: " + ", ".join(
+        f"{e.source}-{e.target} {e.texture_chi2:.1f}" for e in result.pairs
+        if e.texture_chi2 is not None))
     print(f"  worst mitk {max(mine):.2f} um (target <= 3; vertex colours "
           f"{max(vertex_colors):.2f}, geometry alone {max(shapes_only):.2f}), worst Open3D ICP "
           f"{max(theirs):.1f} um")
