@@ -1097,6 +1097,8 @@ def register_pair(
     method, transform, summary, geometric = max(plausible or candidates,
                                                 key=lambda c: (c[2]["n"], -c[2]["rms"]))
     texture_chi2, texture_conflict = None, None
+    # the textures' photometric relation, recorded even when the geometric pose is kept
+    gain, offset = summary.get("color_transfer") or (None, None)
     if geometric is not None and summary["n"] and geometric[1]["n"]:
         texture_chi2 = _texture_geometry_chi2(transform, geometric[0], geometric[1])
         if texture_chi2 > TEXTURE_GEOMETRY_CHI2:
@@ -1133,7 +1135,6 @@ def register_pair(
     if max_uncertainty_m is not None and summary["uncertainty"] > max_uncertainty_m:
         flags.append(f"predicted error {summary['uncertainty'] * 1e6:.2f} um")
     scale = float(np.cbrt(np.linalg.det(transform[:3, :3])))
-    gain, offset = summary.get("color_transfer") or (None, None)
     return PairwiseResult(indices[0], indices[1], transform, summary["information"],
                           summary["rms"], noise, summary["n"], summary["fitness"],
                           summary["uncertainty"], summary["condition"], scale, method, flags,

@@ -161,7 +161,10 @@ def test_a_texture_that_does_not_fit_its_mesh_is_flagged_and_left_out():
     result = mosaic.register_pair(source, target)
     assert result.texture_chi2 > mosaic.TEXTURE_GEOMETRY_CHI2
     assert any(flag.startswith(mosaic.TEXTURE_CONFLICT) for flag in result.flags)
-    assert not result.reliable and result.usable and result.color_gain is None
+    assert not result.reliable and result.usable
+    # the textures' photometric relation is still recorded: a halved image keeps its levels
+    # but averages 2 x 2 texels, so its contrast (and the gain matching it) is a little lower
+    assert 0.85 < result.color_gain < 1.0
     error = vertex_rms_error(result.transform, truth, sim.clean_vertices[1])
     assert error < 3 * result.uncertainty_m  # not confidently wrong
     # in a mosaic both meshes' poses carry the flag, the pair its geometric pose
