@@ -193,8 +193,9 @@ def test_a_late_pair_joins_the_mosaic_and_only_the_mosaic_step_reruns(mosaic_run
 
 @pytest.mark.xfail(strict=True, reason="binned 4x4 stereo meshes (120 um pixels) disagree "
                    "with each other by 50-160 um where they overlap, placed by the truth: "
-                   "poses 124, 63, 95 um off with their texture images (mosaic-1.3; 138-291 um "
-                   "by the geometry alone over runs), all flagged; 2x2-binned pairs 29-45 "
+                   "poses 139, 178, 292 um off (mosaic-1.4: each pair's texture disagrees with "
+                   "its geometry, the geometric pose kept; 124, 63, 95 um with the textures' "
+                   "joint poses, mosaic-1.3), all flagged; 2x2-binned pairs 29-45 "
                    "um by the geometry alone (all flagged); "
                    "the mosaic module's own figure on simulated 8 um-noise meshes is 6-24 um")
 def test_late_mosaic_poses_within_the_mosaic_modules_figure(mosaic_runs):
