@@ -18,6 +18,7 @@ from mitk_ops.errors import BadInputError
 from mitk_ops.imageio import saturation_level
 from mitk_ops.parallel import map_in_threads
 from mitk_ops.pyramid import sample_through_map
+from mitk_ops.robust import mad_sigma
 from mitk_ops.sharpness import log_contrast, sharpness_in_reference
 
 # Bump when the results change for the same inputs: the pipeline's caches and the
@@ -202,7 +203,7 @@ def photometry_through_map(
         theta = prior.copy()
         for _ in range(8):
             residual = y - design @ theta
-            scale = max(1.4826 * float(np.median(np.abs(residual - np.median(residual)))), 0.25)
+            scale = max(mad_sigma(residual), 0.25)
             w = 1.0 / (1.0 + (residual / (CAUCHY_C * scale)) ** 2)
             # MAP: the prior weighs as much as its spread says against the residual scale,
             # the samples counted by the independent ones among them (the low-pass

@@ -53,6 +53,7 @@ import numpy as np
 
 from mitk_ops.errors import BadInputError
 from mitk_ops.mesh import texture_at_vertices, texture_grey_levels, uv_to_pixels
+from mitk_ops.robust import mad_sigma
 from mitk_ops.simulate import rotation_from_rotvec
 
 # Bump when the results change for the same inputs (caches and the catalog key on it).
@@ -794,7 +795,7 @@ def _color_agreement(source, subset, target, transform, threshold) -> float:
 
 def _robust_sigma(residual: np.ndarray) -> float:
     """1.4826 x the median absolute deviation (a normal's sigma), floored above 0."""
-    return max(1.4826 * float(np.median(np.abs(residual - np.median(residual)))), 1e-12)
+    return max(mad_sigma(residual), 1e-12)
 
 
 def _photometric_stage(source, subset, target, transform, threshold, similarity, noise,

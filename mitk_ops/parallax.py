@@ -25,6 +25,7 @@ from mitk_ops.defocus import blur_stack, equalise_defocus, refine_relative_blur
 from mitk_ops.errors import BadInputError
 from mitk_ops.parallel import map_in_threads
 from mitk_ops.pyramid import gaussian_pyramid, homography_grid, homography_to_level, outside_image
+from mitk_ops.robust import mad_sigma
 
 # Least-squares fit of c + b_x dx + b_y dy + a_xx dx^2 + a_yy dy^2 + a_xy dx dy to the 3x3
 # costs at dx, dy in {-1, 0, 1}; rows of the pseudo-inverse applied to the 9 costs.
@@ -667,7 +668,7 @@ def warp_residual(
     my = np.where(seen, correspondence_map[..., 1], -1).astype(np.float32)
     warped = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     residual = (ref - (gain * warped + offset))[seen][:: max(1, sample_step)]
-    return float(1.4826 * np.median(np.abs(residual - np.median(residual))))
+    return mad_sigma(residual)
 
 
 def check_stack_parallax(results: list[ParallaxResult], reference_index: int) -> None:

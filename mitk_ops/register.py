@@ -46,6 +46,7 @@ from mitk_ops.register_start import (
     local_contrast_normalise,
     phase_correlation_starts,
 )
+from mitk_ops.robust import mad_sigma
 
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
@@ -239,7 +240,7 @@ def _robust_weights(
     sample = residual[valid][:: max(1, int(valid.sum() // 20_000))]
     if sample.size == 0:
         return np.zeros_like(residual), np.inf
-    scale = 1.4826 * float(np.median(np.abs(sample - np.median(sample))))
+    scale = mad_sigma(sample)
     scale = max(scale, scale_floor)
     weights = 1.0 / (1.0 + (residual / (CAUCHY_C * scale)) ** 2)
     return weights * valid, scale
@@ -719,7 +720,7 @@ def photometric_fit(
     gain, offset = robust_line_fit(img_lp, ref_lp)
     for _ in range(6):  # Cauchy IRLS from the high-breakdown start (2x2 normal equations)
         r = ref_lp - (gain * img_lp + offset)
-        scale = max(1.4826 * np.median(np.abs(r - np.median(r))), 0.25)
+        scale = max(mad_sigma(r), 0.25)
         w = 1.0 / (1.0 + (r / (CAUCHY_C * scale)) ** 2)
         sw, sx, sy = w.sum(), (w * img_lp).sum(), (w * ref_lp).sum()
         sxx, sxy = (w * img_lp * img_lp).sum(), (w * img_lp * ref_lp).sum()
