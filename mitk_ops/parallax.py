@@ -33,6 +33,9 @@ from mitk_ops.robust import mad_sigma
 # catalog's "stale" status key on it.
 ALGORITHM_VERSION = "parallax-1.3"
 
+# `estimate_parallax`'s default: compare each pair at equal defocus (`mitk_ops.defocus`)
+EQUALISE_DEFOCUS = True
+
 _SHIFTS = [(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
 _DESIGN = np.array([[1, dx, dy, dx * dx, dy * dy, dx * dy] for dx, dy in _SHIFTS], np.float64)
 _FIT = np.linalg.pinv(_DESIGN).astype(np.float32)  # (6, 9)
@@ -367,7 +370,7 @@ def estimate_parallax(
     weights_ref: np.ndarray | None = None,
     local_gain_sigma_px: float = 16.0,
     smoothing_order: int = 2,
-    defocus_equalisation: bool = True,
+    defocus_equalisation: bool = EQUALISE_DEFOCUS,
     reference_blur_stack: list[np.ndarray] | None = None,
 ) -> ParallaxResult:
     """Dense correspondence map of `image` to `reference`, starting from a homography.
@@ -501,17 +504,23 @@ def estimate_parallax(
             if defocus_equalisation and level == 0:
                 if reference_blur_stack is None:  # the reference does not move: blurred once
                     reference_blur_stack = blur_stack(ref_l)
+                warped_blurs = None
                 if relative_blur is None:  # the first pass: from the pair as it is, refined
                     relative_blur = refine_relative_blur(
                         ref_l, warped, valid, np.zeros(ref_l.shape, np.float32)
                     )
-                    first = blur_stack(warped, max_variance_px2=float(-relative_blur.min()))
-                    last_compared = equalise_defocus(reference_blur_stack, first, relative_blur)
+                    # every level: the stack serves this pass's two equalisations
+                    warped_blurs = blur_stack(warped)
+                    last_compared = equalise_defocus(
+                        reference_blur_stack, warped_blurs, relative_blur
+                    )
                 # refined on the pair last compared (the estimate hardly depends on the
                 # hundredths of a pixel the map has moved since)
                 relative_blur = refine_relative_blur(*last_compared, valid, relative_blur)
-                # the image is blurred only as far as it is the sharper anywhere
-                warped_blurs = blur_stack(warped, max_variance_px2=float(-relative_blur.min()))
+                if warped_blurs is None:  # only as far as the image is the sharper anywhere
+                    warped_blurs = blur_stack(
+                        warped, max_variance_px2=float(-relative_blur.min())
+                    )
                 compared_ref, compared_img = equalise_defocus(
                     reference_blur_stack, warped_blurs, relative_blur
                 )
@@ -737,7 +746,7 @@ def estimate_stack_parallax(
     """
     reference = np.asarray(images[reference_index], np.float32)
     reference_lowpass = lowpass_for_residual(reference)
-    if options.get("defocus_equalisation", True):  # one blur stack for every image's pairs
+    if options.get("defocus_equalisation", EQUALISE_DEFOCUS):  # one stack for every pair
         options.setdefault("reference_blur_stack", blur_stack(reference))
 
     def one(i: int) -> ParallaxResult:
