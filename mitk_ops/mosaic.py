@@ -1097,7 +1097,7 @@ def register_pair(
                      f"the start's {budget * 1e3:.0f} mm error budget")
     method, transform, summary, geometric = max(plausible or candidates,
                                                 key=lambda c: (c[2]["n"], -c[2]["rms"]))
-    texture_chi2, texture_conflict = None, None
+    texture_chi2, texture_conflict, agreement = None, None, None
     # the textures' photometric relation, recorded even when the geometric pose is kept
     gain, offset = summary.get("color_transfer") or (None, None)
     if geometric is not None and summary["n"] and geometric[1]["n"]:
@@ -1117,7 +1117,7 @@ def register_pair(
                 texture_conflict = (f"{conflict}; the geometric pose is kept (predicted error "
                                     f"{geometric[1]['uncertainty'] * 1e6:.2f} um)")
                 flags.append(texture_conflict)
-                transform, summary = geometric[0], geometric[1]
+                transform, summary, agreement = geometric[0], geometric[1], at_geometric
             else:
                 # the colours do not match at the geometric fit: it is the doubtful one (a
                 # false minimum the texture led out of); neither covariance is to be trusted
@@ -1130,7 +1130,8 @@ def register_pair(
                      f"{noise * 1e6:.1f} um")
     if summary["condition"] > MAX_CONDITION:
         flags.append(f"degenerate overlap (condition {summary['condition']:.3g})")
-    agreement = _color_agreement(source, subset, target, transform, threshold)
+    if agreement is None:  # (measured already where the geometric pose was kept)
+        agreement = _color_agreement(source, subset, target, transform, threshold)
     if agreement < MIN_COLOR_CORRELATION:
         flags.append(f"the colours disagree (correlation {agreement:.2f})")
     if max_uncertainty_m is not None and summary["uncertainty"] > max_uncertainty_m:
