@@ -574,6 +574,26 @@ def texture_image(mesh) -> tuple[np.ndarray, np.ndarray] | None:
     return image, uv
 
 
+def mesh_photometry(mesh) -> tuple[tuple[np.ndarray, np.ndarray] | None, np.ndarray | None]:
+    """What a mesh gives the mosaic's photometric term: its texture image, else its colours.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        As read (`read_mesh_file`).
+
+    Returns
+    -------
+    texture : (image, uv) or None
+        `texture_image`: a texture image is finer than the mesh's vertices.
+    colors : (N,) float64 or None
+        `vertex_grey_levels`, only for a mesh without a texture image (a PLY's colours).
+        Both None for an untextured mesh: its pairs are registered by their geometry.
+    """
+    texture = texture_image(mesh)
+    return texture, (vertex_grey_levels(mesh) if texture is None else None)
+
+
 def vertex_grey_levels(mesh, *, footprint: float = 0.5) -> np.ndarray | None:
     """Each vertex's grey level from a mesh's texture image (or its vertex colours).
 

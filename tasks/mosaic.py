@@ -125,7 +125,7 @@ def register_mosaic(job: MosaicJob, members: list[MosaicMember], store: StoreSet
         Fewer than two members have a mesh (the step fails with the reasons).
     """
     from mitk_ops import mosaic as mo
-    from mitk_ops.mesh import read_mesh_file, texture_image, vertex_grey_levels
+    from mitk_ops.mesh import mesh_photometry, read_mesh_file
 
     limit_threads()
     missing = dict(missing or {})
@@ -143,9 +143,7 @@ def register_mosaic(job: MosaicJob, members: list[MosaicMember], store: StoreSet
                   for m in meshes]
         # the meshes' texture images (each with its pair's own 8-bit stretch) refine the
         # overlaps; a mesh without one gives its vertex colours
-        textures = [texture_image(m) for m in meshes]
-        colors = [vertex_grey_levels(m) if t is None else None
-                  for m, t in zip(meshes, textures, strict=True)]
+        textures, colors = zip(*(mesh_photometry(m) for m in meshes), strict=True)
         result = mo.register_meshes(arrays, colors=colors, textures=textures, fixed=0)
         poses = []
         for member, pose in zip(members, result.poses, strict=True):

@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     from mitk_ops import __version__
     from mitk_ops import mosaic as mo
     from mitk_ops.files import sha256_file
-    from mitk_ops.mesh import read_mesh_file, texture_image, vertex_grey_levels
+    from mitk_ops.mesh import mesh_photometry, read_mesh_file
 
     progress = StageProgress("mesh-register", enabled=not args.quiet)
     if args.out.exists() and not args.out.is_dir():
@@ -77,9 +77,9 @@ def run(args: argparse.Namespace) -> int:
             raise BadInputError("mesh needs at least 100 finite vertices", path)
         arrays.append((vertices, np.asarray(mesh.faces, np.int64)))
     # a texture image where the mesh has one (finer than its vertices), else vertex colours
-    textures = [None if args.geometry_only else texture_image(mesh) for mesh in meshes]
-    colors = [None if args.geometry_only or texture is not None else vertex_grey_levels(mesh)
-              for mesh, texture in zip(meshes, textures, strict=True)]
+    photometry = [(None, None) if args.geometry_only else mesh_photometry(mesh)
+                  for mesh in meshes]
+    textures, colors = zip(*photometry, strict=True)
     result = mo.register_meshes(arrays, colors=colors, textures=textures, fixed=args.fixed,
                                 manual=manual, progress=progress.stage("pairs"))
     progress("registered")
