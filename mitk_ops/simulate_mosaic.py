@@ -133,7 +133,8 @@ def render_texture(
         ``x = x0 + focal (X - cx) / Z``, ``y = y0 + focal (Y - cy) / Z`` (pixel centres at
         integers), ``(cx, cy)`` the camera's site position.
     """
-    focal = 0.5 * (MICamera().fx + MICamera().fy)
+    camera = MICamera()
+    focal = 0.5 * (camera.fx + camera.fy)
     depth = base_mm - float(height.mean())
     # the crop: the footprint's corners at the rock's nearest and farthest depths, plus a
     # margin
@@ -146,14 +147,17 @@ def render_texture(
     rows = int(np.ceil(corner_hi[1] - corner_lo[1])) + 2 * TEXTURE_MARGIN_PX + 1
     ys, xs = np.mgrid[0:rows, 0:cols].astype(np.float64)
     slope_x, slope_y = (xs - x0) / focal, (ys - y0) / focal  # ray direction per unit depth
+
+    def texels(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The grids' texel coordinates where each pixel's ray is at depth `z`."""
+        u = (camera_mm[0] + slope_x * z - origin_mm[0]) / texel_mm
+        v = (camera_mm[1] + slope_y * z - origin_mm[1]) / texel_mm
+        return u.astype(np.float32), v.astype(np.float32)
+
     z = np.full(xs.shape, depth)
     for _ in range(iterations):
-        u = ((camera_mm[0] + slope_x * z - origin_mm[0]) / texel_mm).astype(np.float32)
-        v = ((camera_mm[1] + slope_y * z - origin_mm[1]) / texel_mm).astype(np.float32)
-        z = base_mm - sample_field(height, u, v).astype(np.float64)
-    u = ((camera_mm[0] + slope_x * z - origin_mm[0]) / texel_mm).astype(np.float32)
-    v = ((camera_mm[1] + slope_y * z - origin_mm[1]) / texel_mm).astype(np.float32)
-    image = sample_field(albedo, u, v).astype(np.float64)
+        z = base_mm - sample_field(height, *texels(z)).astype(np.float64)
+    image = sample_field(albedo, *texels(z)).astype(np.float64)
     image = image + noise * rng.standard_normal(image.shape)
     return np.clip(image, 0.0, 1.0).astype(np.float32), np.array([focal, x0, y0])
 
