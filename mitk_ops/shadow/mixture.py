@@ -3,6 +3,7 @@ bimodality test, so that an image without two populations says so."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -174,24 +175,9 @@ def fit_histogram_mixture(
     weights = np.clip(weights, 1e-6, 1.0)
     weights /= weights.sum()
 
-    previous = -np.inf
-    log_likelihood = -np.inf
-    n_iter = 0
-    for n_iter in range(1, max_iter + 1):  # noqa: B007 (n_iter is reported)
-        log_p = _component_log_density(centres, weights, means, sigmas)
-        log_norm = np.logaddexp(log_p[0], log_p[1])
-        resp = np.exp(log_p - log_norm) * counts
-        log_likelihood = float((log_norm * counts).sum() / total)
-        nk = resp.sum(axis=1) + 1e-12
-        weights = np.clip(nk / total, 1e-6, 1.0)
-        weights /= weights.sum()
-        means = (resp * centres).sum(axis=1) / nk
-        # Sheppard's correction: binning adds bin_width**2 / 12 to each variance
-        var = (resp * (centres[None] - means[:, None]) ** 2).sum(axis=1) / nk
-        sigmas = np.sqrt(np.maximum(var + bin_width**2 / 12.0, sigma_floor**2))
-        if abs(log_likelihood - previous) < tol:
-            break
-        previous = log_likelihood
+    weights, means, sigmas, log_likelihood, n_iter = _expectation_maximisation(
+        centres, counts, weights, means, sigmas, bin_width, max_iter, tol
+    )
 
     order = np.argsort(means)
     weights, means, sigmas = weights[order], means[order], sigmas[order]
@@ -223,6 +209,75 @@ def fit_histogram_mixture(
         log_likelihood=log_likelihood,
         n_iter=int(n_iter),
         n_pixels=n,
+    )
+
+
+def _expectation_maximisation(
+    centres: np.ndarray,
+    counts: np.ndarray,
+    weights: np.ndarray,
+    means: np.ndarray,
+    sigmas: np.ndarray,
+    bin_width: float,
+    max_iter: int,
+    tol: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, int]:
+    """EM of two Gaussians on a histogram (bin `centres`, `counts`) from a start; returns
+    the weights, means, sigmas, the mean log-likelihood per pixel and the iterations used.
+
+    The two components' parameters are Python floats and every array operation is in place
+    on one 1-D histogram: EM on a histogram runs up to a few hundred iterations of a few
+    dozen operations on 256 values, whose cost is numpy's per-call overhead, not arithmetic.
+    The moments are accumulated about the histogram's middle, where they do not cancel.
+    """
+    total = float(counts.sum())
+    middle = 0.5 * float(centres[0] + centres[-1])
+    x = centres - middle
+    x2 = x * x
+    (w0, w1), (m0, m1), (s0, s1) = (
+        [float(v) for v in weights],
+        [float(v) - middle for v in means],
+        [float(v) for v in sigmas],
+    )
+    # Sheppard's correction: binning adds bin_width**2 / 12 to each variance; a component
+    # narrower than half a bin is an artefact of binning, not a population
+    sheppard = bin_width**2 / 12.0
+    floor_var = (0.5 * bin_width) ** 2
+    log_p0, log_p1, log_norm = np.empty_like(x), np.empty_like(x), np.empty_like(x)
+    previous = log_likelihood = -np.inf
+    n_iter = 0
+    for n_iter in range(1, max_iter + 1):  # noqa: B007 (n_iter is reported)
+        for log_p, w, m, s in ((log_p0, w0, m0, s0), (log_p1, w1, m1, s1)):
+            # log(w N(x; m, s))
+            np.subtract(x, m, out=log_p)
+            log_p *= log_p
+            log_p *= -0.5 / (s * s)
+            log_p += math.log(w) - math.log(s) - _LOG_SQRT_2PI
+        np.logaddexp(log_p0, log_p1, out=log_norm)
+        log_likelihood = float(log_norm @ counts) / total
+        # responsibilities times counts: the shadow's, and the lit's as the rest
+        resp0 = log_p0
+        resp0 -= log_norm
+        np.exp(resp0, out=resp0)
+        resp0 *= counts
+        resp1 = counts - resp0
+        n0, n1 = float(resp0.sum()) + 1e-12, float(resp1.sum()) + 1e-12
+        w0, w1 = (min(max(n / total, 1e-6), 1.0) for n in (n0, n1))
+        w0, w1 = w0 / (w0 + w1), w1 / (w0 + w1)
+        m0, m1 = float(resp0 @ x) / n0, float(resp1 @ x) / n1
+        v0 = float(resp0 @ x2) / n0 - m0 * m0
+        v1 = float(resp1 @ x2) / n1 - m1 * m1
+        s0 = math.sqrt(max(v0 + sheppard, floor_var))
+        s1 = math.sqrt(max(v1 + sheppard, floor_var))
+        if abs(log_likelihood - previous) < tol:
+            break
+        previous = log_likelihood
+    return (
+        np.array([w0, w1]),
+        np.array([m0, m1]) + middle,
+        np.array([s0, s1]),
+        log_likelihood,
+        n_iter,
     )
 
 
