@@ -63,6 +63,10 @@ def homography_from_level(homography: np.ndarray, levels_down: int) -> np.ndarra
     return h / h[2, 2]
 
 
+# pixels per block of `homography_grid`'s float64 work (a few hundred kB: in cache)
+_GRID_BLOCK_PIXELS = 1 << 16
+
+
 def homography_grid(homography: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """Where `homography` sends every pixel of a grid of `shape`.
 
@@ -79,17 +83,25 @@ def homography_grid(homography: np.ndarray, shape: tuple[int, int]) -> np.ndarra
     ((2, 3, 2), array([ 6., -1.], dtype=float32))
     """
     rows, cols = shape
+    h = np.asarray(homography, np.float64)
     xs = np.arange(cols, dtype=np.float64)
     ys = np.arange(rows, dtype=np.float64)
-    h = homography
-    # separable evaluation: each numerator and the denominator are affine in x and y; float64
-    # arithmetic, written straight into the float32 output (no stacked float64 copy)
+    # each numerator and the denominator are affine in x and y: a row term plus a column term
+    along_x = [h[c, 0] * xs for c in range(3)]
+    along_y = [h[c, 1] * ys + h[c, 2] for c in range(3)]
     points = np.empty((rows, cols, 2), np.float32)
-    den = h[2, 0] * xs[None, :] + (h[2, 1] * ys + h[2, 2])[:, None]
-    for c in range(2):
-        numerator = h[c, 0] * xs[None, :] + (h[c, 1] * ys + h[c, 2])[:, None]
-        np.divide(numerator, den, out=numerator)
-        points[..., c] = numerator
+    # float64 arithmetic in blocks of rows that stay in cache, written into the float32 output
+    block = max(1, min(rows, _GRID_BLOCK_PIXELS // max(cols, 1)))
+    numerators = np.empty((block, cols, 2), np.float64)
+    inverse_den = np.empty((block, cols), np.float64)
+    for top in range(0, rows, block):
+        n = min(rows, top + block) - top
+        np.add(along_x[2][None, :], along_y[2][top : top + n, None], out=inverse_den[:n])
+        np.reciprocal(inverse_den[:n], out=inverse_den[:n])
+        for c in range(2):
+            np.add(along_x[c][None, :], along_y[c][top : top + n, None], out=numerators[:n, :, c])
+            numerators[:n, :, c] *= inverse_den[:n]
+        points[top : top + n] = numerators[:n]
     return points
 
 
