@@ -280,9 +280,9 @@ class _SamplePoints:
 
     def warp(self, homography: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         h = homography
-        den = h[2, 0] * self.x + h[2, 1] * self.y + h[2, 2]
-        u = (h[0, 0] * self.x + h[0, 1] * self.y + h[0, 2]) / den
-        v = (h[1, 0] * self.x + h[1, 1] * self.y + h[1, 2]) / den
+        inverse_den = np.reciprocal(h[2, 0] * self.x + h[2, 1] * self.y + h[2, 2])
+        u = (h[0, 0] * self.x + h[0, 1] * self.y + h[0, 2]) * inverse_den
+        v = (h[1, 0] * self.x + h[1, 1] * self.y + h[1, 2]) * inverse_den
         return (
             u.astype(np.float32).reshape(self.grid_shape),
             v.astype(np.float32).reshape(self.grid_shape),
@@ -430,9 +430,12 @@ def _level_lm(
         # Jacobian of the warp in normalised coordinates: w_n = Hn x_n
         h_n = norm @ homography @ norm_inv
         h_n /= h_n[2, 2]
-        den = (h_n[2, 0] * xn + h_n[2, 1] * yn + 1.0).astype(np.float32)
-        un = ((h_n[0, 0] * xn + h_n[0, 1] * yn + h_n[0, 2]) / den).astype(np.float32)
-        vn = ((h_n[1, 0] * xn + h_n[1, 1] * yn + h_n[1, 2]) / den).astype(np.float32)
+        # float32 throughout: the Jacobian steers the steps, the cost decides them
+        h32 = h_n.astype(np.float32)
+        den = h32[2, 0] * xn + h32[2, 1] * yn + np.float32(1.0)
+        inverse_den = np.reciprocal(den)
+        un = (h32[0, 0] * xn + h32[0, 1] * yn + h32[0, 2]) * inverse_den
+        vn = (h32[1, 0] * xn + h32[1, 1] * yn + h32[1, 2]) * inverse_den
         local = local_gain(gain, field) * pixel_scale
         gx = _sample_at(gx_img, *uv) * local
         gy = _sample_at(gy_img, *uv) * local
@@ -443,7 +446,7 @@ def _level_lm(
             # H = [[a, -b, tx], [b, a, ty], [0, 0, 1]] in normalised coordinates
             columns = [gx * xn + gy * yn, -gx * yn + gy * xn, gx, gy]
         else:
-            gxd, gyd = gx / den, gy / den
+            gxd, gyd = gx * inverse_den, gy * inverse_den
             proj = gxd * un + gyd * vn
             columns = [gxd * xn, gxd * yn, gxd, gyd * xn, gyd * yn, gyd, -proj * xn, -proj * yn]
         columns += [warped * b for b in basis] + [warped, np.ones_like(xn)]
