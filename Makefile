@@ -2,11 +2,16 @@
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
+PACKAGES := mitk_ops schemas store tasks flows deployments browser
 
+# An editable install leaves the project's modules uncompiled: where the environment sets
+# PYTHONDONTWRITEBYTECODE, every command would compile them again at its start (~0.05-0.1 s).
+# compileall writes the bytecode a regular install would (and skips what is up to date).
 $(BIN)/mitk: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[test]'
+	$(BIN)/python -m compileall -q $(PACKAGES)
 	touch $@
 
 .PHONY: install demo test test-fast lint bench

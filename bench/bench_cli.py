@@ -40,6 +40,8 @@ from mitk_ops.metrics import psnr  # noqa: E402
 from mitk_ops.simulate import simulate_stack  # noqa: E402
 
 PEER_TOOLS = ("align_image_stack", "enfuse")
+# the project's packages (pyproject.toml)
+PACKAGES = ("mitk_ops", "schemas", "store", "tasks", "flows", "deployments", "browser")
 GNU_TIME = "/usr/bin/time" if Path("/usr/bin/time").exists() else None
 
 
@@ -68,6 +70,14 @@ def timed_process(argv: list[str], cwd: Path) -> tuple[float, float, float]:
             user, system, rss_kb = report.read_text().split()[-3:]
             return wall, float(user) + float(system), float(rss_kb) / 1024
     return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024
+
+
+def compile_checkout(root: Path) -> None:
+    """Byte-compile a checkout's packages (as an install does: ``make install`` runs the same),
+    so that no timed run pays for compiling them where ``PYTHONDONTWRITEBYTECODE`` is set."""
+    packages = [str(root / name) for name in PACKAGES if (root / name).is_dir()]
+    subprocess.run([sys.executable, "-m", "compileall", "-q", *packages], check=True,
+                   stdout=subprocess.DEVNULL)
 
 
 def run_mitk(images: list[Path], out: Path, root: Path = ROOT) -> tuple[float, float, float]:
@@ -150,6 +160,8 @@ def main() -> None:
             f"peer skipped: {', '.join(missing)} not found (Debian: apt-get install hugin-tools "
             "enfuse)"
         )
+    for root in (ROOT, *([args.compare] if args.compare is not None else [])):
+        compile_checkout(root)
     print(f"mitk merge --help: median {help_time(args.repeats):.2f} s (target <= 0.3 s)")
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
