@@ -48,25 +48,33 @@ class ShadowCompensation:
     def any(self) -> bool:
         return any(r.has_shadow for r in self.results)
 
+    @classmethod
+    def of(cls, checked: list[tuple]) -> ShadowCompensation:
+        """From every image's `compensate_shadow` (image, weights, result), in stack order."""
+        return cls([c[0] for c in checked], [c[1] for c in checked], [c[2] for c in checked])
+
 
 def compensate_shadows(images: list[np.ndarray], *, workers: int | None = 1) -> ShadowCompensation:
     """Detect, label and correct cast shadows in every image (`mitk_ops.shadow`).
 
     `workers` threads check images at once: one by default (a caller with its own thread
-    budget, such as a pipeline task, keeps it); None for one per core (`process_stack`).
+    budget, such as a pipeline task, keeps it); None for one per core.
     """
+    found = map_in_threads(
+        lambda i: compensate_shadow(images[i]), list(range(len(images))), workers=workers
+    )
+    return ShadowCompensation.of([found[i] for i in range(len(images))])
+
+
+def compensate_shadow(image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, object]:
+    """One image's shadow check (`mitk_ops.shadow.remove_shadow`): the image the rest of the
+    path uses (float32: corrected where a shadow was found), its weights (`shadow_weights`)
+    and the `ShadowResult`."""
     from mitk_ops.shadow import remove_shadow
 
-    found = map_in_threads(
-        lambda i: remove_shadow(images[i]), list(range(len(images))), workers=workers
-    )
-    results = [found[i] for i in range(len(images))]
-    corrected = [
-        np.asarray(r.corrected if r.has_shadow else image, np.float32)
-        for r, image in zip(results, images, strict=True)
-    ]
-    weights = [shadow_weights(r) for r in results]
-    return ShadowCompensation(corrected, weights, results)
+    result = remove_shadow(image)
+    corrected = np.asarray(result.corrected if result.has_shadow else image, np.float32)
+    return corrected, shadow_weights(result), result
 
 
 def shadow_weights(result) -> np.ndarray | None:
@@ -366,14 +374,16 @@ def process_stack(
     shadows = None
     raw = images
     weights: list[np.ndarray | None] = [None] * len(images)
-    if shadow:
-        # the check is independent per image: one per core
-        shadows = compensate_shadows(images, workers=None)
-        if progress is not None:
-            progress("shadows checked", len(images), len(images))
-        if shadows.any:
-            images, weights = shadows.images, shadows.weights
+    checked: dict[int, tuple] = {}
+
+    def check_shadow(i: int) -> tuple[np.ndarray, np.ndarray | None]:
+        checked[i] = compensate_shadow(raw[i])
+        return checked[i][:2]
+
     shape = np.asarray(images[reference_index]).shape
+    # each image's shadow check runs on the registration's thread just before the image is
+    # registered (the reference's first): the check is mostly the GIL-bound EM, so it overlaps
+    # with the other thread's registration instead of preceding every registration
     registrations = register_stack(
         images,
         reference_index,
@@ -381,7 +391,14 @@ def process_stack(
         names=names,
         camera_distances_mm=camera_distances_mm,
         progress=report("registered"),
+        prepare=check_shadow if shadow else None,
     )
+    if shadow:
+        shadows = ShadowCompensation.of([checked[i] for i in range(len(raw))])
+        if progress is not None:
+            progress("shadows checked", len(images), len(images))
+        if shadows.any:
+            images, weights = shadows.images, shadows.weights
     # only trusted registrations go on; an untrustworthy stack stops here with the reasons
     used = trusted_indices(registrations, reference_index, names)
     shadow_cautions = {}

@@ -1507,6 +1507,7 @@ def register_stack(
     camera_distances_mm: list[float] | None = None,
     progress: Callable[[int, int], None] | None = None,
     workers: int | None = None,
+    prepare: Callable[[int], tuple[np.ndarray, np.ndarray | None]] | None = None,
     **options,
 ) -> list[Registration]:
     """Register every image of a stack to the reference image, each with a confidence.
@@ -1534,6 +1535,12 @@ def register_stack(
     progress : callable(done, total), optional
     workers : int, optional
         Threads registering images at once (default: one per core).
+    prepare : callable(i) -> (image, weights), optional
+        Per-image work that decides what is registered, run on the worker thread just before
+        image i is registered, the reference's first on the calling thread (e.g. the shadow
+        check and correction, `mitk_ops.process.process_stack`): its image and weights
+        replace ``images[i]`` and ``weights[i]``. It runs once per image, so a pure-Python
+        step overlaps with the other threads' registrations instead of preceding them all.
     **options
         Passed to `register_image`.
 
@@ -1543,8 +1550,11 @@ def register_stack(
     """
     n = len(images)
     names = check_stack(images, reference_index, names)
+    images = list(images)
+    weights = list(weights or [None] * n)
+    if prepare is not None:
+        images[reference_index], weights[reference_index] = prepare(reference_index)
     reference = np.asarray(images[reference_index], np.float32)
-    weights = weights or [None] * n
     weights_ref = weights[reference_index]
     results: list[Registration | None] = [None] * n
     results[reference_index] = Registration.identity()
@@ -1566,8 +1576,17 @@ def register_stack(
         except RegistrationError as exc:
             return Registration.failed(str(exc).removeprefix(f"{names[i]}: "))
 
+    def prepare_and_solve(i: int) -> Registration:
+        images[i], weights[i] = prepare(i)
+        return solve(i)
+
     registered = map_in_threads(
-        solve, others, workers=workers, progress=progress, total=n, already_done=1
+        solve if prepare is None else prepare_and_solve,
+        others,
+        workers=workers,
+        progress=progress,
+        total=n,
+        already_done=1,
     )
     for i, registration in registered.items():
         results[i] = registration
