@@ -479,6 +479,7 @@ class _State:
     residual: np.ndarray
     cost: float = np.inf
     simplification: float = 0.0  # loss accepted for fewer lines (merges, prunings)
+    spread: tuple | None = None  # `_Problem.variance` of `matte`: (variance, light) per pair
 
     def simplified(self, previous: _State) -> _State:
         """This state, carrying `previous`'s simplification plus what it cost beyond it."""
@@ -569,40 +570,36 @@ class _Problem:
     def residual(self, matte):
         return self.diff @ (self.observed - self.lit + self.depth * matte[self.ys, self.xs])
 
-    def loss(self, residual, matte) -> float:
-        """Cauchy loss of the misfit in units of its modelled spread, plus the spread's log
-        (a scale family's negative log density, weighted so that the estimating equation
-        is unbiased for Gaussian misfits): a boulder or a saturated patch is an outlier."""
-        v, _ = self.variance(matte)
+    def loss(self, residual, v) -> float:
+        """Cauchy loss of the misfit in units of its modelled spread (per pair variance `v`,
+        `variance`), plus the spread's log (a scale family's negative log density, weighted
+        so that the estimating equation is unbiased for Gaussian misfits): a boulder or a
+        saturated patch is an outlier."""
         return float(np.sum(np.log1p(residual**2 / (_CAUCHY_C**2 * v)) + 0.5 * _KAPPA * np.log(v)))
 
-    def state(self, polygons, sigma) -> _State:
-        # only the evidence's pixels are looked at: the matte is rendered around them
-        matte = render_matte_near(polygons, self.shape, sigma, self.boxes)
+    def state(self, polygons, sigma, matte=None) -> _State:
+        """The outline's state: its matte (by default rendered only around the evidence's
+        pixels, the only ones looked at), misfit, spread and loss."""
+        if matte is None:
+            matte = render_matte_near(polygons, self.shape, sigma, self.boxes)
         residual = self.residual(matte)
-        return _State(polygons, sigma, matte, residual, self.loss(residual, matte))
+        spread = self.variance(matte)
+        return _State(polygons, sigma, matte, residual, self.loss(residual, spread[0]),
+                      spread=spread)
 
     def jacobian(self, state: _State, segments):
-        """``(d matte / d params at the band's pixels, d residual / d params)``."""
+        """``(d matte / d params at the band's pixels (CSR), d residual / d params (CSR and
+        CSC))``; the penumbra width's derivative is the last column when it is fitted."""
         import scipy.sparse as sp
 
         fx, fy = self.xs.astype(np.float64), self.ys.astype(np.float64)
-        rows, cols, vals, vals_m = [], [], [], []
+        rows, cols, vals_m = [], [], []
         for j, (_p, _i, line, u0, u1) in enumerate(segments):
             idx, d_shift, d_rotation = _line_jacobian(line, u0, u1, fx, fy, state.sigma)
             rows += [idx, idx]
             cols += [np.full(len(idx), 2 * j), np.full(len(idx), 2 * j + 1)]
-            vals += [d_shift * self.depth[idx], d_rotation * self.depth[idx]]
             vals_m += [d_shift, d_rotation]
         n_params = 2 * len(segments)
-        jac = sp.csc_matrix(
-            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-            shape=(len(self.ys), n_params),
-        )
-        jac_m = sp.csc_matrix(
-            (np.concatenate(vals_m), (np.concatenate(rows), np.concatenate(cols))),
-            shape=(len(self.ys), n_params),
-        )
         if self.fit_sigma:
             # a Gaussian blur solves the heat equation: d matte / d sigma = sigma * laplacian
             # (taken on the evidence's box and 1 px around it, where the matte is rendered)
@@ -613,9 +610,21 @@ class _Problem:
                 state.matte[y0:y1, x0:x1], cv2.CV_32F, borderType=cv2.BORDER_REFLECT
             )
             d_sigma = state.sigma * laplacian[self.ys - y0, self.xs - x0].astype(np.float64)
-            jac = sp.hstack([jac, sp.csc_matrix((self.depth * d_sigma)[:, None])]).tocsc()
-            jac_m = sp.hstack([jac_m, sp.csc_matrix(d_sigma[:, None])]).tocsc()
-        return jac_m, (self.diff @ jac).tocsc()
+            on = np.flatnonzero(d_sigma)
+            rows.append(on)
+            cols.append(np.full(len(on), n_params))
+            vals_m.append(d_sigma[on])
+            n_params += 1
+        rows = np.concatenate(rows)
+        jac_m = sp.csr_matrix(
+            (np.concatenate(vals_m), (rows, np.concatenate(cols))),
+            shape=(len(self.ys), n_params),
+        )
+        # d observed / d params: the matte's derivative times the light it takes away
+        jac = jac_m.copy()
+        jac.data *= self.depth[np.repeat(np.arange(len(self.ys)), np.diff(jac.indptr))]
+        a = self.diff @ jac
+        return jac_m, a, a.tocsc()
 
     def gauss_newton(self, state: _State, max_iterations: int):
         """Levenberg-Marquardt steps (IRLS weights of the Cauchy loss) from `state`."""
@@ -627,20 +636,29 @@ class _Problem:
             segments = _free_segments(state.polygons)
             if not segments:
                 break
-            jac_m, a = self.jacobian(state, segments)
+            jac_m, a, a_by_param = self.jacobian(state, segments)
             r = state.residual
             previous, gain = state.cost, 0.0
-            v, light = self.variance(state.matte)
+            v, light = state.spread
             c2v = _CAUCHY_C**2 * v
             # Gauss-Newton on the loss (its IRLS weights), the gradient also through the
             # spread: d loss / d v per pair, d v / d params through the pair's light
             weight = 2.0 / (c2v + r**2)
-            weighted = (sp.diags(weight) @ a).T.tocsr()
+            n_pairs, n_params = a.shape
+            # (params x pairs): each pair's derivatives times its weight
+            weighted = sp.csr_matrix(
+                (a_by_param.data * weight[a_by_param.indices], a_by_param.indices,
+                 a_by_param.indptr),
+                shape=(n_params, n_pairs),
+            )
             hessian = (weighted @ a).toarray()
             d_v = -(r**2) / (v * (c2v + r**2)) + 0.5 * _KAPPA / v
-            dv_dparams = sp.diags(2.0 * self.texture_var * light) @ (self.d_light @ jac_m)
+            dv_dparams = self.d_light @ jac_m
+            dv_dparams.data *= (2.0 * self.texture_var * light)[
+                np.repeat(np.arange(n_pairs), np.diff(dv_dparams.indptr))
+            ]
             gradient = weighted @ r + dv_dparams.T @ d_v
-            step = np.zeros(a.shape[1])
+            step = np.zeros(n_params)
             accepted = False
             for _attempt in range(6):
                 # Marquardt's scaling, with a floor for parameters the pixels barely see
@@ -864,8 +882,8 @@ def refine_outline(
     )
     if problem is None:
         return OutlineFit(polygons, sigma, matte, 0, 1.0)
-    state = _State(polygons, sigma, matte, problem.residual(matte))
-    first = state.cost = problem.loss(state.residual, matte)
+    state = problem.state(polygons, sigma, matte)
+    first = state.cost
     state = problem.with_merges(state)
     state, iterations = problem.gauss_newton(state, max_iterations)
     removed = 0
