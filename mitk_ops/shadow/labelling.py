@@ -160,8 +160,19 @@ def _graph_cut(cost: np.ndarray, right: np.ndarray, down: np.ndarray) -> np.ndar
 
 
 def _block_sum(values: np.ndarray, b: int) -> np.ndarray:
+    """Sums over ``b x b`` blocks (a partial last row or column of blocks dropped), each
+    block's rows summed first, then the rows: the order (and rounding) of a reshaped
+    ``sum(axis=(1, 3))``, with strided views instead of NumPy's slow reduction over two
+    short axes."""
     h, w = values.shape
-    return values[: h // b * b, : w // b * b].reshape(h // b, b, w // b, b).sum(axis=(1, 3))
+    v = values[: h // b * b, : w // b * b]
+    total = None
+    for i in range(b):
+        row = v[i::b, 0::b]
+        for j in range(1, b):
+            row = row + v[i::b, j::b]
+        total = row if total is None else total + row
+    return total
 
 
 def label_shadow(
