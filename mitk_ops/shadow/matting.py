@@ -58,13 +58,16 @@ def _ratio_image(image, matte, gain_map, offset_map, light_px, crop):
     return image[crop].astype(np.float64) / np.maximum(light[inner], 1.0)
 
 
-def _matting_laplacian(values, unknown, epsilon):
-    """Levin et al.'s matting Laplacian of a grey image, 3x3 windows, CSR (H*W, H*W).
+def _matting_system(values, unknown, known_alpha, epsilon):
+    """The rows of Levin et al.'s matting Laplacian of a grey image (3x3 windows) at the
+    `unknown` pixels: ``(system, rhs)``, the unknown pixels' block (CSR, in raster order)
+    and minus the known pixels' part times their `known_alpha`.
 
-    Only the windows that hold an unknown pixel contribute (the rows of known pixels are
-    incomplete and not used). Per window ``k``, with ``c`` the pixels' values less the
-    window's mean and ``V`` the sum of ``c**2``: ``L_ij += delta_ij - (1 + 9 c_i c_j /
-    (V + epsilon / 3)) / 9``, the grey image's value three colour channels of it would give.
+    Per window ``k``, with ``c`` the pixels' values less the window's mean and ``V`` the
+    sum of ``c**2``: ``L_ij += delta_ij - (1 + 9 c_i c_j / (V + epsilon / 3)) / 9``, the
+    grey image's value three colour channels of it would give. A pixel's row has at most
+    25 entries (the 5 x 5 pixels its nine windows span), summed here window position by
+    window position, without assembling the whole Laplacian.
     """
     # SciPy only where a matte is refined: the shadow check of every `mitk merge` does without
     import scipy.sparse as sparse
@@ -74,18 +77,42 @@ def _matting_laplacian(values, unknown, epsilon):
                          borderType=cv2.BORDER_REFLECT)
     mean = box / 9.0
     spread = np.maximum(box2 - 9.0 * mean * mean, 0.0)
-    touches = cv2.dilate(unknown.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-    touches[0], touches[-1], touches[:, 0], touches[:, -1] = False, False, False, False
-    cy, cx = np.nonzero(touches)
-    offsets = [(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
-    index = np.stack([(cy + dy) * w + (cx + dx) for dy, dx in offsets], axis=1)
-    centred = values.ravel()[index] - mean[cy, cx][:, None]
-    scale = 9.0 / (spread[cy, cx] + epsilon / 3.0)
-    pair = -(1.0 + centred[:, :, None] * centred[:, None, :] * scale[:, None, None]) / 9.0
-    pair += np.eye(9)[None]
-    rows = np.broadcast_to(index[:, :, None], pair.shape).ravel()
-    cols = np.broadcast_to(index[:, None, :], pair.shape).ravel()
-    return sparse.csr_matrix((pair.ravel(), (rows, cols)), shape=(h * w, h * w))
+    scale = 9.0 / (spread + epsilon / 3.0)
+    # the windows that hold an unknown pixel, centred inside the frame
+    inside = np.zeros((h, w), bool)
+    inside[1:-1, 1:-1] = True
+    uy, ux = np.nonzero(unknown)
+    by, bx = np.divmod(np.arange(9), 3)
+    by, bx = by - 1, bx - 1  # a window's nine positions
+    entries = np.zeros((len(uy), 25))  # (unknown pixel, 5 x 5 neighbour)
+    flat = values.ravel()
+    for a, (ay, ax) in enumerate(zip(by, bx, strict=True)):
+        # the window centred at (uy - ay, ux - ax) holds the pixel at its position (ay, ax)
+        cy, cx = uy - ay, ux - ax
+        ok = inside[np.clip(cy, 0, h - 1), np.clip(cx, 0, w - 1)]
+        cy, cx = np.where(ok, cy, 1), np.where(ok, cx, 1)
+        centre_mean, centre_scale = mean[cy, cx], scale[cy, cx]
+        c_i = values[uy, ux] - centre_mean
+        c_j = flat[(cy + by[:, None]).T * w + (cx + bx[:, None]).T] - centre_mean[:, None]
+        pair = -(1.0 + c_i[:, None] * c_j * centre_scale[:, None]) / 9.0
+        pair[:, a] += 1.0
+        entries[:, (by - ay + 2) * 5 + (bx - ax + 2)] += np.where(ok[:, None], pair, 0.0)
+    # the 25 neighbours in raster order: column indices ascending within each row
+    dy, dx = np.divmod(np.arange(25), 5)
+    ny, nx = uy[:, None] + dy - 2, ux[:, None] + dx - 2
+    within = (ny >= 0) & (ny < h) & (nx >= 0) & (nx < w) & (entries != 0)
+    ny, nx = np.clip(ny, 0, h - 1), np.clip(nx, 0, w - 1)
+    column = np.full((h, w), -1, np.int64)
+    column[uy, ux] = np.arange(len(uy))
+    target = column[ny, nx]
+    in_system = within & (target >= 0)
+    rhs = -np.where(within & (target < 0), entries * known_alpha[ny, nx], 0.0).sum(axis=1)
+    counts = in_system.sum(axis=1)
+    system = sparse.csr_matrix(
+        (entries[in_system], target[in_system], np.concatenate([[0], np.cumsum(counts)])),
+        shape=(len(uy), len(uy)),
+    )
+    return system, rhs
 
 
 def _conjugate_gradient(system, rhs, start, *, rtol, max_iterations):
@@ -204,13 +231,9 @@ def matting_refinement(
     if not texture < texture_limit:
         return matte, info
 
-    laplacian = _matting_laplacian(values, unknown_c, epsilon)
-    flat_unknown = unknown_c.ravel()
-    known_alpha = (matte_c >= 0.5).ravel()[~flat_unknown].astype(np.float64)
-    rows = laplacian[flat_unknown]
-    system = rows[:, flat_unknown].tocsr()
-    rhs = -(rows[:, ~flat_unknown] @ known_alpha)
-    start = matte_c.ravel()[flat_unknown].astype(np.float64)
+    system, rhs = _matting_system(values, unknown_c, (matte_c >= 0.5).astype(np.float64),
+                                  epsilon)
+    start = matte_c[unknown_c].astype(np.float64)
     solution = _conjugate_gradient(system, rhs, start, rtol=rtol, max_iterations=500)
     refined = matte.copy()
     block = refined[crop]
