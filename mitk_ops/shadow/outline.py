@@ -593,13 +593,12 @@ class _Problem:
         import scipy.sparse as sp
 
         fx, fy = self.xs.astype(np.float64), self.ys.astype(np.float64)
-        rows, cols, vals_m = [], [], []
-        for j, (_p, _i, line, u0, u1) in enumerate(segments):
+        # column by column (each column's pixels in order): CSC without sorting
+        rows, vals_m = [], []
+        for _p, _i, line, u0, u1 in segments:
             idx, d_shift, d_rotation = _line_jacobian(line, u0, u1, fx, fy, state.sigma)
             rows += [idx, idx]
-            cols += [np.full(len(idx), 2 * j), np.full(len(idx), 2 * j + 1)]
             vals_m += [d_shift, d_rotation]
-        n_params = 2 * len(segments)
         if self.fit_sigma:
             # a Gaussian blur solves the heat equation: d matte / d sigma = sigma * laplacian
             # (taken on the evidence's box and 1 px around it, where the matte is rendered)
@@ -612,14 +611,12 @@ class _Problem:
             d_sigma = state.sigma * laplacian[self.ys - y0, self.xs - x0].astype(np.float64)
             on = np.flatnonzero(d_sigma)
             rows.append(on)
-            cols.append(np.full(len(on), n_params))
             vals_m.append(d_sigma[on])
-            n_params += 1
-        rows = np.concatenate(rows)
-        jac_m = sp.csr_matrix(
-            (np.concatenate(vals_m), (rows, np.concatenate(cols))),
-            shape=(len(self.ys), n_params),
-        )
+        indptr = np.concatenate([[0], np.cumsum([len(r) for r in rows])])
+        jac_m = sp.csc_matrix(
+            (np.concatenate(vals_m), np.concatenate(rows), indptr),
+            shape=(len(self.ys), len(rows)),
+        ).tocsr()
         # d observed / d params: the matte's derivative times the light it takes away
         jac = jac_m.copy()
         jac.data *= self.depth[np.repeat(np.arange(len(self.ys)), np.diff(jac.indptr))]
