@@ -142,22 +142,21 @@ def _render_coverage(polygons, shape, window=None) -> np.ndarray:
     # distance towards the light); cv2.fillPoly alone would round it to 0 or 1
     starts, directions, normals, ends = [], [], [], []
     for vertices, lines, sign, _is_hole, _area in polygons:
-        k = len(vertices)
-        for i in range(k):
-            p0, p1 = vertices[i], vertices[(i + 1) % k]
-            length = float(np.hypot(*(p1 - p0)))
-            if length < 1e-6 or lines[i].kind == "border":
-                continue
-            direction = (p1 - p0) / length
-            starts.append(p0)
-            directions.append(direction)
-            normals.append(sign * np.array([-direction[1], direction[0]]))
-            ends.append(length + 0.5)
-    if not starts:
+        p0 = np.asarray(vertices, np.float64)
+        chord = np.roll(p0, -1, axis=0) - p0
+        length = np.hypot(chord[:, 0], chord[:, 1])
+        drawn = (length >= 1e-6) & np.array([line.kind != "border" for line in lines])
+        direction = chord[drawn] / length[drawn, None]
+        starts.append(p0[drawn])
+        directions.append(direction)
+        normals.append(sign * np.stack([-direction[:, 1], direction[:, 0]], axis=1))
+        ends.append(length[drawn] + 0.5)
+    starts = np.concatenate(starts) if starts else np.zeros((0, 2))
+    if not len(starts):
         return coverage
     ys, xs, line, v = _edge_pixels(
-        np.array(starts, np.float64), np.array(directions, np.float64),
-        np.array(normals, np.float64), np.array(ends), (wy0, wy1, wx0, wx1),
+        starts, np.concatenate(directions), np.concatenate(normals), np.concatenate(ends),
+        (wy0, wy1, wx0, wx1),
     )
     # each pixel takes the nearest line's fraction (the first of equally near ones)
     pixel = (ys - wy0) * cover.shape[1] + (xs - wx0)
