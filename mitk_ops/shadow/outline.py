@@ -618,7 +618,7 @@ class _Problem:
         ).tocsr()
         # d observed / d params: the matte's derivative times the light it takes away
         jac = jac_m.copy()
-        jac.data *= self.depth[np.repeat(np.arange(len(self.ys)), np.diff(jac.indptr))]
+        jac.data *= self.depth[_entry_rows(jac)]
         a = self.diff @ jac
         return jac_m, a, a.tocsc()
 
@@ -650,9 +650,7 @@ class _Problem:
             hessian = (weighted @ a).toarray()
             d_v = -(r**2) / (v * (c2v + r**2)) + 0.5 * _KAPPA / v
             dv_dparams = self.d_light @ jac_m
-            dv_dparams.data *= (2.0 * self.texture_var * light)[
-                np.repeat(np.arange(n_pairs), np.diff(dv_dparams.indptr))
-            ]
+            dv_dparams.data *= (2.0 * self.texture_var * light)[_entry_rows(dv_dparams)]
             gradient = weighted @ r + dv_dparams.T @ d_v
             step = np.zeros(n_params)
             accepted = False
@@ -755,6 +753,12 @@ class _Problem:
 
 def _count_lines(polygons) -> int:
     return sum(len(p[1]) for p in polygons)
+
+
+def _entry_rows(matrix: sp.csr_matrix) -> np.ndarray:
+    """The row of each stored entry of a CSR matrix (in storage order), to scale its
+    entries row by row in place."""
+    return np.repeat(np.arange(matrix.shape[0]), np.diff(matrix.indptr))
 
 
 def _difference_operator(ys, xs, shape, lag: int) -> sp.csr_matrix:
