@@ -108,6 +108,85 @@ def _shifted(
     return padded[1 + dy : 1 + dy + rows, 1 + dx : 1 + dx + cols]
 
 
+# Rows of the full-resolution images `correlate_3x3` works on at a time: a band's nine squared
+# differences and window sums stay in the cache instead of streaming through memory as whole
+# frames.
+_BAND_ROWS = 64
+
+
+def _band_costs(
+    reference: np.ndarray,
+    padded: np.ndarray,
+    masks: tuple[np.ndarray, np.ndarray] | None,
+    window_px: int,
+    stride: int,
+    first: int,
+    out: np.ndarray,
+) -> None:
+    """`correlate_3x3`'s nine window costs for its output rows ``first .. first + len(out[0])``.
+
+    Parameters
+    ----------
+    reference : (H, W) float array
+    padded : (H + 2, W + 2) float array
+        The warped image with a replicated 1-pixel border.
+    masks : (valid, padded valid) as float, or None when every pixel is valid
+    window_px, stride : int
+        As in `correlate_3x3`.
+    first : int
+        The band's first output row.
+    out : (9, n, w) float32
+        The band of the costs, written.
+
+    Notes
+    -----
+    Output row i sits on image row ``stride * i``; its costs average the windows at rows
+    ``stride * i`` and ``stride * i - dy`` (edges replicated), so the band needs the window
+    sums of rows ``top .. bottom`` below, and those need the differences of `window_px // 2`
+    more rows on either side. The box filter reflects at the band's own edges, which are the
+    image's wherever they coincide (the same border as on the whole frame) and beyond the
+    rows kept otherwise.
+    """
+    rows, cols = reference.shape
+    n, out_cols = out.shape[1:]
+    reach = window_px // 2
+    top, bottom = stride * first - 1, stride * (first + n - 1) + 2  # window-sum rows, unclipped
+    lo, hi = max(0, top - reach), min(rows, bottom + reach)  # difference rows
+    have_lo, have_hi = max(top, 0), min(bottom, rows)  # window-sum rows inside the image
+    diff = np.empty((hi - lo, cols), np.result_type(reference, padded))
+    cost = np.empty_like(diff)
+    # window sums of rows top .. bottom with a replicated 1-pixel border (edged[j]: row top + j)
+    edged = np.empty((bottom - top, cols + 2), diff.dtype)
+    for k, (dx, dy) in enumerate(_SHIFTS):
+        rows_shifted = slice(1 + dy + lo, 1 + dy + hi)
+        np.subtract(reference[lo:hi], padded[rows_shifted, 1 + dx : 1 + dx + cols], out=diff)
+        np.multiply(diff, diff, out=diff)
+        if masks is not None:
+            valid_f, padded_valid = masks
+            diff *= valid_f[lo:hi]
+            diff *= padded_valid[rows_shifted, 1 + dx : 1 + dx + cols]
+        cv2.blur(diff, (window_px, window_px), dst=cost)
+        centre_rows = slice(stride * first - lo, stride * (first + n - 1) + 1 - lo, stride)
+        if not (dx or dy):
+            out[k] = cost[centre_rows, ::stride]
+            continue
+        # centre the window on the midpoints of the compared pixel pairs (x, x + d): the
+        # average of the windows at x and x - d. A window fixed on the reference's pixels
+        # sums different pixel pairs for +d and -d, and their difference (the squared
+        # texture gradient at the window's edges) biases the subpixel minimum even where
+        # the images agree exactly, by up to ~0.04 px on sharp periodic texture.
+        edged[have_lo - top : have_hi - top, 1:-1] = cost[have_lo - lo : have_hi - lo]
+        if top < 0:
+            edged[0, 1:-1] = edged[1, 1:-1]
+        if bottom > rows:
+            edged[-1, 1:-1] = edged[-2, 1:-1]
+        edged[:, 0] = edged[:, 1]
+        edged[:, -1] = edged[:, -2]
+        behind = edged[1 - dy :: stride, 1 - dx :: stride][:n, :out_cols]
+        np.add(cost[centre_rows, ::stride], behind, out=out[k])
+        out[k] *= 0.5
+
+
 def correlate_3x3(
     reference: np.ndarray,
     warped: np.ndarray,
@@ -135,53 +214,40 @@ def correlate_3x3(
     curvature : (H, W) float32
         Smaller eigenvalue of the quadratic's Hessian (DN^2 per px^2): the confidence.
     """
-    out_shape = (-(-reference.shape[0] // stride), -(-reference.shape[1] // stride))
+    rows, cols = reference.shape
+    out_shape = (-(-rows // stride), -(-cols // stride))
     costs = np.empty((9,) + out_shape, np.float32)
-    ksize = (window_px, window_px)
-    valid_f = valid.astype(np.float32)
     # padded once for all nine shifts (edge replication)
     padded = cv2.copyMakeBorder(warped, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
-    padded_valid = cv2.copyMakeBorder(valid_f, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
     everywhere = bool(valid.all())  # then the masks are ones: nothing to multiply by
-    for k, (dx, dy) in enumerate(_SHIFTS):
-        diff = reference - _shifted(warped, dx, dy, padded)
-        diff *= diff
-        if not everywhere:
-            diff *= valid_f
-            diff *= _shifted(valid_f, dx, dy, padded_valid)
-        cost = cv2.blur(diff, ksize)
-        if not (dx or dy):
-            costs[k] = cost[::stride, ::stride]
-            continue
-        # centre the window on the midpoints of the compared pixel pairs (x, x + d): the
-        # average of the windows at x and x - d. A window fixed on the reference's pixels
-        # sums different pixel pairs for +d and -d, and their difference (the squared
-        # texture gradient at the window's edges) biases the subpixel minimum even where
-        # the images agree exactly, by up to ~0.04 px on sharp periodic texture.
-        if stride == 1:
-            cost += _shifted(cost, -dx, -dy)
-            cost *= 0.5
-            costs[k] = cost
-        else:  # only where results are returned (the window at x - d, edges replicated)
-            edged = cv2.copyMakeBorder(cost, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
-            behind = edged[1 - dy :: stride, 1 - dx :: stride][: out_shape[0], : out_shape[1]]
-            np.add(cost[::stride, ::stride], behind, out=costs[k])
-            costs[k] *= 0.5
-    coeffs = np.tensordot(_FIT, costs, axes=1)  # (6, H, W)
-    _, bx, by, axx, ayy, axy = coeffs
+    masks = None
+    if not everywhere:
+        valid_f = valid.astype(np.float32)
+        masks = valid_f, cv2.copyMakeBorder(valid_f, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+    band = max(1, _BAND_ROWS // stride)
+    for first in range(0, out_shape[0], band):
+        _band_costs(
+            reference, padded, masks, window_px, stride, first, costs[:, first : first + band]
+        )
+    ksize = (window_px, window_px)
+    _, bx, by, axx, ayy, axy = np.tensordot(_FIT, costs, axes=1)
     # minimum of the quadratic: [[2axx, axy], [axy, 2ayy]] d = -[bx, by]
     hxx, hyy, hxy = 2 * axx, 2 * ayy, axy
     det = hxx * hyy - hxy * hxy
     positive = (det > 1e-6) & (hxx > 0)
     safe_det = np.where(positive, det, 1.0)
-    dx = np.where(positive, (-hyy * bx + hxy * by) / safe_det, 0.0)
-    dy = np.where(positive, (hxy * bx - hxx * by) / safe_det, 0.0)
+    shift = np.empty(out_shape + (2,), np.float32)
+    for c, solution in enumerate(((-hyy * bx + hxy * by), (hxy * bx - hxx * by))):
+        solution /= safe_det
+        np.clip(np.where(positive, solution, 0.0), -1, 1, out=shift[..., c])
     trace_half = 0.5 * (hxx + hyy)
     curvature = trace_half - np.sqrt(np.maximum(trace_half**2 - det, 0.0))
-    curvature = np.where(positive, curvature, 0.0)
-    shift = np.stack([np.clip(dx, -1, 1), np.clip(dy, -1, 1)], axis=-1).astype(np.float32)
-    window_valid = cv2.blur(valid_f, ksize)[::stride, ::stride] > 0.999
-    curvature = np.where(window_valid, curvature, 0.0).astype(np.float32)
+    if not everywhere:
+        # only windows entirely on data (the erosion of `valid` by the window)
+        positive &= cv2.erode(
+            valid.astype(np.uint8), np.ones(ksize, np.uint8)
+        )[::stride, ::stride].astype(bool)
+    curvature = np.where(positive, curvature, 0.0).astype(np.float32)
     return shift, curvature
 
 
