@@ -27,8 +27,6 @@ from mitk_ops.parallel import map_in_threads
 from mitk_ops.pyramid import gaussian_pyramid, homography_grid, homography_to_level, outside_image
 from mitk_ops.robust import mad_sigma
 
-# Least-squares fit of c + b_x dx + b_y dy + a_xx dx^2 + a_yy dy^2 + a_xy dx dy to the 3x3
-# costs at dx, dy in {-1, 0, 1}; rows of the pseudo-inverse applied to the 9 costs.
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
 ALGORITHM_VERSION = "parallax-1.3"
@@ -36,9 +34,8 @@ ALGORITHM_VERSION = "parallax-1.3"
 # `estimate_parallax`'s default: compare each pair at equal defocus (`mitk_ops.defocus`)
 EQUALISE_DEFOCUS = True
 
+# the 3x3 integer shifts (dx, dy) the costs are compared at, dx fastest
 _SHIFTS = [(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
-_DESIGN = np.array([[1, dx, dy, dx * dx, dy * dy, dx * dy] for dx, dy in _SHIFTS], np.float64)
-_FIT = np.linalg.pinv(_DESIGN).astype(np.float32)  # (6, 9)
 
 
 @dataclass
@@ -187,6 +184,43 @@ def _band_costs(
         out[k] *= 0.5
 
 
+def _quadratic_minimum(costs: np.ndarray, shift: np.ndarray, curvature: np.ndarray) -> None:
+    """Fit ``c + b . d + d' A d`` to the costs at the 3x3 shifts `_SHIFTS` and find its minimum.
+
+    Parameters
+    ----------
+    costs : (9, h, w) float32
+        In the order of `_SHIFTS`.
+    shift : (h, w, 2) float32
+        The minimum, clipped to +-1 px (0 where the fit has none), written.
+    curvature : (h, w) float32
+        The smaller eigenvalue of the fit's Hessian (0 where it has no minimum), written.
+    """
+    c = costs
+    # the least-squares fit on the 3x3 grid in closed form: sums over its columns (dx = -1,
+    # 0, 1) and rows (dy = -1, 0, 1) give the slopes and the second differences
+    left, centre_x, right = c[0] + c[3] + c[6], c[1] + c[4] + c[7], c[2] + c[5] + c[8]
+    top, centre_y, bottom = c[0] + c[1] + c[2], c[3] + c[4] + c[5], c[6] + c[7] + c[8]
+    bx = (right - left) / np.float32(6)
+    by = (bottom - top) / np.float32(6)
+    # Hessian [[hxx, hxy], [hxy, hyy]] = [[2 a_xx, a_xy], [a_xy, 2 a_yy]]
+    hxx = (left + right - 2 * centre_x) / np.float32(3)
+    hyy = (top + bottom - 2 * centre_y) / np.float32(3)
+    hxy = (c[0] - c[2] - c[6] + c[8]) / np.float32(4)
+    det = hxx * hyy - hxy * hxy
+    positive = (det > 1e-6) & (hxx > 0)
+    safe_det = np.where(positive, det, np.float32(1))
+    # minimum: H d = -b
+    for k, solution in enumerate((hxy * by - hyy * bx, hxy * bx - hxx * by)):
+        solution /= safe_det
+        np.clip(np.where(positive, solution, np.float32(0)), -1, 1, out=shift[..., k])
+    trace_half = (hxx + hyy) / np.float32(2)
+    root = trace_half * trace_half - det
+    np.sqrt(np.maximum(root, 0, out=root), out=root)
+    np.subtract(trace_half, root, out=curvature)
+    curvature[~positive] = 0.0
+
+
 def correlate_3x3(
     reference: np.ndarray,
     warped: np.ndarray,
@@ -225,29 +259,17 @@ def correlate_3x3(
         valid_f = valid.astype(np.float32)
         masks = valid_f, cv2.copyMakeBorder(valid_f, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
     band = max(1, _BAND_ROWS // stride)
-    for first in range(0, out_shape[0], band):
-        _band_costs(
-            reference, padded, masks, window_px, stride, first, costs[:, first : first + band]
-        )
-    ksize = (window_px, window_px)
-    _, bx, by, axx, ayy, axy = np.tensordot(_FIT, costs, axes=1)
-    # minimum of the quadratic: [[2axx, axy], [axy, 2ayy]] d = -[bx, by]
-    hxx, hyy, hxy = 2 * axx, 2 * ayy, axy
-    det = hxx * hyy - hxy * hxy
-    positive = (det > 1e-6) & (hxx > 0)
-    safe_det = np.where(positive, det, 1.0)
+    costs = np.empty((9, band, out_shape[1]), np.float32)  # one band's, reused
     shift = np.empty(out_shape + (2,), np.float32)
-    for c, solution in enumerate(((-hyy * bx + hxy * by), (hxy * bx - hxx * by))):
-        solution /= safe_det
-        np.clip(np.where(positive, solution, 0.0), -1, 1, out=shift[..., c])
-    trace_half = 0.5 * (hxx + hyy)
-    curvature = trace_half - np.sqrt(np.maximum(trace_half**2 - det, 0.0))
+    curvature = np.empty(out_shape, np.float32)
+    for first in range(0, out_shape[0], band):
+        n = min(band, out_shape[0] - first)
+        _band_costs(reference, padded, masks, window_px, stride, first, costs[:, :n])
+        _quadratic_minimum(costs[:, :n], shift[first : first + n], curvature[first : first + n])
     if not everywhere:
         # only windows entirely on data (the erosion of `valid` by the window)
-        positive &= cv2.erode(
-            valid.astype(np.uint8), np.ones(ksize, np.uint8)
-        )[::stride, ::stride].astype(bool)
-    curvature = np.where(positive, curvature, 0.0).astype(np.float32)
+        window_valid = cv2.erode(valid.astype(np.uint8), np.ones((window_px, window_px), np.uint8))
+        curvature[~window_valid[::stride, ::stride].astype(bool)] = 0.0
     return shift, curvature
 
 
