@@ -59,13 +59,35 @@ def blur_stack(
     >>> len(blur_stack(np.zeros((8, 8), np.float32), max_variance_px2=1.5))
     4
     """
-    levels = [np.asarray(image, np.float32)]
-    for previous, variance in zip(BLUR_VARIANCES_PX2[:-1], BLUR_VARIANCES_PX2[1:], strict=True):
+    return extend_blur_stack([np.asarray(image, np.float32)], max_variance_px2)
+
+
+def extend_blur_stack(
+    stack: list[np.ndarray], max_variance_px2: float = BLUR_VARIANCES_PX2[-1]
+) -> list[np.ndarray]:
+    """Append to a `blur_stack` the levels up to the first >= `max_variance_px2`, in place.
+
+    A stack cut short where only small blurs were needed grows into the one `blur_stack`
+    would have made with the larger bound, level for level.
+
+    Parameters
+    ----------
+    stack : list of (H, W) float32
+        From `blur_stack`.
+    max_variance_px2 : float
+
+    Returns
+    -------
+    list of (H, W) float32
+        `stack` itself.
+    """
+    for level in range(len(stack), len(BLUR_VARIANCES_PX2)):
+        previous = BLUR_VARIANCES_PX2[level - 1]
         if previous >= max_variance_px2:
             break
-        sigma = float(np.sqrt(variance - previous))
-        levels.append(cv2.GaussianBlur(levels[-1], (0, 0), sigma, borderType=cv2.BORDER_REPLICATE))
-    return levels
+        sigma = float(np.sqrt(BLUR_VARIANCES_PX2[level] - previous))
+        stack.append(cv2.GaussianBlur(stack[-1], (0, 0), sigma, borderType=cv2.BORDER_REPLICATE))
+    return stack
 
 
 def blur_by_variance(

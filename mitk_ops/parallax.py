@@ -21,7 +21,12 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from mitk_ops.defocus import blur_stack, equalise_defocus, refine_relative_blur
+from mitk_ops.defocus import (
+    blur_stack,
+    equalise_defocus,
+    extend_blur_stack,
+    refine_relative_blur,
+)
 from mitk_ops.errors import BadInputError
 from mitk_ops.parallel import map_in_threads
 from mitk_ops.pyramid import gaussian_pyramid, homography_grid, homography_to_level, outside_image
@@ -592,23 +597,23 @@ def estimate_parallax(
             if defocus_equalisation and level == 0:
                 if reference_blur_stack is None:  # the reference does not move: blurred once
                     reference_blur_stack = blur_stack(ref_l)
+                # the image's blurs only as far as it is the sharper anywhere
                 warped_blurs = None
                 if relative_blur is None:  # the first pass: from the pair as it is, refined
                     relative_blur = refine_relative_blur(
                         ref_l, warped, valid, np.zeros(ref_l.shape, np.float32)
                     )
-                    # every level: the stack serves this pass's two equalisations
-                    warped_blurs = blur_stack(warped)
+                    # the stack serves this pass's two equalisations
+                    warped_blurs = blur_stack(warped, max_variance_px2=-float(relative_blur.min()))
                     last_compared = equalise_defocus(
                         reference_blur_stack, warped_blurs, relative_blur
                     )
                 # refined on the pair last compared (the estimate hardly depends on the
                 # hundredths of a pixel the map has moved since)
                 relative_blur = refine_relative_blur(*last_compared, valid, relative_blur)
-                if warped_blurs is None:  # only as far as the image is the sharper anywhere
-                    warped_blurs = blur_stack(
-                        warped, max_variance_px2=float(-relative_blur.min())
-                    )
+                if warped_blurs is None:
+                    warped_blurs = [warped]
+                extend_blur_stack(warped_blurs, max_variance_px2=-float(relative_blur.min()))
                 compared_ref, compared_img = equalise_defocus(
                     reference_blur_stack, warped_blurs, relative_blur
                 )
