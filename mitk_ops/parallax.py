@@ -763,13 +763,22 @@ def warp_residual(
     else:
         ref = lowpass_for_residual(reference, sigma_px)
         img = lowpass_for_residual(image, sigma_px)
-    seen = np.isfinite(correspondence_map[..., 0])
-    if not seen.any():
+    # the samples: every `sample_step`-th seen pixel in raster order, and only they are warped
+    samples = np.flatnonzero(np.isfinite(correspondence_map[..., 0]))[:: max(1, sample_step)]
+    if samples.size == 0:
         return float("inf")
-    mx = np.where(seen, correspondence_map[..., 0], -1).astype(np.float32)
-    my = np.where(seen, correspondence_map[..., 1], -1).astype(np.float32)
-    warped = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    residual = (ref - (gain * warped + offset))[seen][:: max(1, sample_step)]
+    # remapped as rows of 1024 (OpenCV's images are narrower than 2^15), the last one padded
+    block = np.zeros((-(-samples.size // 1024) * 1024, 2), np.float32)
+    block[: samples.size] = correspondence_map.reshape(-1, 2)[samples]
+    block = block.reshape(-1, 1024, 2)
+    warped = cv2.remap(
+        img,
+        np.ascontiguousarray(block[..., 0]),
+        np.ascontiguousarray(block[..., 1]),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    ).reshape(-1)[: samples.size]
+    residual = ref.reshape(-1)[samples] - (gain * warped + offset)
     return mad_sigma(residual)
 
 
