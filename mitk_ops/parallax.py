@@ -362,24 +362,33 @@ def _polynomial_fit(
         )
 
     cache: dict[tuple[int, int], np.ndarray] = {}
-    n = len(basis)
-    normal = np.empty(confidence.shape + (n, n), np.float32)
-    for i, (ix, iy) in enumerate(basis):
-        for j, (jx, jy) in enumerate(basis):
+    for ix, iy in basis:
+        for jx, jy in basis:
             key = (ix + jx, iy + jy)
             if key not in cache:
                 cache[key] = moment(confidence, *key)
-            normal[..., i, j] = cache[key]
     s0 = cache[0, 0]
-    for i, (ix, iy) in enumerate(basis[1:], start=1):
-        normal[..., i, i] += np.float32(ridge * sigma_px ** (2 * (ix + iy))) * s0
     ok = s0 > 1e-6 * max(float(s0.max()), 1e-12)
-    normal[~ok] = np.eye(n, dtype=np.float32)
-    rhs = np.stack(
-        [np.stack([moment(w, bx, by) for bx, by in basis], axis=-1) for w in weighted], axis=-1
-    )
-    intercept = _intercepts(normal, rhs)
-    numerators = np.stack([rhs[..., 0, c] for c in range(len(weighted))], axis=-1)
+    unpinned = None if ok.all() else ~ok  # the identity there: the mean is taken instead
+    # the normal equations, unknowns first and pixels last (each coefficient one plane); the
+    # ridge is added in float32, the elimination runs in float64
+    n = len(basis)
+    normal = np.empty((n, n) + confidence.shape, np.float64)
+    for i, (ix, iy) in enumerate(basis):
+        for j, (jx, jy) in enumerate(basis):
+            entry = cache[ix + jx, iy + jy]
+            if i == j and i:
+                entry = entry + np.float32(ridge * sigma_px ** (2 * (ix + iy))) * s0
+            normal[i, j] = entry
+            if unpinned is not None:
+                normal[i, j][unpinned] = float(i == j)
+    rhs = np.empty((n, len(weighted)) + confidence.shape, np.float64)
+    for i, (bx, by) in enumerate(basis):
+        for c, w in enumerate(weighted):
+            rhs[i, c] = moment(w, bx, by)
+    # the weighted means' numerators, before the elimination overwrites them
+    numerators = np.stack(list(rhs[0].astype(np.float32)), axis=-1)
+    intercept = np.moveaxis(_intercepts(normal, rhs), 0, -1)
     mean = numerators / np.maximum(s0, 1e-12)[..., None]
     out = np.where(ok[..., None], intercept, mean).astype(np.float32)
     if float(s0.min()) >= min_weight:
@@ -390,25 +399,25 @@ def _polynomial_fit(
 
 
 def _intercepts(normal: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """First unknown of every pixel's system ``normal x = rhs``: (..., n, n), (..., n, C) ->
-    (..., C) float32.
+    """First unknown of every pixel's system ``normal x = rhs``: (n, n, ...), (n, C, ...) ->
+    (C, ...) float32.
 
     Gaussian elimination of the unknowns n-1 .. 1, vectorised over the pixels (each step one
     array operation over all of them), in float64; the systems are symmetric positive
     definite (moments of a positive weight, ridged), so no pivoting is needed. Only the
     intercept is wanted: no back substitution. Many times faster than a batched
-    `np.linalg.solve`, whose per-matrix overhead dominates on 6 x 6 systems.
+    `np.linalg.solve`, whose per-matrix overhead dominates on 6 x 6 systems. `normal` and
+    `rhs` (float64) are overwritten.
     """
-    n = normal.shape[-1]
-    a = np.moveaxis(normal, (-2, -1), (0, 1)).astype(np.float64, order="C")  # (n, n, ...)
-    b = np.moveaxis(rhs, (-2, -1), (0, 1)).astype(np.float64, order="C")  # (n, C, ...)
+    n = normal.shape[0]
+    a, b = normal, rhs
     for k in range(n - 1, 0, -1):
         inverse_pivot = 1.0 / a[k, k]
         for i in range(k):
             factor = a[i, k] * inverse_pivot
             a[i, :k] -= factor * a[k, :k]
             b[i] -= factor * b[k]
-    return np.moveaxis(b[0] / a[0, 0], 0, -1).astype(np.float32)
+    return (b[0] / a[0, 0]).astype(np.float32)
 
 
 def _push_pull(numerator: np.ndarray, weight: np.ndarray, min_weight: float = 0.2) -> np.ndarray:
