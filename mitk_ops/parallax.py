@@ -579,23 +579,14 @@ def estimate_parallax(
         for _ in range(max_iterations if level == 0 else coarse_iterations):
             count += 1
             correspondence = prediction + _resample_field(field, ref_l.shape, 1.0 / stride)
-            warped = (
-                gain
-                * cv2.remap(
-                    img_l,
-                    correspondence[..., 0],
-                    correspondence[..., 1],
-                    cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_REPLICATE,
-                )
-                + offset
+            # the (x, y) map as one two-channel array: no copies of its planes
+            warped = cv2.remap(
+                img_l, correspondence, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
             )
-            valid = (
-                (correspondence[..., 0] >= 0)
-                & (correspondence[..., 0] <= cols - 1)
-                & (correspondence[..., 1] >= 0)
-                & (correspondence[..., 1] <= rows - 1)
-            )
+            warped *= gain
+            warped += offset
+            # inside the image's outer pixel centres in x and in y
+            valid = cv2.inRange(correspondence, (0, 0), (cols - 1, rows - 1)).astype(bool)
             if local_gain_sigma_px:
                 if count == 1:  # smooth and slow: once per level
                     exposure = _local_gain(
@@ -652,7 +643,7 @@ def estimate_parallax(
     confidence = _resample_field(confidence_field[..., None], reference.shape, 1.0 / fine_stride)
     outside = outside_image(correspondence, image.shape)
     correspondence = correspondence.astype(np.float32)
-    correspondence[outside] = np.nan
+    np.copyto(correspondence, np.float32(np.nan), where=outside[..., None])
     parallax = correspondence - prediction
     return ParallaxResult(
         correspondence_map=correspondence,
