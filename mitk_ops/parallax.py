@@ -688,16 +688,20 @@ def _resample_field(field: np.ndarray, shape: tuple[int, int], factor: float) ->
     if factor == 1.0 and field.shape[:2] == tuple(shape):
         return field
     rows, cols = shape
-    xs = np.broadcast_to((np.arange(cols, dtype=np.float32) * factor)[None, :], shape)
-    ys = np.broadcast_to((np.arange(rows, dtype=np.float32) * factor)[:, None], shape)
-    out = cv2.remap(
-        np.ascontiguousarray(field),
-        np.ascontiguousarray(xs),
-        np.ascontiguousarray(ys),
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
-    return out.reshape(shape + (field.shape[-1],))
+    # bilinear at exact positions, one channel at a time: OpenCV's single-channel affine warp
+    # is many times faster than its remap of a multi-channel array
+    affine = np.array([[factor, 0.0, 0.0], [0.0, factor, 0.0]])
+    planes = [
+        cv2.warpAffine(
+            np.ascontiguousarray(field[..., c], np.float32),
+            affine,
+            (cols, rows),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+        for c in range(field.shape[-1])
+    ]
+    return cv2.merge(planes).reshape(shape + (field.shape[-1],))
 
 
 def _normalise_confidence(curvature: np.ndarray) -> np.ndarray:
