@@ -119,7 +119,7 @@ _BAND_ROWS = 64
 def _band_costs(
     reference: np.ndarray,
     padded: np.ndarray,
-    masks: tuple[np.ndarray, np.ndarray] | None,
+    masks: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
     window_px: int,
     stride: int,
     first: int,
@@ -130,9 +130,9 @@ def _band_costs(
     Parameters
     ----------
     reference : (H, W) float array
-    padded : (H + 2, W + 2) float array
+    padded : (H + 2, W + 2) float array of the same type
         The warped image with a replicated 1-pixel border.
-    masks : (valid, padded valid) as float, or None when every pixel is valid
+    masks : (valid, valid as float, padded float valid), or None when every pixel is valid
     window_px, stride : int
         As in `correlate_3x3`.
     first : int
@@ -144,49 +144,70 @@ def _band_costs(
     -----
     Output row i sits on image row ``stride * i``; its costs average the windows at rows
     ``stride * i`` and ``stride * i - dy`` (edges replicated), so the band needs the window
-    sums of rows ``top .. bottom`` below, and those need the differences of `window_px // 2`
-    more rows on either side. The box filter reflects at the band's own edges, which are the
-    image's wherever they coincide (the same border as on the whole frame) and beyond the
-    rows kept otherwise.
+    sums of rows ``stride * first - 1 ..`` one past its last, and those need the differences
+    of `window_px // 2` more rows on either side. The box filter reflects at the band's own
+    edges, which are the image's wherever they coincide (the same border as on the whole
+    frame) and beyond the rows kept otherwise.
     """
     rows, cols = reference.shape
     n, out_cols = out.shape[1:]
     reach = window_px // 2
     top, bottom = stride * first - 1, stride * (first + n - 1) + 2  # window-sum rows, unclipped
     lo, hi = max(0, top - reach), min(rows, bottom + reach)  # difference rows
-    have_lo, have_hi = max(top, 0), min(bottom, rows)  # window-sum rows inside the image
-    diff = np.empty((hi - lo, cols), np.result_type(reference, padded))
-    cost = np.empty_like(diff)
-    # window sums of rows top .. bottom with a replicated 1-pixel border (edged[j]: row top + j)
-    edged = np.empty((bottom - top, cols + 2), diff.dtype)
+    diff = np.empty((hi - lo, cols), reference.dtype)
+    # window sums with a replicated 1-pixel border: summed[j + 1, x + 1] is row lo + j, column x
+    summed = np.empty((hi - lo + 2, cols + 2), reference.dtype)
+    cost = summed[1:-1, 1:-1]
+    centre_row = stride * first - lo + 1
+    centre = summed[centre_row::stride, 1::stride][:n, :out_cols]
+    spans = [] if masks is None else _masked_spans(masks[0], lo, hi)
     for k, (dx, dy) in enumerate(_SHIFTS):
         rows_shifted = slice(1 + dy + lo, 1 + dy + hi)
-        np.subtract(reference[lo:hi], padded[rows_shifted, 1 + dx : 1 + dx + cols], out=diff)
-        np.multiply(diff, diff, out=diff)
-        if masks is not None:
-            valid_f, padded_valid = masks
-            diff *= valid_f[lo:hi]
-            diff *= padded_valid[rows_shifted, 1 + dx : 1 + dx + cols]
+        cv2.subtract(reference[lo:hi], padded[rows_shifted, 1 + dx : 1 + dx + cols], dst=diff)
+        cv2.multiply(diff, diff, dst=diff)
+        for start, stop in spans:  # elsewhere both masks are ones
+            _, valid_f, padded_valid = masks
+            diff[:, start:stop] *= valid_f[lo:hi, start:stop]
+            diff[:, start:stop] *= padded_valid[rows_shifted, 1 + dx + start : 1 + dx + stop]
         cv2.blur(diff, (window_px, window_px), dst=cost)
-        centre_rows = slice(stride * first - lo, stride * (first + n - 1) + 1 - lo, stride)
         if not (dx or dy):
-            out[k] = cost[centre_rows, ::stride]
+            out[k] = centre
             continue
         # centre the window on the midpoints of the compared pixel pairs (x, x + d): the
         # average of the windows at x and x - d. A window fixed on the reference's pixels
         # sums different pixel pairs for +d and -d, and their difference (the squared
         # texture gradient at the window's edges) biases the subpixel minimum even where
         # the images agree exactly, by up to ~0.04 px on sharp periodic texture.
-        edged[have_lo - top : have_hi - top, 1:-1] = cost[have_lo - lo : have_hi - lo]
         if top < 0:
-            edged[0, 1:-1] = edged[1, 1:-1]
+            summed[0, 1:-1] = summed[1, 1:-1]
         if bottom > rows:
-            edged[-1, 1:-1] = edged[-2, 1:-1]
-        edged[:, 0] = edged[:, 1]
-        edged[:, -1] = edged[:, -2]
-        behind = edged[1 - dy :: stride, 1 - dx :: stride][:n, :out_cols]
-        np.add(cost[centre_rows, ::stride], behind, out=out[k])
+            summed[-1, 1:-1] = summed[-2, 1:-1]
+        summed[:, 0] = summed[:, 1]
+        summed[:, -1] = summed[:, -2]
+        behind = summed[centre_row - dy :: stride, 1 - dx :: stride][:n, :out_cols]
+        np.add(centre, behind, out=out[k])
         out[k] *= 0.5
+
+
+def _masked_spans(valid: np.ndarray, lo: int, hi: int) -> list[tuple[int, int]]:
+    """Column ranges outside which both of `_band_costs`' masks are ones on rows ``lo .. hi``.
+
+    The columns with an invalid pixel within a pixel of the band (either mask looks one pixel
+    away), widened by a pixel: at most a run from the left edge and one spanning the rest.
+    """
+    rows, cols = valid.shape
+    bad = ~valid[max(0, lo - 1) : min(rows, hi + 1)].all(axis=0)
+    if not bad.any():
+        return []
+    bad[1:] |= bad[:-1].copy()
+    bad[:-1] |= bad[1:].copy()
+    bad_columns = np.flatnonzero(bad)
+    good_columns = np.flatnonzero(~bad)
+    if bad[0] and good_columns.size:  # a run from the left edge, then whatever remains
+        left = int(good_columns[0])
+        rest = bad_columns[bad_columns > left]
+        return [(0, left)] + ([(int(rest[0]), int(rest[-1]) + 1)] if rest.size else [])
+    return [(int(bad_columns[0]), int(bad_columns[-1]) + 1)]
 
 
 def _quadratic_minimum(costs: np.ndarray, shift: np.ndarray, curvature: np.ndarray) -> None:
@@ -218,12 +239,14 @@ def _quadratic_minimum(costs: np.ndarray, shift: np.ndarray, curvature: np.ndarr
     # minimum: H d = -b
     for k, solution in enumerate((hxy * by - hyy * bx, hxy * bx - hxx * by)):
         solution /= safe_det
-        np.clip(np.where(positive, solution, np.float32(0)), -1, 1, out=shift[..., k])
+        bounded = np.where(positive, solution, np.float32(0))
+        np.maximum(bounded, -1, out=bounded)
+        np.minimum(bounded, 1, out=shift[..., k])
     trace_half = (hxx + hyy) / np.float32(2)
     root = trace_half * trace_half - det
     np.sqrt(np.maximum(root, 0, out=root), out=root)
     np.subtract(trace_half, root, out=curvature)
-    curvature[~positive] = 0.0
+    np.copyto(curvature, np.float32(0), where=~positive)
 
 
 def correlate_3x3(
@@ -256,13 +279,15 @@ def correlate_3x3(
     rows, cols = reference.shape
     out_shape = (-(-rows // stride), -(-cols // stride))
     costs = np.empty((9,) + out_shape, np.float32)
+    dtype = np.result_type(reference, warped)
+    reference = np.asarray(reference, dtype)
     # padded once for all nine shifts (edge replication)
-    padded = cv2.copyMakeBorder(warped, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+    padded = cv2.copyMakeBorder(np.asarray(warped, dtype), 1, 1, 1, 1, cv2.BORDER_REPLICATE)
     everywhere = bool(valid.all())  # then the masks are ones: nothing to multiply by
     masks = None
     if not everywhere:
-        valid_f = valid.astype(np.float32)
-        masks = valid_f, cv2.copyMakeBorder(valid_f, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+        valid_f = valid.astype(dtype)
+        masks = valid, valid_f, cv2.copyMakeBorder(valid_f, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
     band = max(1, _BAND_ROWS // stride)
     costs = np.empty((9, band, out_shape[1]), np.float32)  # one band's, reused
     shift = np.empty(out_shape + (2,), np.float32)
@@ -274,7 +299,7 @@ def correlate_3x3(
     if not everywhere:
         # only windows entirely on data (the erosion of `valid` by the window)
         window_valid = cv2.erode(valid.astype(np.uint8), np.ones((window_px, window_px), np.uint8))
-        curvature[~window_valid[::stride, ::stride].astype(bool)] = 0.0
+        np.copyto(curvature, np.float32(0), where=window_valid[::stride, ::stride] == 0)
     return shift, curvature
 
 
