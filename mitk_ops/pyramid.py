@@ -83,13 +83,19 @@ def homography_grid(homography: np.ndarray, shape: tuple[int, int]) -> np.ndarra
     ys = np.arange(rows, dtype=np.float64)
     h = homography
     # separable evaluation: each numerator and the denominator are affine in x and y; float64
-    # arithmetic, written straight into the float32 output (no stacked float64 copy)
+    # arithmetic, written straight into the float32 output (no stacked float64 copy), a band
+    # of rows at a time (its float64 temporaries stay in the cache)
     points = np.empty((rows, cols, 2), np.float32)
-    den = h[2, 0] * xs[None, :] + (h[2, 1] * ys + h[2, 2])[:, None]
-    for c in range(2):
-        numerator = h[c, 0] * xs[None, :] + (h[c, 1] * ys + h[c, 2])[:, None]
-        np.divide(numerator, den, out=numerator)
-        points[..., c] = numerator
+    x_terms = [h[c, 0] * xs[None, :] for c in range(3)]
+    y_terms = [h[c, 1] * ys + h[c, 2] for c in range(3)]
+    band = max(1, 65536 // max(cols, 1))
+    for start in range(0, rows, band):
+        stop = min(rows, start + band)
+        den = x_terms[2] + y_terms[2][start:stop, None]
+        for c in range(2):
+            numerator = x_terms[c] + y_terms[c][start:stop, None]
+            np.divide(numerator, den, out=numerator)
+            points[start:stop, :, c] = numerator
     return points
 
 
