@@ -163,7 +163,9 @@ def refine_relative_blur(
     laplacian[~valid] = 0.0
     # r - w = (v_r - v_w) / 2 lap = -(relative / 2) lap, by least squares over the neighbourhood
     # (on a 4x smaller grid: the estimate is smooth over sigma_px)
-    planes = [(reference - warped) * laplacian, laplacian * laplacian]
+    difference = reference - warped
+    difference *= laplacian
+    planes = [difference, laplacian * laplacian]
     for _ in range(2):
         planes = [cv2.pyrDown(p) for p in planes]
     numerator, energy = (cv2.GaussianBlur(p, (0, 0), sigma_px / 4) for p in planes)
@@ -173,7 +175,8 @@ def refine_relative_blur(
         increment, (reference.shape[1], reference.shape[0]), interpolation=cv2.INTER_LINEAR
     )
     limit = BLUR_VARIANCES_PX2[-1]
-    return np.clip(relative_blur_px2 + increment, -limit, limit).astype(np.float32)
+    np.add(relative_blur_px2, increment, out=increment)
+    return np.clip(increment, -limit, limit, out=increment).astype(np.float32, copy=False)
 
 
 def equalise_defocus(
