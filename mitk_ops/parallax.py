@@ -405,8 +405,8 @@ def _polynomial_fit(
             if i == j and i:
                 entry = entry + np.float32(ridge * sigma_px ** (2 * (ix + iy))) * s0
             normal[i, j] = entry
-            if unpinned is not None:
-                normal[i, j][unpinned] = float(i == j)
+    if unpinned is not None:
+        normal[:, :, unpinned] = np.eye(n)[:, :, None]
     rhs = np.empty((n, len(weighted)) + confidence.shape, np.float64)
     for i, (bx, by) in enumerate(basis):
         for c, w in enumerate(weighted):
@@ -658,8 +658,16 @@ def estimate_parallax(
             field = new_field
             magnitude = np.hypot(step[..., 0], step[..., 1])
             valid_field = valid[::stride, ::stride]
-            update = float(np.median(magnitude[valid_field])) if valid_field.any() else 0.0
-            if update < tolerance_px and float(np.percentile(magnitude, 99)) < 10 * tolerance_px:
+            # (the medians partition their own copies: overwrite_input)
+            update = (
+                float(np.median(magnitude[valid_field], overwrite_input=True))
+                if valid_field.any()
+                else 0.0
+            )
+            if (
+                update < tolerance_px
+                and float(np.percentile(magnitude, 99, overwrite_input=True)) < 10 * tolerance_px
+            ):
                 break
         iterations.append(count)
 
@@ -667,8 +675,7 @@ def estimate_parallax(
     correspondence = prediction + _resample_field(field, reference.shape, 1.0 / fine_stride)
     confidence = _resample_field(confidence_field[..., None], reference.shape, 1.0 / fine_stride)
     outside = outside_image(correspondence, image.shape)
-    correspondence = correspondence.astype(np.float32)
-    np.copyto(correspondence, np.float32(np.nan), where=outside[..., None])
+    correspondence.reshape(-1, 2)[np.flatnonzero(outside)] = np.nan
     parallax = correspondence - prediction
     return ParallaxResult(
         correspondence_map=correspondence,
@@ -734,7 +741,8 @@ def _normalise_confidence(curvature: np.ndarray) -> np.ndarray:
     textured = curvature[curvature > 0]
     if textured.size == 0:
         return np.zeros_like(curvature)
-    reference_level = float(np.median(textured[:: max(1, textured.size // 100_000)]))
+    samples = textured[:: max(1, textured.size // 100_000)]
+    reference_level = float(np.median(samples, overwrite_input=True))
     return np.clip(curvature / max(reference_level, 1e-12), 0.0, 1.0).astype(np.float32)
 
 
@@ -798,7 +806,7 @@ def warp_residual(
         return float("inf")
     # remapped as rows of 1024 (OpenCV's images are narrower than 2^15), the last one padded
     block = np.zeros((-(-samples.size // 1024) * 1024, 2), np.float32)
-    block[: samples.size] = correspondence_map.reshape(-1, 2)[samples]
+    np.take(correspondence_map.reshape(-1, 2), samples, axis=0, out=block[: samples.size])
     block = block.reshape(-1, 1024, 2)
     warped = cv2.remap(
         img,

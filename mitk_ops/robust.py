@@ -27,4 +27,6 @@ def mad_sigma(values: np.ndarray) -> float:
     1.4826
     """
     values = np.asarray(values)
-    return MAD_TO_SIGMA * float(np.median(np.abs(values - np.median(values))))
+    # the deviations are a temporary: their median may partition them in place
+    deviations = np.abs(values - np.median(values))
+    return MAD_TO_SIGMA * float(np.median(deviations, overwrite_input=True))
