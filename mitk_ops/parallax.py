@@ -113,7 +113,7 @@ def _shifted(
 # Rows of the full-resolution images `correlate_3x3` works on at a time: a band's nine squared
 # differences and window sums stay in the cache instead of streaming through memory as whole
 # frames.
-_BAND_ROWS = 64
+_BAND_ROWS = 128
 
 
 def _band_costs(
