@@ -440,7 +440,8 @@ def _intercepts(normal: np.ndarray, rhs: np.ndarray) -> np.ndarray:
         inverse_pivot = 1.0 / a[k, k]
         for i in range(k):
             factor = a[i, k] * inverse_pivot
-            a[i, :k] -= factor * a[k, :k]
+            # the remaining block stays symmetric: only its upper triangle is updated and read
+            a[i, i:k] -= factor * a[i:k, k]
             b[i] -= factor * b[k]
     return (b[0] / a[0, 0]).astype(np.float32)
 
