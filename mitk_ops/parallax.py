@@ -138,7 +138,8 @@ def _band_costs(
     first : int
         The band's first output row.
     out : (9, n, w) float32
-        The band of the costs, written.
+        The band of the costs, written doubled (`_quadratic_minimum` takes them so: a power of
+        two scales every step of its arithmetic exactly, and the halving is saved).
 
     Notes
     -----
@@ -171,7 +172,7 @@ def _band_costs(
             diff[:, start:stop] *= padded_valid[rows_shifted, 1 + dx + start : 1 + dx + stop]
         cv2.blur(diff, (window_px, window_px), dst=cost)
         if not (dx or dy):
-            out[k] = centre
+            np.multiply(centre, 2, out=out[k])
             continue
         # centre the window on the midpoints of the compared pixel pairs (x, x + d): the
         # average of the windows at x and x - d. A window fixed on the reference's pixels
@@ -186,7 +187,6 @@ def _band_costs(
         summed[:, -1] = summed[:, -2]
         behind = summed[centre_row - dy :: stride, 1 - dx :: stride][:n, :out_cols]
         np.add(centre, behind, out=out[k])
-        out[k] *= 0.5
 
 
 def _masked_spans(valid: np.ndarray, lo: int, hi: int) -> list[tuple[int, int]]:
@@ -216,7 +216,7 @@ def _quadratic_minimum(costs: np.ndarray, shift: np.ndarray, curvature: np.ndarr
     Parameters
     ----------
     costs : (9, h, w) float32
-        In the order of `_SHIFTS`.
+        Twice the costs, in the order of `_SHIFTS` (`_band_costs`).
     shift : (h, w, 2) float32
         The minimum, clipped to +-1 px (0 where the fit has none), written.
     curvature : (h, w) float32
@@ -233,8 +233,8 @@ def _quadratic_minimum(costs: np.ndarray, shift: np.ndarray, curvature: np.ndarr
     hxx = (left + right - 2 * centre_x) / np.float32(3)
     hyy = (top + bottom - 2 * centre_y) / np.float32(3)
     hxy = (c[0] - c[2] - c[6] + c[8]) / np.float32(4)
-    det = hxx * hyy - hxy * hxy
-    positive = (det > 1e-6) & (hxx > 0)
+    det = hxx * hyy - hxy * hxy  # 4 x that of the costs
+    positive = (det > 4e-6) & (hxx > 0)
     safe_det = np.where(positive, det, np.float32(1))
     # minimum: H d = -b
     for k, solution in enumerate((hxy * by - hyy * bx, hxy * bx - hxx * by)):
@@ -247,6 +247,7 @@ def _quadratic_minimum(costs: np.ndarray, shift: np.ndarray, curvature: np.ndarr
     np.sqrt(np.maximum(root, 0, out=root), out=root)
     np.subtract(trace_half, root, out=curvature)
     np.copyto(curvature, np.float32(0), where=~positive)
+    curvature *= np.float32(0.5)  # of the costs themselves
 
 
 def correlate_3x3(
