@@ -29,6 +29,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from mitk_ops.robust import median
+
 # Gaussian blur variances (px^2) the equalisation interpolates between; the largest bounds
 # the relative blur it corrects (sigma 4 px: beyond it the sharper image has nothing the
 # other still shows finely enough to bias a window).
@@ -170,7 +172,7 @@ def refine_relative_blur(
         planes = [cv2.pyrDown(p) for p in planes]
     numerator, energy = (cv2.GaussianBlur(p, (0, 0), sigma_px / 4) for p in planes)
     # a flat neighbourhood (energy ~ 0) keeps its estimate
-    increment = -2.0 * numerator / (energy + 1e-3 * float(np.median(energy)) + 1e-6)
+    increment = -2.0 * numerator / (energy + 1e-3 * median(energy) + 1e-6)
     increment = cv2.resize(
         increment, (reference.shape[1], reference.shape[0]), interpolation=cv2.INTER_LINEAR
     )

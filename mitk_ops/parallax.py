@@ -30,7 +30,7 @@ from mitk_ops.defocus import (
 from mitk_ops.errors import BadInputError
 from mitk_ops.parallel import map_in_threads
 from mitk_ops.pyramid import gaussian_pyramid, homography_grid, homography_to_level, outside_image
-from mitk_ops.robust import mad_sigma
+from mitk_ops.robust import mad_sigma, median
 
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
@@ -660,11 +660,9 @@ def estimate_parallax(
             field = new_field
             magnitude = np.hypot(step[..., 0], step[..., 1])
             valid_field = valid[::stride, ::stride]
-            # (the medians partition their own copies: overwrite_input)
+            # (the median partitions its own copy)
             update = (
-                float(np.median(magnitude[valid_field], overwrite_input=True))
-                if valid_field.any()
-                else 0.0
+                median(magnitude[valid_field], overwrite_input=True) if valid_field.any() else 0.0
             )
             if (
                 update < tolerance_px
@@ -744,7 +742,7 @@ def _normalise_confidence(curvature: np.ndarray) -> np.ndarray:
     if textured.size == 0:
         return np.zeros_like(curvature)
     samples = textured[:: max(1, textured.size // 100_000)]
-    reference_level = float(np.median(samples, overwrite_input=True))
+    reference_level = median(samples, overwrite_input=True)
     return np.clip(curvature / max(reference_level, 1e-12), 0.0, 1.0).astype(np.float32)
 
 
