@@ -475,10 +475,13 @@ def _map_jacobian_times(
     would random-walk the map by ~0.02 px per iteration.
     """
     out = np.empty_like(shift)
+    shift_x, shift_y = np.ascontiguousarray(shift[..., 0]), np.ascontiguousarray(shift[..., 1])
     for c in range(2):
         # np.gradient: central differences inside, one-sided on the field's border
-        d_dy, d_dx = np.gradient(correspondence_map[..., c], spacing)
-        out[..., c] = d_dx * shift[..., 0] + d_dy * shift[..., 1]
+        d_dy, d_dx = np.gradient(np.ascontiguousarray(correspondence_map[..., c]), spacing)
+        d_dx *= shift_x
+        d_dy *= shift_y
+        np.add(d_dx, d_dy, out=out[..., c])
     return out
 
 
@@ -805,13 +808,14 @@ def warp_residual(
     if samples.size == 0:
         return float("inf")
     # remapped as rows of 1024 (OpenCV's images are narrower than 2^15), the last one padded
-    block = np.zeros((-(-samples.size // 1024) * 1024, 2), np.float32)
-    np.take(correspondence_map.reshape(-1, 2), samples, axis=0, out=block[: samples.size])
-    block = block.reshape(-1, 1024, 2)
+    # ((x, y) pairs gathered as single complex64 items, and remapped as a two-channel map)
+    pairs = np.ascontiguousarray(correspondence_map, np.float32).reshape(-1).view(np.complex64)
+    block = np.zeros(-(-samples.size // 1024) * 1024, np.complex64)
+    np.take(pairs, samples, out=block[: samples.size])
     warped = cv2.remap(
         img,
-        np.ascontiguousarray(block[..., 0]),
-        np.ascontiguousarray(block[..., 1]),
+        block.view(np.float32).reshape(-1, 1024, 2),
+        None,
         cv2.INTER_LINEAR,
         borderMode=cv2.BORDER_REPLICATE,
     ).reshape(-1)[: samples.size]
