@@ -121,14 +121,17 @@ def blur_by_variance(
     )
     # the fractional level index: its hat functions interpolate linearly in the variance
     index = np.interp(np.clip(coarse, 0.0, levels[-1]), levels, np.arange(len(levels)))
-    out = np.zeros_like(stack[0])
+    out = None
     for k in range(int(np.floor(index.min())), int(np.ceil(index.max())) + 1):
         weight = np.maximum(1.0 - np.abs(index - k), 0.0).astype(np.float32)
         if not weight.any():
             continue
         weight = cv2.resize(weight, (cols, rows), interpolation=cv2.INTER_LINEAR)
-        cv2.accumulateProduct(weight, stack[k], out)
-    return out
+        if out is None:  # the first level's share starts the sum
+            out = cv2.multiply(weight, stack[k])
+        else:
+            cv2.accumulateProduct(weight, stack[k], out)
+    return np.zeros_like(stack[0]) if out is None else out
 
 
 def refine_relative_blur(
