@@ -26,6 +26,8 @@ References
 
 from __future__ import annotations
 
+import threading
+
 import cv2
 import numpy as np
 
@@ -35,6 +37,9 @@ from mitk_ops.robust import median
 # the relative blur it corrects (sigma 4 px: beyond it the sharper image has nothing the
 # other still shows finely enough to bias a window).
 BLUR_VARIANCES_PX2 = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
+
+# Held while a stack grows (`extend_blur_stack`)
+_EXTEND_LOCK = threading.Lock()
 
 
 def blur_stack(
@@ -82,13 +87,21 @@ def extend_blur_stack(
     -------
     list of (H, W) float32
         `stack` itself.
+
+    Notes
+    -----
+    Threads may share a stack (one reference's for every image of a focus stack): the levels
+    are appended under a lock, each once.
     """
-    for level in range(len(stack), len(BLUR_VARIANCES_PX2)):
-        previous = BLUR_VARIANCES_PX2[level - 1]
-        if previous >= max_variance_px2:
-            break
-        sigma = float(np.sqrt(BLUR_VARIANCES_PX2[level] - previous))
-        stack.append(cv2.GaussianBlur(stack[-1], (0, 0), sigma, borderType=cv2.BORDER_REPLICATE))
+    with _EXTEND_LOCK:
+        for level in range(len(stack), len(BLUR_VARIANCES_PX2)):
+            previous = BLUR_VARIANCES_PX2[level - 1]
+            if previous >= max_variance_px2:
+                break
+            sigma = float(np.sqrt(BLUR_VARIANCES_PX2[level] - previous))
+            stack.append(
+                cv2.GaussianBlur(stack[-1], (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+            )
     return stack
 
 

@@ -549,7 +549,8 @@ def estimate_parallax(
         image's map error 0.034-0.071 px -> 0.019-0.028 px).
     reference_blur_stack : list of (H, W) float32, optional
         `mitk_ops.defocus.blur_stack` of `reference`, when the caller compares several images
-        with it (computed here otherwise).
+        with it (computed here otherwise); it may be cut short (down to ``[reference]``): it
+        is extended, in place, as far as the pairs need (`mitk_ops.defocus.extend_blur_stack`).
 
     Returns
     -------
@@ -625,8 +626,9 @@ def estimate_parallax(
                 warped *= exposure
             compared_ref, compared_img = ref_l, warped
             if defocus_equalisation and level == 0:
-                if reference_blur_stack is None:  # the reference does not move: blurred once
-                    reference_blur_stack = blur_stack(ref_l)
+                if reference_blur_stack is None:  # the reference does not move: blurred once,
+                    # as far as the pairs need (before each equalisation)
+                    reference_blur_stack = [ref_l]
                 # the image's blurs only as far as it is the sharper anywhere
                 warped_blurs = None
                 if relative_blur is None:  # the first pass: from the pair as it is, refined
@@ -635,6 +637,7 @@ def estimate_parallax(
                     )
                     # the stack serves this pass's two equalisations
                     warped_blurs = blur_stack(warped, max_variance_px2=-float(relative_blur.min()))
+                    extend_blur_stack(reference_blur_stack, float(relative_blur.max()))
                     last_compared = equalise_defocus(
                         reference_blur_stack, warped_blurs, relative_blur
                     )
@@ -644,6 +647,7 @@ def estimate_parallax(
                 if warped_blurs is None:
                     warped_blurs = [warped]
                 extend_blur_stack(warped_blurs, max_variance_px2=-float(relative_blur.min()))
+                extend_blur_stack(reference_blur_stack, float(relative_blur.max()))
                 compared_ref, compared_img = equalise_defocus(
                     reference_blur_stack, warped_blurs, relative_blur
                 )
@@ -890,7 +894,8 @@ def estimate_stack_parallax(
     reference = np.asarray(images[reference_index], np.float32)
     reference_lowpass = lowpass_for_residual(reference)
     if options.get("defocus_equalisation", EQUALISE_DEFOCUS):  # one stack for every pair
-        options.setdefault("reference_blur_stack", blur_stack(reference))
+        # (grown by the pairs as far as they need it)
+        options.setdefault("reference_blur_stack", [reference])
 
     def one(i: int) -> ParallaxResult:
         if i == reference_index:
