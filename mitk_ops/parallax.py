@@ -600,7 +600,7 @@ def estimate_parallax(
             # pixel j is this level's pixel 2j, i.e. field-grid pixel 2j / stride
             field = _resample_field(field, field_shape, stride / 2.0) * np.float32(2.0)
         prediction = homography_grid(homography_to_level(homography, level), ref_l.shape)
-        prediction_field = prediction[::stride, ::stride]
+        prediction_field = np.ascontiguousarray(prediction[::stride, ::stride])
         window = max(5, (window_px >> level) | 1)
         sigma = max(1.5, smoothing_px / 2**level / stride)
         rows, cols = img_l.shape
