@@ -34,7 +34,7 @@ from mitk_ops.robust import mad_sigma, median
 
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "parallax-1.3"
+ALGORITHM_VERSION = "parallax-1.4"
 
 # `estimate_parallax`'s default: compare each pair at equal defocus (`mitk_ops.defocus`)
 EQUALISE_DEFOCUS = True
