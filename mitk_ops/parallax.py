@@ -97,19 +97,6 @@ class ParallaxResult:
         return np.hypot(self.parallax[..., 0], self.parallax[..., 1])
 
 
-def _shifted(
-    image: np.ndarray, dx: int, dy: int, padded: np.ndarray | None = None
-) -> np.ndarray:
-    """``out[y, x] = image[y + dy, x + dx]`` with edge replication (`padded`: `image` with a
-    replicated 1-pixel border, when the caller has it)."""
-    if dx == 0 and dy == 0:
-        return image
-    if padded is None:
-        padded = cv2.copyMakeBorder(image, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
-    rows, cols = image.shape
-    return padded[1 + dy : 1 + dy + rows, 1 + dx : 1 + dx + cols]
-
-
 # Rows of the full-resolution images `correlate_3x3` works on at a time: a band's nine squared
 # differences and window sums stay in the cache instead of streaming through memory as whole
 # frames.
