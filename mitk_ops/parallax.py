@@ -162,10 +162,10 @@ def _band_costs(
             np.multiply(centre, 2, out=out[k])
             continue
         # centre the window on the midpoints of the compared pixel pairs (x, x + d): the
-        # average of the windows at x and x - d. A window fixed on the reference's pixels
-        # sums different pixel pairs for +d and -d, and their difference (the squared
-        # texture gradient at the window's edges) biases the subpixel minimum even where
-        # the images agree exactly, by up to ~0.04 px on sharp periodic texture.
+        # average of the windows at x and x - d (here their sum). A window fixed on the
+        # reference's pixels sums different pixel pairs for +d and -d, and their difference
+        # (the squared texture gradient at the window's edges) biases the subpixel minimum
+        # even where the images agree exactly, by up to ~0.04 px on sharp periodic texture.
         if top < 0:
             summed[0, 1:-1] = summed[1, 1:-1]
         if bottom > rows:
