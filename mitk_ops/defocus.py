@@ -26,13 +26,20 @@ References
 
 from __future__ import annotations
 
+import threading
+
 import cv2
 import numpy as np
+
+from mitk_ops.robust import median
 
 # Gaussian blur variances (px^2) the equalisation interpolates between; the largest bounds
 # the relative blur it corrects (sigma 4 px: beyond it the sharper image has nothing the
 # other still shows finely enough to bias a window).
 BLUR_VARIANCES_PX2 = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
+
+# Held while a stack grows (`extend_blur_stack`)
+_EXTEND_LOCK = threading.Lock()
 
 
 def blur_stack(
@@ -59,13 +66,43 @@ def blur_stack(
     >>> len(blur_stack(np.zeros((8, 8), np.float32), max_variance_px2=1.5))
     4
     """
-    levels = [np.asarray(image, np.float32)]
-    for previous, variance in zip(BLUR_VARIANCES_PX2[:-1], BLUR_VARIANCES_PX2[1:], strict=True):
-        if previous >= max_variance_px2:
-            break
-        sigma = float(np.sqrt(variance - previous))
-        levels.append(cv2.GaussianBlur(levels[-1], (0, 0), sigma, borderType=cv2.BORDER_REPLICATE))
-    return levels
+    return extend_blur_stack([np.asarray(image, np.float32)], max_variance_px2)
+
+
+def extend_blur_stack(
+    stack: list[np.ndarray], max_variance_px2: float = BLUR_VARIANCES_PX2[-1]
+) -> list[np.ndarray]:
+    """Append to a `blur_stack` the levels up to the first >= `max_variance_px2`, in place.
+
+    A stack cut short where only small blurs were needed grows into the one `blur_stack`
+    would have made with the larger bound, level for level.
+
+    Parameters
+    ----------
+    stack : list of (H, W) float32
+        From `blur_stack`.
+    max_variance_px2 : float
+
+    Returns
+    -------
+    list of (H, W) float32
+        `stack` itself.
+
+    Notes
+    -----
+    Threads may share a stack (one reference's for every image of a focus stack): the levels
+    are appended under a lock, each once.
+    """
+    with _EXTEND_LOCK:
+        for level in range(len(stack), len(BLUR_VARIANCES_PX2)):
+            previous = BLUR_VARIANCES_PX2[level - 1]
+            if previous >= max_variance_px2:
+                break
+            sigma = float(np.sqrt(BLUR_VARIANCES_PX2[level] - previous))
+            stack.append(
+                cv2.GaussianBlur(stack[-1], (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+            )
+    return stack
 
 
 def blur_by_variance(
@@ -97,14 +134,17 @@ def blur_by_variance(
     )
     # the fractional level index: its hat functions interpolate linearly in the variance
     index = np.interp(np.clip(coarse, 0.0, levels[-1]), levels, np.arange(len(levels)))
-    out = np.zeros_like(stack[0])
+    out = None
     for k in range(int(np.floor(index.min())), int(np.ceil(index.max())) + 1):
         weight = np.maximum(1.0 - np.abs(index - k), 0.0).astype(np.float32)
         if not weight.any():
             continue
         weight = cv2.resize(weight, (cols, rows), interpolation=cv2.INTER_LINEAR)
-        cv2.accumulateProduct(weight, stack[k], out)
-    return out
+        if out is None:  # the first level's share starts the sum
+            out = cv2.multiply(weight, stack[k])
+        else:
+            cv2.accumulateProduct(weight, stack[k], out)
+    return np.zeros_like(stack[0]) if out is None else out
 
 
 def refine_relative_blur(
@@ -141,17 +181,20 @@ def refine_relative_blur(
     laplacian[~valid] = 0.0
     # r - w = (v_r - v_w) / 2 lap = -(relative / 2) lap, by least squares over the neighbourhood
     # (on a 4x smaller grid: the estimate is smooth over sigma_px)
-    planes = [(reference - warped) * laplacian, laplacian * laplacian]
+    difference = reference - warped
+    difference *= laplacian
+    planes = [difference, laplacian * laplacian]
     for _ in range(2):
         planes = [cv2.pyrDown(p) for p in planes]
     numerator, energy = (cv2.GaussianBlur(p, (0, 0), sigma_px / 4) for p in planes)
     # a flat neighbourhood (energy ~ 0) keeps its estimate
-    increment = -2.0 * numerator / (energy + 1e-3 * float(np.median(energy)) + 1e-6)
+    increment = -2.0 * numerator / (energy + 1e-3 * median(energy) + 1e-6)
     increment = cv2.resize(
         increment, (reference.shape[1], reference.shape[0]), interpolation=cv2.INTER_LINEAR
     )
     limit = BLUR_VARIANCES_PX2[-1]
-    return np.clip(relative_blur_px2 + increment, -limit, limit).astype(np.float32)
+    np.add(relative_blur_px2, increment, out=increment)
+    return np.clip(increment, -limit, limit, out=increment).astype(np.float32, copy=False)
 
 
 def equalise_defocus(

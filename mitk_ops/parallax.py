@@ -21,24 +21,26 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from mitk_ops.defocus import blur_stack, equalise_defocus, refine_relative_blur
+from mitk_ops.defocus import (
+    blur_stack,
+    equalise_defocus,
+    extend_blur_stack,
+    refine_relative_blur,
+)
 from mitk_ops.errors import BadInputError
 from mitk_ops.parallel import map_in_threads
 from mitk_ops.pyramid import gaussian_pyramid, homography_grid, homography_to_level, outside_image
-from mitk_ops.robust import mad_sigma
+from mitk_ops.robust import mad_sigma, median
 
-# Least-squares fit of c + b_x dx + b_y dy + a_xx dx^2 + a_yy dy^2 + a_xy dx dy to the 3x3
-# costs at dx, dy in {-1, 0, 1}; rows of the pseudo-inverse applied to the 9 costs.
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "parallax-1.3"
+ALGORITHM_VERSION = "parallax-1.4"
 
 # `estimate_parallax`'s default: compare each pair at equal defocus (`mitk_ops.defocus`)
 EQUALISE_DEFOCUS = True
 
+# the 3x3 integer shifts (dx, dy) the costs are compared at, dx fastest
 _SHIFTS = [(dx, dy) for dy in (-1, 0, 1) for dx in (-1, 0, 1)]
-_DESIGN = np.array([[1, dx, dy, dx * dx, dy * dy, dx * dy] for dx, dy in _SHIFTS], np.float64)
-_FIT = np.linalg.pinv(_DESIGN).astype(np.float32)  # (6, 9)
 
 
 @dataclass
@@ -95,17 +97,144 @@ class ParallaxResult:
         return np.hypot(self.parallax[..., 0], self.parallax[..., 1])
 
 
-def _shifted(
-    image: np.ndarray, dx: int, dy: int, padded: np.ndarray | None = None
-) -> np.ndarray:
-    """``out[y, x] = image[y + dy, x + dx]`` with edge replication (`padded`: `image` with a
-    replicated 1-pixel border, when the caller has it)."""
-    if dx == 0 and dy == 0:
-        return image
-    if padded is None:
-        padded = cv2.copyMakeBorder(image, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
-    rows, cols = image.shape
-    return padded[1 + dy : 1 + dy + rows, 1 + dx : 1 + dx + cols]
+# Rows of the full-resolution images `correlate_3x3` works on at a time: a band's nine squared
+# differences and window sums stay in the cache instead of streaming through memory as whole
+# frames.
+_BAND_ROWS = 128
+
+
+def _band_costs(
+    reference: np.ndarray,
+    padded: np.ndarray,
+    masks: tuple[np.ndarray, np.ndarray, np.ndarray] | None,
+    window_px: int,
+    stride: int,
+    first: int,
+    out: np.ndarray,
+) -> None:
+    """`correlate_3x3`'s nine window costs for its output rows ``first .. first + len(out[0])``.
+
+    Parameters
+    ----------
+    reference : (H, W) float array
+    padded : (H + 2, W + 2) float array of the same type
+        The warped image with a replicated 1-pixel border.
+    masks : (valid, valid as float, padded float valid), or None when every pixel is valid
+    window_px, stride : int
+        As in `correlate_3x3`.
+    first : int
+        The band's first output row.
+    out : (9, n, w) float32
+        The band of the costs, written doubled (`_quadratic_minimum` takes them so: a power of
+        two scales every step of its arithmetic exactly, and the halving is saved).
+
+    Notes
+    -----
+    Output row i sits on image row ``stride * i``; its costs average the windows at rows
+    ``stride * i`` and ``stride * i - dy`` (edges replicated), so the band needs the window
+    sums of rows ``stride * first - 1 ..`` one past its last, and those need the differences
+    of `window_px // 2` more rows on either side. The box filter reflects at the band's own
+    edges, which are the image's wherever they coincide (the same border as on the whole
+    frame) and beyond the rows kept otherwise.
+    """
+    rows, cols = reference.shape
+    n, out_cols = out.shape[1:]
+    reach = window_px // 2
+    top, bottom = stride * first - 1, stride * (first + n - 1) + 2  # window-sum rows, unclipped
+    lo, hi = max(0, top - reach), min(rows, bottom + reach)  # difference rows
+    diff = np.empty((hi - lo, cols), reference.dtype)
+    # window sums with a replicated 1-pixel border: summed[j + 1, x + 1] is row lo + j, column x
+    summed = np.empty((hi - lo + 2, cols + 2), reference.dtype)
+    cost = summed[1:-1, 1:-1]
+    centre_row = stride * first - lo + 1
+    centre = summed[centre_row::stride, 1::stride][:n, :out_cols]
+    spans = [] if masks is None else _masked_spans(masks[0], lo, hi)
+    for k, (dx, dy) in enumerate(_SHIFTS):
+        rows_shifted = slice(1 + dy + lo, 1 + dy + hi)
+        cv2.subtract(reference[lo:hi], padded[rows_shifted, 1 + dx : 1 + dx + cols], dst=diff)
+        cv2.multiply(diff, diff, dst=diff)
+        for start, stop in spans:  # elsewhere both masks are ones
+            _, valid_f, padded_valid = masks
+            diff[:, start:stop] *= valid_f[lo:hi, start:stop]
+            diff[:, start:stop] *= padded_valid[rows_shifted, 1 + dx + start : 1 + dx + stop]
+        cv2.blur(diff, (window_px, window_px), dst=cost)
+        if not (dx or dy):
+            np.multiply(centre, 2, out=out[k])
+            continue
+        # centre the window on the midpoints of the compared pixel pairs (x, x + d): the
+        # average of the windows at x and x - d (here their sum). A window fixed on the
+        # reference's pixels sums different pixel pairs for +d and -d, and their difference
+        # (the squared texture gradient at the window's edges) biases the subpixel minimum
+        # even where the images agree exactly, by up to ~0.04 px on sharp periodic texture.
+        if top < 0:
+            summed[0, 1:-1] = summed[1, 1:-1]
+        if bottom > rows:
+            summed[-1, 1:-1] = summed[-2, 1:-1]
+        summed[:, 0] = summed[:, 1]
+        summed[:, -1] = summed[:, -2]
+        behind = summed[centre_row - dy :: stride, 1 - dx :: stride][:n, :out_cols]
+        np.add(centre, behind, out=out[k])
+
+
+def _masked_spans(valid: np.ndarray, lo: int, hi: int) -> list[tuple[int, int]]:
+    """Column ranges outside which both of `_band_costs`' masks are ones on rows ``lo .. hi``.
+
+    The columns with an invalid pixel within a pixel of the band (either mask looks one pixel
+    away), widened by a pixel: at most a run from the left edge and one spanning the rest.
+    """
+    rows, cols = valid.shape
+    bad = ~valid[max(0, lo - 1) : min(rows, hi + 1)].all(axis=0)
+    if not bad.any():
+        return []
+    bad[1:] |= bad[:-1].copy()
+    bad[:-1] |= bad[1:].copy()
+    bad_columns = np.flatnonzero(bad)
+    good_columns = np.flatnonzero(~bad)
+    if bad[0] and good_columns.size:  # a run from the left edge, then whatever remains
+        left = int(good_columns[0])
+        rest = bad_columns[bad_columns > left]
+        return [(0, left)] + ([(int(rest[0]), int(rest[-1]) + 1)] if rest.size else [])
+    return [(int(bad_columns[0]), int(bad_columns[-1]) + 1)]
+
+
+def _quadratic_minimum(costs: np.ndarray, shift: np.ndarray, curvature: np.ndarray) -> None:
+    """Fit ``c + b . d + d' A d`` to the costs at the 3x3 shifts `_SHIFTS` and find its minimum.
+
+    Parameters
+    ----------
+    costs : (9, h, w) float32
+        Twice the costs, in the order of `_SHIFTS` (`_band_costs`).
+    shift : (h, w, 2) float32
+        The minimum, clipped to +-1 px (0 where the fit has none), written.
+    curvature : (h, w) float32
+        The smaller eigenvalue of the fit's Hessian (0 where it has no minimum), written.
+    """
+    c = costs
+    # the least-squares fit on the 3x3 grid in closed form: sums over its columns (dx = -1,
+    # 0, 1) and rows (dy = -1, 0, 1) give the slopes and the second differences
+    left, centre_x, right = c[0] + c[3] + c[6], c[1] + c[4] + c[7], c[2] + c[5] + c[8]
+    top, centre_y, bottom = c[0] + c[1] + c[2], c[3] + c[4] + c[5], c[6] + c[7] + c[8]
+    bx = (right - left) / np.float32(6)
+    by = (bottom - top) / np.float32(6)
+    # Hessian [[hxx, hxy], [hxy, hyy]] = [[2 a_xx, a_xy], [a_xy, 2 a_yy]]
+    hxx = (left + right - 2 * centre_x) / np.float32(3)
+    hyy = (top + bottom - 2 * centre_y) / np.float32(3)
+    hxy = (c[0] - c[2] - c[6] + c[8]) / np.float32(4)
+    det = hxx * hyy - hxy * hxy  # 4 x that of the costs
+    positive = (det > 4e-6) & (hxx > 0)
+    safe_det = np.where(positive, det, np.float32(1))
+    # minimum: H d = -b
+    for k, solution in enumerate((hxy * by - hyy * bx, hxy * bx - hxx * by)):
+        solution /= safe_det
+        bounded = np.where(positive, solution, np.float32(0))
+        np.maximum(bounded, -1, out=bounded)
+        np.minimum(bounded, 1, out=shift[..., k])
+    trace_half = (hxx + hyy) / np.float32(2)
+    root = trace_half * trace_half - det
+    np.sqrt(np.maximum(root, 0, out=root), out=root)
+    np.subtract(trace_half, root, out=curvature)
+    np.copyto(curvature, np.float32(0), where=~positive)
+    curvature *= np.float32(0.5)  # of the costs themselves
 
 
 def correlate_3x3(
@@ -135,53 +264,30 @@ def correlate_3x3(
     curvature : (H, W) float32
         Smaller eigenvalue of the quadratic's Hessian (DN^2 per px^2): the confidence.
     """
-    out_shape = (-(-reference.shape[0] // stride), -(-reference.shape[1] // stride))
+    rows, cols = reference.shape
+    out_shape = (-(-rows // stride), -(-cols // stride))
     costs = np.empty((9,) + out_shape, np.float32)
-    ksize = (window_px, window_px)
-    valid_f = valid.astype(np.float32)
+    dtype = np.result_type(reference, warped)
+    reference = np.asarray(reference, dtype)
     # padded once for all nine shifts (edge replication)
-    padded = cv2.copyMakeBorder(warped, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
-    padded_valid = cv2.copyMakeBorder(valid_f, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+    padded = cv2.copyMakeBorder(np.asarray(warped, dtype), 1, 1, 1, 1, cv2.BORDER_REPLICATE)
     everywhere = bool(valid.all())  # then the masks are ones: nothing to multiply by
-    for k, (dx, dy) in enumerate(_SHIFTS):
-        diff = reference - _shifted(warped, dx, dy, padded)
-        diff *= diff
-        if not everywhere:
-            diff *= valid_f
-            diff *= _shifted(valid_f, dx, dy, padded_valid)
-        cost = cv2.blur(diff, ksize)
-        if not (dx or dy):
-            costs[k] = cost[::stride, ::stride]
-            continue
-        # centre the window on the midpoints of the compared pixel pairs (x, x + d): the
-        # average of the windows at x and x - d. A window fixed on the reference's pixels
-        # sums different pixel pairs for +d and -d, and their difference (the squared
-        # texture gradient at the window's edges) biases the subpixel minimum even where
-        # the images agree exactly, by up to ~0.04 px on sharp periodic texture.
-        if stride == 1:
-            cost += _shifted(cost, -dx, -dy)
-            cost *= 0.5
-            costs[k] = cost
-        else:  # only where results are returned (the window at x - d, edges replicated)
-            edged = cv2.copyMakeBorder(cost, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
-            behind = edged[1 - dy :: stride, 1 - dx :: stride][: out_shape[0], : out_shape[1]]
-            np.add(cost[::stride, ::stride], behind, out=costs[k])
-            costs[k] *= 0.5
-    coeffs = np.tensordot(_FIT, costs, axes=1)  # (6, H, W)
-    _, bx, by, axx, ayy, axy = coeffs
-    # minimum of the quadratic: [[2axx, axy], [axy, 2ayy]] d = -[bx, by]
-    hxx, hyy, hxy = 2 * axx, 2 * ayy, axy
-    det = hxx * hyy - hxy * hxy
-    positive = (det > 1e-6) & (hxx > 0)
-    safe_det = np.where(positive, det, 1.0)
-    dx = np.where(positive, (-hyy * bx + hxy * by) / safe_det, 0.0)
-    dy = np.where(positive, (hxy * bx - hxx * by) / safe_det, 0.0)
-    trace_half = 0.5 * (hxx + hyy)
-    curvature = trace_half - np.sqrt(np.maximum(trace_half**2 - det, 0.0))
-    curvature = np.where(positive, curvature, 0.0)
-    shift = np.stack([np.clip(dx, -1, 1), np.clip(dy, -1, 1)], axis=-1).astype(np.float32)
-    window_valid = cv2.blur(valid_f, ksize)[::stride, ::stride] > 0.999
-    curvature = np.where(window_valid, curvature, 0.0).astype(np.float32)
+    masks = None
+    if not everywhere:
+        valid_f = valid.astype(dtype)
+        masks = valid, valid_f, cv2.copyMakeBorder(valid_f, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+    band = max(1, _BAND_ROWS // stride)
+    costs = np.empty((9, band, out_shape[1]), np.float32)  # one band's, reused
+    shift = np.empty(out_shape + (2,), np.float32)
+    curvature = np.empty(out_shape, np.float32)
+    for first in range(0, out_shape[0], band):
+        n = min(band, out_shape[0] - first)
+        _band_costs(reference, padded, masks, window_px, stride, first, costs[:, :n])
+        _quadratic_minimum(costs[:, :n], shift[first : first + n], curvature[first : first + n])
+    if not everywhere:
+        # only windows entirely on data (the erosion of `valid` by the window)
+        window_valid = cv2.erode(valid.astype(np.uint8), np.ones((window_px, window_px), np.uint8))
+        np.copyto(curvature, np.float32(0), where=window_valid[::stride, ::stride] == 0)
     return shift, curvature
 
 
@@ -269,24 +375,33 @@ def _polynomial_fit(
         )
 
     cache: dict[tuple[int, int], np.ndarray] = {}
-    n = len(basis)
-    normal = np.empty(confidence.shape + (n, n), np.float32)
-    for i, (ix, iy) in enumerate(basis):
-        for j, (jx, jy) in enumerate(basis):
+    for ix, iy in basis:
+        for jx, jy in basis:
             key = (ix + jx, iy + jy)
             if key not in cache:
                 cache[key] = moment(confidence, *key)
-            normal[..., i, j] = cache[key]
     s0 = cache[0, 0]
-    for i, (ix, iy) in enumerate(basis[1:], start=1):
-        normal[..., i, i] += np.float32(ridge * sigma_px ** (2 * (ix + iy))) * s0
     ok = s0 > 1e-6 * max(float(s0.max()), 1e-12)
-    normal[~ok] = np.eye(n, dtype=np.float32)
-    rhs = np.stack(
-        [np.stack([moment(w, bx, by) for bx, by in basis], axis=-1) for w in weighted], axis=-1
-    )
-    intercept = _intercepts(normal, rhs)
-    numerators = np.stack([rhs[..., 0, c] for c in range(len(weighted))], axis=-1)
+    unpinned = None if ok.all() else ~ok  # the identity there: the mean is taken instead
+    # the normal equations, unknowns first and pixels last (each coefficient one plane); the
+    # ridge is added in float32, the elimination runs in float64
+    n = len(basis)
+    normal = np.empty((n, n) + confidence.shape, np.float64)
+    for i, (ix, iy) in enumerate(basis):
+        for j, (jx, jy) in enumerate(basis):
+            entry = cache[ix + jx, iy + jy]
+            if i == j and i:
+                entry = entry + np.float32(ridge * sigma_px ** (2 * (ix + iy))) * s0
+            normal[i, j] = entry
+    if unpinned is not None:
+        normal[:, :, unpinned] = np.eye(n)[:, :, None]
+    rhs = np.empty((n, len(weighted)) + confidence.shape, np.float64)
+    for i, (bx, by) in enumerate(basis):
+        for c, w in enumerate(weighted):
+            rhs[i, c] = moment(w, bx, by)
+    # the weighted means' numerators, before the elimination overwrites them
+    numerators = np.stack(list(rhs[0].astype(np.float32)), axis=-1)
+    intercept = np.moveaxis(_intercepts(normal, rhs), 0, -1)
     mean = numerators / np.maximum(s0, 1e-12)[..., None]
     out = np.where(ok[..., None], intercept, mean).astype(np.float32)
     if float(s0.min()) >= min_weight:
@@ -297,25 +412,26 @@ def _polynomial_fit(
 
 
 def _intercepts(normal: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """First unknown of every pixel's system ``normal x = rhs``: (..., n, n), (..., n, C) ->
-    (..., C) float32.
+    """First unknown of every pixel's system ``normal x = rhs``: (n, n, ...), (n, C, ...) ->
+    (C, ...) float32.
 
     Gaussian elimination of the unknowns n-1 .. 1, vectorised over the pixels (each step one
     array operation over all of them), in float64; the systems are symmetric positive
     definite (moments of a positive weight, ridged), so no pivoting is needed. Only the
     intercept is wanted: no back substitution. Many times faster than a batched
-    `np.linalg.solve`, whose per-matrix overhead dominates on 6 x 6 systems.
+    `np.linalg.solve`, whose per-matrix overhead dominates on 6 x 6 systems. `normal` and
+    `rhs` (float64) are overwritten.
     """
-    n = normal.shape[-1]
-    a = np.moveaxis(normal, (-2, -1), (0, 1)).astype(np.float64, order="C")  # (n, n, ...)
-    b = np.moveaxis(rhs, (-2, -1), (0, 1)).astype(np.float64, order="C")  # (n, C, ...)
+    n = normal.shape[0]
+    a, b = normal, rhs
     for k in range(n - 1, 0, -1):
         inverse_pivot = 1.0 / a[k, k]
         for i in range(k):
             factor = a[i, k] * inverse_pivot
-            a[i, :k] -= factor * a[k, :k]
+            # the remaining block stays symmetric: only its upper triangle is updated and read
+            a[i, i:k] -= factor * a[i:k, k]
             b[i] -= factor * b[k]
-    return np.moveaxis(b[0] / a[0, 0], 0, -1).astype(np.float32)
+    return (b[0] / a[0, 0]).astype(np.float32)
 
 
 def _push_pull(numerator: np.ndarray, weight: np.ndarray, min_weight: float = 0.2) -> np.ndarray:
@@ -346,10 +462,13 @@ def _map_jacobian_times(
     would random-walk the map by ~0.02 px per iteration.
     """
     out = np.empty_like(shift)
+    shift_x, shift_y = np.ascontiguousarray(shift[..., 0]), np.ascontiguousarray(shift[..., 1])
     for c in range(2):
         # np.gradient: central differences inside, one-sided on the field's border
-        d_dy, d_dx = np.gradient(correspondence_map[..., c], spacing)
-        out[..., c] = d_dx * shift[..., 0] + d_dy * shift[..., 1]
+        d_dy, d_dx = np.gradient(np.ascontiguousarray(correspondence_map[..., c]), spacing)
+        d_dx *= shift_x
+        d_dy *= shift_y
+        np.add(d_dx, d_dy, out=out[..., c])
     return out
 
 
@@ -417,7 +536,8 @@ def estimate_parallax(
         image's map error 0.034-0.071 px -> 0.019-0.028 px).
     reference_blur_stack : list of (H, W) float32, optional
         `mitk_ops.defocus.blur_stack` of `reference`, when the caller compares several images
-        with it (computed here otherwise).
+        with it (computed here otherwise); it may be cut short (down to ``[reference]``): it
+        is extended, in place, as far as the pairs need (`mitk_ops.defocus.extend_blur_stack`).
 
     Returns
     -------
@@ -467,7 +587,7 @@ def estimate_parallax(
             # pixel j is this level's pixel 2j, i.e. field-grid pixel 2j / stride
             field = _resample_field(field, field_shape, stride / 2.0) * np.float32(2.0)
         prediction = homography_grid(homography_to_level(homography, level), ref_l.shape)
-        prediction_field = prediction[::stride, ::stride]
+        prediction_field = np.ascontiguousarray(prediction[::stride, ::stride])
         window = max(5, (window_px >> level) | 1)
         sigma = max(1.5, smoothing_px / 2**level / stride)
         rows, cols = img_l.shape
@@ -477,23 +597,14 @@ def estimate_parallax(
         for _ in range(max_iterations if level == 0 else coarse_iterations):
             count += 1
             correspondence = prediction + _resample_field(field, ref_l.shape, 1.0 / stride)
-            warped = (
-                gain
-                * cv2.remap(
-                    img_l,
-                    correspondence[..., 0],
-                    correspondence[..., 1],
-                    cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_REPLICATE,
-                )
-                + offset
+            # the (x, y) map as one two-channel array: no copies of its planes
+            warped = cv2.remap(
+                img_l, correspondence, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
             )
-            valid = (
-                (correspondence[..., 0] >= 0)
-                & (correspondence[..., 0] <= cols - 1)
-                & (correspondence[..., 1] >= 0)
-                & (correspondence[..., 1] <= rows - 1)
-            )
+            warped *= gain
+            warped += offset
+            # inside the image's outer pixel centres in x and in y
+            valid = cv2.inRange(correspondence, (0, 0), (cols - 1, rows - 1)).astype(bool)
             if local_gain_sigma_px:
                 if count == 1:  # smooth and slow: once per level
                     exposure = _local_gain(
@@ -502,25 +613,28 @@ def estimate_parallax(
                 warped *= exposure
             compared_ref, compared_img = ref_l, warped
             if defocus_equalisation and level == 0:
-                if reference_blur_stack is None:  # the reference does not move: blurred once
-                    reference_blur_stack = blur_stack(ref_l)
+                if reference_blur_stack is None:  # the reference does not move: blurred once,
+                    # as far as the pairs need (before each equalisation)
+                    reference_blur_stack = [ref_l]
+                # the image's blurs only as far as it is the sharper anywhere
                 warped_blurs = None
                 if relative_blur is None:  # the first pass: from the pair as it is, refined
                     relative_blur = refine_relative_blur(
                         ref_l, warped, valid, np.zeros(ref_l.shape, np.float32)
                     )
-                    # every level: the stack serves this pass's two equalisations
-                    warped_blurs = blur_stack(warped)
+                    # the stack serves this pass's two equalisations
+                    warped_blurs = blur_stack(warped, max_variance_px2=-float(relative_blur.min()))
+                    extend_blur_stack(reference_blur_stack, float(relative_blur.max()))
                     last_compared = equalise_defocus(
                         reference_blur_stack, warped_blurs, relative_blur
                     )
                 # refined on the pair last compared (the estimate hardly depends on the
                 # hundredths of a pixel the map has moved since)
                 relative_blur = refine_relative_blur(*last_compared, valid, relative_blur)
-                if warped_blurs is None:  # only as far as the image is the sharper anywhere
-                    warped_blurs = blur_stack(
-                        warped, max_variance_px2=float(-relative_blur.min())
-                    )
+                if warped_blurs is None:
+                    warped_blurs = [warped]
+                extend_blur_stack(warped_blurs, max_variance_px2=-float(relative_blur.min()))
+                extend_blur_stack(reference_blur_stack, float(relative_blur.max()))
                 compared_ref, compared_img = equalise_defocus(
                     reference_blur_stack, warped_blurs, relative_blur
                 )
@@ -540,8 +654,14 @@ def estimate_parallax(
             field = new_field
             magnitude = np.hypot(step[..., 0], step[..., 1])
             valid_field = valid[::stride, ::stride]
-            update = float(np.median(magnitude[valid_field])) if valid_field.any() else 0.0
-            if update < tolerance_px and float(np.percentile(magnitude, 99)) < 10 * tolerance_px:
+            # (the median partitions its own copy)
+            update = (
+                median(magnitude[valid_field], overwrite_input=True) if valid_field.any() else 0.0
+            )
+            if (
+                update < tolerance_px
+                and float(np.percentile(magnitude, 99, overwrite_input=True)) < 10 * tolerance_px
+            ):
                 break
         iterations.append(count)
 
@@ -549,8 +669,7 @@ def estimate_parallax(
     correspondence = prediction + _resample_field(field, reference.shape, 1.0 / fine_stride)
     confidence = _resample_field(confidence_field[..., None], reference.shape, 1.0 / fine_stride)
     outside = outside_image(correspondence, image.shape)
-    correspondence = correspondence.astype(np.float32)
-    correspondence[outside] = np.nan
+    correspondence.reshape(-1, 2)[np.flatnonzero(outside)] = np.nan
     parallax = correspondence - prediction
     return ParallaxResult(
         correspondence_map=correspondence,
@@ -595,16 +714,20 @@ def _resample_field(field: np.ndarray, shape: tuple[int, int], factor: float) ->
     if factor == 1.0 and field.shape[:2] == tuple(shape):
         return field
     rows, cols = shape
-    xs = np.broadcast_to((np.arange(cols, dtype=np.float32) * factor)[None, :], shape)
-    ys = np.broadcast_to((np.arange(rows, dtype=np.float32) * factor)[:, None], shape)
-    out = cv2.remap(
-        np.ascontiguousarray(field),
-        np.ascontiguousarray(xs),
-        np.ascontiguousarray(ys),
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    )
-    return out.reshape(shape + (field.shape[-1],))
+    # bilinear at exact positions, one channel at a time: OpenCV's single-channel affine warp
+    # is many times faster than its remap of a multi-channel array
+    affine = np.array([[factor, 0.0, 0.0], [0.0, factor, 0.0]])
+    planes = [
+        cv2.warpAffine(
+            np.ascontiguousarray(field[..., c], np.float32),
+            affine,
+            (cols, rows),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
+        for c in range(field.shape[-1])
+    ]
+    return cv2.merge(planes).reshape(shape + (field.shape[-1],))
 
 
 def _normalise_confidence(curvature: np.ndarray) -> np.ndarray:
@@ -612,7 +735,8 @@ def _normalise_confidence(curvature: np.ndarray) -> np.ndarray:
     textured = curvature[curvature > 0]
     if textured.size == 0:
         return np.zeros_like(curvature)
-    reference_level = float(np.median(textured[:: max(1, textured.size // 100_000)]))
+    samples = textured[:: max(1, textured.size // 100_000)]
+    reference_level = median(samples, overwrite_input=True)
     return np.clip(curvature / max(reference_level, 1e-12), 0.0, 1.0).astype(np.float32)
 
 
@@ -670,13 +794,23 @@ def warp_residual(
     else:
         ref = lowpass_for_residual(reference, sigma_px)
         img = lowpass_for_residual(image, sigma_px)
-    seen = np.isfinite(correspondence_map[..., 0])
-    if not seen.any():
+    # the samples: every `sample_step`-th seen pixel in raster order, and only they are warped
+    samples = np.flatnonzero(np.isfinite(correspondence_map[..., 0]))[:: max(1, sample_step)]
+    if samples.size == 0:
         return float("inf")
-    mx = np.where(seen, correspondence_map[..., 0], -1).astype(np.float32)
-    my = np.where(seen, correspondence_map[..., 1], -1).astype(np.float32)
-    warped = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    residual = (ref - (gain * warped + offset))[seen][:: max(1, sample_step)]
+    # remapped as rows of 1024 (OpenCV's images are narrower than 2^15), the last one padded
+    # ((x, y) pairs gathered as single complex64 items, and remapped as a two-channel map)
+    pairs = np.ascontiguousarray(correspondence_map, np.float32).reshape(-1).view(np.complex64)
+    block = np.zeros(-(-samples.size // 1024) * 1024, np.complex64)
+    np.take(pairs, samples, out=block[: samples.size])
+    warped = cv2.remap(
+        img,
+        block.view(np.float32).reshape(-1, 1024, 2),
+        None,
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_REPLICATE,
+    ).reshape(-1)[: samples.size]
+    residual = ref.reshape(-1)[samples] - (gain * warped + offset)
     return mad_sigma(residual)
 
 
@@ -747,7 +881,8 @@ def estimate_stack_parallax(
     reference = np.asarray(images[reference_index], np.float32)
     reference_lowpass = lowpass_for_residual(reference)
     if options.get("defocus_equalisation", EQUALISE_DEFOCUS):  # one stack for every pair
-        options.setdefault("reference_blur_stack", blur_stack(reference))
+        # (grown by the pairs as far as they need it)
+        options.setdefault("reference_blur_stack", [reference])
 
     def one(i: int) -> ParallaxResult:
         if i == reference_index:
