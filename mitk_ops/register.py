@@ -50,7 +50,7 @@ from mitk_ops.robust import mad_sigma
 
 # Bump when the results change for the same inputs: the pipeline's caches and the
 # catalog's "stale" status key on it.
-ALGORITHM_VERSION = "register-2.3"
+ALGORITHM_VERSION = "register-2.4"
 
 CAUCHY_C = 2.385  # 95 % efficiency on Gaussian residuals
 MIN_TEXTURE_DN = 2.0  # below this standard deviation an image is "flat" for 12-bit MI data

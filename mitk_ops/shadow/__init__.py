@@ -85,7 +85,9 @@ from mitk_ops.shadow.seam import SEAM_CAUTION, SEAM_VISIBLE, seam_visibility
 #: 1.7: `remove_shadow` measures how much its corrected boundary still shows
 #: (`seam_visibility`), takes the band matte where the outline fit's seam shows, and
 #: cautions a boundary that still shows.
-ALGORITHM_VERSION = "shadow-1.7"
+#: 1.8: the EM and the outline fit reorganised for speed (the same decisions; the fits agree
+#: to rounding).
+ALGORITHM_VERSION = "shadow-1.8"
 
 __all__ = [
     "ALGORITHM_VERSION",
