@@ -573,6 +573,7 @@ def _focus_peak(
     x = ((distances[:, None, None] - distances[k][None]) / step).astype(np.float32)
     neighbours = np.abs(np.arange(n)[:, None, None] - k[None]) <= 1
     near_top = (np.abs(x) <= reach_mm / step) & (curves >= best - DEPTH_FIT_DROP_LOG)
+    # the two fits are independent whole-frame array work: one per thread
     wide_vertex, wide_c2 = _parabola_through(curves, best, x, near_top | neighbours)
     narrow_vertex, narrow_c2 = _parabola_through(curves, best, x, neighbours)
     wide = wide_c2 < 0
@@ -599,6 +600,26 @@ def _parabola_through(
     c2 : (H, W) float64
         0 where fewer than three images take part.
     """
+    vertex = np.empty(best.shape)
+    c2 = np.empty(best.shape)
+    # per pixel, in bands of rows: the eight float64 sums of a band stay in the cache instead
+    # of streaming through memory once per image and power
+    rows = max(1, _PARABOLA_BAND_PIXELS // max(best.shape[1], 1))
+    for top in range(0, best.shape[0], rows):
+        band = slice(top, top + rows)
+        vertex[band], c2[band] = _band_parabola(curves[:, band], best[band], x[:, band],
+                                                include[:, band])
+    return vertex, c2
+
+
+# pixels per band of `_parabola_through` (its float64 sums: 8 x 8 bytes a pixel)
+_PARABOLA_BAND_PIXELS = 1 << 14
+
+
+def _band_parabola(
+    curves: np.ndarray, best: np.ndarray, x: np.ndarray, include: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """`_parabola_through` on one band of rows."""
     sums = np.zeros((5,) + best.shape)  # sum of x^p, p = 0..4
     moments = np.zeros((3,) + best.shape)  # sum of x^p y, p = 0..2
     low = np.zeros(best.shape)
@@ -616,25 +637,29 @@ def _parabola_through(
             power = power * xj
         low = np.minimum(low, xj)
         high = np.maximum(high, xj)
-    _, c1, c2 = _solve_parabola(sums, moments)
+    c1, c2 = _solve_parabola(sums, moments)
     c2 = np.where(sums[0] >= 3, c2, 0.0)
     concave = c2 < 0
     vertex = np.clip(np.where(concave, -c1 / np.where(concave, 2 * c2, -1.0), 0.0), low, high)
     return vertex, c2
 
 
-def _solve_parabola(sums: np.ndarray, moments: np.ndarray) -> tuple[np.ndarray, ...]:
-    """``(c0, c1, c2)`` of the normal equations [[s0 s1 s2] [s1 s2 s3] [s2 s3 s4]] c = t per
-    pixel, by Cramer's rule; zeros where they are singular."""
+def _solve_parabola(sums: np.ndarray, moments: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(c1, c2)`` of the normal equations [[s0 s1 s2] [s1 s2 s3] [s2 s3 s4]] c = t per
+    pixel, by Cramer's rule; zeros where they are singular (the intercept c0 is not needed:
+    the vertex and the curvature are the fit's answer)."""
     s0, s1, s2, s3, s4 = sums
     t0, t1, t2 = moments
-    det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
+    # the cofactors of the first row, each computed once for the determinant and its column
+    minor_0 = s2 * s4 - s3 * s3
+    minor_1 = s1 * s4 - s3 * s2
+    minor_2 = s1 * s3 - s2 * s2
+    det = s0 * minor_0 - s1 * minor_1 + s2 * minor_2
     solvable = np.abs(det) > 1e-12
     det = np.where(solvable, det, 1.0)
-    c0 = (t0 * (s2 * s4 - s3 * s3) - s1 * (t1 * s4 - s3 * t2) + s2 * (t1 * s3 - s2 * t2)) / det
-    c1 = (s0 * (t1 * s4 - s3 * t2) - t0 * (s1 * s4 - s3 * s2) + s2 * (s1 * t2 - t1 * s2)) / det
-    c2 = (s0 * (s2 * t2 - t1 * s3) - s1 * (s1 * t2 - t1 * s2) + t0 * (s1 * s3 - s2 * s2)) / det
-    return tuple(np.where(solvable, c, 0.0) for c in (c0, c1, c2))
+    c1 = (s0 * (t1 * s4 - s3 * t2) - t0 * minor_1 + s2 * (s1 * t2 - t1 * s2)) / det
+    c2 = (s0 * (s2 * t2 - t1 * s3) - s1 * (s1 * t2 - t1 * s2) + t0 * minor_2) / det
+    return tuple(np.where(solvable, c, 0.0) for c in (c1, c2))
 
 
 def _variation_of(image: np.ndarray) -> np.ndarray:
