@@ -287,6 +287,8 @@ def cast_rays(
         u, v = texel_coords(scene, x_mm, y_mm)
         height = sample_field(scene.height, u, v).astype(np.float64)
         t_new = (scene.base_distance_mm - height - centre_mm[2]) / dirs_world[2]
+        if np.array_equal(t_new, t):  # a fixed point to the last bit: nothing more to do
+            break
         # damped update: stable also on the steeper flanks
         t = 0.5 * t + 0.5 * t_new if _ < iterations // 2 else t_new
     x_mm = centre_mm[0] + t * dirs_world[0]
