@@ -9,6 +9,7 @@ weights, which removes the seams of a hard per-pixel switch without giving up sh
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -430,6 +431,47 @@ def focal_section_merge(
             wide_sharpness[i] = np.where(seen, _log_one_plus(wide), -np.inf)
 
     map_in_threads(contest_entry, list(range(n)))
+
+    def depth_map() -> tuple[np.ndarray | None, np.ndarray | None]:
+        if contrast is None:
+            return None, None
+        if shadowed is not None:
+            _leave_out_shadowed(contrast, shadowed)
+        return depth_from_focus(contrast, camera_distances_mm, focus_distance_mm, reference_index)
+
+    # the depth needs only the focus measures: it is computed beside the contest's decision
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mitk-depth") as pool:
+        depth_job = pool.submit(depth_map)
+        merged, index = _decide_and_blend(
+            log_sharpness, wide_sharpness, wide_tolerance, resampled, camera_distances_mm,
+            blend_sigma_px, reference_index,
+        )
+        depth, depth_confidence = depth_job.result()
+    gain = float(
+        np.mean(cv2.GaussianBlur(_variation_of(merged), (0, 0), 1.0))
+        / max(float(np.mean(_variation_of(resampled[reference_index]))), 1e-12)
+    )
+    return MergeResult(
+        merged=merged,
+        index=index,
+        depth_mm=depth,
+        sharpness_gain=gain,
+        depth_confidence=depth_confidence,
+        photometry=photometry,
+    )
+
+
+def _decide_and_blend(
+    log_sharpness: np.ndarray,
+    wide_sharpness: np.ndarray | None,
+    wide_tolerance: float,
+    resampled: np.ndarray,
+    camera_distances_mm: list[float] | None,
+    blend_sigma_px: float,
+    reference_index: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The contest's winner per pixel (cleaned) and the merged image blended from it."""
+    n = log_sharpness.shape[0]
     if wide_sharpness is not None:
         # Off a strong edge a defocused image's ramp raises its variance in a small window
         # where the sharp images see a flat patch: it would win a band along every edge (a
@@ -437,7 +479,6 @@ def focal_section_merge(
         # the edge itself, blur only lowers the variation: an image that is not among the
         # sharpest there may not win.
         _drop_below_best(log_sharpness, wide_sharpness, wide_tolerance)
-        del wide_sharpness
     # pixels the reference alone sees keep the reference
     index = _argmax_over_images(log_sharpness)
     # A median over focus *ranks* drops isolated winners (noise) and keeps boundaries; ranks,
@@ -451,29 +492,7 @@ def focal_section_merge(
     cleaned = order[cv2.medianBlur(rank_of[index], 5)].astype(np.uint8)
     cleaned_seen = np.take_along_axis(log_sharpness, cleaned[None].astype(np.intp), 0)[0]
     index = np.where(np.isfinite(cleaned_seen), cleaned, index).astype(np.uint8)
-    merged = _blend(resampled, index, blend_sigma_px, reference_index)
-    depth = depth_confidence = None
-    if shadowed is not None:
-        _leave_out_shadowed(contrast, shadowed)
-    if contrast is not None:
-        depth, depth_confidence = depth_from_focus(
-            contrast,
-            camera_distances_mm,
-            focus_distance_mm,
-            reference_index,
-        )
-    gain = float(
-        np.mean(cv2.GaussianBlur(_variation_of(merged), (0, 0), 1.0))
-        / max(float(np.mean(_variation_of(resampled[reference_index]))), 1e-12)
-    )
-    return MergeResult(
-        merged=merged,
-        index=index,
-        depth_mm=depth,
-        sharpness_gain=gain,
-        depth_confidence=depth_confidence,
-        photometry=photometry,
-    )
+    return _blend(resampled, index, blend_sigma_px, reference_index), index
 
 
 def _drop_below_best(values: np.ndarray, wide: np.ndarray, tolerance: float) -> None:
