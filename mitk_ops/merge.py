@@ -592,7 +592,6 @@ def _focus_peak(
     x = ((distances[:, None, None] - distances[k][None]) / step).astype(np.float32)
     neighbours = np.abs(np.arange(n)[:, None, None] - k[None]) <= 1
     near_top = (np.abs(x) <= reach_mm / step) & (curves >= best - DEPTH_FIT_DROP_LOG)
-    # the two fits are independent whole-frame array work: one per thread
     wide_vertex, wide_c2 = _parabola_through(curves, best, x, near_top | neighbours)
     narrow_vertex, narrow_c2 = _parabola_through(curves, best, x, neighbours)
     wide = wide_c2 < 0
