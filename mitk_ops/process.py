@@ -6,6 +6,7 @@ scripts, notebooks and the ``mitk merge`` command.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -375,10 +376,15 @@ def process_stack(
     raw = images
     weights: list[np.ndarray | None] = [None] * len(images)
     checked: dict[int, tuple] = {}
+    reporting = threading.Lock()  # the checks finish on the registration's threads
 
     def check_shadow(i: int) -> tuple[np.ndarray, np.ndarray | None]:
-        checked[i] = compensate_shadow(raw[i])
-        return checked[i][:2]
+        found = compensate_shadow(raw[i])
+        with reporting:
+            checked[i] = found
+            if progress is not None:
+                progress("shadows checked", len(checked), len(raw))
+        return found[:2]
 
     shape = np.asarray(images[reference_index]).shape
     # each image's shadow check runs on the registration's thread just before the image is
@@ -395,8 +401,6 @@ def process_stack(
     )
     if shadow:
         shadows = ShadowCompensation.of([checked[i] for i in range(len(raw))])
-        if progress is not None:
-            progress("shadows checked", len(images), len(images))
         if shadows.any:
             images, weights = shadows.images, shadows.weights
     # only trusted registrations go on; an untrustworthy stack stops here with the reasons
