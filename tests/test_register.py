@@ -134,6 +134,27 @@ def test_16_bit_data_register_like_12_bit_data():
     assert reg.overlap > 0.7
 
 
+def test_prepared_images_are_what_is_registered_each_prepared_once():
+    # `prepare` stands for the shadow check: what it returns replaces the image (here a
+    # brighter copy, so the fitted gain halves) and it runs once per image, the reference first
+    stack = simulate_stack(n_images=3, relief_mm=0.0, binning=4, seed=31)
+    calls = []
+
+    def brighter(i):
+        calls.append(i)
+        return np.asarray(stack.images[i], np.float32) * (1.0 if i == 0 else 2.0), None
+
+    plain = register_stack(stack.images, 0)
+    prepared = register_stack(stack.images, 0, prepare=brighter)
+    assert calls[0] == 0 and sorted(calls) == [0, 1, 2]
+    shape = stack.images[0].shape
+    for i in (1, 2):
+        assert prepared[i].gain == pytest.approx(plain[i].gain / 2, rel=1e-3)
+        assert homography_error_rms(
+            prepared[i].homography_ref_to_img, stack.homographies_ref_to_img[i], shape
+        ) <= 0.02
+
+
 @pytest.mark.slow
 def test_clipped_highlights_do_not_bias_the_exposure():
     stack = simulate_stack(
