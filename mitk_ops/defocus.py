@@ -27,6 +27,7 @@ References
 from __future__ import annotations
 
 import threading
+from contextlib import nullcontext
 
 import cv2
 import numpy as np
@@ -37,9 +38,6 @@ from mitk_ops.robust import median
 # the relative blur it corrects (sigma 4 px: beyond it the sharper image has nothing the
 # other still shows finely enough to bias a window).
 BLUR_VARIANCES_PX2 = (0.0, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0)
-
-# Held while a stack grows (`extend_blur_stack`)
-_EXTEND_LOCK = threading.Lock()
 
 
 def blur_stack(
@@ -70,7 +68,10 @@ def blur_stack(
 
 
 def extend_blur_stack(
-    stack: list[np.ndarray], max_variance_px2: float = BLUR_VARIANCES_PX2[-1]
+    stack: list[np.ndarray],
+    max_variance_px2: float = BLUR_VARIANCES_PX2[-1],
+    *,
+    lock: threading.Lock | None = None,
 ) -> list[np.ndarray]:
     """Append to a `blur_stack` the levels up to the first >= `max_variance_px2`, in place.
 
@@ -82,18 +83,16 @@ def extend_blur_stack(
     stack : list of (H, W) float32
         From `blur_stack`.
     max_variance_px2 : float
+    lock : threading.Lock, optional
+        Held while `stack` grows, when threads share it (one reference's stack for every
+        image of a focus stack): each level is then appended once.
 
     Returns
     -------
     list of (H, W) float32
         `stack` itself.
-
-    Notes
-    -----
-    Threads may share a stack (one reference's for every image of a focus stack): the levels
-    are appended under a lock, each once.
     """
-    with _EXTEND_LOCK:
+    with nullcontext() if lock is None else lock:
         for level in range(len(stack), len(BLUR_VARIANCES_PX2)):
             previous = BLUR_VARIANCES_PX2[level - 1]
             if previous >= max_variance_px2:

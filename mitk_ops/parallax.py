@@ -15,6 +15,7 @@ level's) instead of noise.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -491,6 +492,7 @@ def estimate_parallax(
     smoothing_order: int = 2,
     defocus_equalisation: bool = EQUALISE_DEFOCUS,
     reference_blur_stack: list[np.ndarray] | None = None,
+    reference_blur_lock: threading.Lock | None = None,
 ) -> ParallaxResult:
     """Dense correspondence map of `image` to `reference`, starting from a homography.
 
@@ -538,6 +540,8 @@ def estimate_parallax(
         `mitk_ops.defocus.blur_stack` of `reference`, when the caller compares several images
         with it (computed here otherwise); it may be cut short (down to ``[reference]``): it
         is extended, in place, as far as the pairs need (`mitk_ops.defocus.extend_blur_stack`).
+    reference_blur_lock : threading.Lock, optional
+        Held while `reference_blur_stack` grows, when other threads share it.
 
     Returns
     -------
@@ -624,7 +628,9 @@ def estimate_parallax(
                     )
                     # the stack serves this pass's two equalisations
                     warped_blurs = blur_stack(warped, max_variance_px2=-float(relative_blur.min()))
-                    extend_blur_stack(reference_blur_stack, float(relative_blur.max()))
+                    extend_blur_stack(
+                        reference_blur_stack, float(relative_blur.max()), lock=reference_blur_lock
+                    )
                     last_compared = equalise_defocus(
                         reference_blur_stack, warped_blurs, relative_blur
                     )
@@ -634,7 +640,9 @@ def estimate_parallax(
                 if warped_blurs is None:
                     warped_blurs = [warped]
                 extend_blur_stack(warped_blurs, max_variance_px2=-float(relative_blur.min()))
-                extend_blur_stack(reference_blur_stack, float(relative_blur.max()))
+                extend_blur_stack(
+                    reference_blur_stack, float(relative_blur.max()), lock=reference_blur_lock
+                )
                 compared_ref, compared_img = equalise_defocus(
                     reference_blur_stack, warped_blurs, relative_blur
                 )
@@ -883,6 +891,7 @@ def estimate_stack_parallax(
     if options.get("defocus_equalisation", EQUALISE_DEFOCUS):  # one stack for every pair
         # (grown by the pairs as far as they need it)
         options.setdefault("reference_blur_stack", [reference])
+        options.setdefault("reference_blur_lock", threading.Lock())  # the images' threads
 
     def one(i: int) -> ParallaxResult:
         if i == reference_index:
