@@ -176,7 +176,7 @@ def fit_histogram_mixture(
     weights /= weights.sum()
 
     weights, means, sigmas, log_likelihood, n_iter = _expectation_maximisation(
-        centres, counts, weights, means, sigmas, bin_width, max_iter, tol
+        centres, counts, weights, means, sigmas, bin_width, sigma_floor, max_iter, tol
     )
 
     order = np.argsort(means)
@@ -219,11 +219,13 @@ def _expectation_maximisation(
     means: np.ndarray,
     sigmas: np.ndarray,
     bin_width: float,
+    sigma_floor: float,
     max_iter: int,
     tol: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, int]:
     """EM of two Gaussians on a histogram (bin `centres`, `counts`) from a start; returns
     the weights, means, sigmas, the mean log-likelihood per pixel and the iterations used.
+    No sigma falls below `sigma_floor` (DN).
 
     The two components' parameters are Python floats and every array operation is in place
     on one 1-D histogram: EM on a histogram runs up to a few hundred iterations of a few
@@ -239,10 +241,9 @@ def _expectation_maximisation(
         [float(v) - middle for v in means],
         [float(v) for v in sigmas],
     )
-    # Sheppard's correction: binning adds bin_width**2 / 12 to each variance; a component
-    # narrower than half a bin is an artefact of binning, not a population
+    # Sheppard's correction: binning adds bin_width**2 / 12 to each variance
     sheppard = bin_width**2 / 12.0
-    floor_var = (0.5 * bin_width) ** 2
+    floor_var = sigma_floor**2
     log_p0, log_p1, log_norm = np.empty_like(x), np.empty_like(x), np.empty_like(x)
     previous = log_likelihood = -np.inf
     n_iter = 0
