@@ -267,7 +267,6 @@ def correlate_3x3(
     """
     rows, cols = reference.shape
     out_shape = (-(-rows // stride), -(-cols // stride))
-    costs = np.empty((9,) + out_shape, np.float32)
     dtype = np.result_type(reference, warped)
     reference = np.asarray(reference, dtype)
     # padded once for all nine shifts (edge replication)
